@@ -1,0 +1,28 @@
+"""marl_drive: multi-agent reinforcement learning for driving in real SUMO traffic."""
+from __future__ import annotations
+
+import gymnasium as _gym
+
+from . import scenarios
+from .envs import (DrivingEnv, DrivingParallelEnv, EnvConfig, OBSERVATION_KINDS, SimulationError,
+                   StepContext, make_core)
+
+__version__ = "0.1.0"
+
+
+def make_env(scenario="loop", *, n_agents: int = 1, action: str = "lane",
+             observations=OBSERVATION_KINDS, seed: int | None = None, **overrides) -> DrivingParallelEnv:
+    """The PettingZoo ParallelEnv for `scenario` (a built-in name or a .net.xml/.sumocfg path).
+
+    `overrides` are environment settings (see `EnvConfig`) or scenario parameters (see
+    `marl_drive.scenarios.scenario_params(scenario)`); an unknown name is an error.
+    """
+    return DrivingParallelEnv(make_core(scenario, n_agents=n_agents, action=action,
+                                        observations=observations, seed=seed, **overrides))
+
+
+if "marl_drive/Driving-v0" not in _gym.registry:
+    _gym.register("marl_drive/Driving-v0", entry_point="marl_drive.envs.gym_env:DrivingEnv")
+
+__all__ = ["DrivingEnv", "DrivingParallelEnv", "EnvConfig", "SimulationError", "StepContext",
+           "make_env", "scenarios", "__version__"]

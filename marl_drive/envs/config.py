@@ -1,0 +1,125 @@
+"""Environment settings: one validated dataclass, so a typo is an error, not a default."""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any, Callable, Mapping
+
+from .core.events import EVENTS
+
+ACTION_TYPES = ("lane",)
+OBSERVATION_KINDS = ("ego", "neighbors", "waypoints", "events")
+
+# SUMO speed mode / lane-change mode bit fields for each safety level.
+# speed mode bits: 1 safe speed, 2 max accel, 4 max decel, 8 right of way, 16 red lights,
+# 32 disregard right of way inside junctions. Lane-change mode: 1 strategic changes,
+# 256/512 "avoid immediate collisions" / "respect gaps" when following our commands.
+SAFETY_MODES = {
+    "on": (31, 513),  # SUMO's full car-following safety: egos do not crash
+    "relaxed": (39, 257),  # keeps safe following, ignores right of way and red lights
+    "off": (38, 1),  # no safe-speed check: egos can rear-end and side-swipe
+}
+
+DEFAULT_DONE_ON = {
+    "collision": True,
+    "off_road": True,
+    "off_route": False,
+    "wrong_way": False,
+    "not_moving": False,
+    "reached_goal": True,
+}
+
+DEFAULT_REWARD_WEIGHTS = {"progress": 1.0, "collision": -20.0, "off_road": -20.0, "goal": 20.0}
+
+
+@dataclass
+class EnvConfig:
+    """Everything about an environment that is not the scenario itself.
+
+    reward_terms: extra reward terms, name -> function(step: StepContext) -> (n_agents,)
+    array; each is weighted by `reward_weights[name]` (default 1.0).
+    """
+
+    n_agents: int = 1
+    action: str = "lane"
+    observations: tuple[str, ...] = OBSERVATION_KINDS
+    seed: int | None = None
+    safety: str = "relaxed"
+    speed_mode: int | None = None  # overrides the safety level's SUMO speed mode
+    lane_change_mode: int | None = None  # overrides the safety level's lane-change mode
+    lane_change_duration: float = 0.0  # seconds; 0 = instant lane changes
+    slow_down_delta: float = 2.0  # m/s below the current speed that slow_down aims for
+    neighbors: int = 8  # K nearest vehicles observed
+    neighbor_radius: float = 50.0  # metres
+    waypoints: int = 12  # L waypoints per lane path
+    waypoint_spacing: float = 3.0  # metres between waypoints
+    done_on: Mapping[str, bool] = field(default_factory=lambda: dict(DEFAULT_DONE_ON))
+    not_moving_seconds: float = 60.0  # not_moving: less than not_moving_distance in this time
+    not_moving_distance: float = 1.0
+    reward_weights: Mapping[str, float] = field(default_factory=lambda: dict(DEFAULT_REWARD_WEIGHTS))
+    reward_terms: Mapping[str, Callable] = field(default_factory=dict)
+    time_to_teleport: float = -1.0  # SUMO jam teleport delay, seconds; negative disables
+    sumo_args: tuple[str, ...] = ()  # extra SUMO options, e.g. ("--lateral-resolution", "0.8")
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.n_agents, int) or isinstance(self.n_agents, bool) or not 1 <= self.n_agents <= 32:
+            raise ValueError(f"n_agents={self.n_agents!r}: must be an integer from 1 to 32")
+        if self.action not in ACTION_TYPES:
+            raise ValueError(f"action={self.action!r} is not known; valid action types: {list(ACTION_TYPES)}")
+        if isinstance(self.observations, str):
+            self.observations = (self.observations,)
+        self.observations = tuple(self.observations)
+        bad = [o for o in self.observations if o not in OBSERVATION_KINDS]
+        if bad or not self.observations:
+            raise ValueError(f"observations={list(self.observations)!r}: unknown kind(s) {bad}; "
+                             f"choose one or more of {list(OBSERVATION_KINDS)}")
+        if self.safety not in SAFETY_MODES:
+            raise ValueError(f"safety={self.safety!r} is not known; choose one of {list(SAFETY_MODES)}")
+        unknown = set(self.done_on) - set(DEFAULT_DONE_ON)
+        if unknown:
+            raise ValueError(f"done_on has unknown event(s) {sorted(unknown)}; valid: {list(DEFAULT_DONE_ON)}")
+        self.done_on = {**DEFAULT_DONE_ON, **self.done_on}
+        for name, fn in self.reward_terms.items():
+            if name in DEFAULT_REWARD_WEIGHTS:
+                raise ValueError(f"reward_terms[{name!r}] shadows a built-in term; give it another name")
+            if not callable(fn):
+                raise ValueError(f"reward_terms[{name!r}]={fn!r} is not callable; give a function "
+                                 "of the step context returning one value per agent")
+        valid_terms = set(DEFAULT_REWARD_WEIGHTS) | set(self.reward_terms)
+        unknown = set(self.reward_weights) - valid_terms
+        if unknown:
+            raise ValueError(f"reward_weights has unknown term(s) {sorted(unknown)}; valid: {sorted(valid_terms)}")
+        self.reward_weights = {**DEFAULT_REWARD_WEIGHTS, **{k: 1.0 for k in self.reward_terms},
+                               **self.reward_weights}
+        for name in ("neighbors", "waypoints"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name}={getattr(self, name)!r}: must be at least 1")
+        if self.waypoint_spacing <= 0 or self.neighbor_radius <= 0:
+            raise ValueError("waypoint_spacing and neighbor_radius must be positive")
+        assert set(DEFAULT_DONE_ON) < set(EVENTS)
+
+    @property
+    def sumo_modes(self) -> tuple[int, int]:
+        speed, lane_change = SAFETY_MODES[self.safety]
+        return (self.speed_mode if self.speed_mode is not None else speed,
+                self.lane_change_mode if self.lane_change_mode is not None else lane_change)
+
+
+ENV_FIELDS = tuple(f.name for f in dataclasses.fields(EnvConfig))
+
+
+def split_overrides(overrides: Mapping[str, Any], scenario_params: Mapping[str, Any],
+                    scenario: str) -> tuple[dict, dict]:
+    """Split user overrides into env settings and scenario parameters; unknown names raise."""
+    env, scen = {}, {}
+    for key, value in overrides.items():
+        if key in ENV_FIELDS:
+            env[key] = value
+        elif key in scenario_params:
+            scen[key] = value
+        else:
+            raise ValueError(
+                f"unknown setting {key!r} for scenario {scenario!r}. Environment settings: "
+                f"{sorted(ENV_FIELDS)}; scenario parameters: {sorted(scenario_params)}"
+            )
+    return env, scen

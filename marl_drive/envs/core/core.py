@@ -1,0 +1,221 @@
+"""The driving core: N egos in one SUMO simulation, stepped with arrays.
+
+`DrivingCore.step(actions)` takes an (n_agents,) action array and returns a `CoreStep` of
+(n_agents, ...) arrays. It knows nothing of PettingZoo, Gymnasium or TorchRL; the views in
+`marl_drive.envs` wrap it.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from itertools import repeat
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from ...scenarios.spec import EGO_TYPE, BuiltScenario
+from . import kernels
+from . import observations as obs_lib
+from .actions import LaneController, action_space, check_lane_actions
+from .events import COLLISION, EVENTS, LOST, MAX_STEPS, REACHED_GOAL, done_masks, terminating_mask
+from .observations import EgoState
+from .rewards import Reward, StepContext
+from .roadmap import RoadMap
+from .sim import Sim, SimulationError, TraCIException, VehicleTable
+
+if TYPE_CHECKING:
+    from ..config import EnvConfig
+
+_INSERT_TRIES = 20  # SUMO steps to wait for all egos to be inserted at reset
+
+
+@dataclass
+class CoreStep:
+    """One step's outcome, every array with a leading n_agents axis."""
+
+    obs: dict  # kind -> array or dict of arrays
+    reward: np.ndarray  # (n,) float32, 0 for egos done before this step
+    terminated: np.ndarray  # (n,) bool, True only on the step an ego terminates
+    truncated: np.ndarray  # (n,) bool
+    events: np.ndarray  # (n, len(EVENTS)) bool
+    active: np.ndarray  # (n,) bool: egos that were live during this step
+    alive: np.ndarray  # (n,) bool: egos still live after it
+
+
+class DrivingCore:
+    def __init__(self, built: BuiltScenario, config: EnvConfig):
+        if len(built.missions) != config.n_agents:
+            raise ValueError(f"scenario {built.name!r} gave {len(built.missions)} missions "
+                             f"for {config.n_agents} agents")
+        self.built, self.config = built, config
+        self.n = config.n_agents
+        self.agent_ids = [f"ego_{i}" for i in range(self.n)]
+        self.dt = built.step_length * built.action_repeat
+        self.map = RoadMap(built.net_file)
+        self.paths = self.map.route_paths([m.route for m in built.missions], config.waypoint_spacing)
+        # route offsets padded to arrays, so progress is a vectorised lookup
+        longest = max(len(m.route) for m in built.missions)
+        self._offsets = np.zeros((self.n, longest + 1))
+        self._edge_len = np.zeros((self.n, longest))
+        for a, (off, elen) in enumerate(zip(self.paths.offsets, self.paths.edge_length)):
+            self._offsets[a, : len(off)] = off
+            self._offsets[a, len(off):] = off[-1]
+            self._edge_len[a, : len(elen)] = elen
+        self.goal_progress = np.array([
+            self.paths.offsets[a][-2] + m.goal_pos if m.goal_pos is not None else self.paths.length[a]
+            for a, m in enumerate(built.missions)])
+        self.has_goal = np.array([m.goal_pos is not None for m in built.missions])
+        self.observation_space = obs_lib.spaces(config.observations, config.neighbors, config.waypoints)
+        self.action_space = action_space(config.action)
+        self.terminating = terminating_mask(config.done_on)
+        self.reward = Reward(config.reward_weights, config.reward_terms, len(EVENTS))
+        self.sim = Sim(self._sumo_args())
+        self.controller = LaneController(self.sim, self.agent_ids, config.slow_down_delta,
+                                         max(config.lane_change_duration, self.dt))
+        self._seeds = np.random.default_rng(config.seed)
+        self._first_seed = config.seed
+        self.ego = EgoState.zeros(self.n)
+        self.alive = np.zeros(self.n, bool)
+        self._no_flags = np.zeros(self.n, bool)
+        self._all_slots = np.arange(self.n)
+        self.steps = 0
+        self.episode_seed: int | None = None
+
+    def _sumo_args(self) -> list[str]:
+        b, c = self.built, self.config
+        args = ["-n", str(b.net_file), "-r", ",".join(str(p) for p in b.route_files),
+                "--step-length", repr(b.step_length), "--no-step-log", "true",
+                "--no-warnings", "true", "--duration-log.disable", "true",
+                "--collision.action", "warn", "--collision.mingap-factor", "0",
+                "--collision.check-junctions", "true",
+                "--time-to-teleport", repr(float(c.time_to_teleport))]
+        if c.lane_change_duration > 0:
+            args += ["--lanechange.duration", repr(float(c.lane_change_duration))]
+        return args + list(b.sumo_args) + list(c.sumo_args)
+
+    # -- episode ---------------------------------------------------------------------
+    def reset(self, seed: int | None = None) -> CoreStep:
+        if seed is not None:
+            self._seeds = np.random.default_rng(seed)
+        elif self._first_seed is not None:
+            seed = self._first_seed
+        else:
+            seed = int(self._seeds.integers(2**31 - 1))
+        self._first_seed = None
+        self.episode_seed = int(seed) % (2**31 - 1)
+        self.sim.reset(self.episode_seed)
+        speed_mode, lc_mode = self.config.sumo_modes
+        for vid, m in zip(self.agent_ids, self.built.missions):
+            try:
+                self.sim.add_vehicle(vid, m.route, type_id=EGO_TYPE, lane=m.start_lane, pos=m.start_pos,
+                                     speed=m.start_speed, speed_mode=speed_mode, lane_change_mode=lc_mode)
+            except TraCIException as exc:
+                raise SimulationError(f"could not add {vid} with mission {m}: {exc}") from exc
+        for _ in range(_INSERT_TRIES):
+            self.sim.step(1)
+            table = self.sim.read_table()
+            missing = [v for v in self.agent_ids if v not in table.row]
+            if not missing:
+                break
+        else:
+            raise SimulationError(
+                f"SUMO could not insert {missing} in scenario {self.built.name!r} within "
+                f"{_INSERT_TRIES} steps: their start positions are blocked; check the missions' "
+                "start_lane/start_pos")
+        self.controller.reset()
+        self.ego = EgoState.zeros(self.n)
+        self.alive = np.ones(self.n, bool)
+        self.steps = 0
+        self._anchor_z = np.full(self.n, np.inf, complex)  # set on the first reading
+        self._anchor_t = np.full(self.n, self.sim.time())
+        self._read_egos(table, self.alive, np.zeros((self.n, len(EVENTS)), bool), init=True)
+        events = np.zeros((self.n, len(EVENTS)), bool)
+        zeros = np.zeros(self.n, bool)
+        return CoreStep(self._observe(table, events), np.zeros(self.n, np.float32), zeros, zeros.copy(),
+                        events, zeros.copy(), self.alive.copy())
+
+    def step(self, actions) -> CoreStep:
+        if not self.sim.running:
+            raise RuntimeError("call reset() before step(): the simulation is not running")
+        active = self.alive.copy()
+        if not active.any():
+            raise RuntimeError("every ego is done; call reset() to start a new episode")
+        acts = check_lane_actions(actions, active, self.agent_ids)
+        failed = self.controller.apply(acts, active, self.ego.speed, self.ego.speed_limit)
+        report = self.sim.step(self.built.action_repeat)
+        self.steps += 1
+        table = self.sim.read_table()
+        prev_progress = self.ego.progress.copy()
+        ev = np.zeros((self.n, len(EVENTS)), bool)
+        present = self._read_egos(table, active, ev)
+        arrived = self._flag(report.arrived) & active
+        if arrived.any():  # SUMO removed them at the end of their route
+            self.ego.progress[arrived] = self.paths.length[arrived]
+            self.ego.distance_to_goal[arrived] = 0.0
+            ev[arrived, REACHED_GOAL] = True
+        collided = self._flag(report.collided)
+        ev[:, COLLISION] = collided
+        ev[:, LOST] = (active & ~present & ~arrived & ~collided) | failed | self._flag(report.teleported)
+        if self.steps >= self.built.episode_steps:
+            ev[:, MAX_STEPS] = True
+        ev &= active[:, None]
+
+        terminated, truncated = done_masks(ev, self.terminating)
+        ctx = StepContext(self.ego, table, ev, self.ego.progress - prev_progress, active, acts, self.dt)
+        reward = self.reward(ctx)
+        obs = self._observe(table, ev)
+        done = terminated | truncated
+        self.alive &= ~done
+        for i in np.flatnonzero(done & present):
+            self.sim.remove(self.agent_ids[i])
+        return CoreStep(obs, reward, terminated, truncated, ev, active, self.alive.copy())
+
+    def close(self) -> None:
+        self.sim.close()
+
+    # -- internals -------------------------------------------------------------------
+    def _flag(self, vehicle_ids: set) -> np.ndarray:
+        """(n,) bool: which ego slots are in `vehicle_ids`."""
+        if not vehicle_ids:
+            return self._no_flags
+        return np.fromiter((v in vehicle_ids for v in self.agent_ids), bool, self.n)
+
+    def _read_egos(self, table: VehicleTable, active: np.ndarray, events: np.ndarray,
+                   init: bool = False) -> np.ndarray:
+        """Update ego state from SUMO for live egos, flag their geometric events in `events`;
+        returns which of them are present in SUMO."""
+        rows = np.fromiter(map(table.row.get, self.agent_ids, repeat(-1)), np.int64, self.n)
+        present = active & (rows >= 0)
+        e, m, p = self.ego, self.map, self.paths
+        if present.all():
+            live, ids = self._all_slots, self.agent_ids
+        else:
+            live = np.flatnonzero(present)
+            ids = [self.agent_ids[i] for i in live]
+        e.row[:] = np.where(present, rows, -1)
+        r = self.sim.read_egos(ids, m.lane_row)
+        kernels.update_egos(
+            live, rows, table.z, table.u, table.heading, table.speed,
+            r.lane_row, r.lane_index, r.lane_pos, r.lateral, r.route_index, r.accel,
+            m.lane_speed, m.lane_internal, m.lane_edge, p.on_route, self._offsets, self._edge_len,
+            self.goal_progress, self.has_goal, p.points, p.n_points, p.spacing, self.dt, init,
+            self.sim.time(), self.config.not_moving_distance, self.config.not_moving_seconds,
+            e.z, e.u, e.heading, e.speed, e.accel, e.yaw_rate, e.lane_index, e.lateral, e.speed_limit,
+            e.progress, e.distance_to_goal, self._anchor_z, self._anchor_t, events)
+        self._live = live
+        return present
+
+    def _observe(self, table: VehicleTable, events: np.ndarray) -> dict:
+        c, alive = self.config, self.alive
+        out = {}
+        for kind in c.observations:
+            if kind == "ego":
+                out["ego"] = obs_lib.ego_features(self.ego)
+            elif kind == "neighbors":
+                f, m = obs_lib.neighbor_features(self.ego, self._live, table, c.neighbors, c.neighbor_radius)
+                out["neighbors"] = {"features": f, "mask": m}
+            elif kind == "waypoints":
+                f, m = obs_lib.waypoint_features(self.paths, self.ego, self._live, c.waypoints)
+                out["waypoints"] = {"features": f, "mask": m}
+            elif kind == "events":
+                out["events"] = events.astype(np.int8)
+        return out

@@ -1,0 +1,101 @@
+"""Observation builders: pure functions from the vehicle table and ego state to arrays.
+
+Every builder returns arrays with a leading `n_agents` axis; `spaces()` gives the matching
+gymnasium spaces for one agent. Relative quantities are in the ego's frame (x forward,
+y to the left).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from gymnasium import spaces as gs
+
+from . import kernels
+from .events import EVENTS
+from .roadmap import RoutePaths
+
+EGO_FIELDS = ("x", "y", "heading", "speed", "acceleration", "yaw_rate", "lane_index",
+              "lateral_offset", "speed_limit", "route_progress", "distance_to_goal")
+NEIGHBOR_FIELDS = ("rel_x", "rel_y", "rel_heading", "speed", "length", "width")
+WAYPOINT_FIELDS = ("rel_x", "rel_y", "rel_heading", "lane_width", "speed_limit")
+WAYPOINT_LANES = ("left", "current", "right")  # lane offsets +1, 0, -1
+
+
+@dataclass
+class EgoState:
+    """Per-slot ego state (n_agents,) arrays; slots of finished egos keep their last values."""
+
+    z: np.ndarray  # complex centre x + iy
+    u: np.ndarray  # complex unit heading
+    heading: np.ndarray
+    speed: np.ndarray
+    accel: np.ndarray
+    yaw_rate: np.ndarray
+    lane_index: np.ndarray  # int
+    lateral: np.ndarray
+    speed_limit: np.ndarray
+    progress: np.ndarray  # route metres from the route start
+    distance_to_goal: np.ndarray
+    row: np.ndarray  # int: row in the vehicle table, -1 when not in SUMO
+
+    @classmethod
+    def zeros(cls, n: int) -> "EgoState":
+        z = lambda: np.zeros(n)  # noqa: E731
+        return cls(np.zeros(n, complex), np.ones(n, complex), z(), z(), z(), z(), np.zeros(n, np.int64),
+                   z(), z(), z(), z(), np.full(n, -1, np.int64))
+
+    @property
+    def xy(self) -> np.ndarray:
+        return np.column_stack((self.z.real, self.z.imag))
+
+
+def spaces(kinds, n_neighbors: int, n_waypoints: int) -> gs.Dict:
+    """The observation space of one agent for the selected observation kinds."""
+    inf = np.float32(np.inf)
+    box = lambda *shape: gs.Box(-inf, inf, shape, np.float32)  # noqa: E731
+    table = {
+        "ego": lambda: box(len(EGO_FIELDS)),
+        "neighbors": lambda: gs.Dict({"features": box(n_neighbors, len(NEIGHBOR_FIELDS)),
+                                      "mask": gs.MultiBinary(n_neighbors)}),
+        "waypoints": lambda: gs.Dict({
+            "features": box(len(WAYPOINT_LANES), n_waypoints, len(WAYPOINT_FIELDS)),
+            "mask": gs.MultiBinary((len(WAYPOINT_LANES), n_waypoints))}),
+        "events": lambda: gs.MultiBinary(len(EVENTS)),
+    }
+    return gs.Dict({k: table[k]() for k in kinds})
+
+
+def ego_features(ego: EgoState) -> np.ndarray:
+    """(n, len(EGO_FIELDS)) float32."""
+    out = np.empty((len(ego.z), len(EGO_FIELDS)), np.float32)
+    kernels.ego_features(ego.z, ego.heading, ego.speed, ego.accel, ego.yaw_rate, ego.lane_index,
+                         ego.lateral, ego.speed_limit, ego.progress, ego.distance_to_goal, out)
+    return out
+
+
+def neighbor_features(ego: EgoState, live: np.ndarray, table, k: int,
+                      radius: float) -> tuple[np.ndarray, np.ndarray]:
+    """K nearest vehicles within `radius` of each live ego: features (n, K, 6), mask (n, K).
+
+    `live` holds the slots of the egos present in the table; other slots stay zero.
+    """
+    n = len(ego.z)
+    feats = np.zeros((n, k, len(NEIGHBOR_FIELDS)), np.float32)
+    mask = np.zeros((n, k), np.int8)
+    if live.size and len(table.z) > 1:
+        kernels.neighbors(ego.z, ego.u, ego.row, live, table.z, table.u, table.speed, table.length,
+                          table.width, k, radius, feats, mask)
+    return feats, mask
+
+
+def waypoint_features(paths: RoutePaths, ego: EgoState, live: np.ndarray,
+                      n_waypoints: int) -> tuple[np.ndarray, np.ndarray]:
+    """Next L points on the left, current and right lane paths: (n, 3, L, 5), mask (n, 3, L)."""
+    n = len(ego.z)
+    feats = np.zeros((n, len(WAYPOINT_LANES), n_waypoints, len(WAYPOINT_FIELDS)), np.float32)
+    mask = np.zeros((n, len(WAYPOINT_LANES), n_waypoints), np.int8)
+    if live.size:
+        kernels.waypoints(paths.points, paths.n_points, paths.spacing, ego.z, ego.u, ego.lane_index,
+                          ego.progress, live, feats, mask)
+    return feats, mask

@@ -1,0 +1,64 @@
+"""Reward: a weighted sum of named terms, each an (n_agents,) array.
+
+Built-in terms: `progress` (route metres gained this step), `collision`, `off_road` and
+`goal` (1.0 on the step the event happens). A user adds a term as a function of the
+`StepContext` (see `EnvConfig.reward_terms`) without editing the library.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable, Mapping
+
+import numpy as np
+
+from .events import COLLISION, OFF_ROAD, REACHED_GOAL
+from .observations import EgoState
+from .sim import VehicleTable
+
+
+@dataclass
+class StepContext:
+    """What a reward term can look at after a step. Arrays are (n_agents, ...)."""
+
+    ego: EgoState
+    table: VehicleTable
+    events: np.ndarray  # (n, len(EVENTS)) bool, see marl_drive.envs.core.events.EVENTS
+    progress_delta: np.ndarray  # (n,) route metres gained this step
+    active: np.ndarray  # (n,) bool: egos that acted this step
+    actions: np.ndarray  # (n,) the actions applied this step
+    dt: float  # seconds per env step
+
+
+BUILTIN_TERMS: dict[str, Callable[[StepContext], np.ndarray]] = {
+    "progress": lambda c: c.progress_delta,
+    "collision": lambda c: c.events[:, COLLISION],
+    "off_road": lambda c: c.events[:, OFF_ROAD],
+    "goal": lambda c: c.events[:, REACHED_GOAL],
+}
+_EVENT_TERMS = {"collision": COLLISION, "off_road": OFF_ROAD, "goal": REACHED_GOAL}
+
+
+class Reward:
+    """The weighted sum of the configured terms; event terms cost one matrix product."""
+
+    def __init__(self, weights: Mapping[str, float], user_terms: Mapping[str, Callable], n_events: int):
+        self.event_weights = np.zeros(n_events)
+        for name, idx in _EVENT_TERMS.items():
+            self.event_weights[idx] = weights.get(name, 0.0)
+        self.progress_weight = weights.get("progress", 0.0)
+        self.user_terms = [(name, fn, weights[name]) for name, fn in user_terms.items() if weights[name] != 0.0]
+
+    def __call__(self, ctx: StepContext) -> np.ndarray:
+        """(n_agents,) float32 reward; zero for egos that were already done."""
+        total = ctx.events @ self.event_weights + self.progress_weight * ctx.progress_delta
+        n = len(total)
+        for name, fn, weight in self.user_terms:
+            value = np.asarray(fn(ctx), dtype=float)
+            if value.shape not in ((n,), ()):
+                raise ValueError(f"reward term {name!r} returned shape {value.shape}; expected ({n},), "
+                                 "one value per agent")
+            total = total + weight * value
+            if not np.isfinite(total).all():
+                raise ValueError(f"reward term {name!r} returned a value that is not finite: {value}")
+        total[~ctx.active] = 0.0
+        return total.astype(np.float32)

@@ -1,0 +1,201 @@
+"""The one place that talks to SUMO: libsumo in-process, read into numpy arrays.
+
+libsumo holds one simulation per process (a second `start` silently replaces the first),
+so a `Sim` claims the process while it is open and a second one raises a clear error.
+Reads use plain libsumo getters mapped over the id list (cheaper than subscriptions in
+libsumo) and are converted with `np.fromiter`.
+"""
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from itertools import chain, repeat
+from typing import Iterable, Sequence
+
+import numpy as np
+
+import libsumo
+from libsumo import _libsumo
+import sumo as _sumo_pkg
+
+SUMO_BINARY = os.path.join(_sumo_pkg.SUMO_HOME, "bin", "sumo")
+
+TraCIException = libsumo.TraCIException
+
+_owner: "Sim | None" = None  # the Sim that holds this process's simulation
+
+
+class SimulationError(RuntimeError):
+    """SUMO failed in a way the current episode cannot recover from; `reset()` restarts it."""
+
+
+@dataclass
+class VehicleTable:
+    """Every vehicle in the simulation after a step, as arrays (row order = `ids`)."""
+
+    ids: tuple[str, ...]
+    row: dict[str, int]  # vehicle id -> row
+    z: np.ndarray  # (n,) complex: centre of the vehicle box x + iy, metres
+    u: np.ndarray  # (n,) complex: unit heading exp(i * heading)
+    heading: np.ndarray  # (n,) yaw, radians, counter-clockwise from +x
+    speed: np.ndarray  # (n,) m/s
+    length: np.ndarray  # (n,) m
+    width: np.ndarray  # (n,) m
+
+    @property
+    def xy(self) -> np.ndarray:
+        """(n, 2) centres."""
+        return np.column_stack((self.z.real, self.z.imag))
+
+
+@dataclass
+class EgoReadings:
+    """Per-ego values only egos need, for the egos present in SUMO (order = `ids`)."""
+
+    ids: list[str]
+    lane_row: np.ndarray  # (k,) row of the current lane in the road map, -1 if off the road
+    lane_index: np.ndarray  # (k,)
+    lane_pos: np.ndarray  # (k,) metres along the current lane
+    lateral: np.ndarray  # (k,) lateral offset from the lane centre, metres (left +)
+    route_index: np.ndarray  # (k,)
+    accel: np.ndarray  # (k,) m/s^2
+
+
+@dataclass
+class StepReport:
+    """What SUMO reported during the steps since the last report (ids as sets)."""
+
+    collided: set
+    arrived: set
+    teleported: set
+
+
+class Sim:
+    """A libsumo simulation of one scenario: start once, `load` to reset in place."""
+
+    def __init__(self, base_args: Sequence[str]):
+        self.base_args = list(base_args)
+        self._running = False
+        self._sizes: dict[str, tuple[float, float]] = {}
+        self._last_ids = None
+        # the compiled functions behind libsumo's Python wrappers: same results, less overhead
+        self._get_pos, self._get_angle, self._get_speed = (
+            _libsumo.vehicle_getPosition, _libsumo.vehicle_getAngle, _libsumo.vehicle_getSpeed)
+
+    # -- lifecycle -------------------------------------------------------------------
+    def reset(self, seed: int) -> None:
+        """Start SUMO (first call, or after a failure) or reload it in place with `seed`."""
+        global _owner
+        if _owner is not None and _owner is not self:
+            raise RuntimeError(
+                "another marl_drive environment already runs a SUMO simulation in this process; "
+                "libsumo allows only one per process. Close it first (env.close()), or run "
+                "environments in separate processes (e.g. torchrl ParallelEnv)."
+            )
+        args = self.base_args + ["--seed", str(int(seed))]
+        try:
+            if self._running:
+                libsumo.load(args)
+            else:
+                libsumo.start([SUMO_BINARY] + args)
+                self._running = True
+                _owner = self
+        except Exception as exc:  # noqa: BLE001 - libsumo raises several kinds
+            self.close()
+            raise SimulationError(f"SUMO failed to start with arguments {args}: {exc}") from exc
+        self._sizes.clear()
+        self._last_ids = None
+
+    def close(self) -> None:
+        global _owner
+        if self._running:
+            try:
+                libsumo.close()
+            except Exception:  # noqa: BLE001 - closing a broken simulation may fail too
+                pass
+            self._running = False
+        if _owner is self:
+            _owner = None
+
+    @property
+    def running(self) -> bool:
+        return self._running
+
+    def time(self) -> float:
+        return libsumo.simulation.getTime()
+
+    # -- stepping --------------------------------------------------------------------
+    def step(self, n: int = 1) -> StepReport:
+        """Advance `n` SUMO steps, collecting collisions, arrivals and teleports."""
+        sim = libsumo.simulation
+        collided: set = set()
+        arrived: set = set()
+        teleported: set = set()
+        try:
+            for _ in range(n):
+                libsumo.simulationStep()
+                collided.update(sim.getCollidingVehiclesIDList())
+                arrived.update(sim.getArrivedIDList())
+                teleported.update(sim.getStartingTeleportIDList())
+        except Exception as exc:  # noqa: BLE001 - any failure inside a step is fatal
+            self.close()
+            raise SimulationError(f"SUMO failed during a simulation step: {exc}") from exc
+        return StepReport(collided, arrived, teleported)
+
+    # -- reading ---------------------------------------------------------------------
+    def read_table(self) -> VehicleTable:
+        ids = libsumo.vehicle.getIDList()
+        n = len(ids)
+        front = np.fromiter(chain.from_iterable(map(self._get_pos, ids)), float, 2 * n).view(np.complex128)
+        angle = np.fromiter(map(self._get_angle, ids), float, n)
+        speed = np.fromiter(map(self._get_speed, ids), float, n)
+        if ids != self._last_ids:  # sizes and rows change only when vehicles come or go
+            sizes = self._sizes
+            for vid in ids:
+                if vid not in sizes:
+                    sizes[vid] = (libsumo.vehicle.getLength(vid), libsumo.vehicle.getWidth(vid))
+            self._lw = np.array([sizes[i] for i in ids], dtype=float).reshape(n, 2)
+            self._half_len = 0.5 * self._lw[:, 0]
+            self._rows = dict(zip(ids, range(n)))
+            self._last_ids = ids
+        lw = self._lw
+        heading = np.radians(90.0 - angle)
+        u = np.exp(1j * heading)
+        # SUMO reports the front bumper; the box centre is half a length behind it.
+        return VehicleTable(ids, self._rows, front - self._half_len * u, u, heading, speed, lw[:, 0], lw[:, 1])
+
+    def read_egos(self, ids: list[str], lane_row: dict) -> EgoReadings:
+        """Ego-only readings; `lane_row` maps lane ids to map rows (-1 for no lane)."""
+        v = _libsumo
+        k = len(ids)
+        return EgoReadings(
+            ids=ids,
+            lane_row=np.fromiter(map(lane_row.get, map(v.vehicle_getLaneID, ids), repeat(-1)), np.int64, k),
+            lane_index=np.fromiter(map(v.vehicle_getLaneIndex, ids), np.int64, k),
+            lane_pos=np.fromiter(map(v.vehicle_getLanePosition, ids), float, k),
+            lateral=np.fromiter(map(v.vehicle_getLateralLanePosition, ids), float, k),
+            route_index=np.fromiter(map(v.vehicle_getRouteIndex, ids), np.int64, k),
+            accel=np.fromiter(map(v.vehicle_getAcceleration, ids), float, k),
+        )
+
+    # -- ego commands ----------------------------------------------------------------
+    def add_vehicle(self, vid: str, route: Iterable[str], *, type_id: str, lane: int,
+                    pos: float, speed: float, speed_mode: int, lane_change_mode: int) -> None:
+        route_id = f"{vid}__route"
+        libsumo.route.add(route_id, list(route))
+        libsumo.vehicle.add(vid, route_id, typeID=type_id, depart="now", departLane=str(lane),
+                            departPos=str(pos), departSpeed=str(speed))
+        libsumo.vehicle.setSpeedMode(vid, speed_mode)
+        libsumo.vehicle.setLaneChangeMode(vid, lane_change_mode)
+
+    def set_speed(self, vid: str, speed: float) -> None:
+        libsumo.vehicle.setSpeed(vid, speed)
+
+    def change_lane(self, vid: str, direction: int, duration: float) -> None:
+        libsumo.vehicle.changeLaneRelative(vid, direction, duration)
+
+    def remove(self, vid: str) -> None:
+        try:
+            libsumo.vehicle.remove(vid)
+        except TraCIException:
+            pass  # already gone (arrived or removed by SUMO)

@@ -1,0 +1,16 @@
+"""From user arguments to a `DrivingCore`: resolve the scenario, validate every setting."""
+from __future__ import annotations
+
+from .. import scenarios
+from .config import OBSERVATION_KINDS, EnvConfig, split_overrides
+from .core import DrivingCore
+
+
+def make_core(scenario="loop", *, n_agents: int = 1, action: str = "lane",
+              observations=OBSERVATION_KINDS, seed: int | None = None, **overrides) -> DrivingCore:
+    """Build the array core; every error here is raised before SUMO starts."""
+    params = scenarios.scenario_params(scenario)
+    env_kw, scenario_kw = split_overrides(overrides, params, str(scenario))
+    config = EnvConfig(n_agents=n_agents, action=action, observations=observations, seed=seed, **env_kw)
+    built = scenarios.build(scenario, n_agents, seed=seed, **scenario_kw)
+    return DrivingCore(built, config)

@@ -1,0 +1,35 @@
+"""The Gymnasium single-agent view: one ego (`n_agents=1`) of the driving core."""
+from __future__ import annotations
+
+import gymnasium as gym
+
+from .factory import make_core
+from .spaces import action_array, agent_info, agent_slice
+
+
+class DrivingEnv(gym.Env):
+    """`gymnasium.make("marl_drive/Driving-v0", scenario="loop", ...)`; settings as make_env."""
+
+    metadata = {"render_modes": []}
+
+    def __init__(self, scenario="loop", render_mode=None, **kwargs):
+        if kwargs.pop("n_agents", 1) != 1:
+            raise ValueError("the Gymnasium view drives one ego; use marl_drive.make_env for several")
+        self.core = make_core(scenario, n_agents=1, **kwargs)
+        self.observation_space = self.core.observation_space
+        self.action_space = self.core.action_space
+        self.render_mode = render_mode
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        step = self.core.reset(seed)
+        return agent_slice(step.obs, 0), agent_info(step, 0, self.core)
+
+    def step(self, action):
+        core = self.core
+        step = core.step(action_array({"ego_0": action}, core.agent_ids, core.alive, self.action_space))
+        return (agent_slice(step.obs, 0), float(step.reward[0]), bool(step.terminated[0]),
+                bool(step.truncated[0]), agent_info(step, 0, core))
+
+    def close(self):
+        self.core.close()

@@ -1,0 +1,56 @@
+"""The PettingZoo ParallelEnv view of the driving core: per-agent dicts.
+
+Agents that finish (terminated or truncated) leave `env.agents`; the episode ends when
+every ego is done. Actions for agents that are already done are ignored.
+"""
+from __future__ import annotations
+
+from pettingzoo import ParallelEnv
+
+from .core import DrivingCore
+from .spaces import action_array, agent_info, agent_slice
+
+
+class DrivingParallelEnv(ParallelEnv):
+    metadata = {"name": "marl_drive_v0", "render_modes": [], "is_parallelizable": True}
+
+    def __init__(self, core: DrivingCore):
+        self.core = core
+        self.possible_agents = list(core.agent_ids)
+        self.agents: list[str] = []
+        self.observation_spaces = {a: core.observation_space for a in self.possible_agents}
+        self.action_spaces = {a: core.action_space for a in self.possible_agents}
+        self.render_mode = None
+
+    def observation_space(self, agent):
+        return self.observation_spaces[agent]
+
+    def action_space(self, agent):
+        return self.action_spaces[agent]
+
+    def reset(self, seed=None, options=None):
+        step = self.core.reset(seed)
+        self.agents = list(self.possible_agents)
+        obs = {a: agent_slice(step.obs, i) for i, a in enumerate(self.possible_agents)}
+        infos = {a: agent_info(step, i, self.core) for i, a in enumerate(self.possible_agents)}
+        return obs, infos
+
+    def step(self, actions):
+        core = self.core
+        step = core.step(action_array(actions, self.possible_agents, core.alive, core.action_space))
+        obs, rewards, terms, truncs, infos = {}, {}, {}, {}, {}
+        for i, a in enumerate(self.possible_agents):
+            if step.active[i]:
+                obs[a] = agent_slice(step.obs, i)
+                rewards[a] = float(step.reward[i])
+                terms[a] = bool(step.terminated[i])
+                truncs[a] = bool(step.truncated[i])
+                infos[a] = agent_info(step, i, core)
+        self.agents = [a for i, a in enumerate(self.possible_agents) if step.alive[i]]
+        return obs, rewards, terms, truncs, infos
+
+    def state(self):
+        raise NotImplementedError("a global state is not provided; use each agent's observation")
+
+    def close(self):
+        self.core.close()

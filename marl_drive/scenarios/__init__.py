@@ -1,0 +1,80 @@
+"""Scenarios: road networks, background traffic and ego missions, built into SUMO files.
+
+    from marl_drive import scenarios
+    scenarios.names()                       # built-in scenario names
+    scenarios.scenario_params("merge")      # valid overrides and their defaults
+    built = scenarios.build("merge", n_agents=4, density=20.0)
+    built = scenarios.build("my_city.sumocfg", n_agents=8, seed=1)
+
+`build` checks everything (name or path, parameters, missions) before any simulation
+starts and raises `ScenarioError` naming the bad value and the valid choices.
+"""
+from __future__ import annotations
+
+import copy
+import numbers
+from pathlib import Path
+from typing import Any
+
+from .builtin import BUILTINS
+from .custom import CUSTOM_DEFAULTS, build_custom, resolve_path
+from .errors import ScenarioError
+from .params import resolve
+from .spec import EGO_TYPE, BuiltScenario, Mission, ScenarioInfo
+
+__all__ = ["names", "info", "build", "scenario_params", "Mission", "BuiltScenario",
+           "ScenarioInfo", "EGO_TYPE", "ScenarioError", "MAX_AGENTS"]
+
+MAX_AGENTS = 32
+
+
+def names() -> list[str]:
+    """The built-in scenario names, sorted."""
+    return sorted(BUILTINS)
+
+
+def _is_path(scenario: str | Path) -> bool:
+    return isinstance(scenario, Path) or any(c in scenario for c in "/\\.")
+
+
+def info(name: str) -> ScenarioInfo:
+    """Description and default parameters of a built-in scenario."""
+    if not isinstance(name, str) or name not in BUILTINS:
+        raise ScenarioError(f"unknown scenario {name!r}; built-in scenarios: "
+                            f"{', '.join(names())}; build() also accepts a path to a SUMO "
+                            ".net.xml or .sumocfg file")
+    return BUILTINS[name]
+
+
+def scenario_params(scenario: str | Path) -> dict[str, Any]:
+    """The parameters `build` accepts for `scenario` (a built-in name or a path), with defaults."""
+    if not isinstance(scenario, (str, Path)):
+        raise ScenarioError(f"scenario must be a built-in name or a path, got {scenario!r}")
+    if _is_path(scenario):
+        resolve_path(scenario)
+        return copy.deepcopy(CUSTOM_DEFAULTS)
+    return copy.deepcopy(dict(info(scenario).defaults))
+
+
+def build(scenario: str | Path, n_agents: int, *, seed: int | None = None,
+          **params: Any) -> BuiltScenario:
+    """Build `scenario` for `n_agents` egos (1..32): network, route files and one mission each.
+
+    `scenario` is a built-in name (see `names()`) or a path to a `.net.xml` / `.sumocfg`.
+    `params` override the defaults from `scenario_params(scenario)`. `seed` draws the random
+    missions of custom networks (built-in missions are fixed); SUMO's own `--seed` is the
+    simulation's business.
+    """
+    if not isinstance(n_agents, numbers.Integral) or isinstance(n_agents, bool) \
+            or not 1 <= n_agents <= MAX_AGENTS:
+        raise ScenarioError(f"n_agents must be an int from 1 to {MAX_AGENTS}, got {n_agents!r}")
+    if seed is not None and (not isinstance(seed, numbers.Integral) or isinstance(seed, bool)):
+        raise ScenarioError(f"seed must be an int or None, got {seed!r}")
+    if not isinstance(scenario, (str, Path)):
+        raise ScenarioError(f"scenario must be a built-in name ({', '.join(names())}) or a path "
+                            f"to a .net.xml/.sumocfg, got {type(scenario).__name__} {scenario!r}")
+    if _is_path(scenario):
+        path = resolve_path(scenario)
+        return build_custom(path, resolve(str(path), CUSTOM_DEFAULTS, params), int(n_agents), seed)
+    spec = info(scenario)
+    return spec.builder(resolve(spec.name, spec.defaults, params), int(n_agents), seed)
