@@ -24,6 +24,7 @@ import numpy as np
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
 import libsumo  # noqa: E402
+from libsumo import _libsumo  # noqa: E402
 
 import marl_drive  # noqa: E402
 from marl_drive.envs.core.sim import SUMO_BINARY  # noqa: E402
@@ -38,41 +39,49 @@ def _warm(env, seed: int) -> None:
         env.step({a: 0 for a in env.agents})
 
 
-def bench_core(env, steps: int, rng) -> tuple[float, int, int]:
+ROUNDS = 3  # each figure is the best of this many timed rounds, to damp machine noise
+
+
+def bench_core(env, steps: int, rng) -> tuple[float, float]:
+    """(steps/s, agent-steps/s) of the array API."""
     core = env.core
     _warm(env, 1)
-    n = core.n
-    acts = rng.integers(0, 4, (steps, n))
-    agent_steps = 0
-    resets = 0
-    elapsed = 0.0
-    t = time.perf_counter()
-    for i in range(steps):
-        if not core.alive.any():
-            elapsed += time.perf_counter() - t
-            core.reset()
-            resets += 1
-            t = time.perf_counter()
-        agent_steps += int(core.alive.sum())
-        core.step(acts[i])
-    elapsed += time.perf_counter() - t
-    return elapsed, agent_steps, resets
+    best = (0.0, 0.0)
+    for _ in range(ROUNDS):
+        acts = rng.integers(0, 4, (steps, core.n))
+        agent_steps, elapsed = 0, 0.0
+        t = time.perf_counter()
+        for i in range(steps):
+            if not core.alive.any():  # episode over: resets are timed separately
+                elapsed += time.perf_counter() - t
+                core.reset()
+                t = time.perf_counter()
+            agent_steps += int(core.alive.sum())
+            core.step(acts[i])
+        elapsed += time.perf_counter() - t
+        best = max(best, (steps / elapsed, agent_steps / elapsed))
+    return best
 
 
-def bench_pettingzoo(env, steps: int, rng) -> tuple[float, int]:
+def bench_pettingzoo(env, steps: int, rng) -> tuple[float, float]:
+    """(steps/s, agent-steps/s) of the PettingZoo view, per-agent dicts in and out."""
     _warm(env, 2)
-    acts = rng.integers(0, 4, (steps, len(env.possible_agents)))
-    agent_steps, elapsed = 0, 0.0
-    t = time.perf_counter()
-    for i in range(steps):
-        if not env.agents:
-            elapsed += time.perf_counter() - t
-            env.reset()
-            t = time.perf_counter()
-        agent_steps += len(env.agents)
-        env.step({a: int(acts[i, j]) for j, a in enumerate(env.possible_agents) if a in env.agents})
-    elapsed += time.perf_counter() - t
-    return elapsed, agent_steps
+    best = (0.0, 0.0)
+    for _ in range(ROUNDS):
+        acts = rng.integers(0, 4, (steps, len(env.possible_agents))).tolist()
+        agent_steps, elapsed = 0, 0.0
+        t = time.perf_counter()
+        for i in range(steps):
+            if not env.agents:
+                elapsed += time.perf_counter() - t
+                env.reset()
+                t = time.perf_counter()
+            agent_steps += len(env.agents)
+            row = acts[i]
+            env.step({a: row[j] for j, a in enumerate(env.possible_agents) if a in env.agents})
+        elapsed += time.perf_counter() - t
+        best = max(best, (steps / elapsed, agent_steps / elapsed))
+    return best
 
 
 def bench_reset(env, n: int = 30) -> float:
@@ -85,32 +94,48 @@ def bench_reset(env, n: int = 30) -> float:
 
 
 def bench_raw(core, steps: int) -> tuple[float, float]:
-    """Raw libsumo on the same inputs: step + read pos/speed/angle of all vehicles."""
+    """Raw libsumo on the same inputs: step + read pos/speed/angle of all vehicles, with the
+    same compiled getters the core uses. Returns (steps/s, mean vehicle count)."""
     core.close()
     args = core._sumo_args() + ["--seed", "1"]
-    libsumo.start([SUMO_BINARY] + args)
-    try:
+    episode = core.built.episode_steps
+
+    def load_episode(first: bool) -> None:  # same start as an env episode, untimed
+        libsumo.start([SUMO_BINARY] + args) if first else libsumo.load(args)
         for vid, m in zip(core.agent_ids, core.built.missions):
             libsumo.route.add(vid + "_r", list(m.route))
             libsumo.vehicle.add(vid, vid + "_r", typeID=EGO_TYPE, depart="now", departLane=str(m.start_lane),
                                 departPos=str(m.start_pos), departSpeed=str(m.start_speed))
         for _ in range(200):
             libsumo.simulationStep()
-        v = libsumo.vehicle
-        n_vehicles = []
-        t = time.perf_counter()
-        for _ in range(steps):
-            libsumo.simulationStep()
-            ids = v.getIDList()
-            k = len(ids)
-            np.fromiter(chain.from_iterable(map(v.getPosition, ids)), float, 2 * k)
-            np.fromiter(map(v.getSpeed, ids), float, k)
-            np.fromiter(map(v.getAngle, ids), float, k)
-            n_vehicles.append(k)
-        elapsed = time.perf_counter() - t
+
+    load_episode(first=True)
+    try:
+        step, ids_of = _libsumo.simulation_step, _libsumo.vehicle_getIDList
+        pos, speed, angle = _libsumo.vehicle_getPosition, _libsumo.vehicle_getSpeed, _libsumo.vehicle_getAngle
+        n_vehicles, best, t_episode = [], 0.0, 200
+        for _ in range(ROUNDS):
+            elapsed = 0.0
+            t = time.perf_counter()
+            for _ in range(steps):
+                if t_episode >= episode:  # like the env: a new episode every episode_steps
+                    elapsed += time.perf_counter() - t
+                    load_episode(first=False)
+                    t_episode = 200
+                    t = time.perf_counter()
+                step(0.0)
+                ids = ids_of()
+                k = len(ids)
+                np.fromiter(chain.from_iterable(map(pos, ids)), float, 2 * k)
+                np.fromiter(map(speed, ids), float, k)
+                np.fromiter(map(angle, ids), float, k)
+                n_vehicles.append(k)
+                t_episode += 1
+            elapsed += time.perf_counter() - t
+            best = max(best, steps / elapsed)
     finally:
         libsumo.close()
-    return elapsed, float(np.mean(n_vehicles))
+    return best, float(np.mean(n_vehicles))
 
 
 def main(argv=None) -> int:
@@ -125,31 +150,31 @@ def main(argv=None) -> int:
     rows = []
     for n in args.agents:
         env = marl_drive.make_env(args.scenario, n_agents=n, seed=0, safety=args.safety)
-        core_s, core_agent_steps, resets = bench_core(env, args.steps, rng)
-        pz_s, pz_agent_steps = bench_pettingzoo(env, args.steps, rng)
+        raw, vehicles = bench_raw(env.core, args.steps)  # closes the env's simulation
+        core, core_agents = bench_core(env, args.steps, rng)
+        pz, pz_agents = bench_pettingzoo(env, args.steps, rng)
         reset_s = bench_reset(env)
-        raw_s, vehicles = bench_raw(env.core, args.steps)
         row = {
             "agents": n,
             "vehicles": round(vehicles, 1),
-            "raw_steps_per_s": args.steps / raw_s,
-            "core_steps_per_s": args.steps / core_s,
-            "core_agent_steps_per_s": core_agent_steps / core_s,
-            "pettingzoo_steps_per_s": args.steps / pz_s,
-            "pettingzoo_agent_steps_per_s": pz_agent_steps / pz_s,
-            "core_over_raw": raw_s / core_s,
-            "step_cost_vs_raw": core_s / raw_s,
+            "raw_steps_per_s": raw,
+            "core_steps_per_s": core,
+            "core_agent_steps_per_s": core_agents,
+            "pettingzoo_steps_per_s": pz,
+            "pettingzoo_agent_steps_per_s": pz_agents,
+            "core_cost_vs_raw": raw / core,
+            "pettingzoo_cost_vs_raw": raw / pz,
             "reset_ms": reset_s * 1e3,
-            "episode_resets_during_run": resets,
         }
         rows.append(row)
         env.close()
-    print(f"{'egos':>4} {'vehicles':>8} {'raw/s':>8} {'core/s':>8} {'agent-steps/s':>13} {'pz/s':>8} "
-          f"{'core cost/raw':>13} {'reset ms':>8}")
+    print(f"{'egos':>4} {'vehicles':>8} {'raw/s':>7} {'core/s':>7} {'core agent-st/s':>15} {'pz/s':>7} "
+          f"{'pz agent-st/s':>13} {'core/raw':>8} {'pz/raw':>6} {'reset ms':>8}")
     for r in rows:
-        print(f"{r['agents']:>4} {r['vehicles']:>8.1f} {r['raw_steps_per_s']:>8.0f} {r['core_steps_per_s']:>8.0f} "
-              f"{r['core_agent_steps_per_s']:>13.0f} {r['pettingzoo_steps_per_s']:>8.0f} "
-              f"{r['step_cost_vs_raw']:>13.2f} {r['reset_ms']:>8.1f}")
+        print(f"{r['agents']:>4} {r['vehicles']:>8.1f} {r['raw_steps_per_s']:>7.0f} {r['core_steps_per_s']:>7.0f} "
+              f"{r['core_agent_steps_per_s']:>15.0f} {r['pettingzoo_steps_per_s']:>7.0f} "
+              f"{r['pettingzoo_agent_steps_per_s']:>13.0f} {r['core_cost_vs_raw']:>8.2f} "
+              f"{r['pettingzoo_cost_vs_raw']:>6.2f} {r['reset_ms']:>8.1f}")
     os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
     with open(args.out, "w") as f:
         json.dump({"scenario": args.scenario, "steps": args.steps, "machine": platform.machine(),

@@ -4,7 +4,7 @@ from __future__ import annotations
 import gymnasium as gym
 
 from .factory import make_core
-from .spaces import action_array, agent_info, agent_slice
+from .spaces import action_array, agent_infos, split_agents
 
 
 class DrivingEnv(gym.Env):
@@ -23,13 +23,13 @@ class DrivingEnv(gym.Env):
     def reset(self, *, seed=None, options=None):
         super().reset(seed=seed)
         step = self.core.reset(seed)
-        return agent_slice(step.obs, 0), agent_info(step, 0, self.core)
+        return split_agents(step.obs)[0], agent_infos(step, self.core, [0])[0]
 
     def step(self, action):
         core = self.core
         step = core.step(action_array({"ego_0": action}, core.agent_ids, core.alive, self.action_space))
-        return (agent_slice(step.obs, 0), float(step.reward[0]), bool(step.terminated[0]),
-                bool(step.truncated[0]), agent_info(step, 0, core))
+        return (split_agents(step.obs)[0], float(step.reward[0]), bool(step.terminated[0]),
+                bool(step.truncated[0]), agent_infos(step, core, [0])[0])
 
     def close(self):
         self.core.close()

@@ -5,10 +5,11 @@ every ego is done. Actions for agents that are already done are ignored.
 """
 from __future__ import annotations
 
+import numpy as np
 from pettingzoo import ParallelEnv
 
 from .core import DrivingCore
-from .spaces import action_array, agent_info, agent_slice
+from .spaces import action_array, agent_infos, split_agents
 
 
 class DrivingParallelEnv(ParallelEnv):
@@ -31,21 +32,23 @@ class DrivingParallelEnv(ParallelEnv):
     def reset(self, seed=None, options=None):
         step = self.core.reset(seed)
         self.agents = list(self.possible_agents)
-        obs = {a: agent_slice(step.obs, i) for i, a in enumerate(self.possible_agents)}
-        infos = {a: agent_info(step, i, self.core) for i, a in enumerate(self.possible_agents)}
+        agents = self.possible_agents
+        obs = dict(zip(agents, split_agents(step.obs)))
+        infos = dict(zip(agents, agent_infos(step, self.core, range(len(agents)))))
         return obs, infos
 
     def step(self, actions):
         core = self.core
         step = core.step(action_array(actions, self.possible_agents, core.alive, core.action_space))
-        obs, rewards, terms, truncs, infos = {}, {}, {}, {}, {}
-        for i, a in enumerate(self.possible_agents):
-            if step.active[i]:
-                obs[a] = agent_slice(step.obs, i)
-                rewards[a] = float(step.reward[i])
-                terms[a] = bool(step.terminated[i])
-                truncs[a] = bool(step.truncated[i])
-                infos[a] = agent_info(step, i, core)
+        slots = np.flatnonzero(step.active).tolist()
+        names = [self.possible_agents[i] for i in slots]
+        reward, term, trunc = step.reward.tolist(), step.terminated.tolist(), step.truncated.tolist()
+        per_slot = split_agents(step.obs)
+        obs = {a: per_slot[i] for a, i in zip(names, slots)}
+        rewards = {a: reward[i] for a, i in zip(names, slots)}
+        terms = {a: term[i] for a, i in zip(names, slots)}
+        truncs = {a: trunc[i] for a, i in zip(names, slots)}
+        infos = dict(zip(names, agent_infos(step, core, slots)))
         self.agents = [a for i, a in enumerate(self.possible_agents) if step.alive[i]]
         return obs, rewards, terms, truncs, infos
 

@@ -1,24 +1,25 @@
-"""Per-agent slicing of the core's (n_agents, ...) observation arrays for the dict views."""
+"""Per-agent slicing of the core's (n_agents, ...) arrays for the dict views."""
 from __future__ import annotations
 
 import numpy as np
 
-
-def agent_slice(obs: dict, i: int) -> dict:
-    """The observation of agent slot `i` (views into the core's arrays, not copies)."""
-    return {k: (agent_slice(v, i) if isinstance(v, dict) else v[i]) for k, v in obs.items()}
+from .core import EVENTS
 
 
-def agent_info(step, i: int, core) -> dict:
-    """infos entry of slot `i`: its events by name and its route progress."""
-    from .core import EVENTS
+def split_agents(obs: dict) -> list[dict]:
+    """Per-slot observations from the core's (n_agents, ...) arrays: views, not copies."""
+    parts = [split_agents(v) if isinstance(v, dict) else list(v) for v in obs.values()]
+    keys = list(obs)
+    return [dict(zip(keys, values)) for values in zip(*parts)]
 
-    ev = step.events[i]
-    return {
-        "events": {name: bool(ev[j]) for j, name in enumerate(EVENTS)},
-        "route_progress": float(core.ego.progress[i]),
-        "distance_to_goal": float(core.ego.distance_to_goal[i]),
-    }
+
+def agent_infos(step, core, slots) -> list[dict]:
+    """infos entries of `slots`: each agent's events by name and its route progress."""
+    events = step.events.tolist()
+    progress = core.ego.progress.tolist()
+    to_goal = core.ego.distance_to_goal.tolist()
+    return [{"events": dict(zip(EVENTS, events[i])), "route_progress": progress[i],
+             "distance_to_goal": to_goal[i]} for i in slots]
 
 
 def action_array(actions: dict, agents: list, alive: np.ndarray, space) -> np.ndarray:
@@ -32,6 +33,9 @@ def action_array(actions: dict, agents: list, alive: np.ndarray, space) -> np.nd
             raise ValueError(f"no action for live agent {agent!r}; step() needs one action for every "
                              f"agent in env.agents")
         v = actions[agent]
+        if type(v) is int:  # the common case, checked by the core
+            values[i] = v
+            continue
         a = np.asarray(v)
         if a.shape != () or a.dtype.kind not in "iuf" or isinstance(v, bool):
             raise ValueError(f"action {v!r} for agent {agent!r} is not in {space}: expected one integer")
