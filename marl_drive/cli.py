@@ -2,6 +2,8 @@
 
   marl-drive scenarios                     list the built-in scenarios
   marl-drive run [SCENARIO] [--agents N]   drive episodes with a baseline policy, print outcomes
+  marl-drive train algo=ppo [key=value ...]  train (Hydra overrides; see marl_drive.train)
+  marl-drive eval checkpoint=PATH [episodes=N]  evaluate a checkpoint
 """
 from __future__ import annotations
 
@@ -68,11 +70,22 @@ def _cmd_run(args) -> int:
     return 0
 
 
+_FORWARDED = {"train": "marl_drive.train.cli:train", "eval": "marl_drive.train.cli:evaluate"}
+
+
 def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv and argv[0] in _FORWARDED:  # key=value overrides go to the training entry points
+        import importlib
+
+        module, fn = _FORWARDED[argv[0]].split(":")
+        return int(getattr(importlib.import_module(module), fn)(argv[1:]) or 0)
     parser = argparse.ArgumentParser(prog="marl-drive", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = parser.add_subparsers(dest="command", required=True)
     sub.add_parser("scenarios", help="list the built-in scenarios").set_defaults(fn=_cmd_scenarios)
+    sub.add_parser("train", help="train an algorithm: marl-drive train algo=ppo scenario=merge ...")
+    sub.add_parser("eval", help="evaluate a checkpoint: marl-drive eval checkpoint=PATH episodes=N")
     run = sub.add_parser("run", help="drive episodes with a baseline policy and print per-agent outcomes")
     run.add_argument("scenario", nargs="?", default="loop", help="built-in name or a .net.xml/.sumocfg path")
     run.add_argument("--agents", type=int, default=4)

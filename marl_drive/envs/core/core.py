@@ -102,6 +102,7 @@ class DrivingCore:
             seed = int(self._seeds.integers(2**31 - 1))
         self._first_seed = None
         self.episode_seed = int(seed) % (2**31 - 1)
+        self.alive[:] = False  # until the new episode is fully set up
         self.sim.reset(self.episode_seed)
         speed_mode, lc_mode = self.config.sumo_modes
         for vid, m in zip(self.agent_ids, self.built.missions):
