@@ -4,25 +4,37 @@ from __future__ import annotations
 import gymnasium as _gym
 
 from . import scenarios
-from .envs import (DrivingEnv, DrivingParallelEnv, EnvConfig, OBSERVATION_KINDS, SimulationError,
+from .envs import (DrivingEnv, DrivingParallelEnv, EnvConfig, DEFAULT_OBSERVATIONS, SimulationError,
                    StepContext, make_core)
 
 __version__ = "0.1.0"
 
 
 def make_env(scenario="loop", *, n_agents: int = 1, action: str = "lane",
-             observations=OBSERVATION_KINDS, seed: int | None = None, **overrides) -> DrivingParallelEnv:
+             observations=DEFAULT_OBSERVATIONS, seed: int | None = None, render_mode: str | None = None,
+             **overrides) -> DrivingParallelEnv:
     """The PettingZoo ParallelEnv for `scenario` (a built-in name or a .net.xml/.sumocfg path).
 
     `overrides` are environment settings (see `EnvConfig`) or scenario parameters (see
     `marl_drive.scenarios.scenario_params(scenario)`); an unknown name is an error.
+    `render_mode="rgb_array"` makes `env.render()` return an image of the whole scene.
     """
     return DrivingParallelEnv(make_core(scenario, n_agents=n_agents, action=action,
-                                        observations=observations, seed=seed, **overrides))
+                                        observations=observations, seed=seed, **overrides),
+                              render_mode=render_mode)
+
+
+def make_torchrl_env(scenario="loop", *, n_agents: int = 1, action: str = "lane",
+                     observations=DEFAULT_OBSERVATIONS, seed: int | None = None, device="cpu", **overrides):
+    """The TorchRL `EnvBase` (group "agents", batch (n_agents,)); arguments as `make_env`."""
+    from .envs.torchrl_env import make_torchrl_env as make
+
+    return make(scenario, n_agents=n_agents, action=action, observations=observations, seed=seed,
+                device=device, **overrides)
 
 
 if "marl_drive/Driving-v0" not in _gym.registry:
     _gym.register("marl_drive/Driving-v0", entry_point="marl_drive.envs.gym_env:DrivingEnv")
 
 __all__ = ["DrivingEnv", "DrivingParallelEnv", "EnvConfig", "SimulationError", "StepContext",
-           "make_env", "scenarios", "__version__"]
+           "make_env", "make_torchrl_env", "scenarios", "__version__"]

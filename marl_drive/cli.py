@@ -2,6 +2,7 @@
 
   marl-drive scenarios                     list the built-in scenarios
   marl-drive run [SCENARIO] [--agents N]   drive episodes with a baseline policy, print outcomes
+  marl-drive demo [SCENARIO] [--out demo.gif]  drive one episode and write a GIF
   marl-drive train algo=ppo [key=value ...]  train (Hydra overrides; see marl_drive.train)
   marl-drive eval checkpoint=PATH [episodes=N]  evaluate a checkpoint
 """
@@ -25,42 +26,54 @@ def _cmd_scenarios(args) -> int:
     return 0
 
 
-def _cmd_run(args) -> int:
-    from . import make_env
-    from .envs.core import EVENTS, LANE_ACTIONS
+def _episode(env, policy, seed, frames=None, frame_every: int = 1) -> tuple[int, float, dict]:
+    """Drive one episode; returns (steps, seconds, per-agent outcome)."""
+    from .envs.core import EVENTS
 
-    env = make_env(args.scenario, n_agents=args.agents, seed=args.seed)
-    rng = np.random.default_rng(args.seed)
-    keep = LANE_ACTIONS.index("keep_lane")
+    obs, infos = env.reset(seed=seed)
+    returns = {a: 0.0 for a in env.possible_agents}
+    outcome = {}
+    steps, t0 = 0, time.perf_counter()
+    while env.agents:
+        if frames is not None and steps % frame_every == 0:
+            frames.append(env.render())
+        obs, rewards, terms, truncs, infos = env.step(policy(obs))
+        steps += 1
+        for a, r in rewards.items():
+            returns[a] += r
+            if terms[a] or truncs[a]:
+                ev = infos[a]["events"]
+                outcome[a] = {"outcome": next((e for e in EVENTS if ev[e]), "done"),
+                              "return": round(returns[a], 2),
+                              "route_progress_m": round(infos[a]["route_progress"], 1)}
+    return steps, time.perf_counter() - t0, outcome
+
+
+def _print_outcome(episode: int, steps: int, elapsed: float, outcome: dict) -> None:
+    print(f"episode {episode}: {steps} steps in {elapsed:.2f} s ({steps / elapsed:.0f} steps/s)")
+    for a in sorted(outcome, key=lambda name: int(name.rsplit("_", 1)[1])):
+        o = outcome[a]
+        print(f"  {a:>7}: {o['outcome']:<18} return {o['return']:>8.2f}  progress {o['route_progress_m']:>7.1f} m")
+
+
+def _make(args, **extra):
+    from . import make_env
+    from .envs.config import DEFAULT_OBSERVATIONS
+
+    return make_env(args.scenario, n_agents=args.agents, seed=args.seed, action=args.action,
+                    observations=DEFAULT_OBSERVATIONS, **extra)
+
+
+def _cmd_run(args) -> int:
+    from .policies import make_policy
+
+    env = _make(args)
     results = []
     try:
+        policy = make_policy(args.policy, env, seed=args.seed)
         for episode in range(args.episodes):
-            obs, infos = env.reset(seed=None if args.seed is None else args.seed + episode)
-            returns = {a: 0.0 for a in env.possible_agents}
-            outcome = {}
-            steps, t0 = 0, time.perf_counter()
-            while env.agents:
-                if args.policy == "random":
-                    actions = {a: int(rng.integers(env.action_space(a).n)) for a in env.agents}
-                else:
-                    actions = {a: keep for a in env.agents}
-                obs, rewards, terms, truncs, infos = env.step(actions)
-                steps += 1
-                for a, r in rewards.items():
-                    returns[a] += r
-                    if terms[a] or truncs[a]:
-                        ev = infos[a]["events"]
-                        outcome[a] = {
-                            "outcome": next((e for e in EVENTS if ev[e]), "done"),
-                            "return": round(returns[a], 2),
-                            "route_progress_m": round(infos[a]["route_progress"], 1),
-                        }
-            elapsed = time.perf_counter() - t0
-            print(f"episode {episode}: {steps} steps in {elapsed:.2f} s ({steps / elapsed:.0f} steps/s)")
-            for a in env.possible_agents:
-                o = outcome[a]
-                print(f"  {a:>7}: {o['outcome']:<18} return {o['return']:>8.2f}  "
-                      f"progress {o['route_progress_m']:>7.1f} m")
+            steps, elapsed, outcome = _episode(env, policy, None if args.seed is None else args.seed + episode)
+            _print_outcome(episode, steps, elapsed, outcome)
             results.append({"episode": episode, "steps": steps, "agents": outcome})
     finally:
         env.close()
@@ -70,10 +83,43 @@ def _cmd_run(args) -> int:
     return 0
 
 
+def _cmd_demo(args) -> int:
+    from PIL import Image
+
+    from .policies import make_policy
+
+    if not args.out.lower().endswith((".gif", ".mp4")):
+        raise ValueError(f"--out {args.out!r}: give a .gif or .mp4 file name")
+    env = _make(args, render_mode="rgb_array")
+    frames: list = []
+    try:
+        policy = make_policy(args.policy, env, seed=args.seed)
+        steps, elapsed, outcome = _episode(env, policy, args.seed, frames, args.frame_every)
+        fps = max(1, round(1.0 / (env.core.dt * args.frame_every)))
+    finally:
+        env.close()
+    _print_outcome(0, steps, elapsed, outcome)
+    if args.out.lower().endswith(".gif"):
+        images = [Image.fromarray(f) for f in frames]
+        images[0].save(args.out, save_all=True, append_images=images[1:], duration=int(1000 / fps), loop=0)
+    else:
+        try:
+            import imageio.v3 as iio
+        except ImportError as exc:
+            raise ValueError("writing .mp4 needs imageio with ffmpeg (pip install 'imageio[ffmpeg]'); "
+                             "or write a .gif") from exc
+        iio.imwrite(args.out, np.stack(frames), fps=fps)
+    print(f"wrote {args.out} ({len(frames)} frames)")
+    return 0
+
+
 _FORWARDED = {"train": "marl_drive.train.cli:train", "eval": "marl_drive.train.cli:evaluate"}
 
 
 def main(argv=None) -> int:
+    from .envs.config import ACTION_TYPES
+    from .policies import POLICIES
+
     argv = sys.argv[1:] if argv is None else list(argv)
     if argv and argv[0] in _FORWARDED:  # key=value overrides go to the training entry points
         import importlib
@@ -87,13 +133,19 @@ def main(argv=None) -> int:
     sub.add_parser("train", help="train an algorithm: marl-drive train algo=ppo scenario=merge ...")
     sub.add_parser("eval", help="evaluate a checkpoint: marl-drive eval checkpoint=PATH episodes=N")
     run = sub.add_parser("run", help="drive episodes with a baseline policy and print per-agent outcomes")
-    run.add_argument("scenario", nargs="?", default="loop", help="built-in name or a .net.xml/.sumocfg path")
-    run.add_argument("--agents", type=int, default=4)
+    demo = sub.add_parser("demo", help="drive one episode and write it as a GIF (or MP4)")
+    for p in (run, demo):
+        p.add_argument("scenario", nargs="?", default="loop", help="built-in name or a .net.xml/.sumocfg path")
+        p.add_argument("--agents", type=int, default=4)
+        p.add_argument("--action", choices=ACTION_TYPES, default="lane")
+        p.add_argument("--policy", choices=POLICIES, default="random" if p is run else "keep_lane")
+        p.add_argument("--seed", type=int, default=0)
     run.add_argument("--episodes", type=int, default=1)
-    run.add_argument("--policy", choices=("random", "keep_lane"), default="random")
-    run.add_argument("--seed", type=int, default=0)
     run.add_argument("--json", help="also write the outcomes to this JSON file")
     run.set_defaults(fn=_cmd_run)
+    demo.add_argument("--out", default="demo.gif", help="output file, .gif or .mp4")
+    demo.add_argument("--frame-every", type=int, default=2, help="keep every k-th step as a frame")
+    demo.set_defaults(fn=_cmd_demo)
     args = parser.parse_args(argv)
     try:
         return args.fn(args)

@@ -7,8 +7,11 @@ from typing import Any, Callable, Mapping
 
 from .core.events import EVENTS
 
-ACTION_TYPES = ("lane",)
-OBSERVATION_KINDS = ("ego", "neighbors", "waypoints", "events")
+ACTION_TYPES = ("lane", "continuous", "actuator_dynamic")
+VECTOR_KINDS = ("ego", "neighbors", "waypoints", "events")
+IMAGE_KINDS = ("occupancy_grid", "drivable_area", "top_down_rgb")
+OBSERVATION_KINDS = VECTOR_KINDS + IMAGE_KINDS  # every valid kind
+DEFAULT_OBSERVATIONS = VECTOR_KINDS
 
 # SUMO speed mode / lane-change mode bit fields for each safety level.
 # speed mode bits: 1 safe speed, 2 max accel, 4 max decel, 8 right of way, 16 red lights,
@@ -42,7 +45,7 @@ class EnvConfig:
 
     n_agents: int = 1
     action: str = "lane"
-    observations: tuple[str, ...] = OBSERVATION_KINDS
+    observations: tuple[str, ...] = DEFAULT_OBSERVATIONS
     seed: int | None = None
     safety: str = "relaxed"
     speed_mode: int | None = None  # overrides the safety level's SUMO speed mode
@@ -53,6 +56,14 @@ class EnvConfig:
     neighbor_radius: float = 50.0  # metres
     waypoints: int = 12  # L waypoints per lane path
     waypoint_spacing: float = 3.0  # metres between waypoints
+    occupancy_size: int = 64  # cells per side of occupancy_grid and drivable_area
+    occupancy_resolution: float = 0.5  # metres per cell
+    rgb_size: int = 64  # pixels per side of top_down_rgb
+    rgb_resolution: float = 0.5  # metres per pixel
+    map_resolution: float = 0.25  # metres per pixel of the static map raster they sample
+    wheelbase: float | None = None  # continuous actions: metres; None = 0.6 * ego length
+    max_steering: float = 0.6  # radians of front-wheel angle at steering = +-1
+    max_steering_rate: float = 1.0  # rad/s, the bound of actuator_dynamic's steering rate
     done_on: Mapping[str, bool] = field(default_factory=lambda: dict(DEFAULT_DONE_ON))
     not_moving_seconds: float = 60.0  # not_moving: less than not_moving_distance in this time
     not_moving_distance: float = 1.0
@@ -91,11 +102,17 @@ class EnvConfig:
             raise ValueError(f"reward_weights has unknown term(s) {sorted(unknown)}; valid: {sorted(valid_terms)}")
         self.reward_weights = {**DEFAULT_REWARD_WEIGHTS, **{k: 1.0 for k in self.reward_terms},
                                **self.reward_weights}
-        for name in ("neighbors", "waypoints"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name}={getattr(self, name)!r}: must be at least 1")
-        if self.waypoint_spacing <= 0 or self.neighbor_radius <= 0:
-            raise ValueError("waypoint_spacing and neighbor_radius must be positive")
+        for name in ("neighbors", "waypoints", "occupancy_size", "rgb_size"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+                raise ValueError(f"{name}={value!r}: must be an integer of at least 1")
+        for name in ("waypoint_spacing", "neighbor_radius", "occupancy_resolution", "rgb_resolution",
+                     "map_resolution", "max_steering", "max_steering_rate"):
+            value = getattr(self, name)
+            if not isinstance(value, (int, float)) or isinstance(value, bool) or not value > 0:
+                raise ValueError(f"{name}={value!r}: must be a positive number")
+        if self.wheelbase is not None and not self.wheelbase > 0:
+            raise ValueError(f"wheelbase={self.wheelbase!r}: must be positive metres (or None)")
         assert set(DEFAULT_DONE_ON) < set(EVENTS)
 
     @property

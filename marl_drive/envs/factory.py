@@ -2,12 +2,12 @@
 from __future__ import annotations
 
 from .. import scenarios
-from .config import OBSERVATION_KINDS, EnvConfig, split_overrides
+from .config import DEFAULT_OBSERVATIONS, EnvConfig, split_overrides
 from .core import DrivingCore
 
 
 def make_core(scenario="loop", *, n_agents: int = 1, action: str = "lane",
-              observations=OBSERVATION_KINDS, seed: int | None = None, **overrides) -> DrivingCore:
+              observations=DEFAULT_OBSERVATIONS, seed: int | None = None, **overrides) -> DrivingCore:
     """Build the array core; every error here is raised before SUMO starts."""
     params = scenarios.scenario_params(scenario)
     env_kw, scenario_kw = split_overrides(overrides, params, str(scenario))

@@ -13,15 +13,17 @@ from .spaces import action_array, agent_infos, split_agents
 
 
 class DrivingParallelEnv(ParallelEnv):
-    metadata = {"name": "marl_drive_v0", "render_modes": [], "is_parallelizable": True}
+    metadata = {"name": "marl_drive_v0", "render_modes": ["rgb_array"], "is_parallelizable": True}
 
-    def __init__(self, core: DrivingCore):
+    def __init__(self, core: DrivingCore, render_mode: str | None = None):
+        if render_mode not in (None, "rgb_array"):
+            raise ValueError(f"render_mode={render_mode!r}: only 'rgb_array' (or None) is supported")
         self.core = core
         self.possible_agents = list(core.agent_ids)
         self.agents: list[str] = []
         self.observation_spaces = {a: core.observation_space for a in self.possible_agents}
         self.action_spaces = {a: core.action_space for a in self.possible_agents}
-        self.render_mode = None
+        self.render_mode = render_mode
 
     def observation_space(self, agent):
         return self.observation_spaces[agent]
@@ -54,6 +56,10 @@ class DrivingParallelEnv(ParallelEnv):
 
     def state(self):
         raise NotImplementedError("a global state is not provided; use each agent's observation")
+
+    def render(self):
+        """RGB array (H, W, 3) of the whole scene, egos labelled with their ids."""
+        return self.core.render()
 
     def close(self):
         self.core.close()

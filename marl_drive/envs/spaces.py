@@ -23,9 +23,11 @@ def agent_infos(step, core, slots) -> list[dict]:
 
 
 def action_array(actions: dict, agents: list, alive: np.ndarray, space) -> np.ndarray:
-    """Collect a dict of per-agent actions into an (n,) array; finished agents are ignored."""
-    values = np.zeros(len(agents))
-    integral = True
+    """Collect a dict of per-agent actions into an (n, *space.shape) array for the core,
+    which checks the values; finished agents are ignored."""
+    shape = space.shape or ()
+    values = np.zeros((len(agents),) + shape)
+    integral = not shape
     for i, agent in enumerate(agents):
         if not alive[i]:
             continue
@@ -33,12 +35,13 @@ def action_array(actions: dict, agents: list, alive: np.ndarray, space) -> np.nd
             raise ValueError(f"no action for live agent {agent!r}; step() needs one action for every "
                              f"agent in env.agents")
         v = actions[agent]
-        if type(v) is int:  # the common case, checked by the core
+        if type(v) is int and not shape:  # the common discrete case
             values[i] = v
             continue
         a = np.asarray(v)
-        if a.shape != () or a.dtype.kind not in "iuf" or isinstance(v, bool):
-            raise ValueError(f"action {v!r} for agent {agent!r} is not in {space}: expected one integer")
+        if a.shape != shape or a.dtype.kind not in "iuf" or isinstance(v, bool):
+            expected = "one integer" if not shape else f"an array of shape {shape}"
+            raise ValueError(f"action {v!r} for agent {agent!r} is not in {space}: expected {expected}")
         integral &= a.dtype.kind != "f"
         values[i] = a
     return values.astype(np.int64) if integral else values

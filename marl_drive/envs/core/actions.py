@@ -4,6 +4,11 @@
 the lane's speed limit, slow_down aims `slow_down_delta` m/s below the current speed; the
 ego's SUMO speed mode decides whether car-following safety still caps that speed. Speed
 commands are sent only when the target changes, so steady driving costs no SUMO calls.
+
+`continuous` (Box: throttle 0..1, brake 0..1, steering -1..1) and `actuator_dynamic`
+(the same with a steering rate in rad/s): a kinematic bicycle model integrated here moves
+the ego, which is placed in SUMO each step (moveToXY), so background traffic sees it. It
+can leave its lane and the road.
 """
 from __future__ import annotations
 
@@ -12,17 +17,46 @@ from gymnasium import spaces as gs
 
 from .sim import TraCIException
 
-from .kernels import CHANGE_LEFT, CHANGE_RIGHT, SLOW_DOWN, lane_commands
+from .kernels import CHANGE_LEFT, CHANGE_RIGHT, SLOW_DOWN, bicycle_step, lane_commands
 
 LANE_ACTIONS = ("keep_lane", "slow_down", "change_lane_left", "change_lane_right")
 KEEP_LANE = 0
 assert (SLOW_DOWN, CHANGE_LEFT, CHANGE_RIGHT) == (1, 2, 3)
 
 
-def action_space(action: str) -> gs.Space:
+CONTINUOUS_FIELDS = ("throttle", "brake", "steering")
+DYNAMIC_ACTIONS = ("continuous", "actuator_dynamic")
+
+
+def action_space(action: str, max_steering_rate: float = 1.0) -> gs.Space:
     if action == "lane":
         return gs.Discrete(len(LANE_ACTIONS))
+    if action == "continuous":
+        return gs.Box(np.array([0, 0, -1], np.float32), np.array([1, 1, 1], np.float32), dtype=np.float32)
+    if action == "actuator_dynamic":
+        r = np.float32(max_steering_rate)
+        return gs.Box(np.array([0, 0, -r], np.float32), np.array([1, 1, r], np.float32), dtype=np.float32)
     raise ValueError(f"unknown action type {action!r}")
+
+
+def check_box_actions(actions, active: np.ndarray, agent_names, space: gs.Box) -> np.ndarray:
+    """Validate (n, 3) continuous actions of the active egos; returns them as float64.
+
+    Raises ValueError naming the agent, the value and the space.
+    """
+    a = np.asarray(actions)
+    if a.shape != active.shape + space.shape or a.dtype.kind not in "iuf":
+        raise ValueError(f"expected an array of shape {active.shape + space.shape} (one {space} action "
+                         f"per agent slot), got {a.dtype} {a.shape}")
+    a = a.astype(np.float64)
+    ok = np.isfinite(a).all(axis=1) & (a >= space.low).all(axis=1) & (a <= space.high).all(axis=1)
+    bad = np.flatnonzero(active & ~ok)
+    if bad.size:
+        i = int(bad[0])
+        raise ValueError(f"action {a[i].tolist()} for agent {agent_names[i]!r} is not in {space} "
+                         f"({', '.join(CONTINUOUS_FIELDS)} within low={space.low.tolist()} "
+                         f"high={space.high.tolist()}, no NaN)")
+    return a
 
 
 def check_lane_actions(actions: np.ndarray, active: np.ndarray, agent_names) -> np.ndarray:
@@ -62,7 +96,7 @@ class LaneController:
         self.duration = lane_change_duration
         self.commanded = np.full(len(self.ids), np.nan)
 
-    def reset(self) -> None:
+    def reset(self, ego) -> None:
         self.commanded[:] = np.nan
 
     def apply(self, actions: np.ndarray, active: np.ndarray, speed: np.ndarray,
@@ -79,6 +113,48 @@ class LaneController:
         for i, direction in zip(changers.tolist(), directions.tolist()):
             try:
                 self.sim.change_lane(self.ids[i], direction, self.duration)
+            except TraCIException:
+                failed[i] = True
+        return failed
+
+
+class DynamicsController:
+    """Moves egos by the kinematic bicycle model and places them in SUMO (moveToXY).
+
+    The ego state (centre, heading, speed, steering angle) lives here; SUMO only mirrors
+    it, so its reported position equals ours after each step.
+    """
+
+    def __init__(self, sim, ego_ids, *, steering_is_rate: bool, wheelbase, max_steering,
+                 max_steering_rate, accel, decel, max_speed, length, step_length):
+        n = len(ego_ids)
+        self.sim, self.ids, self.rate = sim, list(ego_ids), steering_is_rate
+        full = lambda v: np.broadcast_to(np.asarray(v, float), (n,)).copy()  # noqa: E731
+        self.wheelbase, self.max_steer = full(wheelbase), full(max_steering)
+        self.max_rate, self.accel, self.decel = full(max_steering_rate), full(accel), full(decel)
+        self.max_speed, self.half_length = full(max_speed), 0.5 * full(length)
+        self.dt = step_length
+        self.z = np.zeros(n, complex)
+        self.heading = np.zeros(n)
+        self.speed = np.zeros(n)
+        self.steer = np.zeros(n)
+
+    def reset(self, ego) -> None:
+        """Start from where SUMO inserted the egos."""
+        self.z[:], self.heading[:], self.speed[:] = ego.z, ego.heading, ego.speed
+        self.steer[:] = 0.0
+
+    def apply(self, actions: np.ndarray, active: np.ndarray) -> np.ndarray:
+        """Integrate one SUMO step and place the egos; returns (n,) bool of refused commands."""
+        bicycle_step(active, actions[:, 0], actions[:, 1], actions[:, 2], self.rate, self.z, self.heading,
+                     self.speed, self.steer, self.wheelbase, self.max_steer, self.max_rate, self.accel,
+                     self.decel, self.max_speed, self.dt)
+        front = self.z + self.half_length * np.exp(1j * self.heading)  # SUMO places the front bumper
+        angle = 90.0 - np.degrees(self.heading)
+        failed = np.zeros(len(self.ids), bool)
+        for i in np.flatnonzero(active).tolist():
+            try:
+                self.sim.place(self.ids[i], front[i].real, front[i].imag, angle[i], self.speed[i])
             except TraCIException:
                 failed[i] = True
         return failed

@@ -15,17 +15,20 @@ import numpy as np
 from ...scenarios.spec import EGO_TYPE, BuiltScenario
 from . import kernels
 from . import observations as obs_lib
-from .actions import LaneController, action_space, check_lane_actions
-from .events import COLLISION, EVENTS, LOST, MAX_STEPS, REACHED_GOAL, done_masks, terminating_mask
+from .actions import (DYNAMIC_ACTIONS, DynamicsController, LaneController, action_space,
+                      check_box_actions, check_lane_actions)
+from .events import COLLISION, EVENTS, LOST, MAX_STEPS, OFF_ROAD, REACHED_GOAL, done_masks, terminating_mask
 from .observations import EgoState
 from .rewards import Reward, StepContext
 from .roadmap import RoadMap
-from .sim import Sim, SimulationError, TraCIException, VehicleTable
+from .raster import MapRaster, render_scene
+from .sim import Sim, SimulationError, StepReport, TraCIException, VehicleTable
 
 if TYPE_CHECKING:
     from ..config import EnvConfig
 
 _INSERT_TRIES = 20  # SUMO steps to wait for all egos to be inserted at reset
+_PROJECTION_WINDOW = 20  # route path points searched around the last progress
 
 
 @dataclass
@@ -64,13 +67,28 @@ class DrivingCore:
             self.paths.offsets[a][-2] + m.goal_pos if m.goal_pos is not None else self.paths.length[a]
             for a, m in enumerate(built.missions)])
         self.has_goal = np.array([m.goal_pos is not None for m in built.missions])
-        self.observation_space = obs_lib.spaces(config.observations, config.neighbors, config.waypoints)
-        self.action_space = action_space(config.action)
+        self.observation_space = obs_lib.spaces(config.observations, config.neighbors, config.waypoints,
+                                                config.occupancy_size, config.rgb_size)
+        self.action_space = action_space(config.action, config.max_steering_rate)
+        self.dynamic = config.action in DYNAMIC_ACTIONS  # egos moved by our bicycle model
         self.terminating = terminating_mask(config.done_on)
         self.reward = Reward(config.reward_weights, config.reward_terms, len(EVENTS))
         self.sim = Sim(self._sumo_args())
-        self.controller = LaneController(self.sim, self.agent_ids, config.slow_down_delta,
-                                         max(config.lane_change_duration, self.dt))
+        self.raster = None  # the static map raster, drawn when first needed
+        if self.dynamic or set(config.observations) & {"occupancy_grid", "drivable_area", "top_down_rgb"}:
+            self.raster = self._make_raster()
+        if self.dynamic:
+            ego_type = dict(built.params.get("ego_type", {}))
+            length = float(ego_type.get("length", 5.0))
+            self.controller = DynamicsController(
+                self.sim, self.agent_ids, steering_is_rate=config.action == "actuator_dynamic",
+                wheelbase=config.wheelbase or 0.6 * length, max_steering=config.max_steering,
+                max_steering_rate=config.max_steering_rate, accel=float(ego_type.get("accel", 2.6)),
+                decel=float(ego_type.get("decel", 4.5)), max_speed=float(ego_type.get("maxSpeed", 55.55)),
+                length=length, step_length=built.step_length)
+        else:
+            self.controller = LaneController(self.sim, self.agent_ids, config.slow_down_delta,
+                                             max(config.lane_change_duration, self.dt))
         self._seeds = np.random.default_rng(config.seed)
         self._first_seed = config.seed
         self.ego = EgoState.zeros(self.n)
@@ -79,6 +97,10 @@ class DrivingCore:
         self._all_slots = np.arange(self.n)
         self.steps = 0
         self.episode_seed: int | None = None
+
+    def _make_raster(self) -> MapRaster:
+        c = self.config
+        return MapRaster(self.map.net, c.map_resolution, marking_width=max(0.15, c.rgb_resolution))
 
     def _sumo_args(self) -> list[str]:
         b, c = self.built, self.config
@@ -104,7 +126,8 @@ class DrivingCore:
         self.episode_seed = int(seed) % (2**31 - 1)
         self.alive[:] = False  # until the new episode is fully set up
         self.sim.reset(self.episode_seed)
-        speed_mode, lc_mode = self.config.sumo_modes
+        # egos we move ourselves take every command as given
+        speed_mode, lc_mode = (0, 0) if self.dynamic else self.config.sumo_modes
         for vid, m in zip(self.agent_ids, self.built.missions):
             try:
                 self.sim.add_vehicle(vid, m.route, type_id=EGO_TYPE, lane=m.start_lane, pos=m.start_pos,
@@ -122,13 +145,13 @@ class DrivingCore:
                 f"SUMO could not insert {missing} in scenario {self.built.name!r} within "
                 f"{_INSERT_TRIES} steps: their start positions are blocked; check the missions' "
                 "start_lane/start_pos")
-        self.controller.reset()
         self.ego = EgoState.zeros(self.n)
         self.alive = np.ones(self.n, bool)
         self.steps = 0
         self._anchor_z = np.full(self.n, np.inf, complex)  # set on the first reading
         self._anchor_t = np.full(self.n, self.sim.time())
         self._read_egos(table, self.alive, np.zeros((self.n, len(EVENTS)), bool), init=True)
+        self.controller.reset(self.ego)
         events = np.zeros((self.n, len(EVENTS)), bool)
         zeros = np.zeros(self.n, bool)
         return CoreStep(self._observe(table, events), np.zeros(self.n, np.float32), zeros, zeros.copy(),
@@ -140,20 +163,40 @@ class DrivingCore:
         active = self.alive.copy()
         if not active.any():
             raise RuntimeError("every ego is done; call reset() to start a new episode")
-        acts = check_lane_actions(actions, active, self.agent_ids)
-        failed = self.controller.apply(acts, active, self.ego.speed, self.ego.speed_limit)
-        report = self.sim.step(self.built.action_repeat)
+        if self.dynamic:
+            acts = check_box_actions(actions, active, self.agent_ids, self.action_space)
+            failed = np.zeros(self.n, bool)
+            report = StepReport(set(), set(), set())
+            for _ in range(self.built.action_repeat):  # placed in SUMO once per SUMO step
+                failed |= self.controller.apply(acts, active & ~failed)
+                report.update(self.sim.step(1))
+        else:
+            acts = check_lane_actions(actions, active, self.agent_ids)
+            failed = self.controller.apply(acts, active, self.ego.speed, self.ego.speed_limit)
+            report = self.sim.step(self.built.action_repeat)
         self.steps += 1
         table = self.sim.read_table()
         prev_progress = self.ego.progress.copy()
+        prev_speed = self.ego.speed.copy()
         ev = np.zeros((self.n, len(EVENTS)), bool)
         present = self._read_egos(table, active, ev)
+        if self.dynamic:  # our own geometry decides, not SUMO's lagging reports
+            live = self._live
+            collided = np.zeros(self.n, bool)
+            kernels.box_collisions(live, self.ego.row, table.z, table.u, table.length, table.width, collided)
+            surface = np.ones(self.n, np.uint8)
+            kernels.map_lookup(self.raster.codes, self.raster.origin, self.raster.resolution, self.ego.z,
+                               live, surface)
+            ev[:, OFF_ROAD] = present & (surface == 0)
+            self.ego.accel[live] = (self.ego.speed[live] - prev_speed[live]) / self.dt
+            self.ego.steering[live] = self.controller.steer[live]
+        else:
+            collided = self._flag(report.collided)
         arrived = self._flag(report.arrived) & active
         if arrived.any():  # SUMO removed them at the end of their route
             self.ego.progress[arrived] = self.paths.length[arrived]
             self.ego.distance_to_goal[arrived] = 0.0
             ev[arrived, REACHED_GOAL] = True
-        collided = self._flag(report.collided)
         ev[:, COLLISION] = collided
         ev[:, LOST] = (active & ~present & ~arrived & ~collided) | failed | self._flag(report.teleported)
         if self.steps >= self.built.episode_steps:
@@ -169,6 +212,16 @@ class DrivingCore:
         for i in np.flatnonzero(done & present):
             self.sim.remove(self.agent_ids[i])
         return CoreStep(obs, reward, terminated, truncated, ev, active, self.alive.copy())
+
+    def render(self, max_size: int = 800) -> np.ndarray:
+        """An RGB image (H, W, 3) of the whole scene: the map, all vehicles, egos with ids."""
+        if not self.sim.running:
+            raise RuntimeError("call reset() before render(): the simulation is not running")
+        if self.raster is None:
+            self.raster = self._make_raster()
+        table = self.sim.read_table()
+        egos = {v: table.row[v] for v in self.agent_ids if v in table.row}
+        return render_scene(self.raster, table, egos, max_size)
 
     def close(self) -> None:
         self.sim.close()
@@ -194,12 +247,16 @@ class DrivingCore:
             ids = [self.agent_ids[i] for i in live]
         e.row[:] = np.where(present, rows, -1)
         r = self.sim.read_egos(ids, m.lane_row)
+        if self.dynamic and not init and live.size:  # SUMO may remap a free ego's route: project
+            front = table.z[rows] + 0.5 * table.length[rows] * table.u[rows]  # like SUMO's lane position
+            kernels.project_progress(p.points, p.n_points, p.spacing, front, live, e.progress,
+                                     _PROJECTION_WINDOW)
         kernels.update_egos(
             live, rows, table.z, table.u, table.heading, table.speed,
             r.lane_row, r.lane_index, r.lane_pos, r.lateral, r.route_index, r.accel,
             m.lane_speed, m.lane_internal, m.lane_edge, p.on_route, self._offsets, self._edge_len,
             self.goal_progress, self.has_goal, p.points, p.n_points, p.spacing, self.dt, init,
-            self.sim.time(), self.config.not_moving_distance, self.config.not_moving_seconds,
+            self.sim.time(), self.dynamic and not init, self.config.not_moving_distance, self.config.not_moving_seconds,
             e.z, e.u, e.heading, e.speed, e.accel, e.yaw_rate, e.lane_index, e.lateral, e.speed_limit,
             e.progress, e.distance_to_goal, self._anchor_z, self._anchor_t, events)
         self._live = live
@@ -219,4 +276,13 @@ class DrivingCore:
                 out["waypoints"] = {"features": f, "mask": m}
             elif kind == "events":
                 out["events"] = events.astype(np.int8)
+            elif kind == "occupancy_grid" or kind == "drivable_area":
+                if "occupancy_grid" not in out:
+                    out["occupancy_grid"], out["drivable_area"] = obs_lib.grid_features(
+                        self.raster, self.ego, self._live, table, c.occupancy_size, c.occupancy_resolution)
+            elif kind == "top_down_rgb":
+                out["top_down_rgb"] = obs_lib.top_down_rgb(self.raster, self.paths, self.ego, self._live, table,
+                                                           c.rgb_size, c.rgb_resolution)
+        for kind in set(out) - set(c.observations):  # grids come in pairs
+            del out[kind]
         return out

@@ -85,13 +85,14 @@ def waypoints(points, n_points, spacing, ego_z, ego_u, lane_index, progress, liv
 def update_egos(live, rows, t_z, t_u, t_heading, t_speed,
                 lane_row, lane_index_in, lane_pos, lateral_in, route_index, accel_in,
                 lane_speed, lane_internal, lane_edge, on_route, offsets, edge_len,
-                goal_progress, has_goal, points, n_points, spacing, dt, init, now,
+                goal_progress, has_goal, points, n_points, spacing, dt, init, now, given_progress,
                 not_moving_distance, not_moving_seconds,
                 z, u, heading, speed, accel, yaw_rate, lane_index, lateral, speed_limit, progress,
                 distance_to_goal, anchor_z, anchor_t, events):
     """Update the state of the egos present in SUMO (slots `live`; SUMO readings in the
     same order) and flag their geometric events: off_road, off_route, wrong_way,
-    not_moving and reached_goal (by route progress)."""
+    not_moving and reached_goal (by route progress). With `given_progress`, `progress`
+    already holds each ego's route progress (free-moving egos, see project_progress)."""
     max_lanes = points.shape[1]
     last_edge = edge_len.shape[1] - 1
     for j in range(live.size):
@@ -113,11 +114,14 @@ def update_egos(live, rows, t_z, t_u, t_heading, t_speed,
         lateral[a] = lateral_in[j]
         speed_limit[a] = lane_speed[lr]
         internal = lane_internal[lr]
-        ri = max(0, min(route_index[j], last_edge))
-        p = offsets[a, ri] + lane_pos[j]
-        if internal:  # on a junction: past the end of route edge ri, not beyond the next one
-            p = min(p + edge_len[a, ri], offsets[a, ri + 1])
-        progress[a] = p
+        if given_progress:
+            p = progress[a]
+        else:
+            ri = max(0, min(route_index[j], last_edge))
+            p = offsets[a, ri] + lane_pos[j]
+            if internal:  # on a junction: past the end of route edge ri, not beyond the next one
+                p = min(p + edge_len[a, ri], offsets[a, ri + 1])
+            progress[a] = p
         distance_to_goal[a] = max(goal_progress[a] - p, 0.0)
         events[a, OFF_ROAD] = lr < 0
         events[a, OFF_ROUTE] = lr >= 0 and not internal and not on_route[a, lane_edge[lr]]
@@ -161,8 +165,8 @@ def lane_commands(actions, active, speed, speed_limit, slow_down_delta, commande
 
 @njit(cache=True, nogil=True)
 def ego_features(z, heading, speed, accel, yaw_rate, lane_index, lateral, speed_limit, progress,
-                 distance_to_goal, out):
-    """out (n, 11): the `ego` observation rows (see observations.EGO_FIELDS)."""
+                 distance_to_goal, steering, out):
+    """out (n, 12): the `ego` observation rows (see observations.EGO_FIELDS)."""
     for a in range(z.size):
         out[a, 0] = z[a].real
         out[a, 1] = z[a].imag
@@ -175,3 +179,193 @@ def ego_features(z, heading, speed, accel, yaw_rate, lane_index, lateral, speed_
         out[a, 8] = speed_limit[a]
         out[a, 9] = progress[a]
         out[a, 10] = distance_to_goal[a]
+        out[a, 11] = steering[a]
+
+
+@njit(cache=True, nogil=True)
+def bicycle_step(active, throttle, brake, steer_cmd, steer_is_rate, z, heading, speed, steer,
+                 wheelbase, max_steer, max_steer_rate, accel, decel, max_speed, dt):
+    """Advance the kinematic bicycle model of the active egos by dt (state arrays in place).
+
+    The reference point is the box centre, half-way between the axles; steer_cmd is a
+    steering position in [-1, 1] (times max_steer) or, with steer_is_rate, a steering rate.
+    """
+    for a in range(z.size):
+        if not active[a]:
+            continue
+        if steer_is_rate:
+            rate = min(max(steer_cmd[a], -max_steer_rate[a]), max_steer_rate[a])
+            steer[a] = min(max(steer[a] + rate * dt, -max_steer[a]), max_steer[a])
+        else:
+            steer[a] = min(max(steer_cmd[a], -1.0), 1.0) * max_steer[a]
+        v = speed[a] + (throttle[a] * accel[a] - brake[a] * decel[a]) * dt
+        v = min(max(v, 0.0), max_speed[a])
+        slip = np.arctan(0.5 * np.tan(steer[a]))  # rear axle half a wheelbase behind the centre
+        mean_v = 0.5 * (speed[a] + v)
+        direction = heading[a] + slip
+        z[a] += mean_v * dt * complex(np.cos(direction), np.sin(direction))
+        heading[a] += mean_v / (0.5 * wheelbase[a]) * np.sin(slip) * dt
+        speed[a] = v
+
+
+@njit(cache=True, nogil=True)
+def project_progress(points, n_points, spacing, ego_z, live, progress, window):
+    """Route progress of free-moving egos: the nearest route path point (any lane) within
+    `window` points of the previous progress, refined along the path segment."""
+    max_lanes = points.shape[1]
+    for a in live:
+        centre = int(round(progress[a] / spacing))
+        lo = max(centre - window, 0)
+        hi = min(centre + window, n_points[a] - 1)
+        best, best_i, best_k = np.inf, centre, 0
+        for k in range(max_lanes):
+            for i in range(lo, hi + 1):
+                p = points[a, k, i]
+                d = (p[0] - ego_z[a].real) ** 2 + (p[1] - ego_z[a].imag) ** 2
+                if d < best:
+                    best, best_i, best_k = d, i, k
+        p = points[a, best_k, best_i]
+        along = (ego_z[a].real - p[0]) * p[2] + (ego_z[a].imag - p[1]) * p[3]
+        progress[a] = max(0.0, min(best_i * spacing + along, (n_points[a] - 1) * spacing))
+
+
+@njit(cache=True, nogil=True)
+def _separated(c1, u1, hl1, hw1, c2, u2, hl2, hw2):
+    """True if two oriented boxes (centre, unit heading, half length, half width) have a
+    separating axis among their four edge normals."""
+    d = c2 - c1
+    for axis in (u1, u1 * 1j, u2, u2 * 1j):
+        ax, ay = axis.real, axis.imag
+        r1 = hl1 * abs(u1.real * ax + u1.imag * ay) + hw1 * abs(-u1.imag * ax + u1.real * ay)
+        r2 = hl2 * abs(u2.real * ax + u2.imag * ay) + hw2 * abs(-u2.imag * ax + u2.real * ay)
+        if abs(d.real * ax + d.imag * ay) > r1 + r2:
+            return True
+    return False
+
+
+@njit(cache=True, nogil=True)
+def box_collisions(live, ego_row, z, u, length, width, hit):
+    """hit[a] = the box of live ego a overlaps any other vehicle's box (table arrays)."""
+    m = z.size
+    for a in live:
+        r = ego_row[a]
+        reach = length[r]
+        for j in range(m):
+            if j == r:
+                continue
+            d = z[j] - z[r]
+            lim = 0.5 * (reach + length[j]) + 0.5 * (width[r] + width[j])
+            if d.real * d.real + d.imag * d.imag > lim * lim:
+                continue
+            if not _separated(z[r], u[r], 0.5 * length[r], 0.5 * width[r],
+                              z[j], u[j], 0.5 * length[j], 0.5 * width[j]):
+                hit[a] = True
+                break
+
+
+@njit(cache=True, nogil=True)
+def map_lookup(codes, origin, resolution, z, live, out):
+    """out[a] = the static map code under the centre of ego a (0 when outside the map)."""
+    h, w = codes.shape
+    for a in live:
+        col = int((z[a].real - origin.real) / resolution)
+        row = int((origin.imag - z[a].imag) / resolution)
+        out[a] = codes[row, col] if 0 <= row < h and 0 <= col < w else 0
+
+
+@njit(cache=True, nogil=True)
+def _paint_box(img, colour, cz, cu, hl, hw, ez, eu_conj, res, size):
+    """Fill the cells of an ego-aligned image covered by an oriented box."""
+    half = 0.5 * size
+    rel = (cz - ez) * eu_conj  # box centre in the ego frame (x forward, y left)
+    ru = cu * eu_conj
+    extent = hl + hw
+    r0 = max(int(half - (rel.real + extent) / res), 0)
+    r1 = min(int(half - (rel.real - extent) / res) + 1, size)
+    c0 = max(int(half - (rel.imag + extent) / res), 0)
+    c1 = min(int(half - (rel.imag - extent) / res) + 1, size)
+    for i in range(r0, r1):
+        fx = (half - i - 0.5) * res
+        for j in range(c0, c1):
+            fy = (half - j - 0.5) * res
+            dx, dy = fx - rel.real, fy - rel.imag
+            if abs(dx * ru.real + dy * ru.imag) <= hl and abs(-dx * ru.imag + dy * ru.real) <= hw:
+                for ch in range(img.shape[2]):
+                    img[i, j, ch] = colour[ch]
+
+
+@njit(cache=True, nogil=True)
+def occupancy(codes, origin, map_res, ego_z, ego_u, ego_row, live, z, u, length, width,
+              res, occ, drivable):
+    """Ego-centred, ego-aligned grids (ego heading up): vehicles occ (n, S, S, 1) and
+    drivable area (n, S, S, 1), cells of `res` metres."""
+    size = occ.shape[1]
+    h, w = codes.shape
+    one = np.ones(1, np.uint8)
+    reach = 0.75 * size * res + 10.0
+    for a in live:
+        eu_conj = ego_u[a].conjugate()
+        for i in range(size):
+            fx = (0.5 * size - i - 0.5) * res
+            for j in range(size):
+                fy = (0.5 * size - j - 0.5) * res
+                p = ego_z[a] + complex(fx, fy) * ego_u[a]
+                col = int((p.real - origin.real) / map_res)
+                row = int((origin.imag - p.imag) / map_res)
+                if 0 <= row < h and 0 <= col < w and codes[row, col] > 0:
+                    drivable[a, i, j, 0] = 1
+        for k in range(z.size):
+            if abs(z[k] - ego_z[a]) > reach:
+                continue
+            _paint_box(occ[a], one, z[k], u[k], 0.5 * length[k], 0.5 * width[k], ego_z[a], eu_conj,
+                       res, size)
+
+
+@njit(cache=True, nogil=True)
+def top_down(palette, codes, origin, map_res, ego_z, ego_u, ego_row, live, z, u, length, width,
+             is_ego, points, n_points, spacing, lane_index, progress, res, img):
+    """Ego-centred, ego-aligned RGB images (n, S, S, 3): map, the ego's route, vehicles.
+
+    palette rows: 0 off-road, 1 road, 2 lane marking, 3 route, 4 this ego, 5 other egos,
+    6 background vehicles.
+    """
+    size = img.shape[1]
+    h, w = codes.shape
+    reach = 0.75 * size * res + 10.0
+    max_lanes = points.shape[1]
+    for a in live:
+        eu = ego_u[a]
+        eu_conj = eu.conjugate()
+        for i in range(size):
+            fx = (0.5 * size - i - 0.5) * res
+            for j in range(size):
+                fy = (0.5 * size - j - 0.5) * res
+                p = ego_z[a] + complex(fx, fy) * eu
+                col = int((p.real - origin.real) / map_res)
+                row = int((origin.imag - p.imag) / map_res)
+                code = codes[row, col] if 0 <= row < h and 0 <= col < w else 0
+                for ch in range(3):
+                    img[a, i, j, ch] = palette[code, ch]
+        # the route along the ego's lane, drawn from a little behind to past the image edge
+        lane = min(max(lane_index[a], 0), max_lanes - 1)
+        first = max(int(progress[a] / spacing) - 2, 0)
+        last = min(first + int(reach / spacing) + 2, n_points[a] - 1)
+        steps = max(int(spacing / (0.5 * res)), 1)
+        for i in range(first, last):
+            p0 = points[a, lane, i]
+            p1 = points[a, lane, i + 1]
+            for s in range(steps):
+                t = s / steps
+                q = complex(p0[0] + t * (p1[0] - p0[0]), p0[1] + t * (p1[1] - p0[1]))
+                rel = (q - ego_z[a]) * eu_conj
+                r = int(0.5 * size - rel.real / res)
+                c = int(0.5 * size - rel.imag / res)
+                if 0 <= r < size and 0 <= c < size:
+                    for ch in range(3):
+                        img[a, r, c, ch] = palette[3, ch]
+        for k in range(z.size):
+            if abs(z[k] - ego_z[a]) > reach:
+                continue
+            colour = palette[4] if k == ego_row[a] else (palette[5] if is_ego[k] else palette[6])
+            _paint_box(img[a], colour, z[k], u[k], 0.5 * length[k], 0.5 * width[k], ego_z[a], eu_conj,
+                       res, size)

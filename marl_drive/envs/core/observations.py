@@ -16,7 +16,7 @@ from .events import EVENTS
 from .roadmap import RoutePaths
 
 EGO_FIELDS = ("x", "y", "heading", "speed", "acceleration", "yaw_rate", "lane_index",
-              "lateral_offset", "speed_limit", "route_progress", "distance_to_goal")
+              "lateral_offset", "speed_limit", "route_progress", "distance_to_goal", "steering")
 NEIGHBOR_FIELDS = ("rel_x", "rel_y", "rel_heading", "speed", "length", "width")
 WAYPOINT_FIELDS = ("rel_x", "rel_y", "rel_heading", "lane_width", "speed_limit")
 WAYPOINT_LANES = ("left", "current", "right")  # lane offsets +1, 0, -1
@@ -38,22 +38,25 @@ class EgoState:
     progress: np.ndarray  # route metres from the route start
     distance_to_goal: np.ndarray
     row: np.ndarray  # int: row in the vehicle table, -1 when not in SUMO
+    steering: np.ndarray  # front-wheel angle, radians (0 for SUMO-driven egos)
 
     @classmethod
     def zeros(cls, n: int) -> "EgoState":
         z = lambda: np.zeros(n)  # noqa: E731
         return cls(np.zeros(n, complex), np.ones(n, complex), z(), z(), z(), z(), np.zeros(n, np.int64),
-                   z(), z(), z(), z(), np.full(n, -1, np.int64))
+                   z(), z(), z(), z(), np.full(n, -1, np.int64), z())
 
     @property
     def xy(self) -> np.ndarray:
         return np.column_stack((self.z.real, self.z.imag))
 
 
-def spaces(kinds, n_neighbors: int, n_waypoints: int) -> gs.Dict:
+def spaces(kinds, n_neighbors: int, n_waypoints: int, occupancy_size: int = 64,
+           rgb_size: int = 64) -> gs.Dict:
     """The observation space of one agent for the selected observation kinds."""
     inf = np.float32(np.inf)
     box = lambda *shape: gs.Box(-inf, inf, shape, np.float32)  # noqa: E731
+    grid = lambda: gs.Box(0, 1, (occupancy_size, occupancy_size, 1), np.uint8)  # noqa: E731
     table = {
         "ego": lambda: box(len(EGO_FIELDS)),
         "neighbors": lambda: gs.Dict({"features": box(n_neighbors, len(NEIGHBOR_FIELDS)),
@@ -62,6 +65,9 @@ def spaces(kinds, n_neighbors: int, n_waypoints: int) -> gs.Dict:
             "features": box(len(WAYPOINT_LANES), n_waypoints, len(WAYPOINT_FIELDS)),
             "mask": gs.MultiBinary((len(WAYPOINT_LANES), n_waypoints))}),
         "events": lambda: gs.MultiBinary(len(EVENTS)),
+        "occupancy_grid": grid,
+        "drivable_area": grid,
+        "top_down_rgb": lambda: gs.Box(0, 255, (rgb_size, rgb_size, 3), np.uint8),
     }
     return gs.Dict({k: table[k]() for k in kinds})
 
@@ -70,7 +76,7 @@ def ego_features(ego: EgoState) -> np.ndarray:
     """(n, len(EGO_FIELDS)) float32."""
     out = np.empty((len(ego.z), len(EGO_FIELDS)), np.float32)
     kernels.ego_features(ego.z, ego.heading, ego.speed, ego.accel, ego.yaw_rate, ego.lane_index,
-                         ego.lateral, ego.speed_limit, ego.progress, ego.distance_to_goal, out)
+                         ego.lateral, ego.speed_limit, ego.progress, ego.distance_to_goal, ego.steering, out)
     return out
 
 
@@ -99,3 +105,32 @@ def waypoint_features(paths: RoutePaths, ego: EgoState, live: np.ndarray,
         kernels.waypoints(paths.points, paths.n_points, paths.spacing, ego.z, ego.u, ego.lane_index,
                           ego.progress, live, feats, mask)
     return feats, mask
+
+
+def grid_features(raster, ego: EgoState, live: np.ndarray, table, size: int,
+                  resolution: float) -> tuple[np.ndarray, np.ndarray]:
+    """Ego-centred, ego-aligned (heading up) vehicle occupancy and drivable area grids,
+    each (n, size, size, 1) uint8 in {0, 1}."""
+    n = len(ego.z)
+    occ = np.zeros((n, size, size, 1), np.uint8)
+    drivable = np.zeros((n, size, size, 1), np.uint8)
+    if live.size:
+        kernels.occupancy(raster.codes, raster.origin, raster.resolution, ego.z, ego.u, ego.row, live,
+                          table.z, table.u, table.length, table.width, resolution, occ, drivable)
+    return occ, drivable
+
+
+def top_down_rgb(raster, paths: RoutePaths, ego: EgoState, live: np.ndarray, table, size: int,
+                 resolution: float) -> np.ndarray:
+    """Ego-centred, ego-aligned (heading up) images (n, size, size, 3) uint8: road, lane
+    markings, the ego's route, the ego, other egos and background vehicles."""
+    from .raster import PALETTE
+
+    img = np.zeros((len(ego.z), size, size, 3), np.uint8)
+    if live.size:
+        is_ego = np.zeros(len(table.z), np.bool_)
+        is_ego[ego.row[live]] = True
+        kernels.top_down(PALETTE, raster.codes, raster.origin, raster.resolution, ego.z, ego.u, ego.row,
+                         live, table.z, table.u, table.length, table.width, is_ego, paths.points,
+                         paths.n_points, paths.spacing, ego.lane_index, ego.progress, resolution, img)
+    return img

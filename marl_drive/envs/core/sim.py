@@ -69,6 +69,11 @@ class StepReport:
     arrived: set
     teleported: set
 
+    def update(self, other: "StepReport") -> None:
+        self.collided |= other.collided
+        self.arrived |= other.arrived
+        self.teleported |= other.teleported
+
 
 class Sim:
     """A libsumo simulation of one scenario: start once, `load` to reset in place."""
@@ -187,6 +192,11 @@ class Sim:
                             departPos=str(pos), departSpeed=str(speed))
         libsumo.vehicle.setSpeedMode(vid, speed_mode)
         libsumo.vehicle.setLaneChangeMode(vid, lane_change_mode)
+
+    def place(self, vid: str, x: float, y: float, angle: float, speed: float) -> None:
+        """Put a vehicle's front bumper at (x, y) with SUMO angle `angle` (degrees) and speed."""
+        _libsumo.vehicle_moveToXY(vid, "", -1, x, y, angle, 2)
+        _libsumo.vehicle_setSpeed(vid, speed)
 
     def set_speed(self, vid: str, speed: float) -> None:
         libsumo.vehicle.setSpeed(vid, speed)
