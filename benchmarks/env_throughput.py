@@ -1,13 +1,20 @@
 """Environment throughput on the loop: env steps/s against raw libsumo on the same roads.
 
 For each ego count N it measures, in one process and one run:
-  raw     the floor: SUMO's own step plus reading position, speed and angle of every
-          vehicle with libsumo getters, same network, routes and egos (SUMO drives them);
-  core    the array API (`env.core.step`, what the TorchRL view uses), random lane actions;
-  pz      the PettingZoo ParallelEnv (per-agent dicts), random lane actions;
-  reset   `env.reset()` wall time.
+  raw         the floor: SUMO's own step plus reading position, speed and angle of every
+              vehicle with libsumo getters, same network, routes and egos (SUMO drives them);
+  core        the array API (`env.core.step`, what the TorchRL view uses), random lane
+              actions, vector observations (ego, neighbors, waypoints, events);
+  pz          the PettingZoo ParallelEnv (per-agent dicts), random lane actions;
+  continuous  the array API with continuous actions (the scripted keep_lane policy, whose
+              own time is not counted), vector observations;
+  images      the array API, random lane actions, vector observations plus a 64x64
+              occupancy grid (and drivable area) and a 64x64 top-down RGB image;
+  reset       `env.reset()` wall time.
+Only the step calls are timed (actions are drawn outside); each figure is the best of
+ROUNDS rounds.
 
-  python benchmarks/env_throughput.py [--agents 1 4 16] [--steps 3000] [--out FILE]
+  python benchmarks/env_throughput.py [--agents 1 4 16] [--steps 2000] [--out FILE]
 """
 from __future__ import annotations
 
@@ -27,40 +34,62 @@ import libsumo  # noqa: E402
 from libsumo import _libsumo  # noqa: E402
 
 import marl_drive  # noqa: E402
+from marl_drive.envs.config import IMAGE_KINDS, VECTOR_KINDS  # noqa: E402
 from marl_drive.envs.core.sim import SUMO_BINARY  # noqa: E402
 from marl_drive.scenarios import EGO_TYPE  # noqa: E402
 
 
 def _warm(env, seed: int) -> None:
+    space = env.action_space(env.possible_agents[0])
+    idle = 0 if space.shape == () else np.zeros(space.shape, space.dtype)  # keep lane / coast
     env.reset(seed=seed)
     for _ in range(200):  # let the background traffic spread out
         if not env.agents:
             env.reset(seed=seed)
-        env.step({a: 0 for a in env.agents})
+        env.step({a: idle for a in env.agents})
 
 
 ROUNDS = 3  # each figure is the best of this many timed rounds, to damp machine noise
 
 
-def bench_core(env, steps: int, rng) -> tuple[float, float]:
-    """(steps/s, agent-steps/s) of the array API."""
+def bench_core(env, steps: int, choose) -> tuple[float, float]:
+    """(steps/s, agent-steps/s) of the array API; `choose(obs)` gives each step's actions."""
     core = env.core
     _warm(env, 1)
     best = (0.0, 0.0)
     for _ in range(ROUNDS):
-        acts = rng.integers(0, 4, (steps, core.n))
         agent_steps, elapsed = 0, 0.0
-        t = time.perf_counter()
+        obs = core.step(choose(None)).obs if core.alive.any() else core.reset().obs
         for i in range(steps):
             if not core.alive.any():  # episode over: resets are timed separately
-                elapsed += time.perf_counter() - t
-                core.reset()
-                t = time.perf_counter()
+                obs = core.reset().obs
+            actions = choose(obs)
             agent_steps += int(core.alive.sum())
-            core.step(acts[i])
-        elapsed += time.perf_counter() - t
+            t = time.perf_counter()
+            obs = core.step(actions).obs
+            elapsed += time.perf_counter() - t
         best = max(best, (steps / elapsed, agent_steps / elapsed))
     return best
+
+
+def random_lane(n: int, rng):
+    return lambda obs: rng.integers(0, 4, n)
+
+
+def keep_lane_continuous(env):
+    """The scripted pure-pursuit policy on the core's arrays (slot order)."""
+    from marl_drive.envs.spaces import split_agents
+    from marl_drive.policies import make_policy
+
+    policy, ids = make_policy("keep_lane", env), env.core.agent_ids
+    idle = np.zeros((env.core.n, 3))
+
+    def choose(obs):
+        if obs is None:
+            return idle
+        actions = policy(dict(zip(ids, split_agents(obs))))
+        return np.stack([actions[a] for a in ids])
+    return choose
 
 
 def bench_pettingzoo(env, steps: int, rng) -> tuple[float, float]:
@@ -151,9 +180,16 @@ def main(argv=None) -> int:
     for n in args.agents:
         env = marl_drive.make_env(args.scenario, n_agents=n, seed=0, safety=args.safety)
         raw, vehicles = bench_raw(env.core, args.steps)  # closes the env's simulation
-        core, core_agents = bench_core(env, args.steps, rng)
+        core, core_agents = bench_core(env, args.steps, random_lane(n, rng))
         pz, pz_agents = bench_pettingzoo(env, args.steps, rng)
         reset_s = bench_reset(env)
+        env.close()
+        env = marl_drive.make_env(args.scenario, n_agents=n, seed=0, safety=args.safety, action="continuous")
+        cont, cont_agents = bench_core(env, args.steps, keep_lane_continuous(env))
+        env.close()
+        env = marl_drive.make_env(args.scenario, n_agents=n, seed=0, safety=args.safety,
+                                  observations=VECTOR_KINDS + IMAGE_KINDS)
+        img, img_agents = bench_core(env, args.steps, random_lane(n, rng))
         row = {
             "agents": n,
             "vehicles": round(vehicles, 1),
@@ -162,19 +198,26 @@ def main(argv=None) -> int:
             "core_agent_steps_per_s": core_agents,
             "pettingzoo_steps_per_s": pz,
             "pettingzoo_agent_steps_per_s": pz_agents,
+            "continuous_steps_per_s": cont,
+            "images_steps_per_s": img,
             "core_cost_vs_raw": raw / core,
             "pettingzoo_cost_vs_raw": raw / pz,
+            "continuous_cost_vs_lane": core / cont,
+            "image_ms_per_agent_step": (1.0 / img - 1.0 / core) * 1e3 / n,
             "reset_ms": reset_s * 1e3,
         }
         rows.append(row)
         env.close()
     print(f"{'egos':>4} {'vehicles':>8} {'raw/s':>7} {'core/s':>7} {'core agent-st/s':>15} {'pz/s':>7} "
-          f"{'pz agent-st/s':>13} {'core/raw':>8} {'pz/raw':>6} {'reset ms':>8}")
+          f"{'pz agent-st/s':>13} {'core/raw':>8} {'pz/raw':>6} {'cont/s':>7} {'cont cost':>9} "
+          f"{'img/s':>6} {'img ms/agent':>12} {'reset ms':>8}")
     for r in rows:
         print(f"{r['agents']:>4} {r['vehicles']:>8.1f} {r['raw_steps_per_s']:>7.0f} {r['core_steps_per_s']:>7.0f} "
               f"{r['core_agent_steps_per_s']:>15.0f} {r['pettingzoo_steps_per_s']:>7.0f} "
               f"{r['pettingzoo_agent_steps_per_s']:>13.0f} {r['core_cost_vs_raw']:>8.2f} "
-              f"{r['pettingzoo_cost_vs_raw']:>6.2f} {r['reset_ms']:>8.1f}")
+              f"{r['pettingzoo_cost_vs_raw']:>6.2f} {r['continuous_steps_per_s']:>7.0f} "
+              f"{r['continuous_cost_vs_lane']:>9.2f} {r['images_steps_per_s']:>6.0f} "
+              f"{r['image_ms_per_agent_step']:>12.3f} {r['reset_ms']:>8.1f}")
     os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
     with open(args.out, "w") as f:
         json.dump({"scenario": args.scenario, "steps": args.steps, "machine": platform.machine(),

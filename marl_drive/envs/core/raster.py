@@ -95,6 +95,7 @@ def render_scene(raster: MapRaster, table, ego_rows: dict, max_size: int = 800) 
     egos in their colour with their ids. `ego_rows` maps ego ids to table rows."""
     base, scale = raster.scene_base(max_size)
     draw = ImageDraw.Draw(base)
+    draw.fontmode = "1"  # crisp labels, no anti-aliasing
     ego_of_row = {row: vid for vid, row in ego_rows.items()}
     # box corners of every vehicle: centre +- half length along u +- half width across
     corners = np.array([0.5 + 0.5j, -0.5 + 0.5j, -0.5 - 0.5j, 0.5 - 0.5j])
