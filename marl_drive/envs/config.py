@@ -15,12 +15,13 @@ DEFAULT_OBSERVATIONS = VECTOR_KINDS
 
 # SUMO speed mode / lane-change mode bit fields for each safety level.
 # speed mode bits: 1 safe speed, 2 max accel, 4 max decel, 8 right of way, 16 red lights,
-# 32 disregard right of way inside junctions. Lane-change mode: 1 strategic changes,
-# 256/512 "avoid immediate collisions" / "respect gaps" when following our commands.
+# 32 disregard right of way inside junctions. Lane-change mode: 1 the lane changes the
+# route requires (strategic), 256/512 "avoid immediate collisions" / "respect gaps" when
+# following our commands; 0 = SUMO never changes an ego's lane by itself.
 SAFETY_MODES = {
     "on": (31, 513),  # SUMO's full car-following safety: egos do not crash
     "relaxed": (39, 257),  # keeps safe following, ignores right of way and red lights
-    "off": (38, 1),  # no safe-speed check: egos can rear-end and side-swipe
+    "off": (38, 0),  # no safe-speed check, no lane change of SUMO's own: egos rear-end, side-swipe
 }
 
 DEFAULT_DONE_ON = {

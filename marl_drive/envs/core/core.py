@@ -254,11 +254,12 @@ class DrivingCore:
         kernels.update_egos(
             live, rows, table.z, table.u, table.heading, table.speed,
             r.lane_row, r.lane_index, r.lane_pos, r.lateral, r.route_index, r.accel,
-            m.lane_speed, m.lane_internal, m.lane_edge, p.on_route, self._offsets, self._edge_len,
+            m.lane_speed, m.lane_internal, m.lane_edge, m.lane_junction_offset,
+            p.on_route, self._offsets, self._edge_len, p.track_of,
             self.goal_progress, self.has_goal, p.points, p.n_points, p.spacing, self.dt, init,
             self.sim.time(), self.dynamic and not init, self.config.not_moving_distance, self.config.not_moving_seconds,
-            e.z, e.u, e.heading, e.speed, e.accel, e.yaw_rate, e.lane_index, e.lateral, e.speed_limit,
-            e.progress, e.distance_to_goal, self._anchor_z, self._anchor_t, events)
+            e.z, e.u, e.heading, e.speed, e.accel, e.yaw_rate, e.lane_index, e.tracks, e.lateral,
+            e.speed_limit, e.progress, e.distance_to_goal, self._anchor_z, self._anchor_t, events)
         self._live = live
         return present
 

@@ -48,29 +48,26 @@ def neighbors(ego_z, ego_u, ego_row, live, z, u, speed, length, width, k, radius
 
 
 @njit(cache=True, nogil=True)
-def waypoints(points, n_points, spacing, ego_z, ego_u, lane_index, progress, live, feats, mask):
+def waypoints(points, n_points, spacing, ego_z, ego_u, tracks, progress, live, feats, mask):
     """Fill feats (n, 3, L, 5) / mask (n, 3, L) with the next L route points of each live ego
-    on its left, current and right lane (path fields: x, y, ux, uy, width, speed, n_lanes).
+    on the tracks of its left, current and right lane (path fields: x, y, ux, uy, width,
+    speed, n_lanes).
 
     feats rows: x, y in the ego frame, relative heading, lane width, speed limit.
     """
-    max_lanes = points.shape[1]
     n_wp = feats.shape[2]
     for a in live:
         first = int(np.ceil(progress[a] / spacing))
         to_ego = ego_u[a].conjugate()
-        for side in range(3):
-            lane = lane_index[a] + 1 - side  # left, current, right
-            if lane < 0:
+        for side in range(3):  # left, current, right
+            track = tracks[a, side]
+            if track < 0:
                 continue
-            sel = min(lane, max_lanes - 1)
             for w in range(n_wp):
                 i = first + w
                 if i >= n_points[a]:
                     break
-                p = points[a, sel, i]
-                if lane >= p[6]:  # this edge has no such lane
-                    continue
+                p = points[a, track, i]
                 rel = (complex(p[0], p[1]) - ego_z[a]) * to_ego
                 h = complex(p[2], p[3]) * to_ego
                 feats[a, side, w, 0] = rel.real
@@ -84,17 +81,20 @@ def waypoints(points, n_points, spacing, ego_z, ego_u, lane_index, progress, liv
 @njit(cache=True, nogil=True)
 def update_egos(live, rows, t_z, t_u, t_heading, t_speed,
                 lane_row, lane_index_in, lane_pos, lateral_in, route_index, accel_in,
-                lane_speed, lane_internal, lane_edge, on_route, offsets, edge_len,
+                lane_speed, lane_internal, lane_edge, lane_junction_offset,
+                on_route, offsets, edge_len, track_of,
                 goal_progress, has_goal, points, n_points, spacing, dt, init, now, given_progress,
                 not_moving_distance, not_moving_seconds,
-                z, u, heading, speed, accel, yaw_rate, lane_index, lateral, speed_limit, progress,
-                distance_to_goal, anchor_z, anchor_t, events):
+                z, u, heading, speed, accel, yaw_rate, lane_index, tracks, lateral, speed_limit,
+                progress, distance_to_goal, anchor_z, anchor_t, events):
     """Update the state of the egos present in SUMO (slots `live`; SUMO readings in the
     same order) and flag their geometric events: off_road, off_route, wrong_way,
     not_moving and reached_goal (by route progress). With `given_progress`, `progress`
-    already holds each ego's route progress (free-moving egos, see project_progress)."""
-    max_lanes = points.shape[1]
+    already holds each ego's route progress (free-moving egos, see project_progress).
+    tracks[a] = the route tracks (see roadmap) through the lanes left of, at and right of
+    the ego (-1: no such lane); on a junction an ego keeps the tracks it came with."""
     last_edge = edge_len.shape[1] - 1
+    max_track_lanes = track_of.shape[2]
     for j in range(live.size):
         a = live[j]
         r = rows[a]
@@ -116,18 +116,24 @@ def update_egos(live, rows, t_z, t_u, t_heading, t_speed,
         internal = lane_internal[lr]
         if given_progress:
             p = progress[a]
+            ri = max(0, min(np.searchsorted(offsets[a], p, side="right") - 1, last_edge))
         else:
             ri = max(0, min(route_index[j], last_edge))
             p = offsets[a, ri] + lane_pos[j]
             if internal:  # on a junction: past the end of route edge ri, not beyond the next one
-                p = min(p + edge_len[a, ri], offsets[a, ri + 1])
+                p = min(p + edge_len[a, ri] + lane_junction_offset[lr], offsets[a, ri + 1])
             progress[a] = p
+        k = lane_index_in[j]
+        if lr >= 0 and not internal and 0 <= k < max_track_lanes and track_of[a, ri, k] >= 0:
+            tracks[a, 0] = track_of[a, ri, k + 1] if k + 1 < max_track_lanes else -1
+            tracks[a, 1] = track_of[a, ri, k]
+            tracks[a, 2] = track_of[a, ri, k - 1] if k >= 1 else -1
         distance_to_goal[a] = max(goal_progress[a] - p, 0.0)
         events[a, OFF_ROAD] = lr < 0
         events[a, OFF_ROUTE] = lr >= 0 and not internal and not on_route[a, lane_edge[lr]]
         if lr >= 0 and not internal:
             i = min(int(np.ceil(p / spacing)), n_points[a] - 1)
-            pt = points[a, min(lane_index[a], max_lanes - 1), i]
+            pt = points[a, tracks[a, 1], i]
             events[a, WRONG_WAY] = pt[2] * new_u.real + pt[3] * new_u.imag < 0.0
         if abs(z[a] - anchor_z[a]) > not_moving_distance:
             anchor_z[a] = z[a]
@@ -323,7 +329,7 @@ def occupancy(codes, origin, map_res, ego_z, ego_u, ego_row, live, z, u, length,
 
 @njit(cache=True, nogil=True)
 def top_down(palette, codes, origin, map_res, ego_z, ego_u, ego_row, live, z, u, length, width,
-             is_ego, points, n_points, spacing, lane_index, progress, res, img):
+             is_ego, points, n_points, spacing, tracks, progress, res, img):
     """Ego-centred, ego-aligned RGB images (n, S, S, 3): map, the ego's route, vehicles.
 
     palette rows: 0 off-road, 1 road, 2 lane marking, 3 route, 4 this ego, 5 other egos,
@@ -332,7 +338,6 @@ def top_down(palette, codes, origin, map_res, ego_z, ego_u, ego_row, live, z, u,
     size = img.shape[1]
     h, w = codes.shape
     reach = 0.75 * size * res + 10.0
-    max_lanes = points.shape[1]
     for a in live:
         eu = ego_u[a]
         eu_conj = eu.conjugate()
@@ -347,7 +352,7 @@ def top_down(palette, codes, origin, map_res, ego_z, ego_u, ego_row, live, z, u,
                 for ch in range(3):
                     img[a, i, j, ch] = palette[code, ch]
         # the route along the ego's lane, drawn from a little behind to past the image edge
-        lane = min(max(lane_index[a], 0), max_lanes - 1)
+        lane = tracks[a, 1]
         first = max(int(progress[a] / spacing) - 2, 0)
         last = min(first + int(reach / spacing) + 2, n_points[a] - 1)
         steps = max(int(spacing / (0.5 * res)), 1)

@@ -39,12 +39,14 @@ class EgoState:
     distance_to_goal: np.ndarray
     row: np.ndarray  # int: row in the vehicle table, -1 when not in SUMO
     steering: np.ndarray  # front-wheel angle, radians (0 for SUMO-driven egos)
+    tracks: np.ndarray  # (n, 3) int: route tracks left of, at and right of the ego, -1 none
 
     @classmethod
     def zeros(cls, n: int) -> "EgoState":
         z = lambda: np.zeros(n)  # noqa: E731
         return cls(np.zeros(n, complex), np.ones(n, complex), z(), z(), z(), z(), np.zeros(n, np.int64),
-                   z(), z(), z(), z(), np.full(n, -1, np.int64), z())
+                   z(), z(), z(), z(), np.full(n, -1, np.int64), z(),
+                   np.tile(np.array([-1, 0, -1]), (n, 1)))
 
     @property
     def xy(self) -> np.ndarray:
@@ -102,7 +104,7 @@ def waypoint_features(paths: RoutePaths, ego: EgoState, live: np.ndarray,
     feats = np.zeros((n, len(WAYPOINT_LANES), n_waypoints, len(WAYPOINT_FIELDS)), np.float32)
     mask = np.zeros((n, len(WAYPOINT_LANES), n_waypoints), np.int8)
     if live.size:
-        kernels.waypoints(paths.points, paths.n_points, paths.spacing, ego.z, ego.u, ego.lane_index,
+        kernels.waypoints(paths.points, paths.n_points, paths.spacing, ego.z, ego.u, ego.tracks,
                           ego.progress, live, feats, mask)
     return feats, mask
 
@@ -132,5 +134,5 @@ def top_down_rgb(raster, paths: RoutePaths, ego: EgoState, live: np.ndarray, tab
         is_ego[ego.row[live]] = True
         kernels.top_down(PALETTE, raster.codes, raster.origin, raster.resolution, ego.z, ego.u, ego.row,
                          live, table.z, table.u, table.length, table.width, is_ego, paths.points,
-                         paths.n_points, paths.spacing, ego.lane_index, ego.progress, resolution, img)
+                         paths.n_points, paths.spacing, ego.tracks, ego.progress, resolution, img)
     return img

@@ -1,9 +1,13 @@
 """The static map: lane attributes and each mission's route geometry, computed once.
 
 A route is measured in *route metres*: edge `i` of the route starts at `offsets[i]`, and
-consecutive edges are joined by the length of the junction lane between them. For every
-lane index `k` we resample the route's lane-`k` centreline (clamped to the lanes each edge
-has) at a fixed spacing, so waypoints, progress and lane headings become array lookups.
+consecutive edges are joined by the longest chain of junction lanes between them.
+
+A *track* is a sequence of lanes, one per route edge, linked by SUMO's connections: it is
+where a vehicle that keeps its lane goes. Every lane of every route edge lies on a track
+(`track_of[a, i, lane]`; a lane no earlier track reaches starts a new one). Each track's
+centreline, junction lanes included, is resampled at a fixed spacing, so waypoints,
+progress and lane headings become array lookups.
 """
 from __future__ import annotations
 
@@ -23,12 +27,14 @@ N_PATH_FIELDS = 8  # one spare so each point is 4 complex128 numbers
 class RoutePaths:
     """Route geometry for all egos, padded to a common length.
 
-    `points[a, k, j]` is the j-th point (spacing `spacing`, route metres j*spacing) of ego
-    a's route along lane index k.
+    `points[a, t, j]` is the j-th point (spacing `spacing`, route metres j*spacing) of
+    ego a's track t; `track_of[a, i, k]` is the track through lane k of route edge i (-1
+    where edge i has no lane k).
     """
 
     spacing: float
-    points: np.ndarray  # (n_agents, max_lanes, max_points, N_PATH_FIELDS) float64
+    points: np.ndarray  # (n_agents, max_tracks, max_points, N_PATH_FIELDS) float64
+    track_of: np.ndarray  # (n_agents, max_route_edges, max_lanes) int64
     n_points: np.ndarray  # (n_agents,) valid points per ego
     offsets: list[np.ndarray]  # per ego: (len(route)+1,) route metres at each edge start
     edge_length: list[np.ndarray]  # per ego: (len(route),)
@@ -56,64 +62,111 @@ class RoadMap:
         self.lane_speed = np.array(speed + [0.0])
         self.lane_internal = np.array(internal + [False])
         self.lane_edge = np.array(edge_row + [len(self.edge_row)])
+        # junction lanes: metres from the start of their chain (a connection's via lanes)
+        offset = np.zeros(len(speed) + 1)
+        for edge in self.net.getEdges(withInternal=False):
+            for conns in edge.getOutgoing().values():
+                for conn in conns:
+                    start = 0.0
+                    for lane in self._chain(conn):
+                        offset[self.lane_row[lane.getID()]] = start
+                        start += lane.getLength()
+        self.lane_junction_offset = offset
         self.max_lanes = max(len(e.getLanes()) for e in self.net.getEdges(withInternal=False))
 
-    def _junction_lane(self, edge, next_edge, lane_index: int):
-        """The internal lane joining `edge` (from lane `lane_index`, if it can) to `next_edge`."""
+    def _chain(self, conn) -> list:
+        """The junction (internal) lanes a connection drives through, in order."""
+        chain, via = [], conn.getViaLaneID()
+        while via:
+            lane = self.net.getLane(via)
+            chain.append(lane)
+            outs = lane.getOutgoing()
+            via = outs[0].getViaLaneID() if outs else ""
+        return chain
+
+    def _connections(self, edge, next_edge) -> list:
         conns = edge.getOutgoing().get(next_edge, [])
         if not conns:
             raise ValueError(f"edge {edge.getID()!r} is not connected to {next_edge.getID()!r}")
-        best = min(conns, key=lambda c: abs(c.getFromLane().getIndex() - lane_index))
-        via = best.getViaLaneID()
-        return self.net.getLane(via) if via else None
+        return conns
 
     def route_paths(self, routes: list[tuple[str, ...]], spacing: float) -> RoutePaths:
         offsets, lengths, per_route = [], [], []
+        tracks_of = []
         for route in routes:
             edges = [self.net.getEdge(e) for e in route]
             elen = np.array([e.getLength() for e in edges])
             gaps = np.zeros(len(edges))
             for i in range(len(edges) - 1):
-                via = self._junction_lane(edges[i], edges[i + 1], 0)
-                gaps[i] = via.getLength() if via is not None else 0.0
+                gaps[i] = max(sum(lane.getLength() for lane in self._chain(c))
+                              for c in self._connections(edges[i], edges[i + 1]))
             off = np.concatenate(([0.0], np.cumsum(elen + gaps)))
             offsets.append(off)
             lengths.append(elen)
-            per_route.append([self._lane_path(edges, off, k, spacing) for k in range(self.max_lanes)])
+            tracks, track_of = self._tracks(edges)
+            tracks_of.append(track_of)
+            per_route.append([self._track_path(track, off, spacing) for track in tracks])
         n_points = np.array([p[0].shape[0] for p in per_route])
-        points = np.zeros((len(routes), self.max_lanes, n_points.max(), N_PATH_FIELDS))
+        n_tracks = max(len(p) for p in per_route)
+        points = np.zeros((len(routes), n_tracks, n_points.max(), N_PATH_FIELDS))
         for a, paths in enumerate(per_route):
-            for k, p in enumerate(paths):
+            for k in range(n_tracks):
+                p = paths[min(k, len(paths) - 1)]  # spare tracks repeat the last one
                 points[a, k, : p.shape[0]] = p
                 points[a, k, p.shape[0]:] = p[-1]  # pad with the last point
+        track_of = np.full((len(routes), max(len(r) for r in routes), self.max_lanes), -1, np.int64)
+        for a, t in enumerate(tracks_of):
+            track_of[a, : t.shape[0], : t.shape[1]] = t
         on_route = np.zeros((len(routes), len(self.edge_row) + 1), bool)
         for a, route in enumerate(routes):
             on_route[a, [self.edge_row[e] for e in route]] = True
-        return RoutePaths(spacing, points, n_points, offsets, lengths,
+        return RoutePaths(spacing, points, track_of, n_points, offsets, lengths,
                           np.array([o[-1] for o in offsets]), on_route)
 
-    def _lane_path(self, edges, off: np.ndarray, k: int, spacing: float) -> np.ndarray:
-        s_parts, xy_parts, attr_s, attrs = [], [], [], []
+    def _tracks(self, edges) -> tuple[list, np.ndarray]:
+        """Tracks along a route: lists of (edge index, lane, connection to the next edge)."""
+        track_of = np.full((len(edges), self.max_lanes), -1, np.int64)
+        tracks: list[list] = []
+        heads: dict[int, object] = {}  # track -> its lane on the current edge
         for i, edge in enumerate(edges):
-            lanes = edge.getLanes()
-            lane = lanes[min(k, len(lanes) - 1)]
+            for lane in edge.getLanes():  # lanes no track reached start their own
+                if track_of[i, lane.getIndex()] < 0:
+                    track_of[i, lane.getIndex()] = len(tracks)
+                    heads[len(tracks)] = lane
+                    tracks.append([])
+            if i + 1 == len(edges):
+                for t, lane in heads.items():
+                    tracks[t].append((i, lane, None))
+                break
+            conns = self._connections(edge, edges[i + 1])
+            for t, lane in list(heads.items()):
+                # the lane's own connection, or the nearest lane's where it has none
+                conn = min(conns, key=lambda c: abs(c.getFromLane().getIndex() - lane.getIndex()))
+                tracks[t].append((i, lane, conn))
+                to = conn.getToLane().getIndex()
+                heads[t] = edges[i + 1].getLanes()[to]
+                if track_of[i + 1, to] < 0:
+                    track_of[i + 1, to] = t
+        return tracks, track_of
+
+    def _track_path(self, track, off: np.ndarray, spacing: float) -> np.ndarray:
+        s_parts, xy_parts, attr_s, attrs = [], [], [], []
+        for i, lane, conn in track:
             s_parts.append(_scaled_arclength(lane.getShape(), lane.getLength()) + off[i])
             xy_parts.append(np.asarray(lane.getShape(), float)[:, :2])
             attr_s.append(off[i])
-            attrs.append((lane.getWidth(), lane.getSpeed(), len(lanes)))
-            if i + 1 < len(edges):
-                via = self._junction_lane(edge, edges[i + 1], lane.getIndex())
-                if via is not None and len(via.getShape()) > 2:
-                    inner = np.asarray(via.getShape(), float)[1:-1, :2]
-                    start, end = off[i] + edge.getLength(), off[i + 1]
-                    s_via = _scaled_arclength(via.getShape(), end - start)[1:-1] + start
-                    s_parts.append(s_via)
-                    xy_parts.append(inner)
+            attrs.append((lane.getWidth(), lane.getSpeed(), len(lane.getEdge().getLanes())))
+            if conn is not None:  # through the junction lanes of this lane's connection
+                shape = [p[:2] for via in self._chain(conn) for p in via.getShape()]
+                if len(shape) > 2:
+                    start, end = off[i] + lane.getLength(), off[i + 1]
+                    s_parts.append(_scaled_arclength(shape, end - start)[1:-1] + start)
+                    xy_parts.append(np.asarray(shape, float)[1:-1])
         s = np.concatenate(s_parts)
         xy = np.concatenate(xy_parts)
         s, keep = np.unique(s, return_index=True)  # strictly increasing for interpolation
         xy = xy[keep]
-        grid = np.arange(0.0, off[-1] + 1e-9, spacing)
+        grid = np.arange(0.0, off[-1] + 1e-9, spacing)  # before the track starts: its first point
         x = np.interp(grid, s, xy[:, 0])
         y = np.interp(grid, s, xy[:, 1])
         # heading of the centreline at each grid point, from a small look-ahead
@@ -122,7 +175,7 @@ class RoadMap:
         dx = np.interp(ahead, s, xy[:, 0]) - np.interp(behind, s, xy[:, 0])
         dy = np.interp(ahead, s, xy[:, 1]) - np.interp(behind, s, xy[:, 1])
         heading = np.arctan2(dy, dx)
-        edge_of = np.searchsorted(np.asarray(attr_s), grid, side="right") - 1
+        edge_of = np.clip(np.searchsorted(np.asarray(attr_s), grid, side="right") - 1, 0, None)
         attr = np.asarray(attrs, float)[edge_of]  # (m, 3)
         return np.column_stack((x, y, np.cos(heading), np.sin(heading), attr, np.zeros_like(x)))
 

@@ -20,7 +20,8 @@ import sumo as _sumo_pkg
 
 SUMO_BINARY = os.path.join(_sumo_pkg.SUMO_HOME, "bin", "sumo")
 
-TraCIException = libsumo.TraCIException
+TraCIException = libsumo.TraCIException  # a problem with one vehicle or command
+FatalTraCIError = libsumo.FatalTraCIError  # the simulation itself is gone
 
 _owner: "Sim | None" = None  # the Sim that holds this process's simulation
 
@@ -127,7 +128,10 @@ class Sim:
         return self._running
 
     def time(self) -> float:
-        return libsumo.simulation.getTime()
+        try:
+            return libsumo.simulation.getTime()
+        except FatalTraCIError as exc:
+            self._fatal(exc, "reading the time")
 
     # -- stepping --------------------------------------------------------------------
     def step(self, n: int = 1) -> StepReport:
@@ -148,7 +152,18 @@ class Sim:
         return StepReport(collided, arrived, teleported)
 
     # -- reading ---------------------------------------------------------------------
+    def _fatal(self, exc: Exception, doing: str):
+        self.close()
+        raise SimulationError(f"SUMO failed while {doing}: {exc}; call reset() to start a new "
+                              "simulation") from exc
+
     def read_table(self) -> VehicleTable:
+        try:
+            return self._read_table()
+        except FatalTraCIError as exc:
+            self._fatal(exc, "reading vehicles")
+
+    def _read_table(self) -> VehicleTable:
         ids = libsumo.vehicle.getIDList()
         n = len(ids)
         front = np.fromiter(chain.from_iterable(map(self._get_pos, ids)), float, 2 * n).view(np.complex128)
@@ -171,6 +186,12 @@ class Sim:
 
     def read_egos(self, ids: list[str], lane_row: dict) -> EgoReadings:
         """Ego-only readings; `lane_row` maps lane ids to map rows (-1 for no lane)."""
+        try:
+            return self._read_egos(ids, lane_row)
+        except FatalTraCIError as exc:
+            self._fatal(exc, "reading the egos")
+
+    def _read_egos(self, ids: list[str], lane_row: dict) -> EgoReadings:
         v = _libsumo
         k = len(ids)
         return EgoReadings(
@@ -187,25 +208,39 @@ class Sim:
     def add_vehicle(self, vid: str, route: Iterable[str], *, type_id: str, lane: int,
                     pos: float, speed: float, speed_mode: int, lane_change_mode: int) -> None:
         route_id = f"{vid}__route"
-        libsumo.route.add(route_id, list(route))
-        libsumo.vehicle.add(vid, route_id, typeID=type_id, depart="now", departLane=str(lane),
-                            departPos=str(pos), departSpeed=str(speed))
-        libsumo.vehicle.setSpeedMode(vid, speed_mode)
-        libsumo.vehicle.setLaneChangeMode(vid, lane_change_mode)
+        try:
+            libsumo.route.add(route_id, list(route))
+            libsumo.vehicle.add(vid, route_id, typeID=type_id, depart="now", departLane=str(lane),
+                                departPos=str(pos), departSpeed=str(speed))
+            libsumo.vehicle.setSpeedMode(vid, speed_mode)
+            libsumo.vehicle.setLaneChangeMode(vid, lane_change_mode)
+        except FatalTraCIError as exc:
+            self._fatal(exc, f"adding {vid}")
 
     def place(self, vid: str, x: float, y: float, angle: float, speed: float) -> None:
         """Put a vehicle's front bumper at (x, y) with SUMO angle `angle` (degrees) and speed."""
-        _libsumo.vehicle_moveToXY(vid, "", -1, x, y, angle, 2)
-        _libsumo.vehicle_setSpeed(vid, speed)
+        try:
+            _libsumo.vehicle_moveToXY(vid, "", -1, x, y, angle, 2)
+            _libsumo.vehicle_setSpeed(vid, speed)
+        except FatalTraCIError as exc:
+            self._fatal(exc, f"placing {vid}")
 
     def set_speed(self, vid: str, speed: float) -> None:
-        libsumo.vehicle.setSpeed(vid, speed)
+        try:
+            _libsumo.vehicle_setSpeed(vid, speed)
+        except FatalTraCIError as exc:
+            self._fatal(exc, f"setting the speed of {vid}")
 
     def change_lane(self, vid: str, direction: int, duration: float) -> None:
-        libsumo.vehicle.changeLaneRelative(vid, direction, duration)
+        try:
+            _libsumo.vehicle_changeLaneRelative(vid, direction, duration)
+        except FatalTraCIError as exc:
+            self._fatal(exc, f"changing the lane of {vid}")
 
     def remove(self, vid: str) -> None:
         try:
             libsumo.vehicle.remove(vid)
         except TraCIException:
             pass  # already gone (arrived or removed by SUMO)
+        except FatalTraCIError as exc:
+            self._fatal(exc, f"removing {vid}")
