@@ -19,7 +19,7 @@ DEFAULT_OBSERVATIONS = VECTOR_KINDS
 # route requires (strategic), 256/512 "avoid immediate collisions" / "respect gaps" when
 # following our commands; 0 = SUMO never changes an ego's lane by itself.
 SAFETY_MODES = {
-    "on": (31, 513),  # SUMO's full car-following safety: egos do not crash
+    "on": (31, 513),  # SUMO's own safety checks: egos crash only where SUMO's drivers would
     "relaxed": (39, 257),  # keeps safe following, ignores right of way and red lights
     "off": (38, 0),  # no safe-speed check, no lane change of SUMO's own: egos rear-end, side-swipe
 }

@@ -41,6 +41,9 @@ class DrivingParallelEnv(ParallelEnv):
 
     def step(self, actions):
         core = self.core
+        unknown = actions.keys() - self.observation_spaces.keys()
+        if unknown:
+            raise ValueError(f"actions for unknown agent(s) {sorted(unknown)}; agents are {self.possible_agents}")
         step = core.step(action_array(actions, self.possible_agents, core.alive, core.action_space))
         slots = np.flatnonzero(step.active).tolist()
         names = [self.possible_agents[i] for i in slots]

@@ -8,6 +8,7 @@ libsumo) and are converted with `np.fromiter`.
 from __future__ import annotations
 
 import os
+import weakref
 from dataclasses import dataclass
 from itertools import chain, repeat
 from typing import Iterable, Sequence
@@ -23,7 +24,7 @@ SUMO_BINARY = os.path.join(_sumo_pkg.SUMO_HOME, "bin", "sumo")
 TraCIException = libsumo.TraCIException  # a problem with one vehicle or command
 FatalTraCIError = libsumo.FatalTraCIError  # the simulation itself is gone
 
-_owner: "Sim | None" = None  # the Sim that holds this process's simulation
+_owner = lambda: None  # noqa: E731 - weak reference to the Sim holding this process's simulation
 
 
 class SimulationError(RuntimeError):
@@ -92,7 +93,8 @@ class Sim:
     def reset(self, seed: int) -> None:
         """Start SUMO (first call, or after a failure) or reload it in place with `seed`."""
         global _owner
-        if _owner is not None and _owner is not self:
+        owner = _owner()
+        if owner is not None and owner is not self and owner.running:
             raise RuntimeError(
                 "another marl_drive environment already runs a SUMO simulation in this process; "
                 "libsumo allows only one per process. Close it first (env.close()), or run "
@@ -103,9 +105,9 @@ class Sim:
             if self._running:
                 libsumo.load(args)
             else:
-                libsumo.start([SUMO_BINARY] + args)
+                libsumo.start([SUMO_BINARY] + args)  # replaces the simulation of an env dropped unclosed
                 self._running = True
-                _owner = self
+                _owner = weakref.ref(self)
         except Exception as exc:  # noqa: BLE001 - libsumo raises several kinds
             self.close()
             raise SimulationError(f"SUMO failed to start with arguments {args}: {exc}") from exc
@@ -120,8 +122,8 @@ class Sim:
             except Exception:  # noqa: BLE001 - closing a broken simulation may fail too
                 pass
             self._running = False
-        if _owner is self:
-            _owner = None
+        if _owner() is self:
+            _owner = lambda: None  # noqa: E731
 
     @property
     def running(self) -> bool:
@@ -179,7 +181,7 @@ class Sim:
             self._rows = dict(zip(ids, range(n)))
             self._last_ids = ids
         lw = self._lw
-        heading = np.radians(90.0 - angle)
+        heading = np.radians((270.0 - angle) % 360.0 - 180.0)  # SUMO's compass angle -> [-pi, pi)
         u = np.exp(1j * heading)
         # SUMO reports the front bumper; the box centre is half a length behind it.
         return VehicleTable(ids, self._rows, front - self._half_len * u, u, heading, speed, lw[:, 0], lw[:, 1])
