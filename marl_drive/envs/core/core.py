@@ -163,33 +163,14 @@ class DrivingCore:
         active = self.alive.copy()
         if not active.any():
             raise RuntimeError("every ego is done; call reset() to start a new episode")
-        if self.dynamic:
-            acts = check_box_actions(actions, active, self.agent_ids, self.action_space)
-            failed = np.zeros(self.n, bool)
-            report = StepReport(set(), set(), set())
-            for _ in range(self.built.action_repeat):  # placed in SUMO once per SUMO step
-                failed |= self.controller.apply(acts, active & ~failed)
-                report.update(self.sim.step(1))
-        else:
-            acts = check_lane_actions(actions, active, self.agent_ids)
-            failed = self.controller.apply(acts, active, self.ego.speed, self.ego.speed_limit)
-            report = self.sim.step(self.built.action_repeat)
+        acts, failed, report = self._act(actions, active)
         self.steps += 1
         table = self.sim.read_table()
-        prev_progress = self.ego.progress.copy()
-        prev_speed = self.ego.speed.copy()
+        prev_progress, prev_speed = self.ego.progress.copy(), self.ego.speed.copy()
         ev = np.zeros((self.n, len(EVENTS)), bool)
         present = self._read_egos(table, active, ev)
         if self.dynamic:  # our own geometry decides, not SUMO's lagging reports
-            live = self._live
-            collided = np.zeros(self.n, bool)
-            kernels.box_collisions(live, self.ego.row, table.z, table.u, table.length, table.width, collided)
-            surface = np.ones(self.n, np.uint8)
-            kernels.map_lookup(self.raster.codes, self.raster.origin, self.raster.resolution, self.ego.z,
-                               live, surface)
-            ev[:, OFF_ROAD] = present & (surface == 0)
-            self.ego.accel[live] = (self.ego.speed[live] - prev_speed[live]) / self.dt
-            self.ego.steering[live] = self.controller.steer[live]
+            collided = self._free_ego_update(table, present, prev_speed, ev)
         else:
             collided = self._flag(report.collided)
         arrived = self._flag(report.arrived) & active
@@ -227,6 +208,34 @@ class DrivingCore:
         self.sim.close()
 
     # -- internals -------------------------------------------------------------------
+    def _act(self, actions, active: np.ndarray):
+        """Validate and apply the actions, advance SUMO; returns (actions, refused, report)."""
+        if not self.dynamic:
+            acts = check_lane_actions(actions, active, self.agent_ids)
+            failed = self.controller.apply(acts, active, self.ego.speed, self.ego.speed_limit)
+            return acts, failed, self.sim.step(self.built.action_repeat)
+        acts = check_box_actions(actions, active, self.agent_ids, self.action_space)
+        failed = np.zeros(self.n, bool)
+        report = StepReport(set(), set(), set())
+        for _ in range(self.built.action_repeat):  # placed in SUMO once per SUMO step
+            failed |= self.controller.apply(acts, active & ~failed)
+            report.update(self.sim.step(1))
+        return acts, failed, report
+
+    def _free_ego_update(self, table: VehicleTable, present: np.ndarray, prev_speed: np.ndarray,
+                         events: np.ndarray) -> np.ndarray:
+        """Collisions (oriented boxes) and off-road (map raster) of egos we move ourselves,
+        and the state SUMO does not know; returns the (n,) collision flags."""
+        live, e, raster = self._live, self.ego, self.raster
+        collided = np.zeros(self.n, bool)
+        kernels.box_collisions(live, e.row, table.z, table.u, table.length, table.width, collided)
+        surface = np.ones(self.n, np.uint8)
+        kernels.map_lookup(raster.codes, raster.origin, raster.resolution, e.z, live, surface)
+        events[:, OFF_ROAD] = present & (surface == 0)
+        e.accel[live] = (e.speed[live] - prev_speed[live]) / self.dt
+        e.steering[live] = self.controller.steer[live]
+        return collided
+
     def _flag(self, vehicle_ids: set) -> np.ndarray:
         """(n,) bool: which ego slots are in `vehicle_ids`."""
         if not vehicle_ids:
