@@ -5,6 +5,7 @@
   marl-drive demo [SCENARIO] [--out demo.gif]  drive one episode and write a GIF
   marl-drive train algo=ppo [key=value ...]  train (Hydra overrides; see marl_drive.train)
   marl-drive eval checkpoint=PATH [episodes=N]  evaluate a checkpoint
+  marl-drive zoo list                      the social agent zoo
 """
 from __future__ import annotations
 
@@ -113,7 +114,8 @@ def _cmd_demo(args) -> int:
     return 0
 
 
-_FORWARDED = {"train": "marl_drive.train.cli:train", "eval": "marl_drive.train.cli:evaluate"}
+_FORWARDED = {"train": "marl_drive.train.cli:train", "eval": "marl_drive.train.cli:evaluate",
+              "zoo": "marl_drive.zoo.cli:main"}
 
 
 def main(argv=None) -> int:
@@ -132,6 +134,7 @@ def main(argv=None) -> int:
     sub.add_parser("scenarios", help="list the built-in scenarios").set_defaults(fn=_cmd_scenarios)
     sub.add_parser("train", help="train an algorithm: marl-drive train algo=ppo scenario=merge ...")
     sub.add_parser("eval", help="evaluate a checkpoint: marl-drive eval checkpoint=PATH episodes=N")
+    sub.add_parser("zoo", help="the social agent zoo: marl-drive zoo list | add CHECKPOINT NAME")
     run = sub.add_parser("run", help="drive episodes with a baseline policy and print per-agent outcomes")
     demo = sub.add_parser("demo", help="drive one episode and write it as a GIF (or MP4)")
     for p in (run, demo):
