@@ -1,0 +1,3 @@
+# Double DQN on lane actions, epsilon-greedy exploration, hard target updates.
+defaults:
+  - dqn_schema

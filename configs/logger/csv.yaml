@@ -1,0 +1,5 @@
+defaults:
+  - logger_schema
+wandb: false
+csv: true
+progress_bar: false

@@ -1,0 +1,4 @@
+defaults:
+  - scenario_schema
+name: roundabout
+params: {}

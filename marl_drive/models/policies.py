@@ -1,0 +1,125 @@
+"""Actors and critics for the `agents` group, built from an env's specs.
+
+Every builder returns TensorDict modules with declared in/out keys:
+  observation leaves ("agents", "observation", ...)  ->  ("agents", <out>)
+Observation kinds are never named here: the leaves come from the env's observation spec,
+so image kinds get a CNN and vector kinds an MLP wherever they appear.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from tensordict.nn import NormalParamExtractor, TensorDictModule, TensorDictSequential
+from torch import distributions as D
+from torchrl.data import Bounded, Categorical
+from torchrl.modules import EGreedyModule, ProbabilisticActor, QValueModule, TanhNormal
+
+from .encoders import Leaf
+from .multiagent import MultiAgentNet
+
+GROUP = "agents"
+OBS = (GROUP, "observation")
+ACTION = (GROUP, "action")
+LOG_PROB = (GROUP, "action_log_prob")
+
+
+@dataclass
+class ModelConfig:
+    """Network settings shared by every algorithm."""
+
+    share_params: bool = True  # one network for every ego (True) or one per ego
+    centralised_critic: bool = False  # MAPPO: the critic sees every ego's observation
+    hidden: int = 128
+    depth: int = 2
+    cnn_channels: int = 16
+
+
+def observation_inputs(env) -> tuple[list[tuple], list[Leaf]]:
+    """The observation leaves of one agent: their keys in the TensorDict and their shapes."""
+    spec = env.full_observation_spec[OBS]
+    keys, leaves = [], []
+    for key in sorted(spec.keys(include_nested=True, leaves_only=True), key=str):
+        keys.append(OBS + (key if isinstance(key, tuple) else (key,)))
+        leaves.append(_leaf(spec[key]))
+    return keys, leaves
+
+
+def _leaf(spec) -> Leaf:
+    high = float(spec.space.high.max()) if isinstance(spec, Bounded) else 1.0
+    return Leaf(tuple(spec.shape[1:]), spec.dtype, high if high > 0 else 1.0)
+
+
+def action_spec(env):
+    return env.full_action_spec[ACTION]
+
+
+def is_discrete(env) -> bool:
+    return isinstance(action_spec(env), Categorical)
+
+
+def _net(env, cfg: ModelConfig, n_out: int, *, extra_keys=(), centralised=False) -> tuple[MultiAgentNet, list]:
+    keys, leaves = observation_inputs(env)
+    for key in extra_keys:  # e.g. the action for a Q(s, a) network
+        spec = env.full_action_spec[key] if key in env.full_action_spec.keys(True) else env.full_observation_spec[key]
+        keys.append(key)
+        leaves.append(_leaf(spec))
+    net = MultiAgentNet(leaves, n_out, env.n_agents, share_params=cfg.share_params, centralised=centralised,
+                        hidden=cfg.hidden, depth=cfg.depth, cnn_channels=cfg.cnn_channels)
+    return net, keys
+
+
+def stochastic_actor(env, cfg: ModelConfig) -> ProbabilisticActor:
+    """pi(a | o) per ego: Categorical over lane actions, or TanhNormal within the Box bounds.
+
+    Writes ("agents", "action") and ("agents", "action_log_prob").
+    """
+    spec = action_spec(env)
+    if isinstance(spec, Categorical):
+        net, keys = _net(env, cfg, spec.space.n)
+        module = TensorDictModule(net, in_keys=keys, out_keys=[(GROUP, "logits")])
+        return ProbabilisticActor(module, in_keys={"logits": (GROUP, "logits")}, out_keys=[ACTION],
+                                  spec=env.full_action_spec,
+                                  distribution_class=D.Categorical, return_log_prob=True,
+                                  log_prob_key=LOG_PROB)
+    n_act = spec.shape[-1]
+    net, keys = _net(env, cfg, 2 * n_act)
+    module = TensorDictSequential(
+        TensorDictModule(net, in_keys=keys, out_keys=[(GROUP, "params")]),
+        TensorDictModule(NormalParamExtractor(), in_keys=[(GROUP, "params")],
+                         out_keys=[(GROUP, "loc"), (GROUP, "scale")]))
+    return ProbabilisticActor(module, in_keys=[(GROUP, "loc"), (GROUP, "scale")], out_keys=[ACTION],
+                              spec=env.full_action_spec, distribution_class=TanhNormal,
+                              distribution_kwargs={"low": spec.space.low[0], "high": spec.space.high[0]},
+                              return_log_prob=True, log_prob_key=LOG_PROB)
+
+
+def state_value_critic(env, cfg: ModelConfig) -> TensorDictModule:
+    """V(o) per ego -> ("agents", "state_value"); centralised (MAPPO) when cfg says so."""
+    net, keys = _net(env, cfg, 1, centralised=cfg.centralised_critic)
+    return TensorDictModule(net, in_keys=keys, out_keys=[(GROUP, "state_value")])
+
+
+def q_network(env, cfg: ModelConfig) -> TensorDictModule:
+    """Lane actions: Q(o, .) -> ("agents", "action_value"). Continuous: Q(o, a) ->
+    ("agents", "state_action_value")."""
+    spec = action_spec(env)
+    if isinstance(spec, Categorical):
+        net, keys = _net(env, cfg, spec.space.n, centralised=cfg.centralised_critic)
+        return TensorDictModule(net, in_keys=keys, out_keys=[(GROUP, "action_value")])
+    net, keys = _net(env, cfg, 1, extra_keys=[ACTION], centralised=cfg.centralised_critic)
+    return TensorDictModule(net, in_keys=keys, out_keys=[(GROUP, "state_action_value")])
+
+
+def greedy_q_policy(env, qnet: TensorDictModule) -> TensorDictSequential:
+    """Q network + argmax: writes ("agents", "action") and ("agents", "chosen_action_value")."""
+    return TensorDictSequential(qnet, QValueModule(
+        action_value_key=(GROUP, "action_value"), out_keys=[ACTION, (GROUP, "action_value"),
+                                                             (GROUP, "chosen_action_value")],
+        action_space="categorical"))
+
+
+def epsilon_greedy(env, policy, *, eps_init: float, eps_end: float, annealing_frames: int) -> TensorDictSequential:
+    """Exploration for collection; call `.step(frames)` on the EGreedyModule (the last module)."""
+    return TensorDictSequential(policy, EGreedyModule(
+        env.full_action_spec, eps_init=eps_init, eps_end=eps_end, annealing_num_steps=annealing_frames,
+        action_key=ACTION))

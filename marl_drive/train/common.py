@@ -1,0 +1,345 @@
+"""Plumbing shared by the training scripts: run folder and loggers, env factories and
+collectors, episode metrics, checkpoints, evaluation. The algorithms live in dqn.py,
+ppo.py and sac.py and read top to bottom; everything here is a plain function.
+"""
+from __future__ import annotations
+
+import functools
+import json
+import os
+import platform
+import subprocess
+import sys
+import time
+from dataclasses import asdict, dataclass
+from importlib import metadata
+from pathlib import Path
+
+import numpy as np
+import torch
+from omegaconf import DictConfig, OmegaConf
+from tensordict import TensorDictBase
+
+from ..envs.core import EVENTS
+from ..envs.torchrl_env import GROUP, make_torchrl_env
+from ..models import ModelConfig
+from .config import ConfigError, to_dict
+
+PACKAGES = ("marl_drive", "torch", "torchrl", "tensordict", "numpy", "gymnasium", "pettingzoo", "libsumo",
+            "eclipse-sumo", "hydra-core", "omegaconf", "wandb", "numba")
+MASK = (GROUP, "mask")
+
+
+# -- run folder, provenance, loggers --------------------------------------------------
+@dataclass
+class Counters:
+    frames: int = 0  # env steps collected (each holds n_agents agent-steps)
+    iterations: int = 0
+    updates: int = 0  # optimiser steps
+    episodes: int = 0
+
+
+class Run:
+    """A run folder with its loggers (wandb offline, CSV) and a progress bar."""
+
+    def __init__(self, cfg: DictConfig, directory: Path, loggers: list, total_frames: int, initial_frames: int):
+        self.cfg, self.dir, self.loggers = cfg, directory, loggers
+        self.t0, self.frames0 = time.perf_counter(), initial_frames
+        self.bar = None
+        if cfg.logger.progress_bar:
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=total_frames, initial=initial_frames, unit="frames", dynamic_ncols=True,
+                            desc=f"{cfg.algo.name} {cfg.scenario.name}")
+
+    def log(self, metrics: dict, counters: Counters) -> None:
+        fps = (counters.frames - self.frames0) / max(time.perf_counter() - self.t0, 1e-9)
+        metrics = {**metrics, "fps": fps, "agent_fps": fps * self.cfg.env.n_agents,
+                   "frames": counters.frames, "updates": counters.updates,
+                   "elapsed_s": time.perf_counter() - self.t0}
+        for logger in self.loggers:
+            for key, value in metrics.items():
+                if value is not None and np.isfinite(value):
+                    logger.log_scalar(key, float(value), step=counters.frames)
+        if self.bar is not None:
+            self.bar.n = counters.frames
+            ret = metrics.get("episode_return")
+            self.bar.set_postfix(fps=f"{fps:.0f}", ret="-" if ret is None else f"{ret:.2f}", refresh=False)
+            self.bar.refresh()
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+        for logger in self.loggers:
+            if type(logger).__name__ == "WandbLogger":
+                logger.experiment.finish()
+
+
+def start_run(cfg: DictConfig, initial_frames: int = 0) -> Run:
+    """Create the run folder; record the resolved config, git revision and package versions."""
+    if cfg.run_dir:
+        directory = Path(cfg.run_dir)
+    else:
+        directory = Path("runs") / f"{cfg.algo.name}-{Path(str(cfg.scenario.name)).stem}-{time.strftime('%Y%m%d-%H%M%S')}"
+    directory.mkdir(parents=True, exist_ok=True)
+    (directory / "config.yaml").write_text(OmegaConf.to_yaml(cfg, resolve=True))
+    provenance = {"git": git_revision(), "packages": package_versions(), "python": sys.version.split()[0],
+                  "platform": platform.platform(), "argv": sys.argv, "started": time.strftime("%Y-%m-%dT%H:%M:%S")}
+    (directory / "provenance.json").write_text(json.dumps(provenance, indent=2))
+    loggers = []
+    config = {**to_dict(cfg), "provenance": provenance}
+    if cfg.logger.csv:
+        from torchrl.record.loggers.csv import CSVLogger
+
+        loggers.append(CSVLogger(exp_name="csv", log_dir=str(directory)))
+    if cfg.logger.wandb:
+        os.environ.setdefault("WANDB_SILENT", "true")
+        from torchrl.record.loggers.wandb import WandbLogger
+
+        loggers.append(WandbLogger(exp_name=directory.name, offline=True, save_dir=str(directory),
+                                   project=cfg.logger.project, config=config))
+    return Run(cfg, directory, loggers, cfg.collector.total_frames, initial_frames)
+
+
+def git_revision() -> dict:
+    src = Path(__file__).resolve().parents[2]
+    try:
+        rev = subprocess.run(["git", "rev-parse", "HEAD"], cwd=src, capture_output=True, text=True, timeout=10)
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=src,
+                               capture_output=True, text=True, timeout=10)
+        if rev.returncode == 0:
+            return {"revision": rev.stdout.strip(), "dirty": bool(dirty.stdout.strip())}
+    except (OSError, subprocess.SubprocessError):
+        pass
+    return {"revision": None, "dirty": None}
+
+
+def package_versions() -> dict:
+    out = {}
+    for name in PACKAGES:
+        try:
+            out[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            out[name] = None
+    return out
+
+
+# -- environments and collectors ---------------------------------------------------------
+def setup_torch(cfg: DictConfig) -> None:
+    """Seed torch; few threads (small networks: more threads cost more than they give)."""
+    torch.manual_seed(cfg.seed)
+    torch.set_num_threads(cfg.torch_threads)
+
+
+def env_factory(cfg: DictConfig, worker: int = 0, seed_offset: int = 0):
+    """A picklable factory of the TorchRL env for worker `worker` (its own seed)."""
+    overrides = {**OmegaConf.to_container(cfg.scenario.params), **OmegaConf.to_container(cfg.env.overrides)}
+    return functools.partial(make_torchrl_env, cfg.scenario.name, n_agents=cfg.env.n_agents,
+                             action=cfg.env.action, observations=tuple(cfg.env.observations),
+                             seed=int(cfg.seed) + 1000 * worker + seed_offset, device=cfg.device, **overrides)
+
+
+def spec_env(cfg: DictConfig):
+    """An env to read specs from; it never resets, so it starts no SUMO. Every setting is
+    validated here, before any simulation starts."""
+    try:
+        return env_factory(cfg)()
+    except ValueError as exc:
+        raise ConfigError(f"bad environment settings: {exc}") from None
+
+
+def make_collector(cfg: DictConfig, policy, counters: Counters, init_random_frames: int = 0):
+    """TorchRL Collector: in this process (collector.workers=1) or in k worker processes."""
+    from torchrl.collectors import Collector
+
+    c = cfg.collector
+    remaining = c.total_frames - counters.frames
+    if remaining <= 0:
+        raise ConfigError(f"the resumed run already has {counters.frames} frames, collector.total_frames="
+                          f"{c.total_frames}: raise collector.total_frames to train further")
+    common = dict(frames_per_batch=c.frames_per_batch, total_frames=max(remaining, c.frames_per_batch),
+                  init_random_frames=max(0, init_random_frames - counters.frames) or None,
+                  auto_register_policy_transforms=False)
+    # a resumed run starts new episodes, with seeds of its own
+    factories = [env_factory(cfg, w, seed_offset=counters.iterations) for w in range(c.workers)]
+    if c.workers == 1:
+        return Collector(factories[0], policy, **common)
+    return Collector(factories, policy, num_collectors=c.workers, sync=True, **common)
+
+
+def model_config(cfg: DictConfig, centralised_critic: bool = False) -> ModelConfig:
+    m = cfg.model
+    return ModelConfig(share_params=m.share_params, centralised_critic=centralised_critic, hidden=m.hidden,
+                       depth=m.depth, cnn_channels=m.cnn_channels)
+
+
+# -- metrics ------------------------------------------------------------------------------
+def episode_metrics(batch: TensorDictBase) -> dict:
+    """Training metrics of a collected batch: episodes that ended in it (return per ego,
+    success / collision / off-road rates per ego) and the reward per live agent-step."""
+    nxt = batch.get("next")
+    live = batch.get(MASK)
+    reward = nxt.get((GROUP, "reward")).squeeze(-1)
+    out = {"reward_per_agent_step": float(reward[live].mean()) if live.any() else None}
+    ended = nxt.get("done").squeeze(-1)  # (...,) the whole episode ended at this step
+    if ended.any():
+        out["episode_return"] = float(nxt.get((GROUP, "info", "episode_return"))[ended].mean())
+        out["episodes"] = int(ended.sum())
+    events = nxt.get((GROUP, "info", "events"))  # (..., n, E): True on the step it happened
+    finished = nxt.get((GROUP, "done")).squeeze(-1) & live  # egos that finished at this step
+    if finished.any():
+        for name in ("reached_goal", "collision", "off_road"):
+            out[f"rate_{name}"] = float(events[..., EVENTS.index(name)][finished].float().mean())
+    return out
+
+
+# -- checkpoints ----------------------------------------------------------------------------
+def save_checkpoint(run: Run, state: dict, counters: Counters) -> Path:
+    """Write <run>/checkpoints/iter_<k>.pt atomically (tmp + rename), keep the last few."""
+    folder = run.dir / "checkpoints"
+    folder.mkdir(exist_ok=True)
+    path = folder / f"iter_{counters.iterations:06d}.pt"
+    payload = {**state, "counters": asdict(counters), "config": to_dict(run.cfg), "algo": run.cfg.algo.name,
+               "torch_rng": torch.get_rng_state(), "format": 1}
+    tmp = path.with_suffix(".pt.tmp")
+    torch.save(payload, tmp)
+    os.replace(tmp, path)
+    latest = folder / "latest"
+    latest_tmp = folder / "latest.tmp"
+    latest_tmp.write_text(path.name)
+    os.replace(latest_tmp, latest)
+    for old in sorted(folder.glob("iter_*.pt"))[: -run.cfg.keep_checkpoints]:
+        old.unlink()
+    return path
+
+
+def find_checkpoint(path) -> Path:
+    """A checkpoint file, or a run folder / its checkpoints folder (-> the latest)."""
+    p = Path(path)
+    if p.is_dir():
+        folder = p / "checkpoints" if (p / "checkpoints").is_dir() else p
+        latest = folder / "latest"
+        if latest.is_file() and (folder / latest.read_text().strip()).is_file():
+            return folder / latest.read_text().strip()
+        found = sorted(folder.glob("iter_*.pt"))
+        if found:
+            return found[-1]
+        raise FileNotFoundError(f"no checkpoint in {p} (expected checkpoints/iter_*.pt)")
+    if not p.is_file():
+        raise FileNotFoundError(f"checkpoint {str(path)!r} does not exist; give a .pt file or a run folder")
+    return p
+
+
+def load_checkpoint(path) -> dict:
+    p = find_checkpoint(path)
+    state = torch.load(p, map_location="cpu", weights_only=False)
+    if not isinstance(state, dict) or state.get("format") != 1:
+        raise ValueError(f"{p} is not a marl_drive checkpoint")
+    state["path"] = str(p)
+    return state
+
+
+def check_resume_matches(cfg: DictConfig, state: dict) -> None:
+    """A resumed run must build the same networks: same algorithm, agents, spaces, model."""
+    saved = state["config"]
+    current = to_dict(cfg)
+    keys = [("algo", "name"), ("env", "n_agents"), ("env", "action"), ("env", "observations"),
+            ("model", None), ("scenario", "name")]
+    for section, key in keys:
+        a = saved[section] if key is None else saved[section][key]
+        b = current[section] if key is None else current[section][key]
+        if a != b:
+            where = section if key is None else f"{section}.{key}"
+            raise ConfigError(f"resume={state['path']}: the checkpoint has {where}={a!r}, this run {b!r}")
+
+
+def restore(state: dict, counters: Counters, lr: float | None = None, **modules) -> None:
+    """Load state dicts saved under the same names (loss, optim, buffer ...) and counters;
+    `lr` (this run's learning rate) replaces the optimiser's saved one."""
+    for name, module in modules.items():
+        if module is not None:
+            module.load_state_dict(state[name])
+    if lr is not None and "optim" in modules:
+        for group in modules["optim"].param_groups:
+            group["lr"] = lr
+    for k, v in state["counters"].items():
+        setattr(counters, k, v)
+    torch.set_rng_state(state["torch_rng"])
+
+
+# -- evaluation ---------------------------------------------------------------------------
+def eval_policy(state: dict, env):
+    """The deterministic policy of a checkpoint, rebuilt from its config and weights."""
+    from ..models import greedy_q_policy, q_network, stochastic_actor
+
+    cfg = OmegaConf.create(state["config"])
+    algo = state["algo"]
+    model = model_config(cfg, centralised_critic=bool(cfg.algo.get("centralised_critic", False)))
+    if algo == "dqn":
+        qnet = q_network(env, model)
+        qnet.load_state_dict(state["networks"]["qnet"])
+        return greedy_q_policy(env, qnet)
+    actor = stochastic_actor(env, model)
+    actor.load_state_dict(state["networks"]["actor"])
+    return actor
+
+
+def run_episodes(env, policy, episodes: int, *, seed: int, video_path: Path | None = None,
+                 video_every: int = 2, video_size: int = 400) -> tuple[list[dict], str | None]:
+    """Drive `episodes` episodes deterministically; per episode and ego: return, outcome
+    flags, mean speed while live, final route progress. Optionally a GIF of the first."""
+    from tensordict.nn import set_interaction_type
+    from torchrl.envs.utils import ExplorationType, step_mdp
+
+    results, frames, video_note = [], [], None
+    can_render = video_path is not None and callable(getattr(env.core, "render", None))
+    if video_path is not None and not can_render:
+        video_note = "no video: this environment cannot render"
+    ev = {name: EVENTS.index(name) for name in ("reached_goal", "collision", "off_road")}
+    with torch.no_grad(), set_interaction_type(ExplorationType.DETERMINISTIC):
+        for episode in range(episodes):
+            env.set_seed(seed + episode)
+            td = env.reset()
+            n = env.n_agents
+            flags = torch.zeros(n, len(ev), dtype=torch.bool)
+            speed_sum, live_steps, steps = torch.zeros(n), torch.zeros(n), 0
+            while True:
+                if episode == 0 and can_render and steps % video_every == 0:
+                    try:
+                        frames.append(env.core.render(max_size=video_size))
+                    except Exception as exc:  # a render failure must not lose the evaluation
+                        can_render, video_note = False, f"no video: rendering failed ({exc})"
+                live = td.get(MASK).clone()
+                td = env.step(policy(td))
+                nxt = td.get("next")
+                info = nxt.get((GROUP, "info"))
+                flags |= info.get("events")[:, list(ev.values())]
+                speed_sum += info.get("speed") * live
+                live_steps += live
+                steps += 1
+                if bool(nxt.get("done").all()):
+                    break
+                td = step_mdp(td)
+            results.append({"episode": episode, "steps": steps, "agents": [
+                {"agent": f"ego_{i}", "return": float(info.get("episode_return")[i]),
+                 "success": bool(flags[i, 0]), "collision": bool(flags[i, 1]), "off_road": bool(flags[i, 2]),
+                 "mean_speed": float(speed_sum[i] / max(float(live_steps[i]), 1.0)),
+                 "route_progress": float(info.get("route_progress")[i])} for i in range(n)]})
+    if frames:
+        import imageio.v2 as imageio
+
+        imageio.mimsave(video_path, frames, duration=0.1 * video_every, loop=0)
+        video_note = f"video of episode 0: {video_path}"
+    return results, video_note
+
+
+def summarise(results: list[dict]) -> dict:
+    """Per ego and overall: success, collision and off-road rates, mean speed, route progress."""
+    n = len(results[0]["agents"])
+    keys = ("success", "collision", "off_road", "mean_speed", "route_progress", "return")
+    per_agent = {}
+    for i in range(n):
+        rows = [r["agents"][i] for r in results]
+        per_agent[f"ego_{i}"] = {k: float(np.mean([float(row[k]) for row in rows])) for k in keys}
+    overall = {k: float(np.mean([v[k] for v in per_agent.values()])) for k in keys}
+    return {"episodes": len(results), "per_agent": per_agent, "overall": overall}

@@ -1,0 +1,234 @@
+"""Training configs: Hydra YAML in `configs/`, each group validated by a dataclass schema.
+
+The schemas are registered in Hydra's ConfigStore and every YAML names its schema in its
+defaults list, so an unknown key or a wrong type is an error naming it. `compose(argv)`
+turns `key=value` overrides into a validated config; it is what `marl-drive train`, the
+`python -m marl_drive.train.<algo>` scripts and Python callers all use.
+"""
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Optional
+
+from hydra import compose as hydra_compose
+from hydra import initialize_config_dir
+from hydra.core.config_store import ConfigStore
+from hydra.errors import HydraException
+from omegaconf import DictConfig, OmegaConf
+from omegaconf.errors import OmegaConfBaseException
+
+ALGOS = ("dqn", "ppo", "sac")
+# the repository's configs/ (an editable install); MARL_DRIVE_CONFIG_DIR points elsewhere
+CONFIG_DIR = Path(os.environ.get("MARL_DRIVE_CONFIG_DIR", Path(__file__).resolve().parents[2] / "configs"))
+
+
+class ConfigError(ValueError):
+    """A bad training config: unknown key, wrong type, bad value or combination."""
+
+
+@dataclass
+class ScenarioConfig:
+    name: str = "loop"  # a built-in scenario or a path to a .net.xml / .sumocfg
+    params: dict[str, Any] = field(default_factory=dict)  # scenario parameters, e.g. {density: 20}
+
+
+@dataclass
+class EnvConfig:
+    n_agents: int = 1
+    action: str = "lane"
+    observations: list[str] = field(default_factory=lambda: ["ego", "neighbors", "waypoints", "events"])
+    overrides: dict[str, Any] = field(default_factory=dict)  # EnvConfig settings, e.g. {safety: "off"}
+
+
+@dataclass
+class ModelConfig:
+    share_params: bool = True
+    hidden: int = 128
+    depth: int = 2
+    cnn_channels: int = 16
+
+
+@dataclass
+class CollectorConfig:
+    total_frames: int = 100_000  # env steps (each holds n_agents agent-steps)
+    frames_per_batch: int = 1_000
+    workers: int = 1  # 1: collect in this process; k > 1: k worker processes (one SUMO each)
+
+
+@dataclass
+class LoggerConfig:
+    wandb: bool = True  # offline: <run_dir>/wandb/offline-run-*, `wandb sync` uploads later
+    csv: bool = True
+    project: str = "marl_drive"
+    progress_bar: bool = True
+
+
+@dataclass
+class LossConfig:
+    weights: dict[str, float] = field(default_factory=dict)  # e.g. {loss_entropy: 2.0}
+    extra_terms: list[Any] = field(default_factory=list)  # [{target: pkg.mod.fn, weight: 0.1, kwargs: {}}]
+
+
+@dataclass
+class AlgoBase:
+    name: str = "?"
+    gamma: float = 0.99
+    lr: float = 3e-4
+    max_grad_norm: float = 1.0
+
+
+@dataclass
+class DQNConfig(AlgoBase):
+    name: str = "dqn"
+    lr: float = 5e-4
+    buffer_size: int = 50_000  # transitions; each holds every ego's observation twice
+    batch_size: int = 128
+    updates_per_batch: int = 8
+    warmup_frames: int = 500  # random actions before learning starts
+    eps_init: float = 1.0
+    eps_end: float = 0.05
+    eps_anneal_frames: int = 20_000
+    target_update_interval: int = 100  # optimiser updates between hard target copies (N^-)
+    double_dqn: bool = True
+    max_grad_norm: float = 10.0
+
+
+@dataclass
+class PPOConfig(AlgoBase):
+    name: str = "ppo"
+    lmbda: float = 0.95
+    clip_epsilon: float = 0.2
+    entropy_coeff: float = 0.01
+    critic_coeff: float = 1.0
+    epochs: int = 4
+    minibatch_size: int = 256  # env steps per minibatch
+    normalize_advantage: bool = True  # over live egos only
+    centralised_critic: bool = False  # MAPPO
+
+
+@dataclass
+class SACConfig(AlgoBase):
+    name: str = "sac"
+    buffer_size: int = 50_000
+    batch_size: int = 256
+    updates_per_batch: int = 8
+    warmup_frames: int = 500
+    tau: float = 0.005
+    alpha_init: float = 1.0
+    centralised_critic: bool = False
+
+
+@dataclass
+class TrainConfig:
+    algo: Any = None
+    scenario: ScenarioConfig = field(default_factory=ScenarioConfig)
+    env: EnvConfig = field(default_factory=EnvConfig)
+    model: ModelConfig = field(default_factory=ModelConfig)
+    collector: CollectorConfig = field(default_factory=CollectorConfig)
+    logger: LoggerConfig = field(default_factory=LoggerConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
+    seed: int = 0
+    run_dir: Optional[str] = None  # default: runs/<algo>-<scenario>-<time>
+    resume: Optional[str] = None  # a checkpoint file (or a run dir: its latest checkpoint)
+    checkpoint_every: int = 10  # iterations; the last iteration is always saved
+    keep_checkpoints: int = 3
+    device: str = "cpu"
+    torch_threads: int = 1  # torch threads of the training process
+
+
+def _register() -> None:
+    cs = ConfigStore.instance()
+    cs.store(name="train_schema", node=TrainConfig)
+    for group, node in (("scenario", ScenarioConfig), ("model", ModelConfig), ("logger", LoggerConfig)):
+        cs.store(group=group, name=f"{group}_schema", node=node)
+    for name, node in (("dqn", DQNConfig), ("ppo", PPOConfig), ("sac", SACConfig)):
+        cs.store(group="algo", name=f"{name}_schema", node=node)
+
+
+_register()
+
+
+def compose(overrides=(), *, algo: str | None = None) -> DictConfig:
+    """Validated config from `key=value` overrides (Hydra syntax); `algo` fixes the algorithm."""
+    overrides = [str(o) for o in overrides]
+    for o in overrides:
+        if "=" not in o:
+            raise ConfigError(f"argument {o!r} is not key=value (e.g. algo=ppo scenario=merge env.n_agents=4)")
+    overrides = [_open_dict_override(o) for o in overrides]
+    if algo is not None and not any(o.split("=", 1)[0] == "algo" for o in overrides):
+        overrides = [f"algo={algo}"] + overrides
+    for o in overrides:
+        key, value = o.split("=", 1)
+        if key == "algo" and value not in _options("algo"):
+            raise ConfigError(f"unknown algorithm {value!r}; choose one of {sorted(_options('algo'))}")
+        if key == "scenario" and value not in _options("scenario"):
+            raise ConfigError(f"unknown scenario config {value!r}; choose one of {sorted(_options('scenario'))} "
+                              "(for your own network: scenario=custom scenario.name=PATH)")
+    if not CONFIG_DIR.is_dir():
+        raise ConfigError(f"the config folder {CONFIG_DIR} is missing (install marl_drive from its source tree)")
+    try:
+        with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
+            cfg = hydra_compose("train", overrides=overrides)
+    except (HydraException, OmegaConfBaseException) as exc:
+        detail = f" ({str(exc.__cause__).splitlines()[0]})" if exc.__cause__ else ""
+        raise ConfigError(f"bad training config: {str(exc).splitlines()[0]}{detail}") from None
+    _validate(cfg)
+    check(cfg)
+    if algo is not None and cfg.algo.name != algo:
+        raise ConfigError(f"this script trains {algo}, but algo selects {cfg.algo.name}; "
+                          "drop the algo= override or use `marl-drive train`")
+    return cfg
+
+
+# dicts whose keys are the user's (scenario parameters, env settings, loss term weights):
+# `scenario.params={density: 20}` or `scenario.params.density=20` may add keys to them
+_OPEN_DICTS = ("scenario.params", "env.overrides", "loss.weights")
+
+
+def _open_dict_override(o: str) -> str:
+    key = o.split("=", 1)[0]
+    if any(key == d or key.startswith(d + ".") for d in _OPEN_DICTS):
+        return "++" + o
+    return o
+
+
+def _validate(cfg: DictConfig) -> None:
+    """Check every section against its schema: Hydra lets `+key=...` through otherwise."""
+    algo_schema = {"dqn": DQNConfig, "ppo": PPOConfig, "sac": SACConfig}.get(cfg.algo.get("name"))
+    if algo_schema is None:
+        raise ConfigError(f"algo.name={cfg.algo.get('name')!r}; choose one of {list(ALGOS)}")
+    rest = {k: v for k, v in cfg.items() if k != "algo"}
+    for where, schema, node in (("algo", algo_schema, cfg.algo), ("config", TrainConfig, rest)):
+        try:
+            plain = OmegaConf.to_container(OmegaConf.create(node))  # drops the node's own schema
+            OmegaConf.merge(OmegaConf.structured(schema), plain)
+        except OmegaConfBaseException as exc:
+            raise ConfigError(f"bad training config ({where}): {str(exc).splitlines()[0]}") from None
+
+
+def _options(group: str) -> set[str]:
+    return {p.stem for p in (CONFIG_DIR / group).glob("*.yaml")}
+
+
+def check(cfg: DictConfig) -> None:
+    """Value checks the types cannot express; raised before any simulation starts."""
+    c, a = cfg.collector, cfg.algo
+    if a.name not in ALGOS:
+        raise ConfigError(f"algo.name={a.name!r}; choose one of {list(ALGOS)}")
+    for key in ("total_frames", "frames_per_batch", "workers"):
+        if c[key] < 1:
+            raise ConfigError(f"collector.{key}={c[key]}: must be at least 1")
+    if c.frames_per_batch % c.workers:
+        raise ConfigError(f"collector.frames_per_batch={c.frames_per_batch} must be a multiple of "
+                          f"collector.workers={c.workers}")
+    if a.name == "dqn" and cfg.env.action != "lane":
+        raise ConfigError(f"DQN needs discrete lane actions, but env.action={cfg.env.action!r}; "
+                          "use env.action=lane, or algo=ppo / algo=sac for continuous actions")
+    if cfg.checkpoint_every < 1:
+        raise ConfigError(f"checkpoint_every={cfg.checkpoint_every}: must be at least 1")
+
+
+def to_dict(cfg: DictConfig) -> dict:
+    return OmegaConf.to_container(cfg, resolve=True)

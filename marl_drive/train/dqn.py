@@ -1,0 +1,93 @@
+"""Double DQN for every ego on lane actions: epsilon-greedy collection into a replay
+buffer, TD(0) targets from the online network's argmax scored by the target network, a hard
+target copy every `algo.target_update_interval` updates. Shared or per-ego Q networks.
+
+    python -m marl_drive.train.dqn scenario=merge env.n_agents=4 collector.total_frames=100000
+"""
+from __future__ import annotations
+
+import sys
+
+import torch
+from omegaconf import DictConfig
+from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+
+from ..losses import ComposedLoss, dqn_loss, target_updater, terms_from_config
+from ..models import epsilon_greedy, greedy_q_policy, q_network
+from ..models.policies import action_spec
+from . import common
+
+
+def main(cfg: DictConfig) -> dict:
+    a = cfg.algo
+    common.setup_torch(cfg)
+
+    # 1. environment specs (no SUMO yet) -> Q(o, .) per ego, its greedy policy, epsilon-greedy
+    env = common.spec_env(cfg)
+    qnet = q_network(env, common.model_config(cfg))
+    greedy = greedy_q_policy(env, qnet)
+    explore = epsilon_greedy(env, greedy, eps_init=a.eps_init, eps_end=a.eps_end,
+                             annealing_frames=a.eps_anneal_frames)
+    spec = action_spec(env)
+    env.close()
+
+    # 2. loss: double DQN (TD(0)); finished egos masked; hard target updates
+    base = dqn_loss(greedy, spec, gamma=a.gamma, double_dqn=a.double_dqn)
+    extra = terms_from_config(cfg.loss.extra_terms, {"qnet": qnet, "loss": base})
+    loss = ComposedLoss(base, cfg.loss.weights, extra)
+    target = target_updater(base, "hard", interval=a.target_update_interval)
+    optim = torch.optim.Adam(loss.parameters(), lr=a.lr)
+    buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(a.buffer_size), batch_size=a.batch_size)
+
+    counters = common.Counters()
+    if cfg.resume:
+        state = common.load_checkpoint(cfg.resume)
+        common.check_resume_matches(cfg, state)
+        common.restore(state, counters, lr=a.lr, loss=loss, optim=optim, buffer=buffer)
+
+    # 3. collection: random actions for the warm-up, then epsilon-greedy
+    collector = common.make_collector(cfg, explore, counters, init_random_frames=a.warmup_frames)
+    run = common.start_run(cfg, counters.frames)
+    metrics = {}
+    try:
+        for batch in collector:
+            counters.frames += batch.numel()
+            counters.iterations += 1
+            buffer.extend(batch.reshape(-1).exclude("collector"))
+            explore[-1].step(batch.numel())
+
+            # 4. updates from replayed transitions
+            losses = {}
+            if counters.frames >= a.warmup_frames:
+                for _ in range(a.updates_per_batch):
+                    out = loss(buffer.sample())
+                    total = loss.total(out)
+                    optim.zero_grad()
+                    total.backward()
+                    torch.nn.utils.clip_grad_norm_(loss.parameters(), a.max_grad_norm)
+                    optim.step()
+                    target.step()
+                    counters.updates += 1
+                losses = {k: float(v.detach()) for k, v in out.items() if k.startswith("loss")}
+            collector.update_policy_weights_()
+
+            # 5. log and checkpoint
+            metrics = {**common.episode_metrics(batch), **losses, "epsilon": float(explore[-1].eps)}
+            run.log(metrics, counters)
+            done = counters.frames >= cfg.collector.total_frames
+            if counters.iterations % cfg.checkpoint_every == 0 or done:
+                common.save_checkpoint(run, {"loss": loss.state_dict(), "optim": optim.state_dict(),
+                                             "buffer": buffer.state_dict(),
+                                             "networks": {"qnet": qnet.state_dict()}}, counters)
+            if done:
+                break
+    finally:
+        collector.shutdown()
+        run.close()
+    return {"run_dir": str(run.dir), "counters": counters, **metrics}
+
+
+if __name__ == "__main__":
+    from .cli import train
+
+    sys.exit(train(sys.argv[1:], algo="dqn"))

@@ -1,0 +1,93 @@
+"""PPO for every ego: clipped objective, GAE, entropy bonus. A critic per ego (IPPO) or a
+centralised one (MAPPO, `algo=mappo`); shared or per-ego networks (`model.share_params`).
+
+    python -m marl_drive.train.ppo scenario=merge env.n_agents=4 collector.total_frames=100000
+"""
+from __future__ import annotations
+
+import sys
+
+import torch
+from omegaconf import DictConfig
+
+from ..losses import ComposedLoss, ppo_loss, terms_from_config
+from ..models import state_value_critic, stochastic_actor
+from . import common
+
+ADVANTAGE = ("agents", "advantage")
+
+
+def main(cfg: DictConfig) -> dict:
+    a = cfg.algo
+    common.setup_torch(cfg)
+
+    # 1. environment specs (no SUMO yet) -> actor pi(a|o) and critic V(o) per ego
+    env = common.spec_env(cfg)
+    model = common.model_config(cfg, centralised_critic=a.centralised_critic)
+    actor, critic = stochastic_actor(env, model), state_value_critic(env, model)
+    env.close()
+
+    # 2. loss: clipped PPO + entropy bonus + value loss, plus any user terms; finished egos masked
+    base = ppo_loss(actor, critic, gamma=a.gamma, lmbda=a.lmbda, clip_epsilon=a.clip_epsilon,
+                    entropy_coeff=a.entropy_coeff, critic_coeff=a.critic_coeff)
+    extra = terms_from_config(cfg.loss.extra_terms, {"actor": actor, "critic": critic, "loss": base})
+    loss = ComposedLoss(base, cfg.loss.weights, extra)
+    optim = torch.optim.Adam(loss.parameters(), lr=a.lr)
+
+    counters = common.Counters()
+    if cfg.resume:
+        state = common.load_checkpoint(cfg.resume)
+        common.check_resume_matches(cfg, state)
+        common.restore(state, counters, lr=a.lr, loss=loss, optim=optim)
+
+    # 3. on-policy collection with the current actor
+    collector = common.make_collector(cfg, actor, counters)
+    run = common.start_run(cfg, counters.frames)
+    metrics = {}
+    try:
+        for batch in collector:
+            counters.frames += batch.numel()
+            counters.iterations += 1
+
+            # 4. advantages with GAE, per ego; normalised over the egos that were live
+            with torch.no_grad():
+                base.value_estimator(batch, params=base.critic_network_params,
+                                     target_params=base.target_critic_network_params)
+            if a.normalize_advantage:
+                adv, live = batch.get(ADVANTAGE), batch.get(common.MASK).unsqueeze(-1)
+                if live.sum() > 1:
+                    batch.set(ADVANTAGE, (adv - adv[live].mean()) / (adv[live].std() + 1e-8) * live)
+
+            # 5. a few epochs of minibatch updates on this batch
+            data = batch.reshape(-1)
+            for _ in range(a.epochs):
+                for idx in torch.randperm(data.numel()).split(a.minibatch_size):
+                    out = loss(data[idx])
+                    total = loss.total(out)
+                    optim.zero_grad()
+                    total.backward()
+                    torch.nn.utils.clip_grad_norm_(loss.parameters(), a.max_grad_norm)
+                    optim.step()
+                    counters.updates += 1
+            collector.update_policy_weights_()
+
+            # 6. log and checkpoint
+            metrics = {**common.episode_metrics(batch), **{k: float(v.detach()) for k, v in out.items()
+                                                           if k.startswith("loss")}}
+            run.log(metrics, counters)
+            done = counters.frames >= cfg.collector.total_frames
+            if counters.iterations % cfg.checkpoint_every == 0 or done:
+                common.save_checkpoint(run, {"loss": loss.state_dict(), "optim": optim.state_dict(),
+                                             "networks": {"actor": actor.state_dict()}}, counters)
+            if done:
+                break
+    finally:
+        collector.shutdown()
+        run.close()
+    return {"run_dir": str(run.dir), "counters": counters, **metrics}
+
+
+if __name__ == "__main__":
+    from .cli import train
+
+    sys.exit(train(sys.argv[1:], algo="ppo"))

@@ -1,0 +1,90 @@
+"""SAC for every ego: continuous actions (TanhNormal actor, Q(o, a)) or lane actions
+(discrete SAC, Q(o, .)); twin Q networks, learned temperature alpha, soft target updates.
+
+    python -m marl_drive.train.sac env.action=continuous scenario=merge collector.total_frames=100000
+"""
+from __future__ import annotations
+
+import sys
+
+import torch
+from omegaconf import DictConfig
+from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+
+from ..losses import ComposedLoss, sac_loss, target_updater, terms_from_config
+from ..models import q_network, stochastic_actor
+from ..models.policies import action_spec
+from . import common
+
+
+def main(cfg: DictConfig) -> dict:
+    a = cfg.algo
+    common.setup_torch(cfg)
+
+    # 1. environment specs (no SUMO yet) -> actor pi(a|o) and a Q network per ego
+    env = common.spec_env(cfg)
+    model = common.model_config(cfg, centralised_critic=a.centralised_critic)
+    actor, qnet = stochastic_actor(env, model), q_network(env, model)
+    spec = action_spec(env)
+    env.close()
+
+    # 2. loss: SAC (twin Q, learned alpha) + user terms; finished egos masked; soft targets
+    base = sac_loss(actor, qnet, spec, gamma=a.gamma, alpha_init=a.alpha_init)
+    extra = terms_from_config(cfg.loss.extra_terms, {"actor": actor, "qnet": qnet, "loss": base})
+    loss = ComposedLoss(base, cfg.loss.weights, extra)
+    target = target_updater(base, "soft", tau=a.tau)
+    optim = torch.optim.Adam(loss.parameters(), lr=a.lr)
+    buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(a.buffer_size), batch_size=a.batch_size)
+
+    counters = common.Counters()
+    if cfg.resume:
+        state = common.load_checkpoint(cfg.resume)
+        common.check_resume_matches(cfg, state)
+        common.restore(state, counters, lr=a.lr, loss=loss, optim=optim, buffer=buffer)
+
+    # 3. collection: random actions for the warm-up, then the stochastic actor
+    collector = common.make_collector(cfg, actor, counters, init_random_frames=a.warmup_frames)
+    run = common.start_run(cfg, counters.frames)
+    metrics = {}
+    try:
+        for batch in collector:
+            counters.frames += batch.numel()
+            counters.iterations += 1
+            buffer.extend(batch.reshape(-1).exclude("collector"))
+
+            # 4. updates from replayed transitions: critic, actor and alpha in one step
+            losses = {}
+            if counters.frames >= a.warmup_frames:
+                for _ in range(a.updates_per_batch):
+                    out = loss(buffer.sample())
+                    total = loss.total(out)
+                    optim.zero_grad()
+                    total.backward()
+                    torch.nn.utils.clip_grad_norm_(loss.parameters(), a.max_grad_norm)
+                    optim.step()
+                    target.step()
+                    counters.updates += 1
+                losses = {k: float(v.detach()) for k, v in out.items() if k.startswith("loss")}
+                losses["alpha"] = float(out.get("alpha"))
+            collector.update_policy_weights_()
+
+            # 5. log and checkpoint
+            metrics = {**common.episode_metrics(batch), **losses}
+            run.log(metrics, counters)
+            done = counters.frames >= cfg.collector.total_frames
+            if counters.iterations % cfg.checkpoint_every == 0 or done:
+                common.save_checkpoint(run, {"loss": loss.state_dict(), "optim": optim.state_dict(),
+                                             "buffer": buffer.state_dict(),
+                                             "networks": {"actor": actor.state_dict()}}, counters)
+            if done:
+                break
+    finally:
+        collector.shutdown()
+        run.close()
+    return {"run_dir": str(run.dir), "counters": counters, **metrics}
+
+
+if __name__ == "__main__":
+    from .cli import train
+
+    sys.exit(train(sys.argv[1:], algo="sac"))

@@ -1,0 +1,101 @@
+"""Runs around the algorithms: run folder contents (config, provenance, wandb offline, CSV),
+checkpoints and resume, evaluation of a checkpoint, two collector workers, and bad input
+rejected before any simulation starts."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import libsumo
+import pytest
+import torch
+
+from marl_drive.cli import main as cli_main
+from marl_drive.train import ConfigError, compose, evaluate, train_from_config
+from marl_drive.train.common import find_checkpoint
+
+from test_train_algorithms import fast_config, network_params
+
+
+def test_run_folder_has_config_provenance_wandb_offline_and_csv(tmp_path, capsys):
+    cfg = fast_config(tmp_path, "ppo", "logger=default", "env.n_agents=2")
+    run = Path(train_from_config(cfg)["run_dir"])
+    assert (run / "config.yaml").read_text().count("n_agents: 2") == 1
+    provenance = json.loads((run / "provenance.json").read_text())
+    assert provenance["git"]["revision"] and provenance["packages"]["torchrl"].startswith("0.15")
+    assert list((run / "wandb").glob("offline-run-*")), "wandb should write an offline run under run_dir"
+    assert (run / "csv" / "scalars" / "loss_objective.csv").is_file()
+    assert "frames" in capsys.readouterr().err  # the progress bar
+
+
+def test_resume_continues_from_the_checkpoint(tmp_path):
+    first = train_from_config(fast_config(tmp_path, "dqn", "env.n_agents=2"))
+    run = Path(first["run_dir"])
+    saved = network_params(run / "checkpoints" / "iter_000002.pt")
+    # lr=0: the resumed run must start from exactly the saved parameters and keep them
+    resumed = train_from_config(fast_config(tmp_path, "dqn", "env.n_agents=2", f"resume={run}",
+                                            "collector.total_frames=48", "algo.lr=0.0"))
+    assert resumed["counters"].frames == 48 and resumed["counters"].iterations == 3
+    last = find_checkpoint(run)
+    assert last.name == "iter_000003.pt"
+    after = network_params(last)
+    assert all(torch.equal(saved[k], after[k]) for k in saved)
+    state = torch.load(last, weights_only=False)
+    assert state["counters"]["updates"] == 3 * 2  # the updates counter carried over
+    # a finished budget, or a checkpoint of other networks, is refused before any simulation
+    with pytest.raises(ConfigError, match="total_frames"):
+        train_from_config(fast_config(tmp_path, "dqn", "env.n_agents=2", f"resume={run}", "collector.total_frames=48"))
+    with pytest.raises(ConfigError, match="n_agents"):
+        train_from_config(fast_config(tmp_path, "dqn", "env.n_agents=3", f"resume={run}"))
+    assert not libsumo.simulation.isLoaded()
+
+
+def test_eval_reads_a_checkpoint(tmp_path, capsys):
+    run = Path(train_from_config(fast_config(tmp_path, "ppo", "env.n_agents=2"))["run_dir"])
+    capsys.readouterr()
+    assert evaluate([f"checkpoint={run / 'checkpoints' / 'iter_000002.pt'}", "episodes=2"]) == 0
+    printed = capsys.readouterr().out
+    assert "success" in printed and "collision" in printed and "ego_1" in printed
+    summary = json.loads((run / "eval.json").read_text())
+    assert summary["episodes"] == 2
+    for key in ("success", "collision", "off_road", "mean_speed", "route_progress"):
+        assert set(summary["per_agent"]) == {"ego_0", "ego_1"} and key in summary["per_agent"]["ego_0"]
+    assert (run / "eval_episode.gif").stat().st_size > 0
+
+
+def test_two_collector_workers(tmp_path):
+    cfg = fast_config(tmp_path, "ppo", "env.n_agents=2", "collector.workers=2", "collector.frames_per_batch=32",
+                      "collector.total_frames=64")
+    result = train_from_config(cfg)
+    assert result["counters"].frames == 64 and result["counters"].iterations == 2
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["algo=dqn", "env.action=continuous"], "DQN needs discrete"),
+    (["algo=a2c"], "unknown algorithm 'a2c'"),
+    (["env.n_agent=3"], "n_agent"),
+    (["algo.lr=fast"], "algo.lr"),
+    (["+algo.momentum=0.9"], "momentum"),
+    (["resume=/no/such/checkpoint.pt"], "does not exist"),
+    (["scenario=merge", "scenario.params.densty=3"], "densty"),
+])
+def test_bad_input_is_an_error_before_any_simulation(tmp_path, capsys, argv, message):
+    assert cli_main(["train", *argv, f"run_dir={tmp_path / 'run'}", "logger=csv"]) == 2
+    assert message in capsys.readouterr().err
+    assert not libsumo.simulation.isLoaded()
+    assert not (tmp_path / "run").exists()
+
+
+def test_eval_bad_input(tmp_path, capsys):
+    assert cli_main(["eval", f"checkpoint={tmp_path / 'missing.pt'}"]) == 2
+    assert "does not exist" in capsys.readouterr().err
+    assert cli_main(["eval", "episodes=2"]) == 2
+    assert "checkpoint=PATH" in capsys.readouterr().err
+
+
+def test_scripts_and_cli_share_one_config():
+    cfg = compose(["algo=sac", "env.action=continuous", "model.share_params=false", "collector.workers=2",
+                   "collector.frames_per_batch=64", "seed=3", "run_dir=/tmp/x"])
+    assert (cfg.algo.name, cfg.model.share_params, cfg.collector.workers, cfg.seed) == ("sac", False, 2, 3)
+    with pytest.raises(ConfigError, match="this script trains dqn"):
+        compose(["algo=ppo"], algo="dqn")
