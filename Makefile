@@ -1,5 +1,6 @@
 # Two commands do all set-up on a fresh machine with Python >= 3.10:
-#   make run    create .venv, install marl_drive, drive the built-in default (loop, 4 egos)
+#   make run    create .venv, install marl_drive, train PPO on the built-in default (merge, 4
+#               egos, 100k frames, a few minutes on 2 cores), then evaluate the checkpoint
 #   make test   create .venv, install marl_drive with test extras, run the test suite
 PYTHON ?= python3
 VENV ?= .venv
@@ -18,7 +19,8 @@ $(VENV)/.installed: pyproject.toml
 setup: $(VENV)/.installed
 
 run: setup
-	$(VENV)/bin/marl-drive run loop --agents 4 --episodes 1
+	$(VENV)/bin/marl-drive train algo=ppo scenario=merge env.n_agents=4 run_dir=runs/default
+	$(VENV)/bin/marl-drive eval checkpoint=runs/default episodes=5
 
 test: setup
 	$(PY) -m pytest -q
