@@ -1,11 +1,12 @@
 """The `marl-drive` command line.
 
   marl-drive scenarios                     list the built-in scenarios
-  marl-drive run [SCENARIO] [--agents N]   drive episodes with a baseline policy, print outcomes
+  marl-drive run [SCENARIO] [--agents N]   drive episodes with a baseline policy or zoo agent, print outcomes
   marl-drive demo [SCENARIO] [--out demo.gif]  drive one episode and write a GIF
   marl-drive train algo=ppo [key=value ...]  train (Hydra overrides; see marl_drive.train)
   marl-drive eval checkpoint=PATH [episodes=N]  evaluate a checkpoint
   marl-drive zoo list                      the social agent zoo
+  marl-drive zoo add CHECKPOINT NAME       freeze a trained checkpoint as a zoo agent
 """
 from __future__ import annotations
 
@@ -141,7 +142,8 @@ def main(argv=None) -> int:
         p.add_argument("scenario", nargs="?", default="loop", help="built-in name or a .net.xml/.sumocfg path")
         p.add_argument("--agents", type=int, default=4)
         p.add_argument("--action", choices=ACTION_TYPES, default="lane")
-        p.add_argument("--policy", choices=POLICIES, default="random" if p is run else "keep_lane")
+        p.add_argument("--policy", default="random" if p is run else "keep_lane",
+                       help=f"{' or '.join(POLICIES)}, or any zoo agent name (marl-drive zoo list)")
         p.add_argument("--seed", type=int, default=0)
     run.add_argument("--episodes", type=int, default=1)
     run.add_argument("--json", help="also write the outcomes to this JSON file")

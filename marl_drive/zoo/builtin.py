@@ -1,0 +1,96 @@
+"""The built-in zoo agents: random-v0, keep_lane-v0, sumo-v0. Each `act` is one vectorised
+pass over the batch of vehicles."""
+from __future__ import annotations
+
+from typing import Mapping
+
+import numpy as np
+
+from ..envs.config import ACTION_TYPES
+from ..envs.core import EGO_FIELDS, WAYPOINT_FIELDS, WAYPOINT_LANES
+from ..envs.core.actions import KEEP_LANE, action_space
+from .agent import EnvInterface, ZooAgent, batch_size
+from .registry import register
+
+_E = {name: i for i, name in enumerate(EGO_FIELDS)}
+_W = {name: i for i, name in enumerate(WAYPOINT_FIELDS)}
+_CURRENT = WAYPOINT_LANES.index("current")
+_STEERED = ("continuous", "actuator_dynamic")
+# lane actions need nothing (SUMO follows the lane); steering needs the ego state and the lane ahead
+_FOLLOW_OBS = {"lane": (), "continuous": ("ego", "waypoints"), "actuator_dynamic": ("ego", "waypoints")}
+
+
+@register("random-v0", actions=ACTION_TYPES, observations=(),
+          description="uniform random actions from the action space, seeded by reset(seed)")
+class RandomAgent(ZooAgent):
+    def __init__(self, action: str, interface: EnvInterface):
+        super().__init__(action, interface)
+        self.space = action_space(action, interface.max_steering_rate)
+        self.rng = np.random.default_rng()
+
+    def reset(self, seed: int | None = None) -> None:
+        if seed is not None:
+            self.rng = np.random.default_rng(seed)
+
+    def act(self, obs: Mapping) -> np.ndarray:
+        k = batch_size(obs)
+        if self.action == "lane":
+            return self.rng.integers(self.space.n, size=k)
+        low, high = self.space.low.astype(np.float64), self.space.high.astype(np.float64)
+        return self.rng.uniform(low, high, size=(k, len(low))).astype(np.float32)
+
+
+@register("keep_lane-v0", actions=ACTION_TYPES, observations=_FOLLOW_OBS,
+          description="lane: keep_lane; continuous / actuator_dynamic: pure pursuit on the current "
+                      "lane's waypoints at 80% of the lowest speed limit ahead")
+class KeepLaneAgent(ZooAgent):
+    lookahead_min = 4.0  # metres; the pursuit point is max(lookahead_min, lookahead_time * speed) ahead
+    lookahead_time = 0.8  # seconds
+    speed_fraction = 0.8  # of the lowest speed limit ahead
+    gain = 0.5  # throttle / brake per m/s of speed error
+
+    def act(self, obs: Mapping) -> np.ndarray:
+        if self.action == "lane":
+            return np.full(batch_size(obs), KEEP_LANE, np.int64)
+        return self._pursue(obs)
+
+    def _pursue(self, obs: Mapping) -> np.ndarray:
+        ego = np.asarray(obs["ego"], np.float64)  # (k, E)
+        waypoints = obs["waypoints"]
+        wp = np.asarray(waypoints["features"][:, _CURRENT], np.float64)  # (k, L, 5) on the current lane
+        x, y = wp[..., _W["rel_x"]], wp[..., _W["rel_y"]]  # (k, L) in the ego frame
+        speed = ego[:, _E["speed"]]
+        ahead = np.asarray(waypoints["mask"][:, _CURRENT], bool) & (x > 1.0)  # (k, L)
+        has_target = ahead.any(axis=1)
+        # the waypoint ahead nearest to the lookahead distance
+        lookahead = np.maximum(self.lookahead_min, self.lookahead_time * speed)
+        miss = np.where(ahead, np.abs(np.hypot(x, y) - lookahead[:, None]), np.inf)
+        rows = np.arange(len(ego))
+        pick = miss.argmin(axis=1)
+        tx, ty = x[rows, pick], y[rows, pick]
+        r2 = np.where(has_target, tx * tx + ty * ty, 1.0)
+        steer = np.where(has_target, np.arctan(2.0 * self.interface.wheelbase * ty / r2), 0.0)  # pure pursuit
+        # slow down before slower lanes ahead
+        limit = np.minimum(ego[:, _E["speed_limit"]],
+                           np.where(ahead, wp[..., _W["speed_limit"]], np.inf).min(axis=1))
+        gap = self.speed_fraction * limit - speed
+        out = np.empty((len(ego), 3), np.float32)
+        out[:, 0] = np.clip(self.gain * gap, 0.0, 1.0)  # throttle
+        out[:, 1] = np.clip(-self.gain * gap, 0.0, 1.0)  # brake
+        i = self.interface
+        if self.action == "continuous":
+            out[:, 2] = np.clip(steer / i.max_steering, -1.0, 1.0)
+        else:  # steering rate towards the pursuit angle within one step
+            out[:, 2] = np.clip((steer - ego[:, _E["steering"]]) / i.dt, -i.max_steering_rate, i.max_steering_rate)
+        return out
+
+
+@register("sumo-v0", actions=ACTION_TYPES, observations=_FOLLOW_OBS,
+          description="left to SUMO's own driver models (sumo_driven); act() gives keep_lane, "
+                      "and keep_lane-v0's lane following where steering must be given")
+class SumoAgent(KeepLaneAgent):
+    """A vehicle SUMO keeps driving. A bubble that meets `sumo_driven` leaves the vehicle to
+    SUMO and never applies actions; where something must be applied (an ego under lane
+    actions) keep_lane hands speed and lane keeping to SUMO."""
+
+    sumo_driven = True
