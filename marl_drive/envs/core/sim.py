@@ -11,6 +11,7 @@ import os
 import weakref
 from dataclasses import dataclass
 from itertools import chain, repeat
+from time import perf_counter
 from typing import Iterable, Sequence
 
 import numpy as np
@@ -82,6 +83,7 @@ class Sim:
 
     def __init__(self, base_args: Sequence[str]):
         self.base_args = list(base_args)
+        self.sumo_seconds = 0.0  # wall time spent inside SUMO's steps (for benchmarks)
         self._running = False
         self._sizes: dict[str, tuple[float, float]] = {}
         self._last_ids = None
@@ -142,6 +144,7 @@ class Sim:
         collided: set = set()
         arrived: set = set()
         teleported: set = set()
+        start = perf_counter()
         try:
             for _ in range(n):
                 libsumo.simulationStep()
@@ -151,6 +154,7 @@ class Sim:
         except Exception as exc:  # noqa: BLE001 - any failure inside a step is fatal
             self.close()
             raise SimulationError(f"SUMO failed during a simulation step: {exc}") from exc
+        self.sumo_seconds += perf_counter() - start
         return StepReport(collided, arrived, teleported)
 
     # -- reading ---------------------------------------------------------------------
