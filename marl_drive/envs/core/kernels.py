@@ -23,19 +23,27 @@ def neighbors(ego_z, ego_u, ego_row, live, z, u, speed, length, width, k, radius
     """
     m = z.shape[0]
     r2 = radius * radius
-    dist = np.empty(m)
+    best_d = np.empty(k)
+    best_j = np.empty(k, np.int64)
     for a in live:
         ez = ego_z[a]
+        found = 0  # insertion into the sorted k best: cheaper than sorting all m vehicles
         for j in range(m):
+            if j == ego_row[a]:
+                continue
             d = z[j] - ez
-            dist[j] = d.real * d.real + d.imag * d.imag
-        dist[ego_row[a]] = np.inf
-        order = np.argsort(dist)
+            dist = d.real * d.real + d.imag * d.imag
+            if dist > r2 or (found == k and dist >= best_d[k - 1]):
+                continue
+            pos = found if found < k else k - 1
+            while pos > 0 and best_d[pos - 1] > dist:  # shift farther ones back (the k-th drops)
+                best_d[pos], best_j[pos] = best_d[pos - 1], best_j[pos - 1]
+                pos -= 1
+            best_d[pos], best_j[pos] = dist, j
+            found = min(found + 1, k)
         to_ego = ego_u[a].conjugate()
-        for slot in range(min(k, m - 1)):
-            j = order[slot]
-            if dist[j] > r2:
-                break
+        for slot in range(found):
+            j = best_j[slot]
             rel = (z[j] - ez) * to_ego
             h = u[j] * to_ego
             feats[a, slot, 0] = rel.real
