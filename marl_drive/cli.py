@@ -7,6 +7,7 @@
   marl-drive eval checkpoint=PATH [episodes=N]  evaluate a checkpoint
   marl-drive zoo list                      the social agent zoo
   marl-drive zoo add CHECKPOINT NAME       freeze a trained checkpoint as a zoo agent
+  marl-drive study scaling [key=value ...]  the agent-count scaling study (report.md, PNGs)
 """
 from __future__ import annotations
 
@@ -116,7 +117,7 @@ def _cmd_demo(args) -> int:
 
 
 _FORWARDED = {"train": "marl_drive.train.cli:train", "eval": "marl_drive.train.cli:evaluate",
-              "zoo": "marl_drive.zoo.cli:main"}
+              "zoo": "marl_drive.zoo.cli:main", "study": "marl_drive.study:main"}
 
 
 def main(argv=None) -> int:
@@ -134,8 +135,9 @@ def main(argv=None) -> int:
     sub = parser.add_subparsers(dest="command", required=True)
     sub.add_parser("scenarios", help="list the built-in scenarios").set_defaults(fn=_cmd_scenarios)
     sub.add_parser("train", help="train an algorithm: marl-drive train algo=ppo scenario=merge ...")
-    sub.add_parser("eval", help="evaluate a checkpoint: marl-drive eval checkpoint=PATH episodes=N")
+    sub.add_parser("eval", help="evaluate a checkpoint or baseline: marl-drive eval checkpoint=PATH|policy=sumo episodes=N seeds=[0,1]")
     sub.add_parser("zoo", help="the social agent zoo: marl-drive zoo list | add CHECKPOINT NAME")
+    sub.add_parser("study", help="the scaling study: marl-drive study scaling n_agents=[1,2,4] frames=20000 ...")
     run = sub.add_parser("run", help="drive episodes with a baseline policy and print per-agent outcomes")
     demo = sub.add_parser("demo", help="drive one episode and write it as a GIF (or MP4)")
     for p in (run, demo):

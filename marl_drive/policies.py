@@ -6,16 +6,21 @@ stacks the live agents' observations into one batch, calls the agent once and sp
 actions back. `random` and `keep_lane` are the zoo's `random-v0` and `keep_lane-v0`
 (`keep_lane` with continuous or steering-rate actions follows the current lane's waypoints
 by pure pursuit at 80 % of the speed limit; it needs the `ego` and `waypoints`
-observations); any other zoo name works too.
+observations). `sumo` is `sumo-v0`: making it hands every ego of the env to SUMO's own
+car-following and lane-change models (`DrivingCore.set_sumo_driven`), the expert reference;
+its actions are ignored. Any other zoo name works too; an agent marked `sumo_driven` always
+hands the egos to SUMO.
 """
 from __future__ import annotations
 
 import difflib
 
+import numpy as np
+
 from . import zoo
 
-POLICIES = ("random", "keep_lane")
-ZOO_NAMES = {"random": "random-v0", "keep_lane": "keep_lane-v0"}
+POLICIES = ("random", "keep_lane", "sumo")
+ZOO_NAMES = {"random": "random-v0", "keep_lane": "keep_lane-v0", "sumo": "sumo-v0"}
 
 
 class ZooPolicy:
@@ -41,7 +46,9 @@ class ZooPolicy:
 
 def make_policy(name: str, env, seed: int | None = None) -> ZooPolicy:
     """A policy for the PettingZoo `env` (its action type decides the actions): a baseline
-    name from POLICIES or any zoo agent name; `seed` seeds the agent (reset(seed))."""
+    name from POLICIES or any zoo agent name; `seed` seeds the agent (reset(seed)). A
+    `sumo_driven` agent hands all of the env's egos to SUMO (and any other agent takes
+    them back)."""
     zoo_name = ZOO_NAMES.get(name, name)
     if name not in POLICIES and ":" not in zoo_name and zoo_name not in zoo.names():
         close = difflib.get_close_matches(name, [*POLICIES, *zoo.names()], n=1)
@@ -53,4 +60,6 @@ def make_policy(name: str, env, seed: int | None = None) -> ZooPolicy:
     except ValueError as exc:
         raise ValueError(f"policy {name!r}: {exc}") from None
     agent.reset(seed)
+    core = zoo.core_of(env)
+    core.set_sumo_driven(np.full(core.n, bool(agent.sumo_driven)))
     return ZooPolicy(agent)

@@ -2,6 +2,7 @@
 
     marl-drive train algo=ppo scenario=merge env.n_agents=4 collector.total_frames=200000
     marl-drive eval checkpoint=runs/ppo-merge-.../checkpoints episodes=10
+    marl-drive eval policy=sumo scenario=merge env.n_agents=4 episodes=10 seeds=[0,1,2]
 """
 from __future__ import annotations
 
@@ -38,51 +39,99 @@ def train(argv=(), algo: str | None = None) -> int:
 
 @dataclass
 class EvalConfig:
-    checkpoint: str = "???"  # a checkpoint file or a run folder (its latest checkpoint)
-    episodes: int = 5
-    seed: Optional[int] = None  # default: the training seed + 10000
+    checkpoint: Optional[str] = None  # a checkpoint file or a run folder (its latest checkpoint)
+    policy: Optional[str] = None  # or a baseline (random, keep_lane, sumo) or zoo agent name
+    episodes: int = 5  # per seed
+    seed: Optional[int] = None  # default: the training seed + 10000 (checkpoints), 0 (policies)
+    seeds: Optional[list[int]] = None  # several seeds: `episodes` episodes each, pooled
     video: bool = True  # a GIF of the first episode, if the env can render
-    out: Optional[str] = None  # default: <run folder>/eval.json
+    out: Optional[str] = None  # default: <run folder>/eval.json, runs/eval-<policy>-<scenario>/eval.json
+    env_args: tuple = ()  # policies: training-config overrides (scenario=..., env.n_agents=...)
+
+
+_EVAL_KEYS = ("checkpoint", "policy", "episodes", "seed", "seeds", "video", "out")
 
 
 def _eval_config(argv) -> EvalConfig:
-    items = {}
+    items, env_args = {}, []
     for arg in argv:
         if "=" not in arg:
             raise ConfigError(f"argument {arg!r} is not key=value (e.g. checkpoint=PATH episodes=10)")
         key, value = arg.split("=", 1)
-        items[key] = value
+        if key in _EVAL_KEYS:
+            items[key] = value
+        else:
+            env_args.append(arg)
     try:
         cfg = OmegaConf.merge(OmegaConf.structured(EvalConfig), OmegaConf.from_dotlist([f"{k}={v}" for k, v in items.items()]))
     except OmegaConfBaseException as exc:
         raise ConfigError(f"bad eval arguments: {str(exc).splitlines()[0]}") from None
-    if OmegaConf.is_missing(cfg, "checkpoint"):
-        raise ConfigError("give checkpoint=PATH (a .pt file or a run folder)")
+    if (cfg.checkpoint is None) == (cfg.policy is None):
+        raise ConfigError("give checkpoint=PATH (a .pt file or a run folder) or policy=NAME (random, keep_lane, "
+                          "sumo or a zoo agent), one of them")
+    if cfg.checkpoint is not None and env_args:
+        raise ConfigError(f"unknown eval argument(s) {env_args}: a checkpoint brings its own scenario and env; "
+                          f"valid: {list(_EVAL_KEYS)}")
     if cfg.episodes < 1:
         raise ConfigError(f"episodes={cfg.episodes}: must be at least 1")
-    return OmegaConf.to_object(cfg)
+    if cfg.seeds is not None and (len(cfg.seeds) == 0 or cfg.seed is not None):
+        raise ConfigError(f"seeds={cfg.seeds}: give a non-empty list, and not together with seed=")
+    args = OmegaConf.to_object(cfg)
+    args.env_args = tuple(env_args)
+    return args
+
+
+def _episode_seeds(seeds: list[int]) -> list[int]:
+    """The first episode seed of each evaluation seed (episodes then count up from it)."""
+    return [1000 * int(s) for s in seeds] if len(seeds) > 1 else [int(seeds[0])]
 
 
 def evaluate_checkpoint(args: EvalConfig) -> dict:
+    """Evaluate a checkpoint or a baseline policy; writes and returns the summary (eval.json)."""
     from . import common
 
-    state = common.load_checkpoint(args.checkpoint)  # missing -> FileNotFoundError before any SUMO
-    cfg = OmegaConf.create(state["config"])
-    run_dir = Path(state["path"]).parent.parent
+    if args.policy is not None:
+        cfg = compose(args.env_args)
+        state = None
+        run_dir = Path(args.out).parent if args.out else Path("runs") / f"eval-{args.policy}-{Path(str(cfg.scenario.name)).stem}"
+        default_seed = 0
+    else:
+        state = common.load_checkpoint(args.checkpoint)  # missing -> FileNotFoundError before any SUMO
+        cfg = OmegaConf.create(state["config"])
+        run_dir = Path(state["path"]).parent.parent
+        default_seed = int(cfg.seed) + 10_000
+    seeds = args.seeds or [args.seed if args.seed is not None else default_seed]
+    run_dir.mkdir(parents=True, exist_ok=True)
     env = common.spec_env(cfg)
+    results, video = [], None
     try:
-        policy = common.eval_policy(state, env)
-        seed = args.seed if args.seed is not None else int(cfg.seed) + 10_000
-        results, video = common.run_episodes(env, policy, args.episodes, seed=seed,
-                                             video_path=run_dir / "eval_episode.gif" if args.video else None)
+        if state is None:
+            policy = common.baseline_policy(args.policy, env, seed=seeds[0])
+        else:
+            policy = common.eval_policy(state, env)
+        for k, (seed, first) in enumerate(zip(seeds, _episode_seeds(seeds))):
+            got, note = common.run_episodes(env, policy, args.episodes, seed=first,
+                                            video_path=run_dir / "eval_episode.gif" if args.video and k == 0 else None)
+            video = video or note
+            results += [{**r, "seed": int(seed), "episode_seed": first + r["episode"]} for r in got]
     finally:
         env.close()
-    summary = {"checkpoint": state["path"], "algo": state["algo"], "frames": state["counters"]["frames"],
-               **common.summarise(results), "results": results, "video": video}
+    if state is None:
+        head = {"policy": args.policy, "scenario": str(cfg.scenario.name), "n_agents": int(cfg.env.n_agents),
+                "action": str(cfg.env.action)}
+    else:
+        head = {"checkpoint": state["path"], "algo": state["algo"], "frames": state["counters"]["frames"],
+                "scenario": str(cfg.scenario.name), "n_agents": int(cfg.env.n_agents)}
+    summary = {**head, "seeds": [int(s) for s in seeds], **common.summarise(results), "results": results,
+               "video": video}
     out = Path(args.out) if args.out else run_dir / "eval.json"
     out.write_text(json.dumps(summary, indent=2))
     summary["out"] = str(out)
     return summary
+
+
+def _fmt(value, spec: str) -> str:
+    return "-" if value is None else format(value, spec)
 
 
 def evaluate(argv=()) -> int:
@@ -92,12 +141,26 @@ def evaluate(argv=()) -> int:
     except (ConfigError, FileNotFoundError, ValueError) as exc:
         print(f"marl-drive eval: error: {exc}", file=sys.stderr)
         return 2
-    print(f"{summary['algo']} checkpoint {summary['checkpoint']} ({summary['frames']} frames), "
-          f"{summary['episodes']} episodes")
-    print(f"{'agent':>8} {'success':>8} {'collision':>9} {'off_road':>8} {'speed m/s':>9} {'progress m':>10} {'return':>8}")
+    if "policy" in summary:
+        what = f"policy {summary['policy']}"
+    else:
+        what = f"{summary['algo']} checkpoint {summary['checkpoint']} ({summary['frames']} frames)"
+    print(f"{what} on {summary['scenario']} with {summary['n_agents']} egos: {summary['episodes']} episodes, "
+          f"seeds {summary['seeds']}")
+    print(f"{'agent':>8} {'success':>8} {'collision':>9} {'off_road':>8} {'speed m/s':>9} {'progress m':>10} "
+          f"{'completion':>10} {'return':>8}")
     for name, row in [*summary["per_agent"].items(), ("all", summary["overall"])]:
-        print(f"{name:>8} {row['success']:>8.2f} {row['collision']:>9.2f} {row['off_road']:>8.2f} "
-              f"{row['mean_speed']:>9.2f} {row['route_progress']:>10.1f} {row['return']:>8.2f}")
+        print(f"{name:>8} {_fmt(row['success'], '>8.2f')} {_fmt(row['collision'], '>9.2f')} "
+              f"{_fmt(row['off_road'], '>8.2f')} {_fmt(row['mean_speed'], '>9.2f')} "
+              f"{_fmt(row['route_progress'], '>10.1f')} {_fmt(row['route_completion'], '>10.2f')} "
+              f"{_fmt(row['return'], '>8.2f')}")
+    print(f"95% confidence intervals ({summary['ci_method']}):")
+    for key, value in summary["overall"].items():
+        lo_hi = summary["ci95"][key]
+        ci = "-" if lo_hi is None else f"[{lo_hi[0]:.3f}, {lo_hi[1]:.3f}]"
+        wilson = summary["wilson95"].get(key)
+        extra = f"  Wilson over ego-episodes [{wilson[0]:.3f}, {wilson[1]:.3f}]" if wilson else ""
+        print(f"  {key:>16} {_fmt(value, '.3f'):>9} {ci}{extra}")
     print(summary["video"] or "no video requested")
     print(f"written: {summary['out']}")
     return 0

@@ -284,10 +284,37 @@ def eval_policy(state: dict, env):
     return actor
 
 
+def baseline_policy(name: str, env, seed: int | None = None):
+    """A TensorDict policy for the TorchRL `env` from a baseline name (random, keep_lane,
+    sumo) or any zoo agent: one batched `act` over every slot per step. A `sumo_driven`
+    agent hands the egos to SUMO's own models (its actions are ignored)."""
+    from .. import zoo
+    from ..policies import ZOO_NAMES
+
+    try:
+        agent = zoo.make(ZOO_NAMES.get(name, name), env=env)
+    except ValueError as exc:
+        raise ValueError(f"policy {name!r}: {exc}") from None
+    agent.reset(seed)
+    env.core.set_sumo_driven(np.full(env.core.n, bool(agent.sumo_driven)))
+    dtype = env.action_spec[(GROUP, "action")].dtype
+
+    def policy(td: TensorDictBase) -> TensorDictBase:
+        obs = td.get((GROUP, "observation")).to_dict()
+        obs = {k: ({kk: vv.numpy() for kk, vv in v.items()} if isinstance(v, dict) else v.numpy())
+               for k, v in obs.items()}
+        td.set((GROUP, "action"), torch.as_tensor(np.asarray(agent.act(obs)), dtype=dtype))
+        return td
+
+    return policy
+
+
 def run_episodes(env, policy, episodes: int, *, seed: int, video_path: Path | None = None,
                  video_every: int = 2, video_size: int = 400) -> tuple[list[dict], str | None]:
-    """Drive `episodes` episodes deterministically; per episode and ego: return, outcome
-    flags, mean speed while live, final route progress. Optionally a GIF of the first."""
+    """Drive `episodes` episodes deterministically (episode k with seed `seed + k`); per
+    episode and ego: return, outcome flags, mean speed while live, final route progress and
+    route completion (progress / route length to the goal, goal missions only). Optionally
+    a GIF of the first."""
     from tensordict.nn import set_interaction_type
     from torchrl.envs.utils import ExplorationType, step_mdp
 
@@ -296,6 +323,7 @@ def run_episodes(env, policy, episodes: int, *, seed: int, video_path: Path | No
     if video_path is not None and not can_render:
         video_note = "no video: this environment cannot render"
     ev = {name: EVENTS.index(name) for name in ("reached_goal", "collision", "off_road")}
+    goal, has_goal = env.core.goal_progress.tolist(), env.core.has_goal.tolist()
     with torch.no_grad(), set_interaction_type(ExplorationType.DETERMINISTIC):
         for episode in range(episodes):
             env.set_seed(seed + episode)
@@ -324,7 +352,9 @@ def run_episodes(env, policy, episodes: int, *, seed: int, video_path: Path | No
                 {"agent": f"ego_{i}", "return": float(info.get("episode_return")[i]),
                  "success": bool(flags[i, 0]), "collision": bool(flags[i, 1]), "off_road": bool(flags[i, 2]),
                  "mean_speed": float(speed_sum[i] / max(float(live_steps[i]), 1.0)),
-                 "route_progress": float(info.get("route_progress")[i])} for i in range(n)]})
+                 "route_progress": float(info.get("route_progress")[i]),
+                 "route_completion": (min(1.0, float(info.get("route_progress")[i]) / goal[i])
+                                      if has_goal[i] else None)} for i in range(n)]})
     if frames:
         import imageio.v2 as imageio
 
@@ -333,13 +363,48 @@ def run_episodes(env, policy, episodes: int, *, seed: int, video_path: Path | No
     return results, video_note
 
 
-def summarise(results: list[dict]) -> dict:
-    """Per ego and overall: success, collision and off-road rates, mean speed, route progress."""
+METRICS = ("success", "collision", "off_road", "mean_speed", "route_progress", "route_completion", "return")
+CI_METHOD = "percentile bootstrap over episodes (episode = mean over its egos), 95 %, 2000 resamples"
+
+
+def summarise(results: list[dict], resamples: int = 2000) -> dict:
+    """Per ego and overall: success, collision and off-road rates, mean speed, route
+    progress and completion, return; overall also with a 95 % confidence interval: a
+    percentile bootstrap over episodes (pooled over seeds), each episode's value the mean
+    over its egos (egos of one episode are not independent, episodes are)."""
     n = len(results[0]["agents"])
-    keys = ("success", "collision", "off_road", "mean_speed", "route_progress", "return")
     per_agent = {}
     for i in range(n):
         rows = [r["agents"][i] for r in results]
-        per_agent[f"ego_{i}"] = {k: float(np.mean([float(row[k]) for row in rows])) for k in keys}
-    overall = {k: float(np.mean([v[k] for v in per_agent.values()])) for k in keys}
-    return {"episodes": len(results), "per_agent": per_agent, "overall": overall}
+        per_agent[f"ego_{i}"] = {k: _mean([row.get(k) for row in rows]) for k in METRICS}
+    overall, ci = {}, {}
+    rng = np.random.default_rng(0)
+    picks = rng.integers(len(results), size=(resamples, len(results)))
+    for k in METRICS:
+        per_episode = np.array([_mean([a.get(k) for a in r["agents"]]) for r in results], float)
+        ok = np.isfinite(per_episode)
+        overall[k] = float(per_episode[ok].mean()) if ok.any() else None
+        if ok.all():
+            means = per_episode[picks].mean(axis=1)
+            ci[k] = [float(np.percentile(means, 2.5)), float(np.percentile(means, 97.5))]
+        else:
+            ci[k] = None
+    wilson = {}  # rates over every ego-episode: never degenerate at 0 or 1, but treats egos as independent
+    for k in ("success", "collision", "off_road"):
+        flags = [bool(a[k]) for r in results for a in r["agents"]]
+        wilson[k] = wilson_interval(sum(flags), len(flags))
+    return {"episodes": len(results), "per_agent": per_agent, "overall": overall, "ci95": ci,
+            "ci_method": CI_METHOD, "wilson95": wilson}
+
+
+def wilson_interval(successes: int, trials: int, z: float = 1.96) -> list[float]:
+    """The Wilson score interval of a binomial rate (95 % by default)."""
+    p, n = successes / trials, trials
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return [float(max(0.0, centre - half)), float(min(1.0, centre + half))]
+
+
+def _mean(values) -> float | None:
+    values = [float(v) for v in values if v is not None]
+    return float(np.mean(values)) if values else None  # None: no value (JSON null)

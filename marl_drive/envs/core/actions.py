@@ -144,6 +144,11 @@ class DynamicsController:
         self.z[:], self.heading[:], self.speed[:] = ego.z, ego.heading, ego.speed
         self.steer[:] = 0.0
 
+    def sync(self, slots: np.ndarray, z: np.ndarray, heading: np.ndarray, speed: np.ndarray) -> None:
+        """Take the state of the egos in `slots` (n,) bool from SUMO (egos SUMO drives)."""
+        self.z[slots], self.heading[slots], self.speed[slots] = z[slots], heading[slots], speed[slots]
+        self.steer[slots] = 0.0
+
     def apply(self, actions: np.ndarray, active: np.ndarray) -> np.ndarray:
         """Integrate one SUMO step and place the egos; returns (n,) bool of refused commands."""
         bicycle_step(active, actions[:, 0], actions[:, 1], actions[:, 2], self.rate, self.z, self.heading,

@@ -27,6 +27,7 @@ from .sim import Sim, SimulationError, StepReport, TraCIException, VehicleTable
 if TYPE_CHECKING:
     from ..config import EnvConfig
 
+SUMO_DRIVER_MODES = (31, 1621)  # speed mode: every safety check; lane changes: SUMO's default
 _INSERT_TRIES = 20  # SUMO steps to wait for all egos to be inserted at reset
 _PROJECTION_WINDOW = 20  # route path points searched around the last progress
 
@@ -93,6 +94,7 @@ class DrivingCore:
         self._first_seed = config.seed
         self.ego = EgoState.zeros(self.n)
         self.alive = np.zeros(self.n, bool)
+        self.sumo_driven = np.zeros(self.n, bool)  # egos SUMO's own models drive; actions ignored
         self._no_flags = np.zeros(self.n, bool)
         self._all_slots = np.arange(self.n)
         self.steps = 0
@@ -127,8 +129,9 @@ class DrivingCore:
         self.alive[:] = False  # until the new episode is fully set up
         self.sim.reset(self.episode_seed)
         # egos we move ourselves take every command as given
-        speed_mode, lc_mode = (0, 0) if self.dynamic else self.config.sumo_modes
-        for vid, m in zip(self.agent_ids, self.built.missions):
+        own_modes = (0, 0) if self.dynamic else self.config.sumo_modes
+        for vid, m, by_sumo in zip(self.agent_ids, self.built.missions, self.sumo_driven):
+            speed_mode, lc_mode = SUMO_DRIVER_MODES if by_sumo else own_modes
             try:
                 self.sim.add_vehicle(vid, m.route, type_id=EGO_TYPE, lane=m.start_lane, pos=m.start_pos,
                                      speed=m.start_speed, speed_mode=speed_mode, lane_change_mode=lc_mode)
@@ -194,6 +197,25 @@ class DrivingCore:
             self.sim.remove(self.agent_ids[i])
         return CoreStep(obs, reward, terminated, truncated, ev, active, self.alive.copy())
 
+    def set_sumo_driven(self, mask) -> None:
+        """Hand the egos where `mask` (n,) is True to SUMO's own car-following and lane-change
+        models (speed mode 31, lane-change mode 1621, no speed command), driving their route
+        to the goal; their actions are ignored from now on, across resets, until handed back
+        (False: the env's own modes and controller again). Live egos change at once."""
+        mask = np.asarray(mask, bool)
+        if mask.shape != (self.n,):
+            raise ValueError(f"set_sumo_driven: expected a ({self.n},) bool mask (one per ego slot), "
+                             f"got shape {mask.shape}")
+        changed = mask != self.sumo_driven
+        self.sumo_driven = mask.copy()
+        if not self.sim.running:
+            return
+        for i in np.flatnonzero(changed & self.alive).tolist():
+            modes = SUMO_DRIVER_MODES if mask[i] else ((0, 0) if self.dynamic else self.config.sumo_modes)
+            self.sim.set_modes(self.agent_ids[i], *modes)
+        if not self.dynamic:
+            self.controller.reset(self.ego)  # no stale speed commands
+
     def render(self, max_size: int = 800) -> np.ndarray:
         """An RGB image (H, W, 3) of the whole scene: the map, all vehicles, egos with ids."""
         if not self.sim.running:
@@ -210,15 +232,16 @@ class DrivingCore:
     # -- internals -------------------------------------------------------------------
     def _act(self, actions, active: np.ndarray):
         """Validate and apply the actions, advance SUMO; returns (actions, refused, report)."""
+        driven = active & ~self.sumo_driven  # SUMO drives the others
         if not self.dynamic:
-            acts = check_lane_actions(actions, active, self.agent_ids)
-            failed = self.controller.apply(acts, active, self.ego.speed, self.ego.speed_limit)
+            acts = check_lane_actions(actions, driven, self.agent_ids)
+            failed = self.controller.apply(acts, driven, self.ego.speed, self.ego.speed_limit)
             return acts, failed, self.sim.step(self.built.action_repeat)
-        acts = check_box_actions(actions, active, self.agent_ids, self.action_space)
+        acts = check_box_actions(actions, driven, self.agent_ids, self.action_space)
         failed = np.zeros(self.n, bool)
         report = StepReport(set(), set(), set())
         for _ in range(self.built.action_repeat):  # placed in SUMO once per SUMO step
-            failed |= self.controller.apply(acts, active & ~failed)
+            failed |= self.controller.apply(acts, driven & ~failed)
             report.update(self.sim.step(1))
         return acts, failed, report
 
@@ -233,6 +256,10 @@ class DrivingCore:
         kernels.map_lookup(raster.codes, raster.origin, raster.resolution, e.z, live, surface)
         events[:, OFF_ROAD] = present & (surface == 0)
         e.accel[live] = (e.speed[live] - prev_speed[live]) / self.dt
+        by_sumo = np.zeros(self.n, bool)
+        by_sumo[live] = self.sumo_driven[live]
+        if by_sumo.any():  # the bicycle state follows what SUMO did
+            self.controller.sync(by_sumo, e.z, e.heading, e.speed)
         e.steering[live] = self.controller.steer[live]
         return collided
 

@@ -223,6 +223,15 @@ class Sim:
         except FatalTraCIError as exc:
             self._fatal(exc, f"adding {vid}")
 
+    def set_modes(self, vid: str, speed_mode: int, lane_change_mode: int) -> None:
+        """Speed and lane-change modes; any speed command is dropped (SUMO's own speed)."""
+        try:
+            libsumo.vehicle.setSpeedMode(vid, speed_mode)
+            libsumo.vehicle.setLaneChangeMode(vid, lane_change_mode)
+            libsumo.vehicle.setSpeed(vid, -1)
+        except FatalTraCIError as exc:
+            self._fatal(exc, f"setting the driving modes of {vid}")
+
     def place(self, vid: str, x: float, y: float, angle: float, speed: float) -> None:
         """Put a vehicle's front bumper at (x, y) with SUMO angle `angle` (degrees) and speed."""
         try:
