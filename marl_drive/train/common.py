@@ -267,6 +267,26 @@ def restore(state: dict, counters: Counters, lr: float | None = None, **modules)
     torch.set_rng_state(state["torch_rng"])
 
 
+def start_or_resume(cfg: DictConfig, lr: float, **modules) -> Counters:
+    """Fresh counters, or with `resume=PATH` the checkpoint's counters and the state of
+    `modules` (loss, optim, buffer ...), after checking it builds the same networks."""
+    counters = Counters()
+    if cfg.resume:
+        state = load_checkpoint(cfg.resume)
+        check_resume_matches(cfg, state)
+        restore(state, counters, lr=lr, **modules)
+    return counters
+
+
+def end_iteration(run: Run, cfg: DictConfig, counters: Counters, state) -> bool:
+    """Checkpoint every `checkpoint_every` iterations and at the end (`state()` gives what to
+    save); True once the frame budget is spent."""
+    done = counters.frames >= cfg.collector.total_frames
+    if counters.iterations % cfg.checkpoint_every == 0 or done:
+        save_checkpoint(run, state(), counters)
+    return done
+
+
 # -- evaluation ---------------------------------------------------------------------------
 def eval_policy(state: dict, env):
     """The deterministic policy of a checkpoint, rebuilt from its config and weights."""

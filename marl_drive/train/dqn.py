@@ -39,11 +39,13 @@ def main(cfg: DictConfig) -> dict:
     optim = torch.optim.Adam(loss.parameters(), lr=a.lr)
     buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(a.buffer_size), batch_size=a.batch_size)
 
-    counters = common.Counters()
-    if cfg.resume:
-        state = common.load_checkpoint(cfg.resume)
-        common.check_resume_matches(cfg, state)
-        common.restore(state, counters, lr=a.lr, loss=loss, optim=optim, buffer=buffer)
+    counters = common.start_or_resume(cfg, lr=a.lr, loss=loss, optim=optim, buffer=buffer)
+
+    def checkpoint_state() -> dict:  # what each checkpoint holds
+        return {"loss": loss.state_dict(),
+                "optim": optim.state_dict(),
+                "buffer": buffer.state_dict(),
+                "networks": {"qnet": qnet.state_dict()}}
 
     # 3. collection: random actions for the warm-up, then epsilon-greedy
     collector = common.make_collector(cfg, explore, counters, init_random_frames=a.warmup_frames)
@@ -74,12 +76,7 @@ def main(cfg: DictConfig) -> dict:
             # 5. log and checkpoint
             metrics = {**common.episode_metrics(batch), **losses, "epsilon": float(explore[-1].eps)}
             run.log(metrics, counters)
-            done = counters.frames >= cfg.collector.total_frames
-            if counters.iterations % cfg.checkpoint_every == 0 or done:
-                common.save_checkpoint(run, {"loss": loss.state_dict(), "optim": optim.state_dict(),
-                                             "buffer": buffer.state_dict(),
-                                             "networks": {"qnet": qnet.state_dict()}}, counters)
-            if done:
+            if common.end_iteration(run, cfg, counters, checkpoint_state):
                 break
     finally:
         collector.shutdown()

@@ -34,11 +34,12 @@ def main(cfg: DictConfig) -> dict:
     loss = ComposedLoss(base, cfg.loss.weights, extra)
     optim = torch.optim.Adam(loss.parameters(), lr=a.lr)
 
-    counters = common.Counters()
-    if cfg.resume:
-        state = common.load_checkpoint(cfg.resume)
-        common.check_resume_matches(cfg, state)
-        common.restore(state, counters, lr=a.lr, loss=loss, optim=optim)
+    counters = common.start_or_resume(cfg, lr=a.lr, loss=loss, optim=optim)
+
+    def checkpoint_state() -> dict:  # what each checkpoint holds
+        return {"loss": loss.state_dict(),
+                "optim": optim.state_dict(),
+                "networks": {"actor": actor.state_dict()}}
 
     # 3. on-policy collection with the current actor
     collector = common.make_collector(cfg, actor, counters)
@@ -75,11 +76,7 @@ def main(cfg: DictConfig) -> dict:
             metrics = {**common.episode_metrics(batch), **{k: float(v.detach()) for k, v in out.items()
                                                            if k.startswith("loss")}}
             run.log(metrics, counters)
-            done = counters.frames >= cfg.collector.total_frames
-            if counters.iterations % cfg.checkpoint_every == 0 or done:
-                common.save_checkpoint(run, {"loss": loss.state_dict(), "optim": optim.state_dict(),
-                                             "networks": {"actor": actor.state_dict()}}, counters)
-            if done:
+            if common.end_iteration(run, cfg, counters, checkpoint_state):
                 break
     finally:
         collector.shutdown()

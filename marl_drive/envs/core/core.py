@@ -300,7 +300,7 @@ class DrivingCore:
         return present
 
     def _observe(self, table: VehicleTable, events: np.ndarray) -> dict:
-        c, alive = self.config, self.alive
+        c = self.config
         out = {}
         for kind in c.observations:
             if kind == "ego":
