@@ -82,6 +82,8 @@ def start_run(cfg: DictConfig, initial_frames: int = 0) -> Run:
     else:
         directory = Path("runs") / f"{cfg.algo.name}-{Path(str(cfg.scenario.name)).stem}-{time.strftime('%Y%m%d-%H%M%S')}"
     directory.mkdir(parents=True, exist_ok=True)
+    if cfg.resume:
+        tidy_for_resume(directory, initial_frames)
     (directory / "config.yaml").write_text(OmegaConf.to_yaml(cfg, resolve=True))
     provenance = {"git": git_revision(), "packages": package_versions(), "python": sys.version.split()[0],
                   "platform": platform.platform(), "argv": sys.argv, "started": time.strftime("%Y-%m-%dT%H:%M:%S")}
@@ -99,6 +101,28 @@ def start_run(cfg: DictConfig, initial_frames: int = 0) -> Run:
         loggers.append(WandbLogger(exp_name=directory.name, offline=True, save_dir=str(directory),
                                    project=cfg.logger.project, config=config))
     return Run(cfg, directory, loggers, cfg.collector.total_frames, initial_frames)
+
+
+def tidy_for_resume(directory: Path, frames: int) -> None:
+    """Before a resumed run logs into `directory`: remove checkpoint files a killed run left
+    half-written (*.tmp), and cut each CSV log back to the rows of the resumed checkpoint
+    (step <= its frames). Rows logged after that checkpoint belong to iterations the
+    resumed run does again; a line cut short by the kill is dropped too."""
+    for tmp in (directory / "checkpoints").glob("*.tmp"):
+        tmp.unlink(missing_ok=True)
+    for csv in (directory / "csv" / "scalars").glob("*.csv"):
+        kept = []
+        for line in csv.read_text().splitlines():
+            parts = line.split(",")
+            try:
+                step, _ = int(parts[0]), float(parts[1])
+            except (ValueError, IndexError):
+                continue
+            if len(parts) == 2 and step <= frames:
+                kept.append(line + "\n")
+        tmp = csv.with_suffix(".csv.tmp")
+        tmp.write_text("".join(kept))
+        os.replace(tmp, csv)
 
 
 def git_revision() -> dict:
@@ -275,6 +299,8 @@ def start_or_resume(cfg: DictConfig, lr: float, **modules) -> Counters:
         state = load_checkpoint(cfg.resume)
         check_resume_matches(cfg, state)
         restore(state, counters, lr=lr, **modules)
+        print(f"resumed from {state['path']}: iteration {counters.iterations}, {counters.frames} frames",
+              file=sys.stderr, flush=True)
     return counters
 
 

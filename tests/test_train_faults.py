@@ -1,0 +1,88 @@
+"""Training that survives faults: a run killed with SIGKILL between or during checkpoint
+writes resumes from its last complete checkpoint, reaches its budget, and leaves a clean
+run folder (no half-written checkpoint, `latest` loadable, CSV logs without duplicates)."""
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+
+from marl_drive.train.common import find_checkpoint, load_checkpoint
+
+FPB, BUDGET = 16, 16 * 12
+ARGS = ["scenario=loop", "env.n_agents=2", "model=small", "logger=csv", "algo.minibatch_size=8", "algo.epochs=1",
+        f"collector.frames_per_batch={FPB}", f"collector.total_frames={BUDGET}", "checkpoint_every=1",
+        "keep_checkpoints=100"]
+
+
+STARTED: list[subprocess.Popen] = []
+
+
+@pytest.fixture(autouse=True)
+def _kill_leftovers():
+    yield
+    while STARTED:  # a failed test must not leave a training run behind
+        proc = STARTED.pop()
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+
+
+def ppo(run: Path, *extra: str) -> subprocess.Popen:
+    proc = subprocess.Popen([sys.executable, "-m", "marl_drive.train.ppo", *ARGS, f"run_dir={run}", *extra],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    STARTED.append(proc)
+    return proc
+
+
+def csv_steps(run: Path, name: str = "loss_objective") -> list[int]:
+    lines = (run / "csv" / "scalars" / f"{name}.csv").read_text().splitlines()
+    return [int(line.split(",")[0]) for line in lines]
+
+
+def test_sigkilled_run_resumes_from_its_last_checkpoint(tmp_path):
+    run = tmp_path / "run"
+    proc = ppo(run)
+    folder = run / "checkpoints"
+    deadline = time.monotonic() + 60
+    while len(list(folder.glob("iter_*.pt"))) < 2:
+        assert proc.poll() is None, proc.communicate()[1][-2000:]
+        assert time.monotonic() < deadline, "no two checkpoints within 60 s"
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.communicate(timeout=30)
+    assert proc.returncode == -signal.SIGKILL
+    # a kill mid-write leaves at most a *.tmp, never a truncated iter_*.pt; plant one to be sure
+    (folder / "iter_999999.pt.tmp").write_bytes(b"half a checkpoint")
+    last = load_checkpoint(run)  # `latest` names a complete, loadable file
+    k = last["counters"]["iterations"]
+    assert k >= 2 and last["counters"]["frames"] == k * FPB
+    assert k < BUDGET // FPB, "the run finished before it was killed: make iterations slower"
+    # a kill between logging and checkpointing leaves rows of iterations past the checkpoint,
+    # a kill mid-write a cut line: plant both to be sure
+    for name in ("loss_objective", "frames"):
+        with open(run / "csv" / "scalars" / f"{name}.csv", "a") as f:
+            f.write(f"{(k + 1) * FPB},0.5\n{(k + 2) * FPB}")
+
+    resumed = ppo(run, f"resume={run}")
+    out, err = resumed.communicate(timeout=120)
+    assert resumed.returncode == 0, err[-3000:]
+    assert f"iteration {k}, {k * FPB} frames" in err
+    final = load_checkpoint(run)
+    assert final["counters"]["frames"] == BUDGET and final["counters"]["iterations"] == BUDGET // FPB
+    # the first iteration after resume is the checkpoint's + 1, and continues its frames
+    after = torch.load(folder / f"iter_{k + 1:06d}.pt", weights_only=False)["counters"]
+    assert after["iterations"] == k + 1 and after["frames"] == (k + 1) * FPB
+    assert not list(folder.glob("*.tmp"))
+    assert find_checkpoint(run).name == f"iter_{BUDGET // FPB:06d}.pt"
+    # CSV: one row per iteration, rows before the checkpoint kept, rows after it (logged by the
+    # killed run, redone by the resumed one) replaced, no duplicates or cut lines
+    for name in ("loss_objective", "frames"):
+        assert csv_steps(run, name) == [FPB * i for i in range(1, BUDGET // FPB + 1)], name
+
