@@ -10,7 +10,6 @@ netconvert / netgenerate (from the eclipse-sumo wheel), into temporary folders.
 """
 from __future__ import annotations
 
-import os
 import subprocess
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -20,9 +19,9 @@ import gymnasium
 import libsumo
 import numpy as np
 import pytest
-import sumo
 
 import marl_drive
+from marl_drive.scenarios.cache import sumo_binary
 from marl_drive.envs.core import EGO_FIELDS, LANE_ACTIONS, NEIGHBOR_FIELDS, WAYPOINT_FIELDS, WAYPOINT_LANES
 
 EGO = {name: i for i, name in enumerate(EGO_FIELDS)}  # column of each field in obs["ego"]
@@ -34,9 +33,7 @@ KEEP_LANE, SLOW_DOWN, CHANGE_LEFT, CHANGE_RIGHT = (
 BUILTINS = marl_drive.scenarios.names()
 
 
-def sumo_tool(name: str) -> str:
-    """Path of a SUMO executable (netconvert, netgenerate, ...) shipped with eclipse-sumo."""
-    return os.path.join(sumo.SUMO_HOME, "bin", name)
+sumo_tool = sumo_binary  # path of a SUMO executable (netconvert, netgenerate, ...) from the wheel
 
 
 # ------------------------------------------------------------------------------ fixtures

@@ -7,7 +7,6 @@ libsumo) and are converted with `np.fromiter`.
 """
 from __future__ import annotations
 
-import os
 import weakref
 from dataclasses import dataclass
 from itertools import chain, repeat
@@ -18,9 +17,10 @@ import numpy as np
 
 import libsumo
 from libsumo import _libsumo
-import sumo as _sumo_pkg
 
-SUMO_BINARY = os.path.join(_sumo_pkg.SUMO_HOME, "bin", "sumo")
+from ...scenarios.cache import sumo_binary
+
+SUMO_BINARY = sumo_binary("sumo")
 
 TraCIException = libsumo.TraCIException  # a problem with one vehicle or command
 FatalTraCIError = libsumo.FatalTraCIError  # the simulation itself is gone
