@@ -37,6 +37,7 @@ class Counters:
     iterations: int = 0
     updates: int = 0  # optimiser steps
     episodes: int = 0
+    worker_restarts: int = 0  # dead collection workers replaced (their batch dropped)
 
 
 class Run:
@@ -56,6 +57,7 @@ class Run:
         fps = (counters.frames - self.frames0) / max(time.perf_counter() - self.t0, 1e-9)
         metrics = {**metrics, "fps": fps, "agent_fps": fps * self.cfg.env.n_agents,
                    "frames": counters.frames, "updates": counters.updates,
+                   "worker_restarts": counters.worker_restarts,
                    "elapsed_s": time.perf_counter() - self.t0}
         for logger in self.loggers:
             for key, value in metrics.items():
@@ -173,22 +175,79 @@ def spec_env(cfg: DictConfig):
 
 
 def make_collector(cfg: DictConfig, policy, counters: Counters, init_random_frames: int = 0):
-    """TorchRL Collector: in this process (collector.workers=1) or in k worker processes."""
-    from torchrl.collectors import Collector
+    """Collection for the frames still to do, supervised (`workers.SupervisedCollector`): in
+    this process (collector.workers=1), in k worker processes, or in k Ray actors
+    (collector.backend=ray). Dead workers are replaced (counters.worker_restarts)."""
+    from .workers import SupervisedCollector
 
     c = cfg.collector
     remaining = c.total_frames - counters.frames
     if remaining <= 0:
         raise ConfigError(f"the resumed run already has {counters.frames} frames, collector.total_frames="
                           f"{c.total_frames}: raise collector.total_frames to train further")
-    common = dict(frames_per_batch=c.frames_per_batch, total_frames=max(remaining, c.frames_per_batch),
-                  init_random_frames=max(0, init_random_frames - counters.frames) or None,
-                  auto_register_policy_transforms=False)
-    # a resumed run starts new episodes, with seeds of its own
-    factories = [env_factory(cfg, w, seed_offset=counters.iterations) for w in range(c.workers)]
-    if c.workers == 1:
+    uses_ray = "ray" in (c.backend, cfg.buffer.backend)
+    if uses_ray:
+        from .ray_backend import init_ray
+
+        init_ray(cfg)
+
+    def build(frames: int, random_frames: int | None, generation: int):
+        # a resumed run, and each set of replacement workers, starts new episodes with seeds of its own
+        offset = counters.iterations + 7919 * generation
+        factories = [env_factory(cfg, w, seed_offset=offset) for w in range(c.workers)]
+        frames = max(frames, c.frames_per_batch)
+        if c.backend == "ray":
+            from .ray_backend import ray_collector
+
+            return ray_collector(cfg, factories, policy, frames=frames, random_frames=random_frames)
+        return local_collector(cfg, factories, policy, frames=frames, random_frames=random_frames)
+
+    def on_restart(reason: str) -> None:
+        counters.worker_restarts += 1
+
+    collector = SupervisedCollector(build, total_frames=remaining, random_frames=init_random_frames - counters.frames,
+                                    max_restarts=c.max_worker_restarts, on_restart=on_restart, backend=c.backend)
+    if uses_ray:
+        from .ray_backend import disconnect
+
+        shutdown = collector.shutdown
+
+        def shutdown_and_disconnect() -> None:
+            try:
+                shutdown()
+            finally:
+                disconnect()
+
+        collector.shutdown = shutdown_and_disconnect
+    return collector
+
+
+def local_collector(cfg: DictConfig, factories: list, policy, *, frames: int, random_frames: int | None):
+    """TorchRL Collector on this machine: in this process for one worker, else a
+    MultiSyncCollector whose workers share the learner's weights without acknowledgements
+    (an acknowledgement from a dead worker would be waited for without end)."""
+    from torchrl.collectors import Collector
+    from torchrl.weight_update import SharedMemWeightSyncScheme
+
+    common = dict(frames_per_batch=cfg.collector.frames_per_batch, total_frames=frames,
+                  init_random_frames=random_frames, auto_register_policy_transforms=False)
+    if len(factories) == 1:
         return Collector(factories[0], policy, **common)
-    return Collector(factories, policy, num_collectors=c.workers, sync=True, **common)
+    scheme = SharedMemWeightSyncScheme(atomic=False, sync=False)
+    return Collector(factories, policy, num_collectors=len(factories), sync=True,
+                     backend_options={"weight_sync_schemes": {"policy": scheme}}, **common)
+
+
+def replay_buffer(cfg: DictConfig, size: int, batch_size: int):
+    """The off-policy replay buffer: with the learner (buffer.backend=local) or in a Ray actor."""
+    from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+
+    if cfg.buffer.backend == "ray":
+        from . import ray_backend
+
+        ray_backend.init_ray(cfg)
+        return ray_backend.replay_buffer(size, batch_size, cfg.buffer.num_cpus)
+    return TensorDictReplayBuffer(storage=LazyTensorStorage(size), batch_size=batch_size)
 
 
 def model_config(cfg: DictConfig, centralised_critic: bool = False) -> ModelConfig:

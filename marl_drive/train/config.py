@@ -20,6 +20,7 @@ from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
 ALGOS = ("dqn", "ppo", "sac")
+BACKENDS = ("local", "ray")
 # the repository's configs/ (an editable install); MARL_DRIVE_CONFIG_DIR points elsewhere
 CONFIG_DIR = Path(os.environ.get("MARL_DRIVE_CONFIG_DIR", Path(__file__).resolve().parents[2] / "configs"))
 
@@ -54,7 +55,27 @@ class ModelConfig:
 class CollectorConfig:
     total_frames: int = 100_000  # env steps (each holds n_agents agent-steps)
     frames_per_batch: int = 1_000
-    workers: int = 1  # 1: collect in this process; k > 1: k worker processes (one SUMO each)
+    workers: int = 1  # local: 1 collects in this process, k > 1 in k worker processes; ray: k actors
+    backend: str = "local"  # local (this machine's processes) or ray (Ray actors, see `ray`)
+    max_worker_restarts: int = 20  # dead collection workers replaced before the run gives up
+
+
+@dataclass
+class RayConfig:
+    """Collection on Ray (`collector.backend=ray`): one actor per `collector.workers`."""
+    address: Optional[str] = None  # null: start a local Ray instance; HOST:PORT: join that cluster
+    num_cpus: Optional[int] = None  # CPUs of the local instance (null: all); ignored with an address
+    num_cpus_per_worker: float = 1.0
+    num_gpus_per_worker: float = 0.0
+    envs_per_worker: int = 1  # > 1: each actor steps that many env processes (one SUMO each)
+    log_to_driver: bool = False  # print the actors' stdout/stderr in this process
+
+
+@dataclass
+class BufferConfig:
+    """Where the off-policy replay buffer lives: with the learner, or in a Ray actor."""
+    backend: str = "local"  # local or ray
+    num_cpus: float = 0.0  # CPUs reserved for the buffer actor (ray)
 
 
 @dataclass
@@ -129,6 +150,8 @@ class TrainConfig:
     collector: CollectorConfig = field(default_factory=CollectorConfig)
     logger: LoggerConfig = field(default_factory=LoggerConfig)
     loss: LossConfig = field(default_factory=LossConfig)
+    ray: RayConfig = field(default_factory=RayConfig)
+    buffer: BufferConfig = field(default_factory=BufferConfig)
     seed: int = 0
     run_dir: Optional[str] = None  # default: runs/<algo>-<scenario>-<time>
     resume: Optional[str] = None  # a checkpoint file (or a run dir: its latest checkpoint)
@@ -223,6 +246,27 @@ def check(cfg: DictConfig) -> None:
     if c.frames_per_batch % c.workers:
         raise ConfigError(f"collector.frames_per_batch={c.frames_per_batch} must be a multiple of "
                           f"collector.workers={c.workers}")
+    if c.backend not in BACKENDS:
+        raise ConfigError(f"collector.backend={c.backend!r}; choose one of {list(BACKENDS)}")
+    if cfg.buffer.backend not in BACKENDS:
+        raise ConfigError(f"buffer.backend={cfg.buffer.backend!r}; choose one of {list(BACKENDS)}")
+    if cfg.buffer.backend == "ray" and a.name == "ppo":
+        raise ConfigError("buffer.backend=ray: PPO keeps no replay buffer; use it with algo=dqn or algo=sac")
+    if c.max_worker_restarts < 0:
+        raise ConfigError(f"collector.max_worker_restarts={c.max_worker_restarts}: must be 0 or more")
+    r = cfg.ray
+    if r.envs_per_worker < 1:
+        raise ConfigError(f"ray.envs_per_worker={r.envs_per_worker}: must be at least 1")
+    if r.num_cpus_per_worker < 0 or r.num_gpus_per_worker < 0:
+        raise ConfigError(f"ray.num_cpus_per_worker={r.num_cpus_per_worker}, ray.num_gpus_per_worker="
+                          f"{r.num_gpus_per_worker}: must not be negative")
+    if c.backend == "ray" and c.frames_per_batch % (c.workers * r.envs_per_worker):
+        raise ConfigError(f"collector.frames_per_batch={c.frames_per_batch} must be a multiple of collector.workers x "
+                          f"ray.envs_per_worker = {c.workers * r.envs_per_worker}")
+    if "ray" in (c.backend, cfg.buffer.backend):
+        from .ray_backend import require_ray
+
+        require_ray(f"collector.backend={c.backend}, buffer.backend={cfg.buffer.backend}")
     if a.name == "dqn" and cfg.env.action != "lane":
         raise ConfigError(f"DQN needs discrete lane actions, but env.action={cfg.env.action!r}; "
                           "use env.action=lane, or algo=ppo / algo=sac for continuous actions")

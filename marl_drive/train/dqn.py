@@ -10,7 +10,6 @@ import sys
 
 import torch
 from omegaconf import DictConfig
-from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 
 from ..losses import ComposedLoss, dqn_loss, target_updater, terms_from_config
 from ..models import epsilon_greedy, greedy_q_policy, q_network
@@ -37,7 +36,7 @@ def main(cfg: DictConfig) -> dict:
     loss = ComposedLoss(base, cfg.loss.weights, extra)
     target = target_updater(base, "hard", interval=a.target_update_interval)
     optim = torch.optim.Adam(loss.parameters(), lr=a.lr)
-    buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(a.buffer_size), batch_size=a.batch_size)
+    buffer = common.replay_buffer(cfg, a.buffer_size, a.batch_size)  # with the learner, or on Ray
 
     counters = common.start_or_resume(cfg, lr=a.lr, loss=loss, optim=optim, buffer=buffer)
 

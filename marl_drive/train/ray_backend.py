@@ -1,0 +1,121 @@
+"""Ray for training: connect to (or start) a Ray instance, collection workers as Ray actors
+through TorchRL's RayCollector, and the replay buffer in a Ray actor (TorchRL's
+RayReplayBuffer). Ray is an optional dependency: `pip install "marl_drive[ray]"`.
+"""
+from __future__ import annotations
+
+import functools
+import os
+
+from omegaconf import DictConfig
+
+from .config import ConfigError
+
+INSTALL = 'pip install "marl_drive[ray]"  (or: pip install "ray>=2.40,<3")'
+# variables the actors need to see what this process sees (scenario cache, SUMO home)
+FORWARDED_ENV = ("MARL_DRIVE_CACHE", "SUMO_HOME")
+
+
+def require_ray(why: str) -> None:
+    try:
+        import ray  # noqa: F401
+    except ImportError:
+        raise ConfigError(f"{why} needs Ray, which is not installed; install it with: {INSTALL}") from None
+
+
+_connected_here = False  # this module connected (and disconnects at the end of training)
+
+
+def init_ray(cfg: DictConfig) -> None:
+    """Join `ray.address`, or start a local Ray instance if it is null; nothing if this
+    process is connected already (a caller's own `ray.init`)."""
+    global _connected_here
+    require_ray(f"collector.backend={cfg.collector.backend}, buffer.backend={cfg.buffer.backend}")
+    import ray
+
+    if ray.is_initialized():
+        return
+    r = cfg.ray
+    env_vars = {k: os.environ[k] for k in FORWARDED_ENV if k in os.environ}
+    kwargs = dict(address=r.address, include_dashboard=False, log_to_driver=r.log_to_driver,
+                  logging_level="warning", runtime_env={"env_vars": env_vars} if env_vars else None)
+    if r.address is None:
+        kwargs["num_cpus"] = r.num_cpus
+        kwargs["num_gpus"] = 0 if r.num_gpus_per_worker == 0 else None
+    try:
+        ray.init(**kwargs)
+    except ConnectionError as exc:
+        raise ConfigError(f"ray.address={r.address!r}: cannot join that Ray cluster ({exc}); start it with "
+                          "`ray start --head --port=PORT` and give ray.address=HEAD_IP:PORT") from None
+    _connected_here = True
+
+
+def disconnect() -> None:
+    """Leave Ray (stopping a local instance) if `init_ray` connected; a caller's own stays."""
+    global _connected_here
+    if _connected_here:
+        import ray
+
+        _connected_here = False
+        ray.shutdown()
+
+
+def ray_collector(cfg: DictConfig, factories: list, policy, *, frames: int, random_frames: int | None):
+    """TorchRL's RayCollector: one actor per worker, each with its own env(s) and a copy of
+    `policy`; batches are gathered synchronously (one slice of `frames_per_batch` per actor)."""
+    from torchrl.collectors import Collector, MultiSyncCollector
+
+    r, c = cfg.ray, cfg.collector
+    remote = {"num_cpus": r.num_cpus_per_worker, "num_gpus": r.num_gpus_per_worker, "memory": None}
+    options = {"remote_configs": remote, "num_workers_per_collector": r.envs_per_worker,
+               "weight_updater": _object_store_weights(),
+               "collector_class": MultiSyncCollector if r.envs_per_worker > 1 else Collector,
+               "collector_kwargs": {"auto_register_policy_transforms": False}}
+    return Collector(factories, policy, backend="ray", num_collectors=c.workers, sync=True,
+                     backend_options=options, frames_per_batch=c.frames_per_batch, total_frames=frames,
+                     init_random_frames=random_frames)
+
+
+def _object_store_weights():
+    """The weight updater for RayCollector: TorchRL's RayWeightUpdater, which puts the weights
+    in Ray's object store once per update and has each actor load them before its next batch
+    (actor calls run in order). TorchRL's default for Ray, RayWeightSyncScheme, opens a
+    torch.distributed (gloo) group between learner and actors instead: it took ~17 s to set
+    up on 2 cores, needs open ports between machines besides Ray's, and a dead actor breaks
+    the group (gloo "Connection closed by peer") rather than raising Ray's actor error."""
+    from torchrl.collectors.weight_update import RayWeightUpdater
+
+    class ObjectStoreWeights(RayWeightUpdater):
+        def __init__(self):  # built by the collector (a constructor argument), filled in below
+            pass
+
+        def register_collector(self, collector):
+            super().register_collector(collector)
+            RayWeightUpdater.__init__(self, collector.policy_weights, collector.remote_collectors)
+
+    return ObjectStoreWeights
+
+
+def worker_errors() -> tuple[type[BaseException], ...]:
+    """The Ray errors that mean an actor (its process) is gone, not that its code raised."""
+    from ray.exceptions import ActorUnavailableError, RayActorError, WorkerCrashedError
+
+    return RayActorError, ActorUnavailableError, WorkerCrashedError
+
+
+def replay_buffer(size: int, batch_size: int, num_cpus: float):
+    """A TensorDictReplayBuffer held by a Ray actor; extend/sample/state_dict go through Ray."""
+    from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+    from torchrl.data.replay_buffers.ray_buffer import RayReplayBuffer
+
+    class RemoteReplayBuffer(RayReplayBuffer):
+        """RayReplayBuffer with `load_state_dict` sent to the actor (for resumed runs)."""
+
+        def load_state_dict(self, state_dict) -> None:
+            import ray
+
+            ray.get(self._rb.load_state_dict.remote(state_dict))
+
+    return RemoteReplayBuffer(storage=functools.partial(LazyTensorStorage, size), batch_size=batch_size,
+                              replay_buffer_cls=TensorDictReplayBuffer,
+                              remote_config={"num_cpus": num_cpus, "num_gpus": 0})

@@ -1,0 +1,144 @@
+"""Training on Ray: a real local Ray cluster (a head and a second node, each with its own
+raylet, on loopback) runs the collection workers as actors. PPO trains through it, the
+learner's weights reach the actors after each update (the actions of the next batch come
+from the new weights), DQN keeps its replay buffer in a Ray actor, and a SIGKILLed actor is
+replaced while the run reaches its frame budget."""
+from __future__ import annotations
+
+import os
+import signal
+import threading
+import time
+from pathlib import Path
+
+import pytest
+import torch
+
+ray = pytest.importorskip("ray")
+from ray.cluster_utils import Cluster  # noqa: E402
+
+from marl_drive.models import stochastic_actor  # noqa: E402
+from marl_drive.train import ConfigError, compose, train_from_config  # noqa: E402
+from marl_drive.train import common  # noqa: E402
+
+from test_train_algorithms import assert_parameters_moved, fast_config  # noqa: E402
+
+LOG_PROB = ("agents", "action_log_prob")
+
+
+@pytest.fixture(scope="module")
+def cluster():
+    """A head node and one more node, one CPU each: two actors land on two raylets."""
+    c = Cluster(initialize_head=True, head_node_args={"num_cpus": 1, "include_dashboard": False})
+    try:
+        c.add_node(num_cpus=1)
+        c.wait_for_nodes()
+        yield c
+    finally:
+        if ray.is_initialized():
+            ray.shutdown()
+        c.shutdown()
+
+
+def on_ray(cluster, *extra):
+    return ["collector.backend=ray", f"ray.address={cluster.address}", "collector.workers=2", *extra]
+
+
+def collector_pids() -> list[int]:
+    """Processes of the collection actors (Ray names them `ray::Collector...`)."""
+    pids = []
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                cmdline = (entry / "cmdline").read_bytes().split(b"\0")[0].decode()
+            except OSError:
+                continue
+            if cmdline.startswith("ray::Collector"):
+                pids.append(int(entry.name))
+    return pids
+
+
+def test_ppo_trains_through_a_ray_cluster(tmp_path, cluster):
+    cfg = fast_config(tmp_path, "ppo", "env.n_agents=2", *on_ray(cluster))
+    result = train_from_config(cfg)
+    assert result["counters"].frames == 32 and result["counters"].iterations == 2
+    assert result["counters"].worker_restarts == 0
+    assert_parameters_moved(Path(result["run_dir"]))
+    assert not ray.is_initialized(), "the run should leave the cluster it joined"
+    assert not collector_pids(), "the run should stop its actors"
+
+
+@pytest.mark.parametrize("backend", ["ray", "local"])
+def test_weights_reach_the_workers_after_each_update(tmp_path, cluster, backend):
+    extra = on_ray(cluster) if backend == "ray" else ["collector.workers=2"]
+    cfg = compose(["algo=ppo", "scenario=loop", "env.n_agents=2", "model=small", "logger=csv",
+                   "collector.frames_per_batch=32", "collector.total_frames=96", f"run_dir={tmp_path}", *extra])
+    env = common.spec_env(cfg)
+    actor = stochastic_actor(env, common.model_config(cfg))
+    env.close()
+    collector = common.make_collector(cfg, actor, common.Counters())
+    try:
+        versions = []
+        for k, batch in enumerate(collector):
+            data = batch.reshape(-1)
+            with torch.no_grad():
+                # the log-probs the workers recorded, against the learner's current actor
+                recorded = data.get(LOG_PROB)
+                replayed = actor.get_dist(data.exclude(LOG_PROB)).log_prob(data.get(("agents", "action")))
+            live = data.get(common.MASK)
+            versions.append(torch.allclose(recorded[live], replayed[live], atol=1e-4))
+            with torch.no_grad():  # a large update: the next batch must come from these weights
+                for p in actor.parameters():
+                    p.add_(torch.randn_like(p) * 0.5)
+            collector.update_policy_weights_()
+    finally:
+        collector.shutdown()
+    assert versions == [True, True, True], "a batch was collected with stale weights"
+
+
+def test_dqn_replay_buffer_on_ray_and_a_killed_actor_is_replaced(tmp_path, cluster):
+    fpb, budget = 16, 16 * 6
+    cfg = fast_config(tmp_path, "dqn", "env.n_agents=2", *on_ray(cluster), "buffer.backend=ray",
+                      f"collector.frames_per_batch={fpb}", f"collector.total_frames={budget}")
+    killed = []
+
+    def kill_one_actor_after_the_second_checkpoint():
+        deadline = time.monotonic() + 240
+        while time.monotonic() < deadline:
+            if (tmp_path / "run" / "checkpoints" / "iter_000002.pt").exists() and collector_pids():
+                pid = collector_pids()[0]
+                os.kill(pid, signal.SIGKILL)
+                killed.append(pid)
+                return
+            time.sleep(0.05)
+
+    killer = threading.Thread(target=kill_one_actor_after_the_second_checkpoint, daemon=True)
+    killer.start()
+    result = train_from_config(cfg)
+    killer.join(timeout=5)
+    assert killed, "no actor was killed"
+    counters = result["counters"]
+    assert counters.frames == budget and counters.worker_restarts >= 1
+    state = common.load_checkpoint(result["run_dir"])
+    assert state["counters"]["worker_restarts"] == counters.worker_restarts
+    assert len(state["buffer"]["_storage"]["_storage"]) > 0 or state["buffer"]  # the buffer came back from its actor
+    restarts = (Path(result["run_dir"]) / "csv" / "scalars" / "worker_restarts.csv").read_text().splitlines()
+    assert float(restarts[-1].split(",")[1]) >= 1
+
+
+def test_bad_ray_settings_are_errors_before_any_simulation(tmp_path):
+    with pytest.raises(ConfigError, match="collector.backend='slurm'"):
+        compose(["collector.backend=slurm"])
+    with pytest.raises(ConfigError, match="PPO keeps no replay buffer"):
+        compose(["algo=ppo", "buffer.backend=ray"])
+    with pytest.raises(ConfigError, match="multiple of collector.workers x ray.envs_per_worker"):
+        compose(["collector.backend=ray", "collector.workers=2", "ray.envs_per_worker=3",
+                 "collector.frames_per_batch=32"])
+
+
+def test_ray_missing_is_a_clear_error(monkeypatch):
+    import sys
+
+    monkeypatch.setitem(sys.modules, "ray", None)  # `import ray` raises ImportError, as when not installed
+    with pytest.raises(ConfigError, match=r'needs Ray.*pip install "marl_drive\[ray\]"'):
+        compose(["collector.backend=ray"])
