@@ -6,6 +6,7 @@ from dataclasses import dataclass, field
 from typing import Any, Callable, Mapping
 
 from .core.events import EVENTS
+from .social import Bubble, SocialAgents, check_agents, parse_list
 
 ACTION_TYPES = ("lane", "continuous", "actuator_dynamic")
 VECTOR_KINDS = ("ego", "neighbors", "waypoints", "events")
@@ -72,6 +73,10 @@ class EnvConfig:
     reward_terms: Mapping[str, Callable] = field(default_factory=dict)
     time_to_teleport: float = -1.0  # SUMO jam teleport delay, seconds; negative disables
     sumo_args: tuple[str, ...] = ()  # extra SUMO options, e.g. ("--lateral-resolution", "0.8")
+    # zones where zoo agents take over background vehicles (Bubble or dicts; docs/bubbles.md)
+    bubbles: tuple[Bubble, ...] = ()
+    # vehicles zoo agents drive from the start (SocialAgents or dicts {agent, count})
+    social_agents: tuple[SocialAgents, ...] = ()
 
     def __post_init__(self) -> None:
         if not isinstance(self.n_agents, int) or isinstance(self.n_agents, bool) or not 1 <= self.n_agents <= 32:
@@ -114,7 +119,16 @@ class EnvConfig:
                 raise ValueError(f"{name}={value!r}: must be a positive number")
         if self.wheelbase is not None and not self.wheelbase > 0:
             raise ValueError(f"wheelbase={self.wheelbase!r}: must be positive metres (or None)")
+        self.bubbles = parse_list(Bubble, self.bubbles, "bubbles")
+        self.social_agents = parse_list(SocialAgents, self.social_agents, "social_agents")
+        if self.bubbles or self.social_agents:
+            check_agents(self, self.n_agents)
         assert set(DEFAULT_DONE_ON) < set(EVENTS)
+
+    @property
+    def n_social(self) -> int:
+        """Vehicles placed for social agents at the start of each episode."""
+        return sum(s.count for s in self.social_agents)
 
     @property
     def sumo_modes(self) -> tuple[int, int]:

@@ -12,5 +12,5 @@ def make_core(scenario="loop", *, n_agents: int = 1, action: str = "lane",
     params = scenarios.scenario_params(scenario)
     env_kw, scenario_kw = split_overrides(overrides, params, str(scenario))
     config = EnvConfig(n_agents=n_agents, action=action, observations=observations, seed=seed, **env_kw)
-    built = scenarios.build(scenario, n_agents, seed=seed, **scenario_kw)
+    built = scenarios.build(scenario, n_agents, seed=seed, n_social=config.n_social, **scenario_kw)
     return DrivingCore(built, config)

@@ -57,6 +57,11 @@ class DrivingParallelEnv(ParallelEnv):
         self.agents = [a for i, a in enumerate(self.possible_agents) if step.alive[i]]
         return obs, rewards, terms, truncs, infos
 
+    def social_stats(self) -> dict:
+        """Social vehicles (bubbles, social agents) this episode, apart from the egos: see
+        `DrivingCore.social_stats`. The egos' observations, rewards and infos do not include them."""
+        return self.core.social_stats()
+
     def state(self):
         raise NotImplementedError("a global state is not provided; use each agent's observation")
 

@@ -39,6 +39,9 @@ def common_defaults(*, density: float, flow_rate: float, episode_steps: int) -> 
         # None: the scenario's own mission templates, placed for n_agents egos; else a list
         # of Mission (or dicts with Mission's fields), one per ego, used exactly as given
         "missions": None,
+        # missions of the vehicles social agents drive from the start (EnvConfig.social_agents),
+        # in order; None: the scenario's templates continue after the egos'
+        "social_missions": None,
         # env steps before an episode is truncated
         "episode_steps": int(episode_steps),
         # seconds of simulated time per SUMO step

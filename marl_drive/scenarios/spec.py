@@ -48,6 +48,7 @@ class BuiltScenario:
     action_repeat: int = 1  # SUMO steps per env step
     sumo_args: tuple[str, ...] = ()  # extra SUMO command-line options
     params: Mapping[str, Any] = field(default_factory=dict)  # resolved scenario parameters
+    social_missions: tuple[Mission, ...] = ()  # vehicles driven by zoo agents from the start
 
 
 @dataclass(frozen=True)

@@ -23,6 +23,7 @@ from .rewards import Reward, StepContext
 from .roadmap import RoadMap
 from .raster import MapRaster, render_scene
 from .sim import Sim, SimulationError, StepReport, TraCIException, VehicleTable
+from .social import SocialFleet
 
 if TYPE_CHECKING:
     from ..config import EnvConfig
@@ -90,6 +91,8 @@ class DrivingCore:
         else:
             self.controller = LaneController(self.sim, self.agent_ids, config.slow_down_delta,
                                              max(config.lane_change_duration, self.dt))
+        # vehicles zoo agents drive: taken over in bubbles, or placed by the scenario
+        self.social = SocialFleet(self) if config.bubbles or config.social_agents else None
         self._seeds = np.random.default_rng(config.seed)
         self._first_seed = config.seed
         self.ego = EgoState.zeros(self.n)
@@ -137,10 +140,11 @@ class DrivingCore:
                                      speed=m.start_speed, speed_mode=speed_mode, lane_change_mode=lc_mode)
             except TraCIException as exc:
                 raise SimulationError(f"could not add {vid} with mission {m}: {exc}") from exc
+        expected = self.agent_ids + (self.social.add_placed(self.episode_seed) if self.social else [])
         for _ in range(_INSERT_TRIES):
             self.sim.step(1)
             table = self.sim.read_table()
-            missing = [v for v in self.agent_ids if v not in table.row]
+            missing = [v for v in expected if v not in table.row]
             if not missing:
                 break
         else:
@@ -155,6 +159,8 @@ class DrivingCore:
         self._anchor_t = np.full(self.n, self.sim.time())
         self._read_egos(table, self.alive, np.zeros((self.n, len(EVENTS)), bool), init=True)
         self.controller.reset(self.ego)
+        if self.social:
+            self.social.start(table)
         events = np.zeros((self.n, len(EVENTS)), bool)
         zeros = np.zeros(self.n, bool)
         return CoreStep(self._observe(table, events), np.zeros(self.n, np.float32), zeros, zeros.copy(),
@@ -191,6 +197,8 @@ class DrivingCore:
         ctx = StepContext(self.ego, table, ev, self.ego.progress - prev_progress, active, acts, self.dt)
         reward = self.reward(ctx)
         obs = self._observe(table, ev)
+        if self.social:  # after the egos' update: a bubble may follow an ego
+            self.social.update(table, report)
         done = terminated | truncated
         self.alive &= ~done
         for i in np.flatnonzero(done & present):
@@ -216,6 +224,14 @@ class DrivingCore:
         if not self.dynamic:
             self.controller.reset(self.ego)  # no stale speed commands
 
+    def social_stats(self) -> dict:
+        """Social vehicles this episode, apart from the egos (empty without bubbles or social
+        agents): counts of vehicles captured / handed back, driven vehicle-steps, the most
+        driven at once, the outcomes of driven vehicles (collision, off_road, reached_goal,
+        lost), the vehicles held now ({id: "observed" | "driven"}) and the last step's events
+        by vehicle id."""
+        return self.social.summary() if self.social else {}
+
     def render(self, max_size: int = 800) -> np.ndarray:
         """An RGB image (H, W, 3) of the whole scene: the map, all vehicles, egos with ids."""
         if not self.sim.running:
@@ -236,12 +252,16 @@ class DrivingCore:
         if not self.dynamic:
             acts = check_lane_actions(actions, driven, self.agent_ids)
             failed = self.controller.apply(acts, driven, self.ego.speed, self.ego.speed_limit)
+            if self.social:
+                self.social.apply()
             return acts, failed, self.sim.step(self.built.action_repeat)
         acts = check_box_actions(actions, driven, self.agent_ids, self.action_space)
         failed = np.zeros(self.n, bool)
         report = StepReport(set(), set(), set())
         for _ in range(self.built.action_repeat):  # placed in SUMO once per SUMO step
             failed |= self.controller.apply(acts, driven & ~failed)
+            if self.social:
+                self.social.apply()
             report.update(self.sim.step(1))
         return acts, failed, report
 
@@ -285,15 +305,16 @@ class DrivingCore:
         r = self.sim.read_egos(ids, m.lane_row)
         if self.dynamic and not init and live.size:  # SUMO may remap a free ego's route: project
             front = table.z[rows] + 0.5 * table.length[rows] * table.u[rows]  # like SUMO's lane position
-            kernels.project_progress(p.points, p.n_points, p.spacing, front, live, e.progress,
-                                     _PROJECTION_WINDOW)
+            kernels.project_progress(p.points, p.n_points, p.spacing, front, live, self._all_slots,
+                                     e.progress, _PROJECTION_WINDOW)
         kernels.update_egos(
-            live, rows, table.z, table.u, table.heading, table.speed,
+            live, self._all_slots, rows, table.z, table.u, table.heading, table.speed,
             r.lane_row, r.lane_index, r.lane_pos, r.lateral, r.route_index, r.accel,
             m.lane_speed, m.lane_internal, m.lane_edge, m.lane_junction_offset,
             p.on_route, self._offsets, self._edge_len, p.track_of,
-            self.goal_progress, self.has_goal, p.points, p.n_points, p.spacing, self.dt, init,
-            self.sim.time(), self.dynamic and not init, self.config.not_moving_distance, self.config.not_moving_seconds,
+            self.goal_progress, self.has_goal, p.points, p.n_points, p.spacing, self.dt, np.full(self.n, init),
+            self.sim.time(), np.full(self.n, self.dynamic and not init), self.config.not_moving_distance,
+            self.config.not_moving_seconds,
             e.z, e.u, e.heading, e.speed, e.accel, e.yaw_rate, e.lane_index, e.tracks, e.lateral,
             e.speed_limit, e.progress, e.distance_to_goal, self._anchor_z, self._anchor_t, events)
         self._live = live

@@ -56,15 +56,16 @@ def neighbors(ego_z, ego_u, ego_row, live, z, u, speed, length, width, k, radius
 
 
 @njit(cache=True, nogil=True)
-def waypoints(points, n_points, spacing, ego_z, ego_u, tracks, progress, live, feats, mask):
+def waypoints(points, n_points, spacing, ego_z, ego_u, tracks, progress, live, path_of, feats, mask):
     """Fill feats (n, 3, L, 5) / mask (n, 3, L) with the next L route points of each live ego
     on the tracks of its left, current and right lane (path fields: x, y, ux, uy, width,
-    speed, n_lanes).
+    speed, n_lanes). Slot a's route is path row path_of[a].
 
     feats rows: x, y in the ego frame, relative heading, lane width, speed limit.
     """
     n_wp = feats.shape[2]
     for a in live:
+        r = path_of[a]
         first = int(np.ceil(progress[a] / spacing))
         to_ego = ego_u[a].conjugate()
         for side in range(3):  # left, current, right
@@ -73,9 +74,9 @@ def waypoints(points, n_points, spacing, ego_z, ego_u, tracks, progress, live, f
                 continue
             for w in range(n_wp):
                 i = first + w
-                if i >= n_points[a]:
+                if i >= n_points[r]:
                     break
-                p = points[a, track, i]
+                p = points[r, track, i]
                 rel = (complex(p[0], p[1]) - ego_z[a]) * to_ego
                 h = complex(p[2], p[3]) * to_ego
                 feats[a, side, w, 0] = rel.real
@@ -87,7 +88,7 @@ def waypoints(points, n_points, spacing, ego_z, ego_u, tracks, progress, live, f
 
 
 @njit(cache=True, nogil=True)
-def update_egos(live, rows, t_z, t_u, t_heading, t_speed,
+def update_egos(live, path_of, rows, t_z, t_u, t_heading, t_speed,
                 lane_row, lane_index_in, lane_pos, lateral_in, route_index, accel_in,
                 lane_speed, lane_internal, lane_edge, lane_junction_offset,
                 on_route, offsets, edge_len, track_of,
@@ -97,18 +98,22 @@ def update_egos(live, rows, t_z, t_u, t_heading, t_speed,
                 progress, distance_to_goal, anchor_z, anchor_t, events):
     """Update the state of the egos present in SUMO (slots `live`; SUMO readings in the
     same order) and flag their geometric events: off_road, off_route, wrong_way,
-    not_moving and reached_goal (by route progress). With `given_progress`, `progress`
-    already holds each ego's route progress (free-moving egos, see project_progress).
+    not_moving and reached_goal (by route progress). `init` and `given_progress` are per
+    slot: init[a] = a first reading (no yaw rate yet); with given_progress[a], progress[a]
+    already holds the route progress (free-moving vehicles, see project_progress).
     tracks[a] = the route tracks (see roadmap) through the lanes left of, at and right of
-    the ego (-1: no such lane); on a junction an ego keeps the tracks it came with."""
+    the ego (-1: no such lane); on a junction an ego keeps the tracks it came with. The
+    route arrays (offsets, edge_len, track_of, on_route, points, n_points) are indexed by
+    path row path_of[a], so any batch of controlled vehicles can share a route library."""
     last_edge = edge_len.shape[1] - 1
     max_track_lanes = track_of.shape[2]
     for j in range(live.size):
         a = live[j]
         r = rows[a]
+        pr = path_of[a]
         lr = lane_row[j]  # -1: off the road (the map's last row stands for it)
         new_u = t_u[r]
-        if init:
+        if init[a]:
             yaw_rate[a] = 0.0
         else:
             turn = new_u * u[a].conjugate()
@@ -122,26 +127,26 @@ def update_egos(live, rows, t_z, t_u, t_heading, t_speed,
         lateral[a] = lateral_in[j]
         speed_limit[a] = lane_speed[lr]
         internal = lane_internal[lr]
-        if given_progress:
+        if given_progress[a]:
             p = progress[a]
-            ri = max(0, min(np.searchsorted(offsets[a], p, side="right") - 1, last_edge))
+            ri = max(0, min(np.searchsorted(offsets[pr], p, side="right") - 1, last_edge))
         else:
             ri = max(0, min(route_index[j], last_edge))
-            p = offsets[a, ri] + lane_pos[j]
+            p = offsets[pr, ri] + lane_pos[j]
             if internal:  # on a junction: past the end of route edge ri, not beyond the next one
-                p = min(p + edge_len[a, ri] + lane_junction_offset[lr], offsets[a, ri + 1])
+                p = min(p + edge_len[pr, ri] + lane_junction_offset[lr], offsets[pr, ri + 1])
             progress[a] = p
         k = lane_index_in[j]
-        if lr >= 0 and not internal and 0 <= k < max_track_lanes and track_of[a, ri, k] >= 0:
-            tracks[a, 0] = track_of[a, ri, k + 1] if k + 1 < max_track_lanes else -1
-            tracks[a, 1] = track_of[a, ri, k]
-            tracks[a, 2] = track_of[a, ri, k - 1] if k >= 1 else -1
+        if lr >= 0 and not internal and 0 <= k < max_track_lanes and track_of[pr, ri, k] >= 0:
+            tracks[a, 0] = track_of[pr, ri, k + 1] if k + 1 < max_track_lanes else -1
+            tracks[a, 1] = track_of[pr, ri, k]
+            tracks[a, 2] = track_of[pr, ri, k - 1] if k >= 1 else -1
         distance_to_goal[a] = max(goal_progress[a] - p, 0.0)
         events[a, OFF_ROAD] = lr < 0
-        events[a, OFF_ROUTE] = lr >= 0 and not internal and not on_route[a, lane_edge[lr]]
+        events[a, OFF_ROUTE] = lr >= 0 and not internal and not on_route[pr, lane_edge[lr]]
         if lr >= 0 and not internal:
-            i = min(int(np.ceil(p / spacing)), n_points[a] - 1)
-            pt = points[a, tracks[a, 1], i]
+            i = min(int(np.ceil(p / spacing)), n_points[pr] - 1)
+            pt = points[pr, tracks[a, 1], i]
             events[a, WRONG_WAY] = pt[2] * new_u.real + pt[3] * new_u.imag < 0.0
         if abs(z[a] - anchor_z[a]) > not_moving_distance:
             anchor_z[a] = z[a]
@@ -223,24 +228,25 @@ def bicycle_step(active, throttle, brake, steer_cmd, steer_is_rate, z, heading, 
 
 
 @njit(cache=True, nogil=True)
-def project_progress(points, n_points, spacing, ego_z, live, progress, window):
+def project_progress(points, n_points, spacing, ego_z, live, path_of, progress, window):
     """Route progress of free-moving egos: the nearest route path point (any lane) within
     `window` points of the previous progress, refined along the path segment."""
     max_lanes = points.shape[1]
     for a in live:
+        r = path_of[a]
         centre = int(round(progress[a] / spacing))
         lo = max(centre - window, 0)
-        hi = min(centre + window, n_points[a] - 1)
+        hi = min(centre + window, n_points[r] - 1)
         best, best_i, best_k = np.inf, centre, 0
         for k in range(max_lanes):
             for i in range(lo, hi + 1):
-                p = points[a, k, i]
+                p = points[r, k, i]
                 d = (p[0] - ego_z[a].real) ** 2 + (p[1] - ego_z[a].imag) ** 2
                 if d < best:
                     best, best_i, best_k = d, i, k
-        p = points[a, best_k, best_i]
+        p = points[r, best_k, best_i]
         along = (ego_z[a].real - p[0]) * p[2] + (ego_z[a].imag - p[1]) * p[3]
-        progress[a] = max(0.0, min(best_i * spacing + along, (n_points[a] - 1) * spacing))
+        progress[a] = max(0.0, min(best_i * spacing + along, (n_points[r] - 1) * spacing))
 
 
 @njit(cache=True, nogil=True)
@@ -337,7 +343,7 @@ def occupancy(codes, origin, map_res, ego_z, ego_u, ego_row, live, z, u, length,
 
 @njit(cache=True, nogil=True)
 def top_down(palette, codes, origin, map_res, ego_z, ego_u, ego_row, live, z, u, length, width,
-             is_ego, points, n_points, spacing, tracks, progress, res, img):
+             is_ego, points, n_points, spacing, tracks, progress, path_of, res, img):
     """Ego-centred, ego-aligned RGB images (n, S, S, 3): map, the ego's route, vehicles.
 
     palette rows: 0 off-road, 1 road, 2 lane marking, 3 route, 4 this ego, 5 other egos,
@@ -361,12 +367,13 @@ def top_down(palette, codes, origin, map_res, ego_z, ego_u, ego_row, live, z, u,
                     img[a, i, j, ch] = palette[code, ch]
         # the route along the ego's lane, drawn from a little behind to past the image edge
         lane = tracks[a, 1]
+        pr = path_of[a]
         first = max(int(progress[a] / spacing) - 2, 0)
-        last = min(first + int(reach / spacing) + 2, n_points[a] - 1)
+        last = min(first + int(reach / spacing) + 2, n_points[pr] - 1)
         steps = max(int(spacing / (0.5 * res)), 1)
         for i in range(first, last):
-            p0 = points[a, lane, i]
-            p1 = points[a, lane, i + 1]
+            p0 = points[pr, lane, i]
+            p1 = points[pr, lane, i + 1]
             for s in range(steps):
                 t = s / steps
                 q = complex(p0[0] + t * (p1[0] - p0[0]), p0[1] + t * (p1[1] - p0[1]))
@@ -382,3 +389,48 @@ def top_down(palette, codes, origin, map_res, ego_z, ego_u, ego_row, live, z, u,
             colour = palette[4] if k == ego_row[a] else (palette[5] if is_ego[k] else palette[6])
             _paint_box(img[a], colour, z[k], u[k], 0.5 * length[k], 0.5 * width[k], ego_z[a], eu_conj,
                        res, size)
+
+
+@njit(cache=True, nogil=True)
+def _segment_distance(p, a, b):
+    """Distance from point p to the segment a-b (complex numbers)."""
+    d = b - a
+    den = d.real * d.real + d.imag * d.imag
+    t = 0.0 if den == 0.0 else ((p - a).real * d.real + (p - a).imag * d.imag) / den
+    t = min(max(t, 0.0), 1.0)
+    return abs(p - (a + t * d))
+
+
+@njit(cache=True, nogil=True)
+def zones(z, centre, radius, margin, vertices, first_vertex, inner, outer):
+    """Bubble membership of every vehicle: inner[b, j] = vehicle j is in bubble b, outer[b, j]
+    = in the bubble or within its airlock margin. A bubble is a circle (radius[b] > 0 around
+    centre[b]), a polygon (radius[b] == 0: vertices[first_vertex[b]:first_vertex[b + 1]]) or
+    switched off (radius[b] < 0, e.g. an ego-following bubble whose ego is gone)."""
+    for b in range(centre.size):
+        if radius[b] < 0.0:
+            continue
+        if radius[b] > 0.0:
+            r_in = radius[b]
+            r_out = radius[b] + margin[b]
+            for j in range(z.size):
+                d = abs(z[j] - centre[b])
+                inner[b, j] = d <= r_in
+                outer[b, j] = d <= r_out
+            continue
+        v0, v1 = first_vertex[b], first_vertex[b + 1]
+        for j in range(z.size):
+            p = z[j]
+            inside = False
+            near = np.inf
+            k = v1 - 1
+            for i in range(v0, v1):  # ray crossing, and the distance to the nearest edge
+                a, c = vertices[k], vertices[i]
+                if (c.imag > p.imag) != (a.imag > p.imag):
+                    x = c.real + (p.imag - c.imag) * (a.real - c.real) / (a.imag - c.imag)
+                    if p.real < x:
+                        inside = not inside
+                near = min(near, _segment_distance(p, a, c))
+                k = i
+            inner[b, j] = inside
+            outer[b, j] = inside or near <= margin[b]

@@ -97,15 +97,18 @@ def neighbor_features(ego: EgoState, live: np.ndarray, table, k: int,
     return feats, mask
 
 
-def waypoint_features(paths: RoutePaths, ego: EgoState, live: np.ndarray,
-                      n_waypoints: int) -> tuple[np.ndarray, np.ndarray]:
-    """Next L points on the left, current and right lane paths: (n, 3, L, 5), mask (n, 3, L)."""
+def waypoint_features(paths: RoutePaths, ego: EgoState, live: np.ndarray, n_waypoints: int,
+                      path_of: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Next L points on the left, current and right lane paths: (n, 3, L, 5), mask (n, 3, L).
+
+    `path_of[a]` is the row of slot a's route in `paths` (default: row a)."""
     n = len(ego.z)
+    path_of = np.arange(n) if path_of is None else path_of
     feats = np.zeros((n, len(WAYPOINT_LANES), n_waypoints, len(WAYPOINT_FIELDS)), np.float32)
     mask = np.zeros((n, len(WAYPOINT_LANES), n_waypoints), np.int8)
     if live.size:
         kernels.waypoints(paths.points, paths.n_points, paths.spacing, ego.z, ego.u, ego.tracks,
-                          ego.progress, live, feats, mask)
+                          ego.progress, live, path_of, feats, mask)
     return feats, mask
 
 
@@ -123,16 +126,17 @@ def grid_features(raster, ego: EgoState, live: np.ndarray, table, size: int,
 
 
 def top_down_rgb(raster, paths: RoutePaths, ego: EgoState, live: np.ndarray, table, size: int,
-                 resolution: float) -> np.ndarray:
+                 resolution: float, path_of: np.ndarray | None = None) -> np.ndarray:
     """Ego-centred, ego-aligned (heading up) images (n, size, size, 3) uint8: road, lane
     markings, the ego's route, the ego, other egos and background vehicles."""
     from .raster import PALETTE
 
     img = np.zeros((len(ego.z), size, size, 3), np.uint8)
+    path_of = np.arange(len(ego.z)) if path_of is None else path_of
     if live.size:
         is_ego = np.zeros(len(table.z), np.bool_)
         is_ego[ego.row[live]] = True
         kernels.top_down(PALETTE, raster.codes, raster.origin, raster.resolution, ego.z, ego.u, ego.row,
                          live, table.z, table.u, table.length, table.width, is_ego, paths.points,
-                         paths.n_points, paths.spacing, ego.tracks, ego.progress, resolution, img)
+                         paths.n_points, paths.spacing, ego.tracks, ego.progress, path_of, resolution, img)
     return img

@@ -186,3 +186,56 @@ def _scaled_arclength(shape, length: float) -> np.ndarray:
     seg = np.hypot(*np.diff(pts, axis=0).T)
     s = np.concatenate(([0.0], np.cumsum(seg)))
     return s * (length / s[-1]) if s[-1] > 0 else s
+
+
+class RouteLibrary:
+    """Route paths of the vehicles social agents drive, added as routes are met (a captured
+    vehicle's route is known only when it reaches a bubble). Rows never move; the padded
+    arrays are rebuilt when a new route is added, which happens once per distinct route."""
+
+    def __init__(self, roadmap: RoadMap, spacing: float):
+        self.map, self.spacing = roadmap, spacing
+        self.row: dict[tuple[str, ...], int] = {}
+        self._parts: list[RoutePaths] = []
+        self.points = np.zeros((1, 1, 1, N_PATH_FIELDS))
+        self.track_of = np.full((1, 1, 1), -1, np.int64)
+        self.n_points = np.ones(1, np.int64)
+        self.offsets = np.zeros((1, 2))
+        self.edge_len = np.zeros((1, 1))
+        self.length = np.zeros(1)
+        self.on_route = np.zeros((1, len(roadmap.edge_row) + 1), bool)
+
+    def rows(self, routes) -> list[int]:
+        """The rows of `routes` (tuples of edge ids), adding the new ones."""
+        new = list(dict.fromkeys(r for r in routes if r not in self.row))
+        if new:
+            for route in new:
+                self.row[route] = len(self._parts)
+                self._parts.append(self.map.route_paths([route], self.spacing))
+            self._stack()
+        return [self.row[r] for r in routes]
+
+    def _stack(self) -> None:
+        parts = self._parts
+        n = len(parts)
+        tracks = max(p.points.shape[1] for p in parts)
+        points = max(p.points.shape[2] for p in parts)
+        edges = max(p.track_of.shape[1] for p in parts)
+        lanes = max(p.track_of.shape[2] for p in parts)
+        self.points = np.zeros((n, tracks, points, N_PATH_FIELDS))
+        self.track_of = np.full((n, edges, lanes), -1, np.int64)
+        self.offsets = np.zeros((n, edges + 1))
+        self.edge_len = np.zeros((n, edges))
+        for a, p in enumerate(parts):
+            own_tracks, own_points = p.points.shape[1:3]
+            self.points[a, :own_tracks, :own_points] = p.points[0]
+            self.points[a, own_tracks:, :own_points] = p.points[0, -1]  # spare tracks repeat the last
+            self.points[a, :, own_points:] = self.points[a, :, own_points - 1: own_points]
+            self.track_of[a, : p.track_of.shape[1], : p.track_of.shape[2]] = p.track_of[0]
+            off = p.offsets[0]
+            self.offsets[a, : len(off)] = off
+            self.offsets[a, len(off):] = off[-1]
+            self.edge_len[a, : len(p.edge_length[0])] = p.edge_length[0]
+        self.n_points = np.array([p.n_points[0] for p in parts], np.int64)
+        self.length = np.array([p.length[0] for p in parts])
+        self.on_route = np.concatenate([p.on_route for p in parts])

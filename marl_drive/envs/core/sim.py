@@ -44,6 +44,7 @@ class VehicleTable:
     speed: np.ndarray  # (n,) m/s
     length: np.ndarray  # (n,) m
     width: np.ndarray  # (n,) m
+    vtype: np.ndarray | None = None  # (n,) int: SUMO vType of each vehicle, a code of `Sim.vtype_code`
 
     @property
     def xy(self) -> np.ndarray:
@@ -86,6 +87,8 @@ class Sim:
         self.sumo_seconds = 0.0  # wall time spent inside SUMO's steps (for benchmarks)
         self._running = False
         self._sizes: dict[str, tuple[float, float]] = {}
+        self._vtypes: dict[str, int] = {}  # vehicle id -> vType code
+        self.vtype_code: dict[str, int] = {}  # SUMO vType id -> code (kept across resets)
         self._last_ids = None
         # the compiled functions behind libsumo's Python wrappers: same results, less overhead
         self._get_pos, self._get_angle, self._get_speed = (
@@ -114,6 +117,7 @@ class Sim:
             self.close()
             raise SimulationError(f"SUMO failed to start with arguments {args}: {exc}") from exc
         self._sizes.clear()
+        self._vtypes.clear()
         self._last_ids = None
 
     def close(self) -> None:
@@ -176,11 +180,13 @@ class Sim:
         angle = np.fromiter(map(self._get_angle, ids), float, n)
         speed = np.fromiter(map(self._get_speed, ids), float, n)
         if ids != self._last_ids:  # sizes and rows change only when vehicles come or go
-            sizes = self._sizes
+            sizes, vtypes, codes = self._sizes, self._vtypes, self.vtype_code
             for vid in ids:
                 if vid not in sizes:
                     sizes[vid] = (libsumo.vehicle.getLength(vid), libsumo.vehicle.getWidth(vid))
+                    vtypes[vid] = codes.setdefault(libsumo.vehicle.getTypeID(vid), len(codes))
             self._lw = np.array([sizes[i] for i in ids], dtype=float).reshape(n, 2)
+            self._vt = np.fromiter(map(vtypes.__getitem__, ids), np.int64, n)
             self._half_len = 0.5 * self._lw[:, 0]
             self._rows = dict(zip(ids, range(n)))
             self._last_ids = ids
@@ -188,7 +194,8 @@ class Sim:
         heading = np.radians((270.0 - angle) % 360.0 - 180.0)  # SUMO's compass angle -> [-pi, pi)
         u = np.exp(1j * heading)
         # SUMO reports the front bumper; the box centre is half a length behind it.
-        return VehicleTable(ids, self._rows, front - self._half_len * u, u, heading, speed, lw[:, 0], lw[:, 1])
+        return VehicleTable(ids, self._rows, front - self._half_len * u, u, heading, speed, lw[:, 0], lw[:, 1],
+                            self._vt)
 
     def read_egos(self, ids: list[str], lane_row: dict) -> EgoReadings:
         """Ego-only readings; `lane_row` maps lane ids to map rows (-1 for no lane)."""
@@ -222,6 +229,40 @@ class Sim:
             libsumo.vehicle.setLaneChangeMode(vid, lane_change_mode)
         except FatalTraCIError as exc:
             self._fatal(exc, f"adding {vid}")
+
+    def modes(self, vid: str) -> tuple[int, int]:
+        """(speed mode, lane-change mode) of a vehicle."""
+        try:
+            return libsumo.vehicle.getSpeedMode(vid), libsumo.vehicle.getLaneChangeMode(vid)
+        except FatalTraCIError as exc:
+            self._fatal(exc, f"reading the driving modes of {vid}")
+
+    def route(self, vid: str) -> tuple[tuple[str, ...], int]:
+        """(the edges of a vehicle's route, the index of its current edge in it)."""
+        try:
+            return tuple(libsumo.vehicle.getRoute(vid)), libsumo.vehicle.getRouteIndex(vid)
+        except FatalTraCIError as exc:
+            self._fatal(exc, f"reading the route of {vid}")
+
+    def route_id(self, vid: str) -> str:
+        try:
+            return _libsumo.vehicle_getRouteID(vid)
+        except FatalTraCIError as exc:
+            self._fatal(exc, f"reading the route of {vid}")
+
+    def road(self, vid: str) -> str:
+        """The id of the edge a vehicle is on (junction edges start with ':')."""
+        try:
+            return libsumo.vehicle.getRoadID(vid)
+        except FatalTraCIError as exc:
+            self._fatal(exc, f"reading the road of {vid}")
+
+    def set_route(self, vid: str, edges: Sequence[str]) -> None:
+        """Replace a vehicle's route; the first edge must be the one it is on."""
+        try:
+            libsumo.vehicle.setRoute(vid, list(edges))
+        except FatalTraCIError as exc:
+            self._fatal(exc, f"setting the route of {vid}")
 
     def set_modes(self, vid: str, speed_mode: int, lane_change_mode: int) -> None:
         """Speed and lane-change modes; any speed command is dropped (SUMO's own speed)."""

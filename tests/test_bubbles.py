@@ -1,0 +1,310 @@
+"""Bubbles and social vehicles (real SUMO through libsumo): background vehicles observed in
+the airlock, driven by a zoo agent inside, handed back to SUMO on their own route outside;
+capacity and vType limits; bubbles that follow an ego; vehicles social agents drive from
+the start; the egos' API untouched; clear errors for bad settings; a short PPO run against
+social agents."""
+from __future__ import annotations
+
+import libsumo
+import numpy as np
+import pytest
+from pettingzoo.test import parallel_api_test
+
+from marl_drive import zoo
+from marl_drive.envs import EnvConfig
+from marl_drive.envs.config import SAFETY_MODES
+from marl_drive.policies import make_policy
+from marl_drive.zoo import registry
+
+from conftest import SLOW_DOWN, assert_obs_equal
+
+CENTRE, RADIUS, AIRLOCK = (100.0, 0.0), 30.0, 15.0  # on the loop's ring (radius 100 around the origin)
+BUBBLE = {"zone": {"circle": [*CENTRE, RADIUS]}, "airlock": AIRLOCK, "agent": "keep_lane-v0", "capacity": 10}
+SUMO_MODES = (31, 1621)  # what the background vehicles of the built-in scenarios drive with
+
+
+@pytest.fixture(autouse=True)
+def own_registrations(monkeypatch):
+    """Agents registered by a test are forgotten after it."""
+    zoo.names()
+    monkeypatch.setattr(registry, "_SPECS", dict(registry._SPECS))
+
+
+@pytest.fixture
+def braking_agent():
+    """A zoo agent that always slows down: vehicles it drives crawl, so its control shows."""
+    @zoo.register("always_brake-v0", actions="lane", description="slow_down, always")
+    class AlwaysBrake(zoo.ZooAgent):
+        calls = []
+
+        def act(self, obs):
+            k = zoo.batch_size(obs)
+            AlwaysBrake.calls.append(k)
+            return np.full(k, SLOW_DOWN, np.int64)
+
+    return AlwaysBrake
+
+
+def distance(vid: str) -> float:
+    """Distance of a vehicle's box centre from the bubble centre (SUMO reports the front)."""
+    x, y = libsumo.vehicle.getPosition(vid)
+    angle = np.radians(90.0 - libsumo.vehicle.getAngle(vid))
+    half = 0.5 * libsumo.vehicle.getLength(vid)
+    return float(np.hypot(x - half * np.cos(angle) - CENTRE[0], y - half * np.sin(angle) - CENTRE[1]))
+
+
+def keep_lane(env):
+    return make_policy("keep_lane", env)
+
+
+@pytest.mark.parametrize("action", ["lane", "continuous"])
+def test_a_vehicle_is_observed_driven_and_handed_back_on_its_route(make, action):
+    env = make("loop", seed=0, action=action, bubbles=[BUBBLE])
+    policy = keep_lane(env)
+    obs, _ = env.reset(seed=0)
+    own = (0, 0) if action == "continuous" else SAFETY_MODES["relaxed"]
+    trace, route = [], None
+    target = None
+    for step in range(600):
+        obs, *_ = env.step(policy(obs))
+        held = env.social_stats()["vehicles"]
+        if target is None:
+            target = next((v for v, s in held.items() if s == "observed"), None)
+            if target is None:
+                continue
+            route = tuple(libsumo.vehicle.getRoute(target))
+        state = held.get(target, "sumo")
+        trace.append((state, distance(target), libsumo.vehicle.getSpeedMode(target),
+                      libsumo.vehicle.getLaneChangeMode(target), libsumo.vehicle.getRouteIndex(target)))
+        if state == "sumo" and any(t[0] == "driven" for t in trace) and len(trace) > 40 + trace.index(
+                next(t for t in trace if t[0] == "sumo")):
+            break
+    assert target is not None, "no vehicle reached the airlock"
+    states = [t[0] for t in trace]
+    # observed (in the airlock, SUMO still drives) -> driven (inside) -> SUMO again (outside)
+    phases = [s for i, s in enumerate(states) if i == 0 or s != states[i - 1]]
+    assert phases == ["observed", "driven", "sumo"], phases
+    step = 1.0 + 25.0 * 0.1  # slack: how far a vehicle moves in one step, plus a metre
+    for state, dist, speed_mode, lc_mode, _ in trace:
+        if state == "observed":
+            assert RADIUS - step < dist <= RADIUS + AIRLOCK + step
+            assert (speed_mode, lc_mode) == SUMO_MODES  # SUMO drives it still
+        elif state == "driven":
+            assert dist <= RADIUS + step
+            assert (speed_mode, lc_mode) == own  # the zoo agent's commands, through the egos' controller
+    after = [t for t in trace if t[0] == "sumo"]
+    assert after[0][1] > RADIUS - step
+    assert all((t[2], t[3]) == SUMO_MODES for t in after)  # SUMO's own modes restored
+    # its route is the one it had: the same edges ahead, and it keeps driving along them
+    now = tuple(libsumo.vehicle.getRoute(target))
+    assert now == route[len(route) - len(now):] and now[-1] == route[-1]
+    assert after[-1][4] > after[0][4] or libsumo.vehicle.getSpeed(target) > 1.0
+    assert target in libsumo.vehicle.getIDList()  # never lost
+    stats = env.social_stats()
+    assert stats["captured"] >= 1 and stats["released"] >= 1 and stats["lost"] == 0
+
+
+def test_vehicles_inside_are_driven_by_the_bubble_agent(make, braking_agent):
+    env = make("loop", seed=0, bubbles=[{**BUBBLE, "agent": "always_brake-v0"}])
+    obs, _ = env.reset(seed=0)
+    policy = keep_lane(env)
+    slowed = 0
+    for _ in range(300):
+        obs, *_ = env.step(policy(obs))
+        driven = [v for v, s in env.social_stats()["vehicles"].items() if s == "driven"]
+        speeds = [libsumo.vehicle.getSpeed(v) for v in driven]
+        slowed = max(slowed, sum(s < 3.0 for s in speeds))
+    assert slowed >= 1  # always slow_down: vehicles inside come (nearly) to a stop
+    assert braking_agent.calls and max(braking_agent.calls) >= 2  # one batched call for several vehicles
+
+
+def test_capacity_and_vehicle_types_limit_what_a_bubble_takes(make):
+    big = {"zone": {"polygon": [[40, -90], [160, -90], [160, 90], [40, 90]]}, "airlock": 20.0,
+           "agent": "keep_lane-v0", "capacity": 2, "vtypes": ["van"]}
+    env = make("loop", seed=1, density=40.0, bubbles=[big])
+    obs, _ = env.reset(seed=1)
+    policy = keep_lane(env)
+    most = 0
+    for _ in range(300):
+        obs, *_ = env.step(policy(obs))
+        held = env.social_stats()["vehicles"]
+        assert len(held) <= 2
+        assert all(libsumo.vehicle.getTypeID(v) == "van" for v in held)
+        most = max(most, len(held))
+    assert most == 2 and env.social_stats()["captured"] > 2
+    # every type when none is named: cars too
+    env = make("loop", seed=1, density=40.0, bubbles=[{**big, "vtypes": None, "capacity": 30}])
+    obs, _ = env.reset(seed=1)
+    types = set()
+    for _ in range(150):
+        obs, *_ = env.step(keep_lane(env)(obs))
+        types |= {libsumo.vehicle.getTypeID(v) for v in env.social_stats()["vehicles"]}
+    assert "car" in types
+
+
+def test_a_moving_bubble_follows_its_ego_and_never_takes_an_ego(make):
+    follow = {"zone": {"circle": [0.0, 0.0, 20.0], "follow": "ego_1"}, "airlock": 10.0,
+              "agent": "keep_lane-v0", "capacity": 20}
+    env = make("loop", n_agents=2, seed=0, density=30.0, bubbles=[follow])
+    obs, _ = env.reset(seed=0)
+    policy = keep_lane(env)
+    taken = set()
+    for _ in range(200):
+        obs, *_ = env.step(policy(obs))
+        held = env.social_stats()["vehicles"]
+        assert not set(held) & {"ego_0", "ego_1"}
+        ex, ey = libsumo.vehicle.getPosition("ego_1")
+        for v in held:
+            x, y = libsumo.vehicle.getPosition(v)
+            assert np.hypot(x - ex, y - ey) <= 20.0 + 10.0 + 10.0  # zone + airlock, front bumpers, one step
+        taken |= set(held)
+    assert len(taken) >= 2, "the ego's bubble took no vehicles along the way"
+
+
+@pytest.mark.parametrize("action", ["lane", "continuous"])
+def test_social_agents_placed_from_the_start(make, action):
+    env = make("loop", n_agents=2, seed=0, action=action, social_agents=[{"agent": "keep_lane-v0", "count": 3}])
+    assert env.possible_agents == ["ego_0", "ego_1"]
+    obs, infos = env.reset(seed=0)
+    assert set(obs) == set(infos) == {"ego_0", "ego_1"}
+    social = ["social_0", "social_1", "social_2"]
+    assert env.social_stats()["vehicles"] == {v: "driven" for v in social}
+    start = {v: libsumo.vehicle.getDistance(v) for v in social}
+    own = (0, 0) if action == "continuous" else SAFETY_MODES["relaxed"]
+    assert all((libsumo.vehicle.getSpeedMode(v), libsumo.vehicle.getLaneChangeMode(v)) == own for v in social)
+    policy = keep_lane(env)
+    for _ in range(200):
+        obs, *_ = env.step(policy(obs))
+    stats = env.social_stats()
+    assert stats["driven"] == 3 and stats["collision"] == stats["off_road"] == stats["lost"] == 0
+    for v in social:  # keep_lane: along the ring, at most the speed limit
+        assert 100.0 < libsumo.vehicle.getDistance(v) - start[v] < 20.0 * 20.0 + 1.0
+        assert libsumo.vehicle.getRoadID(v).startswith(("ring_", ":"))
+
+
+def test_social_agents_are_driven_by_their_zoo_agent(make, braking_agent):
+    env = make("merge", seed=0, social_agents=[{"agent": "always_brake-v0", "count": 2},
+                                                {"agent": "keep_lane-v0", "count": 1}])
+    obs, _ = env.reset(seed=0)
+    braking_agent.calls.clear()
+    for _ in range(100):
+        obs, *_ = env.step({"ego_0": 0})
+    assert set(braking_agent.calls) == {2}  # one call per step for both of its vehicles
+    speeds = {v: libsumo.vehicle.getSpeed(v) for v in ("social_0", "social_1", "social_2")}
+    assert speeds["social_0"] < 1.0 and speeds["social_1"] < 1.0 and speeds["social_2"] > 5.0
+
+
+def test_social_vehicles_reaching_their_goal_leave_and_are_counted_apart(make):
+    env = make("merge", seed=0, episode_steps=600, social_agents=[{"agent": "keep_lane-v0", "count": 2}])
+    obs, _ = env.reset(seed=0)
+    finished = {}
+    for _ in range(600):
+        # the ego dawdles (slow_down), so the episode outlasts the social vehicles
+        obs, rewards, terms, truncs, infos = env.step({a: SLOW_DOWN for a in env.agents})
+        assert set(infos) <= {"ego_0"}  # infos hold the egos only
+        finished.update({v: e for v, e in env.social_stats()["events"].items() if "reached_goal" in e})
+        if not env.agents or len(finished) == 2:
+            break
+    stats = env.social_stats()
+    assert stats["reached_goal"] == 2 and set(finished) == {"social_0", "social_1"}
+    assert stats["driven"] == 0
+
+
+def test_a_sumo_bubble_leaves_the_egos_experience_unchanged(make):
+    """Egos' observations, rewards and infos are those of the same run without the bubble
+    when its agent (sumo-v0) leaves the vehicles to SUMO."""
+    def run(**kw):
+        env = make("loop", n_agents=2, seed=3, **kw)
+        obs, _ = env.reset(seed=3)
+        out = [obs]
+        for _ in range(60):
+            step = env.step({a: 0 for a in env.agents})
+            out.append(step)
+        return out, env.social_stats()
+
+    plain, _ = run()
+    bubbled, stats = run(bubbles=[{**BUBBLE, "agent": "sumo-v0"}])
+    assert stats["captured"] >= 1
+    assert_obs_equal(plain[0]["ego_0"], bubbled[0]["ego_0"])
+    for a, b in zip(plain[1:], bubbled[1:]):
+        for agent in a[0]:
+            assert_obs_equal(a[0][agent], b[0][agent], agent)
+        assert a[1:] == b[1:]
+
+
+def test_parallel_api_with_bubbles_and_social_agents(make):
+    env = make("loop", n_agents=2, seed=0, bubbles=[BUBBLE], social_agents=[{"agent": "random-v0", "count": 2}])
+    parallel_api_test(env, num_cycles=100)
+
+
+@pytest.mark.parametrize("settings, message", [
+    ({"bubbles": [{**BUBBLE, "agent": "keep_lan-v0"}]}, r"bubbles\[0\].agent: unknown zoo agent 'keep_lan-v0' "
+                                                         r"\(did you mean 'keep_lane-v0'\?\); registered: \["),
+    ({"social_agents": [{"agent": "nobody-v0"}]}, r"social_agents\[0\].agent: unknown zoo agent 'nobody-v0'"),
+    ({"bubbles": [{**BUBBLE, "agent": "keep_lane"}]}, "no version"),
+    ({"bubbles": [{**BUBBLE, "zone": {"circle": [1, 2]}}]}, r"circle=\[1, 2\]: must be \[x, y, radius\]"),
+    ({"bubbles": [{**BUBBLE, "zone": {"circle": [1, 2, -5]}}]}, "radius=-5: must be > 0"),
+    ({"bubbles": [{**BUBBLE, "zone": {"square": [1, 2, 3]}}]}, r"needs exactly one of \['circle', 'polygon'\]"),
+    ({"bubbles": [{**BUBBLE, "zone": {"polygon": [[0, 0], [1, 1]]}}]}, "at least 3"),
+    ({"bubbles": [{**BUBBLE, "zone": {"polygon": [[0, 0], [1, 1], [2, 2]]}}]}, "has no area"),
+    ({"bubbles": [{**BUBBLE, "zone": {"circle": [0, 0, 5], "follow": "ego_4"}}]}, "follow='ego_4': no such ego"),
+    ({"bubbles": [{**BUBBLE, "zone": {"polygon": [[0, 0], [1, 0], [0, 1]], "follow": "ego_0"}}]},
+     "only a circle can follow"),
+    ({"bubbles": [{**BUBBLE, "capacity": 0}]}, "capacity=0: must be an integer >= 1"),
+    ({"bubbles": [{**BUBBLE, "airlock": -1}]}, "airlock=-1: must be >= 0"),
+    ({"bubbles": [{**BUBBLE, "vtypes": [3]}]}, "vtypes=.*list of SUMO vType ids"),
+    ({"bubbles": [{**BUBBLE, "size": 3}]}, r"bubbles\[0\]: unknown key\(s\) \['size'\]"),
+    ({"bubbles": {"zone": {"circle": [0, 0, 1]}}}, "bubbles=.*must be a list"),
+    ({"social_agents": [{"agent": "keep_lane-v0", "count": 0}]}, "count=0"),
+])
+def test_bad_settings_give_clear_errors(settings, message):
+    with pytest.raises(ValueError, match=message):
+        EnvConfig(**settings)
+
+
+def test_an_agent_that_cannot_drive_the_env_action_type(make, braking_agent):
+    with pytest.raises(ValueError, match=r"bubbles\[0\].agent: zoo agent 'always_brake-v0' cannot emit "
+                                         r"'continuous' actions .*it emits \['lane'\]"):
+        make("loop", action="continuous", bubbles=[{**BUBBLE, "agent": "always_brake-v0"}])
+    assert not libsumo.simulation.isLoaded()
+
+    @zoo.register("wrong_shape-v0", actions="lane")
+    class WrongShape(zoo.ZooAgent):
+        def act(self, obs):
+            return np.zeros((zoo.batch_size(obs), 2), np.int64)
+
+    env = make("loop", social_agents=[{"agent": "wrong_shape-v0"}])
+    with pytest.raises(ValueError, match="zoo agent 'wrong_shape-v0' driving social vehicles: expected 1 lane"):
+        env.reset(seed=0)
+
+
+def test_social_missions_from_the_scenario_and_their_errors(make):
+    from marl_drive import scenarios
+
+    given = [{"route": ["main_in", "accel", "main_out"], "start_lane": 1, "start_pos": 50.0, "goal_pos": 100.0}]
+    env = make("merge", seed=0, social_missions=given, social_agents=[{"agent": "keep_lane-v0"}])
+    env.reset(seed=0)
+    assert libsumo.vehicle.getRoute("social_0") == ("main_in", "accel", "main_out")
+    assert libsumo.vehicle.getLaneIndex("social_0") == 1
+    with pytest.raises(scenarios.ScenarioError, match="1 social_missions given for 2 social vehicles"):
+        scenarios.build("merge", 1, n_social=2, social_missions=given)
+    with pytest.raises(scenarios.ScenarioError, match="need social_missions= too"):
+        scenarios.build("merge", 1, n_social=1, missions=[given[0] | {"start_pos": 150.0}])
+
+
+def test_ppo_trains_against_social_agents(tmp_path):
+    from marl_drive.train import train_from_config
+
+    from test_train_algorithms import fast_config
+
+    cfg = fast_config(tmp_path, "ppo", "env.n_agents=2",
+                      "env.overrides={social_agents: [{agent: keep_lane-v0, count: 2}], "
+                      "bubbles: [{zone: {circle: [100, 0, 30]}, airlock: 10, agent: random-v0, capacity: 5}]}")
+    from marl_drive.train.common import spec_env
+
+    env = spec_env(cfg)  # the training env has them
+    assert [g.count for g in env.core.config.social_agents] == [2] and len(env.core.config.bubbles) == 1
+    env.close()
+    result = train_from_config(cfg)
+    assert result["counters"].iterations == 2
+    assert not libsumo.simulation.isLoaded()
