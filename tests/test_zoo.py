@@ -355,3 +355,35 @@ def test_zoo_add_errors_and_a_frozen_agent_in_marl_drive_run(trained, zoo_folder
     # a frozen agent drives `marl-drive run` like the baselines
     assert cli_main(["run", "merge", "--agents", "2", "--policy", "ppo-v0"]) == 0
     assert "ego_1" in capsys.readouterr().out
+
+
+def test_a_frozen_agent_drives_bubble_vehicles_with_its_own_actions(trained, zoo_folder, make):
+    """Vehicles a bubble takes over get exactly the frozen network's actions on their
+    observations (which the test above ties to the training policy), in one call per step."""
+    assert zoo_main(["add", trained("ppo"), "ppo_bubble-v0"]) == 0
+    bubble = {"zone": {"circle": [100.0, -3.0, 30.0]}, "airlock": 10.0, "agent": "ppo_bubble-v0", "capacity": 6}
+    env = make("merge", seed=0, bubbles=[bubble])
+    fleet = env.core.social
+    agent = fleet.agents[0]
+    calls = []
+    act = agent.act
+    agent.act = lambda obs: calls.append((obs, act(obs))) or calls[-1][1]
+    reference = zoo.make("ppo_bubble-v0", action="lane")  # a second copy, loaded from the file
+    env.reset(seed=0)
+    checked = 0
+    for _ in range(150):
+        env.step({a: 0 for a in env.agents})
+        if not env.agents:
+            env.reset()
+        driven = np.flatnonzero(fleet.state == 2)
+        if not calls or not driven.size:
+            continue
+        obs, out = calls[-1]
+        assert set(obs) == {"ego", "neighbors", "waypoints", "events"}
+        np.testing.assert_array_equal(reference.act(obs), out)
+        # the batch was every vehicle the bubble holds; the driven ones get these actions next
+        held = fleet.agent_slots[0][(fleet.state[fleet.agent_slots[0]] != 0) & (fleet.ego.row[fleet.agent_slots[0]] >= 0)]
+        assert set(driven) <= set(held) and len(out) == held.size
+        np.testing.assert_array_equal(fleet.pending[held], out)
+        checked += 1
+    assert checked > 10 and env.social_stats()["captured"] >= 1
