@@ -1,0 +1,78 @@
+"""benchmarks/sb3_compare.py at a tiny budget: both setups train, are evaluated and give a row.
+
+Skipped unless stable_baselines3 and supersuit are installed (they are not marl_drive
+dependencies; see the header of benchmarks/sb3_compare.py for the install).
+"""
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+
+import gymnasium
+import numpy as np
+import pytest
+
+pytest.importorskip("stable_baselines3")
+pytest.importorskip("supersuit")
+
+SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "sb3_compare.py"
+
+
+@pytest.fixture(scope="module")
+def sb3_compare():
+    spec = importlib.util.spec_from_file_location("sb3_compare", SCRIPT)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_vectorised_env_is_the_flattened_pettingzoo_env(sb3_compare):
+    args = sb3_compare.parse_args(["--agents", "2", "--frames", "100", "--env", "episode_steps=30"])
+    cfg = sb3_compare.make_config(args)
+    venv, original = sb3_compare.make_sb3_vec_env(cfg)
+    original.close()
+    try:
+        assert venv.num_envs == 2  # one slot per ego
+        obs = venv.reset()
+        space = original.unwrapped.dict_space
+        assert obs.shape == (2, gymnasium.spaces.flatdim(space)) and obs.dtype == np.float32
+        episode_ends = 0
+        for _ in range(80):  # past the end of the first episode: the vec env resets by itself
+            obs, rewards, dones, infos = venv.step(np.zeros(2, dtype=np.int64))
+            assert np.isfinite(obs).all() and rewards.shape == (2,)
+            if dones.any():
+                assert dones.all()  # black death: every slot ends together
+                episode_ends += 1
+        assert episode_ends >= 2
+    finally:
+        venv.close()
+
+
+def test_tiny_comparison_gives_both_rows(sb3_compare, tmp_path):
+    args = sb3_compare.parse_args(["--agents", "2", "--frames", "120", "--frames-per-batch", "60", "--minibatch", "30",
+                                   "--episodes", "1", "--env", "episode_steps=60"])
+    report = sb3_compare.compare(args, isolate=False)
+    rows = {r["setup"]: r for r in report["results"]}
+    assert set(rows) == {"marl_drive", "sb3"}
+    assert report["budget"] == {"env_steps": 120, "agent_steps": 240}
+    for r in rows.values():
+        assert r["env_steps"] == 120 and r["agent_steps"] == 240  # the same agent-step budget
+        assert r["agent_steps_per_s"] > 0 and r["eval_episodes"] == 1
+        for key in ("success", "collision", "off_road"):
+            assert 0.0 <= r[key] <= 1.0
+        assert np.isfinite(r["return"])
+    assert rows["sb3"]["episode_seeds"] == rows["marl_drive"]["episode_seeds"]  # the same evaluation
+    text = sb3_compare.table(report)
+    assert "marl_drive" in text and "sb3" in text
+
+
+def test_network_and_hyperparameters_follow_the_marl_drive_config(sb3_compare):
+    args = sb3_compare.parse_args(["--agents", "4", "--frames", "1000"])
+    cfg = sb3_compare.make_config(args)
+    hp = sb3_compare.sb3_hyperparameters(cfg)
+    h, d = int(cfg.model.hidden), int(cfg.model.depth)
+    assert hp["policy_kwargs"]["net_arch"] == {"pi": [h] * d, "vf": [h] * d}
+    assert hp["n_steps"] == cfg.collector.frames_per_batch
+    assert hp["batch_size"] == cfg.algo.minibatch_size * 4
+    assert (hp["gamma"], hp["gae_lambda"], hp["clip_range"], hp["ent_coef"], hp["n_epochs"], hp["learning_rate"]) == (
+        cfg.algo.gamma, cfg.algo.lmbda, cfg.algo.clip_epsilon, cfg.algo.entropy_coeff, cfg.algo.epochs, cfg.algo.lr)
