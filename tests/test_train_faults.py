@@ -86,3 +86,43 @@ def test_sigkilled_run_resumes_from_its_last_checkpoint(tmp_path):
     for name in ("loss_objective", "frames"):
         assert csv_steps(run, name) == [FPB * i for i in range(1, BUDGET // FPB + 1)], name
 
+
+
+def worker_pids(parent: int) -> list[int]:
+    """Collection worker processes of `parent` (multiprocessing spawn children; not its
+    resource tracker)."""
+    pids = []
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            ppid = int((entry / "stat").read_text().rsplit(")", 1)[1].split()[1])
+            cmdline = (entry / "cmdline").read_bytes().replace(b"\0", b" ").decode()
+        except (OSError, IndexError, ValueError):
+            continue
+        if ppid == parent and "spawn_main" in cmdline:
+            pids.append(int(entry.name))
+    return sorted(pids)
+
+
+def test_a_sigkilled_worker_is_replaced_and_the_run_reaches_its_budget(tmp_path):
+    run, budget = tmp_path / "run", FPB * 24
+    proc = ppo(run, "collector.workers=2", f"collector.total_frames={budget}")
+    folder = run / "checkpoints"
+    deadline = time.monotonic() + 120
+    while not (folder / "iter_000002.pt").exists() or len(worker_pids(proc.pid)) < 2:
+        assert proc.poll() is None, proc.communicate()[1][-2000:]
+        assert time.monotonic() < deadline, "no two iterations within 120 s"
+        time.sleep(0.02)
+    victim = worker_pids(proc.pid)[0]
+    os.kill(victim, signal.SIGKILL)  # a SUMO crash takes its worker process down the same way
+    killed_at = len(list(folder.glob("iter_*.pt")))
+    out, err = proc.communicate(timeout=180)
+    assert proc.returncode == 0, err[-3000:]
+    assert killed_at < budget // FPB, "the run finished before the kill: make it longer"
+    assert f"dead worker 0 (pid {victim}, exit code -9)" in err
+    final = load_checkpoint(run)
+    assert final["counters"]["frames"] == budget and final["counters"]["worker_restarts"] == 1
+    restarts = (run / "csv" / "scalars" / "worker_restarts.csv").read_text().splitlines()
+    assert restarts[0].endswith(",0.0") and restarts[-1].endswith(",1.0")
+    assert victim not in worker_pids(proc.pid)

@@ -50,6 +50,42 @@ def test_resume_continues_from_the_checkpoint(tmp_path):
     assert not libsumo.simulation.isLoaded()
 
 
+@pytest.mark.parametrize("algo", ["dqn", "sac"])
+def test_off_policy_resume_restores_counters_and_buffer_and_reaches_the_budget(tmp_path, algo):
+    first = train_from_config(fast_config(tmp_path, algo, "env.n_agents=2"))
+    run = Path(first["run_dir"])
+    saved = torch.load(find_checkpoint(run), weights_only=False)
+    assert saved["counters"]["frames"] == 32 and saved["counters"]["iterations"] == 2
+    resumed = train_from_config(fast_config(tmp_path, algo, "env.n_agents=2", f"resume={run}",
+                                            "collector.total_frames=64"))
+    c = resumed["counters"]
+    assert (c.frames, c.iterations) == (64, 4)
+    assert c.updates == saved["counters"]["updates"] + 2 * 2  # updates_per_batch=2, two more iterations
+    assert c.episodes >= saved["counters"]["episodes"]
+    last = torch.load(find_checkpoint(run), weights_only=False)
+    assert last["counters"]["frames"] == 64
+    # the replay buffer came back with the checkpoint: 32 saved + 32 new transitions (capacity 64)
+    from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+    buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(64), batch_size=8)
+    buffer.load_state_dict(last["buffer"])
+    assert len(buffer) == 64
+
+
+def test_resumed_run_continues_its_wandb_run(tmp_path):
+    run = Path(train_from_config(fast_config(tmp_path, "ppo", "logger=default", "logger.progress_bar=false"))["run_dir"])
+    run_id = (run / "wandb_run_id").read_text().strip()
+    assert run_id
+    train_from_config(fast_config(tmp_path, "ppo", "logger=default", "logger.progress_bar=false", f"resume={run}",
+                                  "collector.total_frames=48"))
+    assert (run / "wandb_run_id").read_text().strip() == run_id
+    offline = sorted((run / "wandb").glob("offline-run-*"))
+    assert len(offline) == 2, offline  # one offline folder per session, one run id: `wandb sync` uploads both into that run
+    assert {p.name.rsplit("-", 1)[1] for p in offline} == {run_id}
+    # a fresh run in the same folder is a new wandb run
+    train_from_config(fast_config(tmp_path, "ppo", "logger=default", "logger.progress_bar=false"))
+    assert (run / "wandb_run_id").read_text().strip() != run_id
+
+
 def test_eval_reads_a_checkpoint(tmp_path, capsys):
     run = Path(train_from_config(fast_config(tmp_path, "ppo", "env.n_agents=2"))["run_dir"])
     capsys.readouterr()

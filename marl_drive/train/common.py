@@ -8,6 +8,7 @@ import functools
 import json
 import os
 import platform
+import secrets
 import subprocess
 import sys
 import time
@@ -100,9 +101,27 @@ def start_run(cfg: DictConfig, initial_frames: int = 0) -> Run:
         os.environ.setdefault("WANDB_SILENT", "true")
         from torchrl.record.loggers.wandb import WandbLogger
 
+        # resume="allow" (WandbLogger's default) with the saved id: a resumed run continues the same wandb run
         loggers.append(WandbLogger(exp_name=directory.name, offline=True, save_dir=str(directory),
-                                   project=cfg.logger.project, config=config))
+                                   project=cfg.logger.project, config=config, id=wandb_run_id(cfg, directory)))
     return Run(cfg, directory, loggers, cfg.collector.total_frames, initial_frames)
+
+
+WANDB_ID_FILE = "wandb_run_id"
+
+
+def wandb_run_id(cfg: DictConfig, directory: Path) -> str:
+    """The wandb run id of this run folder: the one saved by the run being resumed (in this
+    folder, or in the resumed checkpoint's run folder), else a new one; saved in `directory`."""
+    candidates = [directory / WANDB_ID_FILE]
+    if cfg.resume:
+        candidates.append(find_checkpoint(cfg.resume).parent.parent / WANDB_ID_FILE)
+    found = [p.read_text().strip() for p in candidates if p.is_file() and p.read_text().strip()]
+    run_id = found[0] if cfg.resume and found else secrets.token_hex(4)  # wandb ids: 8 of [0-9a-z]
+    tmp = directory / (WANDB_ID_FILE + ".tmp")
+    tmp.write_text(run_id)
+    os.replace(tmp, directory / WANDB_ID_FILE)
+    return run_id
 
 
 def tidy_for_resume(directory: Path, frames: int) -> None:
@@ -341,13 +360,33 @@ def restore(state: dict, counters: Counters, lr: float | None = None, **modules)
     `lr` (this run's learning rate) replaces the optimiser's saved one."""
     for name, module in modules.items():
         if module is not None:
-            module.load_state_dict(state[name])
+            if isinstance(module, torch.nn.Module):
+                load_module_state(module, state[name])
+            else:
+                module.load_state_dict(state[name])
     if lr is not None and "optim" in modules:
         for group in modules["optim"].param_groups:
             group["lr"] = lr
     for k, v in state["counters"].items():
         setattr(counters, k, v)
     torch.set_rng_state(state["torch_rng"])
+
+
+def load_module_state(module: torch.nn.Module, saved: dict) -> None:
+    """`load_state_dict`, also for buffers a module registers on first use (SACLoss's
+    `_target_entropy`): a fresh module lacks them, so they are registered from the saved state."""
+    missing, unexpected = module.load_state_dict(saved, strict=False)
+    if missing:
+        raise RuntimeError(f"the checkpoint lacks {missing} of {type(module).__name__}")
+    for key in unexpected:
+        owner, _, name = key.rpartition(".")
+        target = module.get_submodule(owner)
+        known = name in target._parameters or name in target._buffers or name in target._modules
+        if known or not isinstance(saved[key], torch.Tensor):
+            raise RuntimeError(f"the checkpoint has {key!r}, which {type(module).__name__} does not")
+        if hasattr(target, name):  # the plain setting the buffer is computed from ("auto")
+            delattr(target, name)
+        target.register_buffer(name, saved[key].clone())
 
 
 def start_or_resume(cfg: DictConfig, lr: float, **modules) -> Counters:

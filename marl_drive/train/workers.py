@@ -53,7 +53,7 @@ class SupervisedCollector:
         self.backend = backend
         self.restarts = 0
         self.delivered = 0  # frames handed to the learner
-        self._errors = self._worker_errors()
+        self._ray_errors = self._worker_errors()
         self._pending_fault: str | None = None
         self.collector = self._new_collector()
         self._iterator = None
@@ -74,7 +74,7 @@ class SupervisedCollector:
                 batch = next(self._iterator)
             except StopIteration:
                 return
-            except self._errors as exc:
+            except Exception as exc:  # a worker's death surfaces as RuntimeError, ValueError, OSError ...
                 self._pending_fault = self._fault() or (f"{type(exc).__name__}: {str(exc).splitlines()[0]}"
                                                         if self._is_worker_death(exc) else None)
                 if self._pending_fault is None:
@@ -93,7 +93,7 @@ class SupervisedCollector:
             return
         try:
             self.collector.update_policy_weights_()
-        except self._errors as exc:
+        except Exception as exc:
             self._pending_fault = self._fault() or (f"{type(exc).__name__} while sending weights"
                                                     if self._is_worker_death(exc) else None)
             if self._pending_fault is None:
@@ -114,17 +114,18 @@ class SupervisedCollector:
         return "dead " + ", ".join(dead) if dead else None
 
     def _is_worker_death(self, exc: BaseException) -> bool:
+        """Whether `exc` (raised by the collector) says a worker is gone; anything else, an
+        error in the env or the policy for instance, is the learner's to see."""
         if self.backend == "ray":
             return isinstance(exc, self._ray_errors)
-        return "process failed" in str(exc) or bool(_dead_processes(self.collector))
+        return isinstance(exc, RuntimeError) and "process failed" in str(exc)
 
     def _worker_errors(self) -> tuple[type[BaseException], ...]:
-        self._ray_errors: tuple = ()
         if self.backend == "ray":
             from .ray_backend import worker_errors
 
-            self._ray_errors = worker_errors()
-        return (RuntimeError, *self._ray_errors)
+            return worker_errors()
+        return ()
 
     def _shutdown_collector(self, hard: bool) -> None:
         collector, self.collector, self._iterator = self.collector, None, None
