@@ -19,9 +19,13 @@ def make_env(scenario="loop", *, n_agents: int = 1, action: str = "lane",
     `marl_drive.scenarios.scenario_params(scenario)`); an unknown name is an error.
     `render_mode="rgb_array"` makes `env.render()` return an image of the whole scene.
     """
-    return DrivingParallelEnv(make_core(scenario, n_agents=n_agents, action=action,
-                                        observations=observations, seed=seed, **overrides),
-                              render_mode=render_mode)
+    env = DrivingParallelEnv(make_core(scenario, n_agents=n_agents, action=action,
+                                       observations=observations, seed=seed, **overrides),
+                             render_mode=render_mode)
+    # pickling (cloudpickle-based vectorisers such as SuperSuit's) rebuilds a fresh env
+    env._recipe = (scenario, dict(n_agents=n_agents, action=action, observations=observations, seed=seed,
+                                  render_mode=render_mode, **overrides))
+    return env
 
 
 def make_torchrl_env(scenario="loop", *, n_agents: int = 1, action: str = "lane",

@@ -243,3 +243,21 @@ def test_pettingzoo_values_equal_the_core_arrays(make, name):
             assert infos[a]["route_progress"] == float(progress[i])
         assert env.agents == [a for i, a in enumerate(env.possible_agents) if step.alive[i]]
     assert env.agents == []
+
+
+def test_an_env_pickles_as_a_fresh_env_with_the_same_settings():
+    import pickle
+
+    env = marl_drive.make_env("merge", n_agents=2, seed=3, density=5.0)
+    try:
+        env.reset(seed=3)
+        copy = pickle.loads(pickle.dumps(env))
+    finally:
+        env.close()
+    try:
+        assert copy.possible_agents == ["ego_0", "ego_1"] and copy.agents == []
+        assert copy.core.config.seed == 3
+        obs, _ = copy.reset(seed=3)
+        assert copy.observation_space("ego_0").contains(obs["ego_0"])
+    finally:
+        copy.close()

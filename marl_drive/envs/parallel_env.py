@@ -25,6 +25,15 @@ class DrivingParallelEnv(ParallelEnv):
         self.action_spaces = {a: core.action_space for a in self.possible_agents}
         self.render_mode = render_mode
 
+    def __reduce__(self):
+        """A pickled env unpickles as a fresh, not yet reset env with the same settings
+        (it holds a live SUMO, which cannot travel); only envs from `make_env` can."""
+        recipe = getattr(self, "_recipe", None)
+        if recipe is None:
+            raise TypeError("this DrivingParallelEnv was not built by marl_drive.make_env, so it cannot be "
+                            "pickled; pickle a function that calls make_env instead")
+        return _rebuild, recipe
+
     def observation_space(self, agent):
         return self.observation_spaces[agent]
 
@@ -71,3 +80,9 @@ class DrivingParallelEnv(ParallelEnv):
 
     def close(self):
         self.core.close()
+
+
+def _rebuild(scenario, kwargs):
+    from .. import make_env
+
+    return make_env(scenario, **kwargs)
