@@ -72,17 +72,18 @@ def test_off_policy_resume_restores_counters_and_buffer_and_reaches_the_budget(t
 
 
 def test_resumed_run_continues_its_wandb_run(tmp_path):
-    run = Path(train_from_config(fast_config(tmp_path, "ppo", "logger=default", "logger.progress_bar=false"))["run_dir"])
+    wandb_on = ("logger=default", "logger.progress_bar=false")
+    run = Path(train_from_config(fast_config(tmp_path, "ppo", *wandb_on))["run_dir"])
     run_id = (run / "wandb_run_id").read_text().strip()
     assert run_id
-    train_from_config(fast_config(tmp_path, "ppo", "logger=default", "logger.progress_bar=false", f"resume={run}",
+    train_from_config(fast_config(tmp_path, "ppo", *wandb_on, f"resume={run}",
                                   "collector.total_frames=48"))
     assert (run / "wandb_run_id").read_text().strip() == run_id
     offline = sorted((run / "wandb").glob("offline-run-*"))
-    assert len(offline) == 2, offline  # one offline folder per session, one run id: `wandb sync` uploads both into that run
+    assert len(offline) == 2, offline  # a folder per session, one run id: `wandb sync` uploads both to that run
     assert {p.name.rsplit("-", 1)[1] for p in offline} == {run_id}
     # a fresh run in the same folder is a new wandb run
-    train_from_config(fast_config(tmp_path, "ppo", "logger=default", "logger.progress_bar=false"))
+    train_from_config(fast_config(tmp_path, "ppo", *wandb_on))
     assert (run / "wandb_run_id").read_text().strip() != run_id
 
 

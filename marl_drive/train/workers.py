@@ -75,7 +75,7 @@ class SupervisedCollector:
             except StopIteration:
                 return
             except Exception as exc:  # a worker's death surfaces as RuntimeError, ValueError, OSError ...
-                self._pending_fault = self._fault() or (f"{type(exc).__name__}: {str(exc).splitlines()[0]}"
+                self._pending_fault = self._fault() or (f"{type(exc).__name__}: {(str(exc).splitlines() or [''])[0]}"
                                                         if self._is_worker_death(exc) else None)
                 if self._pending_fault is None:
                     raise
