@@ -458,7 +458,8 @@ def run_episodes(env, policy, episodes: int, *, seed: int, video_path: Path | No
     """Drive `episodes` episodes deterministically (episode k with seed `seed + k`); per
     episode and ego: return, outcome flags, mean speed while live, final route progress and
     route completion (progress / route length to the goal, goal missions only). Optionally
-    a GIF of the first."""
+    a GIF of the first. Success is reaching the goal; on an endless mission (the loop) it is
+    reaching the time limit with no collision, no leaving the road and not being lost."""
     from tensordict.nn import set_interaction_type
     from torchrl.envs.utils import ExplorationType, step_mdp
 
@@ -466,7 +467,7 @@ def run_episodes(env, policy, episodes: int, *, seed: int, video_path: Path | No
     can_render = video_path is not None and callable(getattr(env.core, "render", None))
     if video_path is not None and not can_render:
         video_note = "no video: this environment cannot render"
-    ev = {name: EVENTS.index(name) for name in ("reached_goal", "collision", "off_road")}
+    ev = {name: EVENTS.index(name) for name in ("reached_goal", "collision", "off_road", "lost")}
     goal, has_goal = env.core.goal_progress.tolist(), env.core.has_goal.tolist()
     with torch.no_grad(), set_interaction_type(ExplorationType.DETERMINISTIC):
         for episode in range(episodes):
@@ -494,7 +495,8 @@ def run_episodes(env, policy, episodes: int, *, seed: int, video_path: Path | No
                 td = step_mdp(td)
             results.append({"episode": episode, "steps": steps, "agents": [
                 {"agent": f"ego_{i}", "return": float(info.get("episode_return")[i]),
-                 "success": bool(flags[i, 0]), "collision": bool(flags[i, 1]), "off_road": bool(flags[i, 2]),
+                 "success": bool(flags[i, 0]) if has_goal[i] else not bool(flags[i, 1:].any()),
+                 "collision": bool(flags[i, 1]), "off_road": bool(flags[i, 2]),
                  "mean_speed": float(speed_sum[i] / max(float(live_steps[i]), 1.0)),
                  "route_progress": float(info.get("route_progress")[i]),
                  "route_completion": (min(1.0, float(info.get("route_progress")[i]) / goal[i])
