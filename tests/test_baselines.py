@@ -77,6 +77,24 @@ def test_eval_of_a_baseline_gives_rates_with_confidence_intervals(tmp_path, caps
     assert "policy sumo on merge with 2 egos" in printed and "bootstrap" in printed
 
 
+def test_on_the_endless_loop_success_is_reaching_the_time_limit_unharmed(tmp_path):
+    from marl_drive.train.cli import evaluate
+
+    rates = {}
+    for policy in ("sumo", "random"):
+        out = tmp_path / f"{policy}.json"
+        assert evaluate([f"policy={policy}", "scenario=loop", "env.n_agents=4", "episodes=2", "video=false",
+                         "scenario.params.episode_steps=300", "env.overrides.safety=off", f"out={out}"]) == 0
+        summary = json.loads(out.read_text())
+        assert summary["overall"]["route_completion"] is None  # no goal on the loop
+        for r in summary["results"]:
+            for a in r["agents"]:
+                assert a["success"] == (not (a["collision"] or a["off_road"]))
+        rates[policy] = summary["overall"]
+    assert rates["sumo"]["success"] == 1.0 and rates["sumo"]["collision"] == 0.0
+    assert rates["random"]["collision"] > 0.0 and rates["random"]["success"] < 1.0
+
+
 def test_wilson_interval():
     from marl_drive.train.common import wilson_interval
 
