@@ -308,3 +308,22 @@ def test_ppo_trains_against_social_agents(tmp_path):
     result = train_from_config(cfg)
     assert result["counters"].iterations == 2
     assert not libsumo.simulation.isLoaded()
+
+
+def test_eval_reports_social_vehicles_apart_from_the_egos(tmp_path):
+    import json
+
+    from marl_drive.train.cli import evaluate
+
+    out = tmp_path / "eval.json"
+    assert evaluate(["policy=keep_lane", "scenario=loop", "env.n_agents=2", "episodes=2", "video=false",
+                     "scenario.params.episode_steps=100",
+                     "env.overrides={social_agents: [{agent: keep_lane-v0, count: 3}]}", f"out={out}"]) == 0
+    summary = json.loads(out.read_text())
+    assert all(len(r["agents"]) == 2 for r in summary["results"])  # egos only
+    per_episode = [r["social"] for r in summary["results"]]
+    for s, r in zip(per_episode, summary["results"]):  # 3 vehicles driven every step (and at reset)
+        assert 3 * r["steps"] <= s["driven_steps"] <= 3 * (r["steps"] + 1)
+    assert summary["social"]["driven_steps"] == sum(s["driven_steps"] for s in per_episode)
+    assert summary["social"]["max_driven"] == 3 and summary["social"]["collision"] == 0
+    assert not libsumo.simulation.isLoaded()

@@ -161,6 +161,9 @@ def evaluate(argv=()) -> int:
         wilson = summary["wilson95"].get(key)
         extra = f"  Wilson over ego-episodes [{wilson[0]:.3f}, {wilson[1]:.3f}]" if wilson else ""
         print(f"  {key:>16} {_fmt(value, '.3f'):>9} {ci}{extra}")
+    if "social" in summary:
+        print("social vehicles (bubbles, social agents; not egos), totals: "
+              + ", ".join(f"{k} {v}" for k, v in summary["social"].items()))
     print(summary["video"] or "no video requested")
     print(f"written: {summary['out']}")
     return 0

@@ -493,7 +493,8 @@ def run_episodes(env, policy, episodes: int, *, seed: int, video_path: Path | No
                 if bool(nxt.get("done").all()):
                     break
                 td = step_mdp(td)
-            results.append({"episode": episode, "steps": steps, "agents": [
+            social = env.core.social_stats() if callable(getattr(env.core, "social_stats", None)) else {}
+            results.append({"episode": episode, "steps": steps, **_social_counts(social), "agents": [
                 {"agent": f"ego_{i}", "return": float(info.get("episode_return")[i]),
                  "success": bool(flags[i, 0]) if has_goal[i] else not bool(flags[i, 1:].any()),
                  "collision": bool(flags[i, 1]), "off_road": bool(flags[i, 2]),
@@ -507,6 +508,14 @@ def run_episodes(env, policy, episodes: int, *, seed: int, video_path: Path | No
         imageio.mimsave(video_path, frames, duration=0.1 * video_every, loop=0)
         video_note = f"video of episode 0: {video_path}"
     return results, video_note
+
+
+SOCIAL_COUNTS = ("captured", "released", "driven_steps", "max_driven", "collision", "off_road", "reached_goal", "lost")
+
+
+def _social_counts(stats: dict) -> dict:
+    """An episode's social-vehicle counts (bubbles, social agents), kept apart from the egos'."""
+    return {"social": {k: int(stats[k]) for k in SOCIAL_COUNTS if k in stats}} if stats else {}
 
 
 METRICS = ("success", "collision", "off_road", "mean_speed", "route_progress", "route_completion", "return")
@@ -539,8 +548,12 @@ def summarise(results: list[dict], resamples: int = 2000) -> dict:
     for k in ("success", "collision", "off_road"):
         flags = [bool(a[k]) for r in results for a in r["agents"]]
         wilson[k] = wilson_interval(sum(flags), len(flags))
-    return {"episodes": len(results), "per_agent": per_agent, "overall": overall, "ci95": ci,
-            "ci_method": CI_METHOD, "wilson95": wilson}
+    out = {"episodes": len(results), "per_agent": per_agent, "overall": overall, "ci95": ci,
+           "ci_method": CI_METHOD, "wilson95": wilson}
+    social = [r["social"] for r in results if "social" in r]
+    if social:  # totals over the episodes; max_driven is the most at once in any episode
+        out["social"] = {k: (max if k == "max_driven" else sum)(s.get(k, 0) for s in social) for k in SOCIAL_COUNTS}
+    return out
 
 
 def wilson_interval(successes: int, trials: int, z: float = 1.96) -> list[float]:
