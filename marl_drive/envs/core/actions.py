@@ -163,3 +163,18 @@ class DynamicsController:
             except TraCIException:
                 failed[i] = True
         return failed
+
+
+def make_controller(sim, ids, config, built, dt: float):
+    """The controller of `config.action` for the vehicles `ids` (egos or social vehicles):
+    a DynamicsController sized from the scenario's ego vType, or a LaneController."""
+    if config.action in DYNAMIC_ACTIONS:
+        ego_type = dict(built.params.get("ego_type", {}))
+        length = float(ego_type.get("length", 5.0))
+        return DynamicsController(
+            sim, ids, steering_is_rate=config.action == "actuator_dynamic",
+            wheelbase=config.wheelbase or 0.6 * length, max_steering=config.max_steering,
+            max_steering_rate=config.max_steering_rate, accel=float(ego_type.get("accel", 2.6)),
+            decel=float(ego_type.get("decel", 4.5)), max_speed=float(ego_type.get("maxSpeed", 55.55)),
+            length=length, step_length=built.step_length)
+    return LaneController(sim, ids, config.slow_down_delta, max(config.lane_change_duration, dt))

@@ -15,8 +15,7 @@ import numpy as np
 from ...scenarios.spec import EGO_TYPE, BuiltScenario
 from . import kernels
 from . import observations as obs_lib
-from .actions import (DYNAMIC_ACTIONS, DynamicsController, LaneController, action_space,
-                      check_box_actions, check_lane_actions)
+from .actions import DYNAMIC_ACTIONS, action_space, check_box_actions, check_lane_actions, make_controller
 from .events import COLLISION, EVENTS, LOST, MAX_STEPS, OFF_ROAD, REACHED_GOAL, done_masks, terminating_mask
 from .observations import EgoState
 from .rewards import Reward, StepContext
@@ -79,18 +78,7 @@ class DrivingCore:
         self.raster = None  # the static map raster, drawn when first needed
         if self.dynamic or set(config.observations) & {"occupancy_grid", "drivable_area", "top_down_rgb"}:
             self.raster = self._make_raster()
-        if self.dynamic:
-            ego_type = dict(built.params.get("ego_type", {}))
-            length = float(ego_type.get("length", 5.0))
-            self.controller = DynamicsController(
-                self.sim, self.agent_ids, steering_is_rate=config.action == "actuator_dynamic",
-                wheelbase=config.wheelbase or 0.6 * length, max_steering=config.max_steering,
-                max_steering_rate=config.max_steering_rate, accel=float(ego_type.get("accel", 2.6)),
-                decel=float(ego_type.get("decel", 4.5)), max_speed=float(ego_type.get("maxSpeed", 55.55)),
-                length=length, step_length=built.step_length)
-        else:
-            self.controller = LaneController(self.sim, self.agent_ids, config.slow_down_delta,
-                                             max(config.lane_change_duration, self.dt))
+        self.controller = make_controller(self.sim, self.agent_ids, config, built, self.dt)
         # vehicles zoo agents drive: taken over in bubbles, or placed by the scenario
         self.social = SocialFleet(self) if config.bubbles or config.social_agents else None
         self._seeds = np.random.default_rng(config.seed)

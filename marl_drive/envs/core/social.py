@@ -21,7 +21,7 @@ import numpy as np
 from ...scenarios.spec import EGO_TYPE
 from . import kernels
 from . import observations as obs_lib
-from .actions import DynamicsController, LaneController, check_box_actions, check_lane_actions
+from .actions import check_box_actions, check_lane_actions, make_controller
 from .events import COLLISION, EVENTS, LOST, OFF_ROAD, REACHED_GOAL
 from .observations import EgoState
 from .roadmap import RouteLibrary
@@ -112,20 +112,8 @@ class SocialFleet:
         self._sync = np.zeros(n, bool)  # dynamic: slots whose bicycle state takes SUMO's at the next read
         self.cooldown: dict[str, int] = {}  # handed back, not taken again until out of the airlock
         self._routes: dict[str, tuple[str, ...]] = {}  # SUMO route id -> edges (routes do not change)
-        if self.dynamic:
-            ego_type = dict(core.built.params.get("ego_type", {}))
-            length = float(ego_type.get("length", 5.0))
-            self.controller = DynamicsController(
-                self.sim, self.ids, steering_is_rate=c.action == "actuator_dynamic",
-                wheelbase=c.wheelbase or 0.6 * length, max_steering=c.max_steering,
-                max_steering_rate=c.max_steering_rate, accel=float(ego_type.get("accel", 2.6)),
-                decel=float(ego_type.get("decel", 4.5)), max_speed=float(ego_type.get("maxSpeed", 55.55)),
-                length=length, step_length=core.built.step_length)
-            self.pending = np.zeros((n, 3))
-        else:
-            self.controller = LaneController(self.sim, self.ids, c.slow_down_delta,
-                                             max(c.lane_change_duration, core.dt))
-            self.pending = np.zeros(n, np.int64)
+        self.controller = make_controller(self.sim, self.ids, c, core.built, core.dt)
+        self.pending = np.zeros((n, 3)) if self.dynamic else np.zeros(n, np.int64)
         self.controller.ids = self.ids  # the controller follows the slots' vehicles
         self.own_modes = (0, 0) if self.dynamic else c.sumo_modes
         self.last_events: dict[str, list[str]] = {}
