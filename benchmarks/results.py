@@ -55,7 +55,7 @@ def marl_drive(*args) -> list[str]:
 def train_command(name: str, frames: int) -> list[str]:
     algo, scenario = name.split("-", 1)
     return marl_drive("train", f"algo={algo}", f"scenario={scenario}", f"collector.total_frames={frames}",
-                      f"run_dir={RUNS_DIR / name}", *RECIPE)
+                      f"run_dir={(RUNS_DIR / name).relative_to(ROOT)}", *RECIPE)
 
 
 def logged(run: Path, key: str, frames: int | None = None) -> float | None:
@@ -68,6 +68,24 @@ def logged(run: Path, key: str, frames: int | None = None) -> float | None:
     if frames is not None:
         rows = [r for r in rows if r[0] <= frames]
     return rows[-1][1] if rows else None
+
+
+def training_seconds(run: Path, frames: int) -> float | None:
+    """The run's own clock (`elapsed_s`) up to `frames`, summed over resumed segments
+    (a resumed run's clock starts again from zero)."""
+    files = sorted(run.glob("csv/**/elapsed_s.csv"))
+    if not files:
+        return None
+    with open(files[0]) as f:
+        rows = [(float(r[0]), float(r[-1])) for r in csv.reader(f) if r]
+    total, last = 0.0, 0.0
+    for frame, t in rows:
+        if frame > frames:
+            break
+        if t < last:  # a new segment
+            total += last
+        last = t
+    return total + last
 
 
 def train_one(name: str, frames: int) -> dict:
@@ -86,7 +104,8 @@ def train_one(name: str, frames: int) -> dict:
         rc = subprocess.call(cmd, stdout=log, stderr=subprocess.STDOUT, cwd=ROOT)
     if rc != 0:
         raise SystemExit(f"{name}: training failed (exit {rc}); see {run / 'train.log'}")
-    info = {"run": name, "frames": int(logged(run, "frames") or 0), "wall_s": logged(run, "elapsed_s"),
+    done_frames = int(logged(run, "frames") or 0)
+    info = {"run": name, "frames": done_frames, "wall_s": training_seconds(run, done_frames),
             "process_s": time.perf_counter() - t0, "command": " ".join(cmd[2:])}
     done.write_text(json.dumps(info, indent=2))
     print(f"{name}: {info['frames']} frames in {info['wall_s']:.0f} s", flush=True)
@@ -116,15 +135,17 @@ def ship(args) -> None:
         state = load_checkpoint(run)  # the latest complete checkpoint
         frames = int(state["counters"]["frames"])
         slim = {k: state[k] for k in ("networks", "config", "algo", "counters", "format")}
-        slim["config"]["run_dir"] = None
-        # wall time: the run's own clock at the checkpoint (a resumed run's clock restarts)
-        slim["train"] = {"run": name, "frames": frames, "wall_s": logged(run, "elapsed_s", frames),
+        slim["config"]["run_dir"] = slim["config"]["resume"] = None  # this machine's paths
+        slim["train"] = {"run": name, "frames": frames, "wall_s": training_seconds(run, frames),
                          "command": " ".join(train_command(name, frames)[2:])}
         torch.save(slim, folder / f"{name}.pt")
         print(f"{name}: {folder / f'{name}.pt'} ({(folder / f'{name}.pt').stat().st_size / 1e3:.0f} kB)")
 
 
-def evaluate(args: list[str], out: Path) -> dict:
+def evaluate(args: list[str], out: Path, newer_than: Path | None = None) -> dict:
+    """`marl-drive eval` into `out`; an existing `out` newer than `newer_than` is reused."""
+    if out.is_file() and (newer_than is None or out.stat().st_mtime > newer_than.stat().st_mtime):
+        return json.loads(out.read_text())
     subprocess.run(marl_drive("eval", *args, *EVAL, f"out={out}"), check=True, cwd=ROOT,
                    stdout=subprocess.DEVNULL)
     return json.loads(out.read_text())
@@ -161,7 +182,7 @@ def table(args) -> None:
             if not ckpt.is_file():
                 lines.append(f"| {algo.upper()} | not trained | | | | |")
                 continue
-            s = evaluate([f"checkpoint={ckpt}"], evals / f"{algo}-{scenario}.json")
+            s = evaluate([f"checkpoint={ckpt.relative_to(ROOT)}"], evals / f"{algo}-{scenario}.json", newer_than=ckpt)
             import torch
 
             info = torch.load(ckpt, map_location="cpu", weights_only=False)["train"]
