@@ -102,7 +102,8 @@ class Bubble:
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "zone", Zone.parse(self.zone))
-        object.__setattr__(self, "airlock", _number(self.airlock, "airlock", positive=True))
+        # > 0: vehicles are taken as they cross the airlock, so it must be wider than a step's travel
+        object.__setattr__(self, "airlock", _number(self.airlock, "airlock", positive=True, allow_zero=False))
         object.__setattr__(self, "capacity", _count(self.capacity, "capacity"))
         if self.vtypes is not None:
             vtypes = (self.vtypes,) if isinstance(self.vtypes, str) else self.vtypes

@@ -467,7 +467,7 @@ def run_episodes(env, policy, episodes: int, *, seed: int, video_path: Path | No
     can_render = video_path is not None and callable(getattr(env.core, "render", None))
     if video_path is not None and not can_render:
         video_note = "no video: this environment cannot render"
-    ev = {name: EVENTS.index(name) for name in ("reached_goal", "collision", "off_road", "lost")}
+    ev = {name: EVENTS.index(name) for name in ("reached_goal", "collision", "off_road", "lost", "reached_max_steps")}
     goal, has_goal = env.core.goal_progress.tolist(), env.core.has_goal.tolist()
     with torch.no_grad(), set_interaction_type(ExplorationType.DETERMINISTIC):
         for episode in range(episodes):
@@ -496,7 +496,7 @@ def run_episodes(env, policy, episodes: int, *, seed: int, video_path: Path | No
             social = env.core.social_stats() if callable(getattr(env.core, "social_stats", None)) else {}
             results.append({"episode": episode, "steps": steps, **_social_counts(social), "agents": [
                 {"agent": f"ego_{i}", "return": float(info.get("episode_return")[i]),
-                 "success": bool(flags[i, 0]) if has_goal[i] else not bool(flags[i, 1:].any()),
+                 "success": bool(flags[i, 0]) if has_goal[i] else bool(flags[i, 4]) and not bool(flags[i, 1:4].any()),
                  "collision": bool(flags[i, 1]), "off_road": bool(flags[i, 2]),
                  "mean_speed": float(speed_sum[i] / max(float(live_steps[i]), 1.0)),
                  "route_progress": float(info.get("route_progress")[i]),
