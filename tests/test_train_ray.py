@@ -126,6 +126,14 @@ def test_dqn_replay_buffer_on_ray_and_a_killed_actor_is_replaced(tmp_path, clust
     assert float(restarts[-1].split(",")[1]) >= 1
 
 
+def test_a_run_that_fails_before_collecting_leaves_ray(tmp_path, cluster):
+    cfg = fast_config(tmp_path, "dqn", "env.n_agents=2", *on_ray(cluster), "buffer.backend=ray",
+                      f"resume={tmp_path / 'missing.pt'}")
+    with pytest.raises(FileNotFoundError):
+        train_from_config(cfg)  # the buffer actor connected to Ray, then the resume failed
+    assert not ray.is_initialized()
+
+
 def test_bad_ray_settings_are_errors_before_any_simulation(tmp_path):
     with pytest.raises(ConfigError, match="collector.backend='slurm'"):
         compose(["collector.backend=slurm"])

@@ -22,7 +22,11 @@ def train_from_config(cfg: DictConfig) -> dict:
     """Run the algorithm `cfg.algo.name` selects; returns its final metrics and run folder."""
     import importlib
 
-    return importlib.import_module(f"marl_drive.train.{cfg.algo.name}").main(cfg)
+    try:
+        return importlib.import_module(f"marl_drive.train.{cfg.algo.name}").main(cfg)
+    finally:  # a run that failed before its collector existed must not leave a Ray it started
+        if "marl_drive.train.ray_backend" in sys.modules:
+            sys.modules["marl_drive.train.ray_backend"].disconnect()
 
 
 def train(argv=(), algo: str | None = None) -> int:
