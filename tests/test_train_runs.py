@@ -81,7 +81,8 @@ def test_resumed_run_continues_its_wandb_run(tmp_path):
     assert (run / "wandb_run_id").read_text().strip() == run_id
     offline = sorted((run / "wandb").glob("offline-run-*"))
     assert len(offline) == 2, offline  # a folder per session, one run id: `wandb sync` uploads both to that run
-    assert {p.name.rsplit("-", 1)[1] for p in offline} == {run_id}
+    # offline-run-<time>-<id>, with a "-1" after it when both sessions started in the same second
+    assert {p.name.split("-")[3] for p in offline} == {run_id}
     # a fresh run in the same folder is a new wandb run
     train_from_config(fast_config(tmp_path, "ppo", *wandb_on))
     assert (run / "wandb_run_id").read_text().strip() != run_id
