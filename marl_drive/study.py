@@ -299,42 +299,37 @@ def write_report(cfg: ScalingConfig, root: Path) -> Path:
                   "Cost per agent-step vs N")
         line_plot("final_success.png", "success", "eval success rate", "Final success vs N")
 
-        fig, axes = plt.subplots(1, len(modes), figsize=(5 * len(modes), 3.5), squeeze=False)
-        for ax, s in zip(axes[0], modes):
-            for n in sorted(n for n, ss in table if ss == s):
-                for k, r in enumerate(x for x in results if x["n_agents"] == n and x["share_params"] == s):
-                    pts = [(c["frames"], c["episode_return"]) for c in r["curve"] if "episode_return" in c]
-                    if pts:
-                        ax.plot(*zip(*pts), color=f"C{sorted({x['n_agents'] for x in results}).index(n)}",
-                                alpha=0.8, label=f"N={n}" if k == 0 else None)
-            ax.set_xlabel("frames")
-            ax.set_ylabel("training episode return")
-            ax.set_title(f"Learning curves ({label(s)})")
-            if ax.get_legend_handles_labels()[1]:
-                ax.legend()
-        fig.tight_layout()
-        fig.savefig(root / "learning_curves.png", dpi=100)
-        plt.close(fig)
-        plots["Learning curves per N"] = "learning_curves.png"
-
-        fig, axes = plt.subplots(1, len(modes), figsize=(5 * len(modes), 3.5), squeeze=False)
         all_n = sorted({x["n_agents"] for x in results})
-        for ax, s in zip(axes[0], modes):
-            for n in all_n:
-                for k, r in enumerate(x for x in results if x["n_agents"] == n and x["share_params"] == s):
-                    pts = [(c["frames"], c["success"]) for c in r.get("eval_curve", [])]
-                    if pts:
-                        ax.plot(*zip(*pts), marker="o", color=f"C{all_n.index(n)}", alpha=0.8,
-                                label=f"N={n}" if k == 0 else None)
-            ax.set_xlabel("frames")
-            ax.set_ylabel("eval success rate")
-            ax.set_ylim(-0.05, 1.05)
-            ax.set_title(f"Evaluated checkpoints ({label(s)})")
-            if ax.get_legend_handles_labels()[1]:
-                ax.legend()
-        fig.tight_layout()
-        fig.savefig(root / "eval_curves.png", dpi=100)
-        plt.close(fig)
+
+        def curve_plot(file, title, ylabel, points, **style):
+            """One panel per parameter mode, a line per cell coloured by N; `points(cell)`
+            gives its (frames, value) pairs."""
+            fig, axes = plt.subplots(1, len(modes), figsize=(5 * len(modes), 3.5), squeeze=False)
+            ylim = style.pop("ylim", None)
+            for ax, s in zip(axes[0], modes):
+                for n in all_n:
+                    for k, r in enumerate(x for x in results if x["n_agents"] == n and x["share_params"] == s):
+                        pts = points(r)
+                        if pts:
+                            ax.plot(*zip(*pts), color=f"C{all_n.index(n)}", alpha=0.8,
+                                    label=f"N={n}" if k == 0 else None, **style)
+                ax.set_xlabel("frames")
+                ax.set_ylabel(ylabel)
+                if ylim:
+                    ax.set_ylim(*ylim)
+                ax.set_title(f"{title} ({label(s)})")
+                if ax.get_legend_handles_labels()[1]:
+                    ax.legend()
+            fig.tight_layout()
+            fig.savefig(root / file, dpi=100)
+            plt.close(fig)
+
+        curve_plot("learning_curves.png", "Learning curves", "training episode return",
+                   lambda r: [(c["frames"], c["episode_return"]) for c in r["curve"] if "episode_return" in c])
+        plots["Learning curves per N"] = "learning_curves.png"
+        curve_plot("eval_curves.png", "Evaluated checkpoints", "eval success rate",
+                   lambda r: [(c["frames"], c["success"]) for c in r.get("eval_curve", [])],
+                   marker="o", ylim=(-0.05, 1.05))
         plots["Evaluation success by frames per N"] = "eval_curves.png"
 
     lines = [f"# Scaling study `{cfg.name}`", "",
