@@ -58,6 +58,17 @@ def collector_pids() -> list[int]:
     return pids
 
 
+def actors_gone(timeout: float = 60.0) -> bool:
+    """Whether the collection actors' processes exit within `timeout` seconds: `ray.kill` only
+    asks the actor's node to stop it, and on a loaded machine its process lingers a while."""
+    deadline = time.monotonic() + timeout
+    while collector_pids():
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.2)
+    return True
+
+
 def test_ppo_trains_through_a_ray_cluster(tmp_path, cluster):
     cfg = fast_config(tmp_path, "ppo", "env.n_agents=2", *on_ray(cluster))
     result = train_from_config(cfg)
@@ -65,7 +76,7 @@ def test_ppo_trains_through_a_ray_cluster(tmp_path, cluster):
     assert result["counters"].worker_restarts == 0
     assert_parameters_moved(Path(result["run_dir"]))
     assert not ray.is_initialized(), "the run should leave the cluster it joined"
-    assert not collector_pids(), "the run should stop its actors"
+    assert actors_gone(), f"the run should stop its actors, still running: {collector_pids()}"
 
 
 @pytest.mark.parametrize("backend", ["ray", "local"])
