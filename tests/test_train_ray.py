@@ -145,6 +145,25 @@ def test_a_run_that_fails_before_collecting_leaves_ray(tmp_path, cluster):
     assert not ray.is_initialized()
 
 
+def test_each_actor_can_step_several_envs(tmp_path, cluster):
+    cfg = fast_config(tmp_path, "ppo", "env.n_agents=2", *on_ray(cluster), "collector.workers=1",
+                      "ray.envs_per_worker=2", "collector.frames_per_batch=32", "collector.total_frames=64")
+    result = train_from_config(cfg)
+    assert result["counters"].frames == 64 and result["counters"].worker_restarts == 0
+    assert_parameters_moved(Path(result["run_dir"]))
+    assert actors_gone()
+
+
+def test_more_actors_than_the_cluster_has_room_for_is_an_error(tmp_path, cluster):
+    # two one-CPU nodes, three one-CPU actors: Ray would queue the third for ever
+    cfg = fast_config(tmp_path, "ppo", "env.n_agents=2", *on_ray(cluster), "collector.workers=3",
+                      "collector.frames_per_batch=48", "ray.start_timeout_s=2")
+    with pytest.raises(ConfigError, match=r"cluster has 2 CPUs in all.*actors need 3 CPUs.*collector.workers=3"):
+        train_from_config(cfg)
+    assert not ray.is_initialized()
+    assert not collector_pids(), "no actor should have been started"
+
+
 def test_bad_ray_settings_are_errors_before_any_simulation(tmp_path):
     with pytest.raises(ConfigError, match="collector.backend='slurm'"):
         compose(["collector.backend=slurm"])
@@ -153,6 +172,8 @@ def test_bad_ray_settings_are_errors_before_any_simulation(tmp_path):
     with pytest.raises(ConfigError, match="multiple of collector.workers x ray.envs_per_worker"):
         compose(["collector.backend=ray", "collector.workers=2", "ray.envs_per_worker=3",
                  "collector.frames_per_batch=32"])
+    with pytest.raises(ConfigError, match="ray.start_timeout_s=0"):
+        compose(["collector.backend=ray", "ray.start_timeout_s=0"])
 
 
 def test_ray_missing_is_a_clear_error(monkeypatch):

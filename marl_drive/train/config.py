@@ -69,6 +69,7 @@ class RayConfig:
     num_gpus_per_worker: float = 0.0
     envs_per_worker: int = 1  # > 1: each actor steps that many env processes (one SUMO each)
     log_to_driver: bool = False  # print the actors' stdout/stderr in this process
+    start_timeout_s: Optional[float] = 120.0  # cluster too small for the actors that long: an error (null: wait)
 
 
 @dataclass
@@ -260,6 +261,9 @@ def check(cfg: DictConfig) -> None:
     if r.num_cpus_per_worker < 0 or r.num_gpus_per_worker < 0:
         raise ConfigError(f"ray.num_cpus_per_worker={r.num_cpus_per_worker}, ray.num_gpus_per_worker="
                           f"{r.num_gpus_per_worker}: must not be negative")
+    if r.start_timeout_s is not None and r.start_timeout_s <= 0:
+        raise ConfigError(f"ray.start_timeout_s={r.start_timeout_s}: must be positive, or null to wait "
+                          "until the cluster has room")
     if c.backend == "ray" and c.frames_per_batch % (c.workers * r.envs_per_worker):
         raise ConfigError(f"collector.frames_per_batch={c.frames_per_batch} must be a multiple of collector.workers x "
                           f"ray.envs_per_worker = {c.workers * r.envs_per_worker}")

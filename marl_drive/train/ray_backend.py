@@ -71,9 +71,43 @@ def ray_collector(cfg: DictConfig, factories: list, policy, *, frames: int, rand
                "weight_updater": _object_store_weights(),
                "collector_class": MultiSyncCollector if r.envs_per_worker > 1 else Collector,
                "collector_kwargs": {"auto_register_policy_transforms": False}}
+    wait_for_room(cfg)
     return Collector(factories, policy, backend="ray", num_collectors=c.workers, sync=True,
                      backend_options=options, frames_per_batch=c.frames_per_batch, total_frames=frames,
                      init_random_frames=random_frames)
+
+
+def wait_for_room(cfg: DictConfig) -> None:
+    """Check that the cluster's nodes, all together, have the CPUs and GPUs that the actors
+    ask for; if not, wait up to `ray.start_timeout_s` for nodes to join, then raise a
+    ConfigError saying what is needed and what is there. (Ray itself would queue an actor
+    that fits nowhere, and the run would wait for ever without a word.) Resources that other
+    jobs hold are not counted against the cluster: those actors just wait their turn."""
+    import time
+
+    import ray
+
+    r, c = cfg.ray, cfg.collector
+    buffer_cpus = cfg.buffer.num_cpus if cfg.buffer.backend == "ray" else 0.0
+    need = {"CPU": c.workers * r.num_cpus_per_worker + buffer_cpus, "GPU": c.workers * r.num_gpus_per_worker}
+    deadline = None if r.start_timeout_s is None else time.monotonic() + r.start_timeout_s
+    while True:
+        have = ray.cluster_resources()
+        short = {k: v for k, v in need.items() if v > have.get(k, 0.0) + 1e-9}
+        if not short:
+            return
+        if deadline is not None and time.monotonic() > deadline:
+            break
+        time.sleep(1.0)
+    wanted = ", ".join(f"{need[k]:g} {k}s" for k in short)
+    raise ConfigError(
+        f"the Ray cluster has {', '.join(f'{have.get(k, 0.0):g} {k}s' for k in short)} in all, and the "
+        f"collection actors need {wanted} (collector.workers={c.workers} x ray.num_cpus_per_worker="
+        f"{r.num_cpus_per_worker:g} CPUs, ray.num_gpus_per_worker={r.num_gpus_per_worker:g} GPUs"
+        + (f", plus buffer.num_cpus={buffer_cpus:g}" if buffer_cpus else "")
+        + f"); no node joined within ray.start_timeout_s={r.start_timeout_s:g} s. Lower collector.workers or "
+        "the per-worker resources, add nodes (`ray start --address=HEAD_IP:PORT`), or set "
+        "ray.start_timeout_s=null to wait for them")
 
 
 def _object_store_weights():
