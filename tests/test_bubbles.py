@@ -118,6 +118,34 @@ def test_vehicles_inside_are_driven_by_the_bubble_agent(make, braking_agent):
     assert braking_agent.calls and max(braking_agent.calls) >= 2  # one batched call for several vehicles
 
 
+def test_routes_of_captured_vehicles_are_forgotten_between_episodes_past_a_limit(make, monkeypatch):
+    from marl_drive.envs.core import social
+
+    env = make("loop", seed=0, bubbles=[BUBBLE])
+    fleet = env.core.social
+
+    def run_until_captured():
+        obs, _ = env.reset(seed=0)
+        policy = keep_lane(env)
+        for _ in range(300):
+            obs, *_ = env.step(policy(obs))
+            if env.social_stats()["driven"] >= 1:
+                return
+        pytest.fail("the bubble drove nothing in 300 steps")
+
+    run_until_captured()
+    routes = len(fleet.library)
+    assert routes > fleet.n_placed_routes  # the captured vehicles' routes were added
+    env.reset(seed=1)
+    assert len(fleet.library) == routes, "under the limit the routes are kept"
+    monkeypatch.setattr(social, "MAX_CAPTURED_ROUTES", 0)
+    env.reset(seed=1)
+    assert len(fleet.library) == fleet.n_placed_routes
+    run_until_captured()  # captured again, with rows added afresh
+    driven = fleet.state == social.DRIVEN
+    assert driven.any() and (fleet.path_of[driven] < len(fleet.library)).all()
+
+
 def test_capacity_and_vehicle_types_limit_what_a_bubble_takes(make):
     big = {"zone": {"polygon": [[40, -90], [160, -90], [160, 90], [40, 90]]}, "airlock": 20.0,
            "agent": "keep_lane-v0", "capacity": 2, "vtypes": ["van"]}

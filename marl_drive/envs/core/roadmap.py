@@ -190,8 +190,10 @@ def _scaled_arclength(shape, length: float) -> np.ndarray:
 
 class RouteLibrary:
     """Route paths of the vehicles social agents drive, added as routes are met (a captured
-    vehicle's route is known only when it reaches a bubble). Rows never move; the padded
-    arrays are rebuilt when a new route is added, which happens once per distinct route."""
+    vehicle's route is known only when it reaches a bubble). Rows never move while they are
+    in use; the padded arrays are rebuilt when a new route is added, which happens once per
+    distinct route. `forget_after(k)` drops every row from k on (between episodes, so that a
+    network where every vehicle has a route of its own does not grow the library for ever)."""
 
     def __init__(self, roadmap: RoadMap, spacing: float):
         self.map, self.spacing = roadmap, spacing
@@ -214,6 +216,18 @@ class RouteLibrary:
                 self._parts.append(self.map.route_paths([route], self.spacing))
             self._stack()
         return [self.row[r] for r in routes]
+
+    def __len__(self) -> int:
+        return len(self._parts)
+
+    def forget_after(self, k: int) -> None:
+        """Keep rows 0..k-1 (unchanged) and drop the rest."""
+        if k >= len(self._parts):
+            return
+        self._parts = self._parts[:k]
+        self.row = {route: r for route, r in self.row.items() if r < k}
+        if self._parts:
+            self._stack()
 
     def _stack(self) -> None:
         parts = self._parts

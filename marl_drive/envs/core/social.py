@@ -33,6 +33,7 @@ if TYPE_CHECKING:
 FREE, OBSERVED, DRIVEN = 0, 1, 2  # slot states: empty, in an airlock (SUMO drives), driven by a zoo agent
 SOCIAL_PREFIX = "social_"  # ids of the vehicles placed for social agents
 _PROJECTION_WINDOW = 20
+MAX_CAPTURED_ROUTES = 256  # distinct routes of captured vehicles kept across episodes
 OUTCOMES = ("collision", "off_road", "reached_goal", "lost")
 _OUTCOME_EVENTS = [EVENTS.index(name) for name in OUTCOMES]
 
@@ -97,6 +98,7 @@ class SocialFleet:
         self.library = RouteLibrary(core.map, c.waypoint_spacing)
         self.placed = [(f"{SOCIAL_PREFIX}{i}", m) for i, m in enumerate(core.built.social_missions)]
         self.placed_rows = self.library.rows([m.route for _, m in self.placed])
+        self.n_placed_routes = len(self.library)  # rows of the placed routes come first
         self.placed_slots = np.concatenate([np.arange(*blk) for blk in self.block[nb:]] or [np.zeros(0, np.int64)])
         self.ids: list = [None] * n
         self.state = np.zeros(n, np.int8)
@@ -137,6 +139,9 @@ class SocialFleet:
         self.cooldown.clear()
         self.last_events = {}
         self.stats = self._zero_stats()
+        if len(self.library) > self.n_placed_routes + MAX_CAPTURED_ROUTES:
+            self.library.forget_after(self.n_placed_routes)  # no captured vehicle uses a row now
+            self._routes.clear()
         for k, agent in enumerate(self.agents):
             agent.reset(None if seed is None else (int(seed) + 7919 * (k + 1)) % (2**31 - 1))
         for s, (vid, m) in zip(self.placed_slots.tolist(), self.placed):
