@@ -309,26 +309,5 @@ class DrivingCore:
         return present
 
     def _observe(self, table: VehicleTable, events: np.ndarray) -> dict:
-        c = self.config
-        out = {}
-        for kind in c.observations:
-            if kind == "ego":
-                out["ego"] = obs_lib.ego_features(self.ego)
-            elif kind == "neighbors":
-                f, m = obs_lib.neighbor_features(self.ego, self._live, table, c.neighbors, c.neighbor_radius)
-                out["neighbors"] = {"features": f, "mask": m}
-            elif kind == "waypoints":
-                f, m = obs_lib.waypoint_features(self.paths, self.ego, self._live, c.waypoints)
-                out["waypoints"] = {"features": f, "mask": m}
-            elif kind == "events":
-                out["events"] = events.astype(np.int8)
-            elif kind == "occupancy_grid" or kind == "drivable_area":
-                if "occupancy_grid" not in out:
-                    out["occupancy_grid"], out["drivable_area"] = obs_lib.grid_features(
-                        self.raster, self.ego, self._live, table, c.occupancy_size, c.occupancy_resolution)
-            elif kind == "top_down_rgb":
-                out["top_down_rgb"] = obs_lib.top_down_rgb(self.raster, self.paths, self.ego, self._live, table,
-                                                           c.rgb_size, c.rgb_resolution)
-        for kind in set(out) - set(c.observations):  # grids come in pairs
-            del out[kind]
-        return out
+        return obs_lib.observe(self.config.observations, self.config, self.ego, self._live, table, events,
+                               self.paths, self.raster)

@@ -140,3 +140,32 @@ def top_down_rgb(raster, paths: RoutePaths, ego: EgoState, live: np.ndarray, tab
                          live, table.z, table.u, table.length, table.width, is_ego, paths.points,
                          paths.n_points, paths.spacing, ego.tracks, ego.progress, path_of, resolution, img)
     return img
+
+
+def observe(kinds, config, ego: EgoState, live: np.ndarray, table, events: np.ndarray, paths,
+            raster, path_of: np.ndarray | None = None) -> dict:
+    """Every observation in `kinds` for the slots of `ego` (the egos, or the vehicles social
+    agents drive): `config` gives the sizes (an EnvConfig), `paths` the route paths with
+    `path_of` the row of each slot's route (default: row a for slot a)."""
+    c, out = config, {}
+    for kind in kinds:
+        if kind == "ego":
+            out["ego"] = ego_features(ego)
+        elif kind == "neighbors":
+            f, m = neighbor_features(ego, live, table, c.neighbors, c.neighbor_radius)
+            out["neighbors"] = {"features": f, "mask": m}
+        elif kind == "waypoints":
+            f, m = waypoint_features(paths, ego, live, c.waypoints, path_of)
+            out["waypoints"] = {"features": f, "mask": m}
+        elif kind == "events":
+            out["events"] = events.astype(np.int8)
+        elif kind in ("occupancy_grid", "drivable_area"):
+            if "occupancy_grid" not in out:  # one pass makes both
+                out["occupancy_grid"], out["drivable_area"] = grid_features(
+                    raster, ego, live, table, c.occupancy_size, c.occupancy_resolution)
+        elif kind == "top_down_rgb":
+            out["top_down_rgb"] = top_down_rgb(raster, paths, ego, live, table, c.rgb_size, c.rgb_resolution,
+                                               path_of)
+    for kind in set(out) - set(kinds):  # the grid asked for without its pair
+        del out[kind]
+    return out

@@ -471,28 +471,8 @@ class SocialFleet:
             self.pending[slots] = actions
 
     def _observe(self, table: VehicleTable, live: np.ndarray, ev: np.ndarray) -> dict:
-        c, e, out = self.config, self.ego, {}
-        for kind in self.kinds:
-            if kind == "ego":
-                out["ego"] = obs_lib.ego_features(e)
-            elif kind == "neighbors":
-                f, m = obs_lib.neighbor_features(e, live, table, c.neighbors, c.neighbor_radius)
-                out["neighbors"] = {"features": f, "mask": m}
-            elif kind == "waypoints":
-                f, m = obs_lib.waypoint_features(self.library, e, live, c.waypoints, self.path_of)
-                out["waypoints"] = {"features": f, "mask": m}
-            elif kind == "events":
-                out["events"] = ev.astype(np.int8)
-            elif kind in ("occupancy_grid", "drivable_area"):
-                if "occupancy_grid" not in out:
-                    out["occupancy_grid"], out["drivable_area"] = obs_lib.grid_features(
-                        self.core.raster, e, live, table, c.occupancy_size, c.occupancy_resolution)
-            elif kind == "top_down_rgb":
-                out["top_down_rgb"] = obs_lib.top_down_rgb(self.core.raster, self.library, e, live, table,
-                                                           c.rgb_size, c.rgb_resolution, self.path_of)
-        for kind in set(out) - set(self.kinds):
-            del out[kind]
-        return out
+        return obs_lib.observe(self.kinds, self.config, self.ego, live, table, ev, self.library, self.core.raster,
+                               self.path_of)
 
     # -- reporting -------------------------------------------------------------------
     def vehicles(self) -> dict[str, str]:
