@@ -126,3 +126,30 @@ def test_a_sigkilled_worker_is_replaced_and_the_run_reaches_its_budget(tmp_path)
     restarts = (run / "csv" / "scalars" / "worker_restarts.csv").read_text().splitlines()
     assert restarts[0].endswith(",0.0") and restarts[-1].endswith(",1.0")
     assert victim not in worker_pids(proc.pid)
+
+
+def test_ctrl_c_while_collecting_saves_the_iterations_done(tmp_path):
+    """No periodic checkpoint is due (checkpoint_every=1000); Ctrl-C (SIGINT) during the
+    second batch's collection saves iteration 1 before the run stops, and resume goes on."""
+    run, fpb = tmp_path / "run", 400  # a batch collects for about a second, its update takes ~10 ms
+    proc = ppo(run, "checkpoint_every=1000", f"collector.frames_per_batch={fpb}", f"collector.total_frames={fpb * 3}",
+               "algo.minibatch_size=400")
+    frames_log = run / "csv" / "scalars" / "frames.csv"
+    deadline = time.monotonic() + 120
+    while not (frames_log.is_file() and frames_log.read_text().strip()):  # iteration 1 is logged
+        assert proc.poll() is None, proc.communicate()[1][-2000:]
+        assert time.monotonic() < deadline, "no iteration within 120 s"
+        time.sleep(0.01)
+    time.sleep(0.3)  # into the second batch's collection
+    proc.send_signal(signal.SIGINT)
+    out, err = proc.communicate(timeout=60)
+    assert proc.returncode != 0 and "KeyboardInterrupt" in err, err[-2000:]
+    assert "iterations up to 1 are saved" in err, err[-2000:]
+    saved = load_checkpoint(run)
+    assert saved["counters"]["iterations"] == 1 and saved["counters"]["frames"] == fpb
+
+    resumed = ppo(run, "checkpoint_every=1000", f"collector.frames_per_batch={fpb}",
+                  f"collector.total_frames={fpb * 3}", "algo.minibatch_size=400", f"resume={run}")
+    out, err = resumed.communicate(timeout=180)
+    assert resumed.returncode == 0, err[-3000:]
+    assert load_checkpoint(run)["counters"]["frames"] == fpb * 3

@@ -47,6 +47,7 @@ class Run:
     def __init__(self, cfg: DictConfig, directory: Path, loggers: list, total_frames: int, initial_frames: int):
         self.cfg, self.dir, self.loggers = cfg, directory, loggers
         self.t0, self.frames0 = time.perf_counter(), initial_frames
+        self.saved_iteration: int | None = None  # the iteration of the last checkpoint written
         self.bar = None
         if cfg.logger.progress_bar:
             from tqdm import tqdm
@@ -312,7 +313,28 @@ def save_checkpoint(run: Run, state: dict, counters: Counters) -> Path:
     os.replace(latest_tmp, latest)
     for old in sorted(folder.glob("iter_*.pt"))[: -run.cfg.keep_checkpoints]:
         old.unlink()
+    run.saved_iteration = counters.iterations
     return path
+
+
+def batches(collector, run: Run, counters: Counters, state):
+    """The collector's batches. If collecting fails (a SUMO error in the learner's own env,
+    workers that keep dying, Ctrl-C), the iterations done since the last checkpoint are saved
+    first: the failure comes between iterations, so `state()` is whole, and `resume=<run>`
+    goes on from there."""
+    iterator = iter(collector)
+    while True:
+        try:
+            batch = next(iterator)
+        except StopIteration:
+            return
+        except BaseException as exc:
+            if counters.iterations and run.saved_iteration != counters.iterations:
+                path = save_checkpoint(run, state(), counters)
+                print(f"collection failed ({type(exc).__name__}); iterations up to {counters.iterations} are "
+                      f"saved in {path}; go on with resume={run.dir}", file=sys.stderr, flush=True)
+            raise
+        yield batch
 
 
 def find_checkpoint(path) -> Path:

@@ -48,7 +48,7 @@ def main(cfg: DictConfig) -> dict:
     run = common.start_run(cfg, counters.frames)
     metrics = {}
     try:
-        for batch in collector:
+        for batch in common.batches(collector, run, counters, checkpoint_state):
             counters.frames += batch.numel()
             counters.iterations += 1
             buffer.extend(batch.reshape(-1).exclude("collector"))
