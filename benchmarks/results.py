@@ -13,8 +13,9 @@ comes from) with `marl-drive eval`, so anyone can reproduce it without training:
 
 Training uses the recipe below: the default configs plus a larger collision / off-road
 penalty (-100 instead of -20), one collection worker per run so that two runs share a
-2-core machine. Wall time is the run's own `elapsed_s` (its last CSV row), measured while
-the machine ran other work too; `--frames` changes the budget of the runs it trains.
+2-core machine. Wall time is the run's own `elapsed_s` (its last CSV row), measured with
+two runs sharing the machine. Each run's budget is in FRAMES (40k where not named);
+`--frames` gives every run it trains another one.
 """
 from __future__ import annotations
 
@@ -34,7 +35,9 @@ RUNS_DIR = OUT / "runs"  # full run folders (gitignored); checkpoints/ holds the
 ALGOS = ("ppo", "dqn", "sac")
 SCENARIOS = ("merge", "loop", "intersection")
 BASELINES = ("sumo", "keep_lane", "random")
-FRAMES = 150_000  # env steps per run (x 4 egos = agent-steps)
+# env steps per run (x 4 egos = agent-steps): the budgets of the README's table
+FRAMES = {"ppo-merge": 150_000, "ppo-loop": 100_000, "ppo-intersection": 300_000, "sac-intersection": 200_000}
+DEFAULT_FRAMES = 40_000
 EVAL = ["episodes=5", "seeds=[0,1,2]", "video=false"]
 RECIPE = ["env.n_agents=4", "model.share_params=true", "seed=0", "logger.progress_bar=false",
           "++env.overrides.reward_weights={progress:1.0,collision:-100.0,off_road:-100.0,goal:20.0}"]
@@ -115,7 +118,7 @@ def train_one(name: str, frames: int) -> dict:
 def train(args) -> None:
     todo = names(args.runs)
     with ThreadPoolExecutor(args.parallel) as pool:
-        list(pool.map(lambda n: train_one(n, args.frames), todo))
+        list(pool.map(lambda n: train_one(n, args.frames or FRAMES.get(n, DEFAULT_FRAMES)), todo))
 
 
 def ship(args) -> None:
@@ -205,7 +208,8 @@ def main(argv=None) -> None:
         p = sub.add_parser(name)
         p.add_argument("runs", nargs="*", help="e.g. ppo-merge; default: every run")
         p.set_defaults(fn=fn)
-    sub.choices["train"].add_argument("--frames", type=int, default=FRAMES)
+    sub.choices["train"].add_argument("--frames", type=int, default=None,
+                                      help="budget of every run trained (default: the table's, see FRAMES)")
     sub.choices["train"].add_argument("--parallel", type=int, default=2)
     args = parser.parse_args(argv)
     os.environ.setdefault("PYTHONUNBUFFERED", "1")
