@@ -10,7 +10,8 @@ import torch
 from marl_drive.train import compose, train_from_config
 
 FAST = ["scenario=merge", "scenario.params.episode_steps=100", "model=small", "logger=csv",
-        "collector.frames_per_batch=16", "collector.total_frames=32", "checkpoint_every=1"]
+        "collector.frames_per_batch=16", "collector.total_frames=32", "checkpoint_every=1",
+        "collector.isolate=false"]  # collect in the test's process: no worker start-up per test
 ALGO_FAST = {
     "dqn": ["algo.warmup_frames=0", "algo.buffer_size=64", "algo.batch_size=8", "algo.updates_per_batch=2"],
     "ppo": ["algo.minibatch_size=8", "algo.epochs=2"],

@@ -105,12 +105,13 @@ def worker_pids(parent: int) -> list[int]:
     return sorted(pids)
 
 
-def test_a_sigkilled_worker_is_replaced_and_the_run_reaches_its_budget(tmp_path):
+@pytest.mark.parametrize("workers", [1, 2])  # 1: the default, a single worker process
+def test_a_sigkilled_worker_is_replaced_and_the_run_reaches_its_budget(tmp_path, workers):
     run, budget = tmp_path / "run", FPB * 24
-    proc = ppo(run, "collector.workers=2", f"collector.total_frames={budget}")
+    proc = ppo(run, f"collector.workers={workers}", f"collector.total_frames={budget}")
     folder = run / "checkpoints"
     deadline = time.monotonic() + 120
-    while not (folder / "iter_000002.pt").exists() or len(worker_pids(proc.pid)) < 2:
+    while not (folder / "iter_000002.pt").exists() or len(worker_pids(proc.pid)) < workers:
         assert proc.poll() is None, proc.communicate()[1][-2000:]
         assert time.monotonic() < deadline, "no two iterations within 120 s"
         time.sleep(0.02)
@@ -153,3 +154,34 @@ def test_ctrl_c_while_collecting_saves_the_iterations_done(tmp_path):
     out, err = resumed.communicate(timeout=180)
     assert resumed.returncode == 0, err[-3000:]
     assert load_checkpoint(run)["counters"]["frames"] == fpb * 3
+
+
+class NoisyKeepLane(torch.nn.Module):
+    """keep_lane for every ego, and a draw from the process' torch RNG recorded each step:
+    the noise a stochastic policy's sampling would use."""
+
+    def forward(self, mask):
+        return torch.zeros(mask.shape, dtype=torch.int64), torch.rand(())
+
+
+def test_workers_draw_their_exploration_noise_from_seeded_generators():
+    from tensordict.nn import TensorDictModule
+
+    from marl_drive.train import compose
+    from marl_drive.train.common import Counters, make_collector
+
+    def noise(*extra):
+        cfg = compose(["scenario=loop", "env.n_agents=2", "collector.frames_per_batch=16", "collector.total_frames=16",
+                       *extra])
+        policy = TensorDictModule(NoisyKeepLane(), in_keys=[("agents", "mask")],
+                                  out_keys=[("agents", "action"), "noise"])
+        collector = make_collector(cfg, policy, Counters())
+        try:
+            return next(iter(collector)).get("noise").reshape(cfg.collector.workers, -1)  # (worker, step)
+        finally:
+            collector.shutdown()
+
+    two = noise("collector.workers=2")
+    assert not torch.equal(two[0], two[1]), "each worker has a seed of its own"
+    assert torch.equal(noise("collector.workers=2"), two), "the same config draws the same noise"
+    assert torch.equal(noise(), noise()), "a single worker process too"

@@ -196,8 +196,9 @@ def spec_env(cfg: DictConfig):
 
 def make_collector(cfg: DictConfig, policy, counters: Counters, init_random_frames: int = 0):
     """Collection for the frames still to do, supervised (`workers.SupervisedCollector`): in
-    this process (collector.workers=1), in k worker processes, or in k Ray actors
-    (collector.backend=ray). Dead workers are replaced (counters.worker_restarts)."""
+    k worker processes (collector.workers=k), in k Ray actors (collector.backend=ray), or in
+    this process (one worker, collector.isolate=false). Dead workers are replaced
+    (counters.worker_restarts)."""
     from .workers import SupervisedCollector
 
     c = cfg.collector
@@ -215,6 +216,8 @@ def make_collector(cfg: DictConfig, policy, counters: Counters, init_random_fram
         # a resumed run, and each set of replacement workers, starts new episodes with seeds of its own
         offset = counters.iterations + 7919 * generation
         factories = [env_factory(cfg, w, seed_offset=offset) for w in range(c.workers)]
+        if not (c.backend == "local" and c.workers == 1 and not c.isolate):  # they run in worker processes
+            factories = [functools.partial(_seeding_worker, f, int(f.keywords["seed"])) for f in factories]
         frames = max(frames, c.frames_per_batch)
         if c.backend == "ray":
             from .ray_backend import ray_collector
@@ -242,16 +245,25 @@ def make_collector(cfg: DictConfig, policy, counters: Counters, init_random_fram
     return collector
 
 
+def _seeding_worker(factory, seed: int):
+    """In a collection worker: seed its torch RNG (the policy's action sampling) with its
+    env's seed, then build the env. A new process otherwise starts from a random seed, and
+    the same config would not give the same run twice."""
+    torch.manual_seed(seed)
+    return factory()
+
+
 def local_collector(cfg: DictConfig, factories: list, policy, *, frames: int, random_frames: int | None):
-    """TorchRL Collector on this machine: in this process for one worker, else a
-    MultiSyncCollector whose workers share the learner's weights without acknowledgements
-    (an acknowledgement from a dead worker would be waited for without end)."""
+    """TorchRL Collector on this machine: a MultiSyncCollector whose worker processes share
+    the learner's weights without acknowledgements (an acknowledgement from a dead worker
+    would be waited for without end); in this process for one worker with
+    collector.isolate=false."""
     from torchrl.collectors import Collector
     from torchrl.weight_update import SharedMemWeightSyncScheme
 
     common = dict(frames_per_batch=cfg.collector.frames_per_batch, total_frames=frames,
                   init_random_frames=random_frames, auto_register_policy_transforms=False)
-    if len(factories) == 1:
+    if len(factories) == 1 and not cfg.collector.isolate:
         return Collector(factories[0], policy, **common)
     scheme = SharedMemWeightSyncScheme(atomic=False, sync=False)
     return Collector(factories, policy, num_collectors=len(factories), sync=True,

@@ -55,7 +55,9 @@ class ModelConfig:
 class CollectorConfig:
     total_frames: int = 100_000  # env steps (each holds n_agents agent-steps)
     frames_per_batch: int = 1_000
-    workers: int = 1  # local: 1 collects in this process, k > 1 in k worker processes; ray: k actors
+    workers: int = 1  # local: k worker processes (one SUMO each); ray: k actors
+    isolate: bool = True  # local, 1 worker: in a worker process (a SUMO crash kills it, and it is
+    #                       replaced, not the learner); false: in the learner's own process
     backend: str = "local"  # local (this machine's processes) or ray (Ray actors, see `ray`)
     max_worker_restarts: int = 20  # dead collection workers replaced before the run gives up
 
