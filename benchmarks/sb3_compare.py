@@ -92,6 +92,7 @@ def make_config(args, run_dir: str | None = None):
         "scenario=custom", f"scenario.name={args.scenario}"]  # a .net.xml / .sumocfg path
     over = ["algo=ppo", *scenario, f"env.n_agents={args.agents}", "env.action=lane", "model.share_params=true",
             f"collector.total_frames={args.frames}", "collector.workers=1", f"seed={args.seed}", "logger=csv",
+            "collector.isolate=false",  # one process, like SB3's, so that CPU time covers collection
             "checkpoint_every=1000000"]
     if args.frames_per_batch:
         over.append(f"collector.frames_per_batch={args.frames_per_batch}")

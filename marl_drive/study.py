@@ -80,7 +80,9 @@ def training_overrides(cfg: ScalingConfig, cell: dict, run_dir: Path) -> list[st
             f"model.share_params={str(cell['share_params']).lower()}", f"seed={cell['seed']}",
             f"collector.total_frames={cfg.frames}", f"collector.frames_per_batch={fpb}",
             "logger=csv", f"run_dir={run_dir}", f"checkpoint_every={every}", "keep_checkpoints=1000",
-            *cfg.train_args]
+            # collection in the cell's own process, so that its peak RSS and CPU cover all of
+            # it; a crash loses only the cell, which runs in a subprocess of its own
+            "collector.isolate=false", *cfg.train_args]
 
 
 # -- one cell, in its own process --------------------------------------------------------------

@@ -142,8 +142,11 @@ def test_routes_of_captured_vehicles_are_forgotten_between_episodes_past_a_limit
     env.reset(seed=1)
     assert len(fleet.library) == fleet.n_placed_routes
     run_until_captured()  # captured again, with rows added afresh
-    driven = fleet.state == social.DRIVEN
-    assert driven.any() and (fleet.path_of[driven] < len(fleet.library)).all()
+    driven = np.flatnonzero(fleet.state == social.DRIVEN)
+    assert driven.size
+    for s in driven.tolist():  # each driven vehicle's row holds its own route
+        assert fleet.library.row[fleet.saved_route[s]] == fleet.path_of[s]
+        assert fleet.saved_route[s] == tuple(libsumo.vehicle.getRoute(fleet.ids[s]))
 
 
 def test_capacity_and_vehicle_types_limit_what_a_bubble_takes(make):

@@ -132,16 +132,17 @@ def test_a_sigkilled_worker_is_replaced_and_the_run_reaches_its_budget(tmp_path,
 def test_ctrl_c_while_collecting_saves_the_iterations_done(tmp_path):
     """No periodic checkpoint is due (checkpoint_every=1000); Ctrl-C (SIGINT) during the
     second batch's collection saves iteration 1 before the run stops, and resume goes on."""
-    run, fpb = tmp_path / "run", 400  # a batch collects for about a second, its update takes ~10 ms
-    proc = ppo(run, "checkpoint_every=1000", f"collector.frames_per_batch={fpb}", f"collector.total_frames={fpb * 3}",
-               "algo.minibatch_size=400")
+    run, fpb = tmp_path / "run", 2000  # a batch collects for seconds, its update takes ~0.1 s
+    args = ["checkpoint_every=1000", f"collector.frames_per_batch={fpb}", f"collector.total_frames={fpb * 2}",
+            "algo.minibatch_size=500"]
+    proc = ppo(run, *args)
     frames_log = run / "csv" / "scalars" / "frames.csv"
     deadline = time.monotonic() + 120
     while not (frames_log.is_file() and frames_log.read_text().strip()):  # iteration 1 is logged
         assert proc.poll() is None, proc.communicate()[1][-2000:]
         assert time.monotonic() < deadline, "no iteration within 120 s"
         time.sleep(0.01)
-    time.sleep(0.3)  # into the second batch's collection
+    time.sleep(0.5)  # into the second batch's collection
     proc.send_signal(signal.SIGINT)
     out, err = proc.communicate(timeout=60)
     assert proc.returncode != 0 and "KeyboardInterrupt" in err, err[-2000:]
@@ -149,11 +150,10 @@ def test_ctrl_c_while_collecting_saves_the_iterations_done(tmp_path):
     saved = load_checkpoint(run)
     assert saved["counters"]["iterations"] == 1 and saved["counters"]["frames"] == fpb
 
-    resumed = ppo(run, "checkpoint_every=1000", f"collector.frames_per_batch={fpb}",
-                  f"collector.total_frames={fpb * 3}", "algo.minibatch_size=400", f"resume={run}")
+    resumed = ppo(run, *args, f"resume={run}")
     out, err = resumed.communicate(timeout=180)
     assert resumed.returncode == 0, err[-3000:]
-    assert load_checkpoint(run)["counters"]["frames"] == fpb * 3
+    assert load_checkpoint(run)["counters"]["frames"] == fpb * 2
 
 
 class NoisyKeepLane(torch.nn.Module):
@@ -185,3 +185,36 @@ def test_workers_draw_their_exploration_noise_from_seeded_generators():
     assert not torch.equal(two[0], two[1]), "each worker has a seed of its own"
     assert torch.equal(noise("collector.workers=2"), two), "the same config draws the same noise"
     assert torch.equal(noise(), noise()), "a single worker process too"
+
+
+def test_only_failures_from_outside_the_learner_save_and_never_over_the_resumed_checkpoint(tmp_path):
+    """`common.batches` over plain iterables that fail after some batches: a learner-side
+    error (a ValueError, e.g. NaN logits) saves nothing; Ctrl-C before the first batch of a
+    resumed run leaves its checkpoint alone; Ctrl-C after a new iteration saves that one."""
+    from marl_drive.train import compose
+    from marl_drive.train.common import Counters, batches, start_run
+
+    cfg = compose(["scenario=loop", "logger=csv", f"run_dir={tmp_path / 'run'}"])
+    folder = tmp_path / "run" / "checkpoints"
+
+    def failing(n_batches: int, error: BaseException):
+        yield from range(n_batches)
+        raise error
+
+    def consume(counters, n_batches, error):
+        run = start_run(cfg)
+        try:
+            for _ in batches(failing(n_batches, error), run, counters, lambda: {"networks": {}}):
+                counters.iterations += 1
+        finally:
+            run.close()
+
+    with pytest.raises(ValueError):
+        consume(Counters(), 1, ValueError("logits are NaN"))
+    assert not folder.exists() or not list(folder.glob("iter_*.pt"))
+    with pytest.raises(KeyboardInterrupt):
+        consume(Counters(iterations=2, frames=32), 0, KeyboardInterrupt())  # as if resumed at iteration 2
+    assert not folder.exists() or not list(folder.glob("iter_*.pt"))
+    with pytest.raises(KeyboardInterrupt):
+        consume(Counters(iterations=2, frames=32), 1, KeyboardInterrupt())
+    assert [p.name for p in folder.glob("iter_*.pt")] == ["iter_000003.pt"]

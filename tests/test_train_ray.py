@@ -152,6 +152,18 @@ def test_each_actor_can_step_several_envs(tmp_path, cluster):
     assert result["counters"].frames == 64 and result["counters"].worker_restarts == 0
     assert_parameters_moved(Path(result["run_dir"]))
     assert actors_gone()
+    # the actor's two env processes share one factory, yet each has seeds of its own
+    env = common.spec_env(cfg)
+    actor = stochastic_actor(env, common.model_config(cfg))
+    env.close()
+    collector = common.make_collector(cfg, actor, common.Counters())
+    try:
+        batch = next(iter(collector))
+    finally:
+        collector.shutdown()
+    assert batch.shape == (1, 2, 16), batch.shape  # (actor, env process, step)
+    ego = batch.get(("next", "agents", "observation", "ego"))
+    assert not torch.equal(ego[0, 0], ego[0, 1]), "the two env processes collected the same trajectory"
 
 
 def test_more_actors_than_the_cluster_has_room_for_is_an_error(tmp_path, cluster):

@@ -222,7 +222,8 @@ def make_collector(cfg: DictConfig, policy, counters: Counters, init_random_fram
         if c.backend == "ray":
             from .ray_backend import ray_collector
 
-            return ray_collector(cfg, factories, policy, frames=frames, random_frames=random_frames)
+            return ray_collector(cfg, factories, policy, frames=frames, random_frames=random_frames,
+                                 check_room=generation == 0)  # replacements wait for Ray as Ray does
         return local_collector(cfg, factories, policy, frames=frames, random_frames=random_frames)
 
     def on_restart(reason: str) -> None:
@@ -245,12 +246,17 @@ def make_collector(cfg: DictConfig, policy, counters: Counters, init_random_fram
     return collector
 
 
-def _seeding_worker(factory, seed: int):
+def _seeding_worker(factory, seed: int, sub_env: int = 0):
     """In a collection worker: seed its torch RNG (the policy's action sampling) with its
     env's seed, then build the env. A new process otherwise starts from a random seed, and
-    the same config would not give the same run twice."""
+    the same config would not give the same run twice. `sub_env` tells apart the env
+    processes of one Ray actor (ray.envs_per_worker), which share a factory."""
+    seed += SUB_ENV_SEED_STRIDE * sub_env
     torch.manual_seed(seed)
-    return factory()
+    return factory(seed=seed) if sub_env else factory()
+
+
+SUB_ENV_SEED_STRIDE = 1_000_003  # a prime far above the worker (1000 x k) and restart (7919 x k) offsets
 
 
 def local_collector(cfg: DictConfig, factories: list, policy, *, frames: int, random_frames: int | None):
@@ -330,21 +336,31 @@ def save_checkpoint(run: Run, state: dict, counters: Counters) -> Path:
 
 
 def batches(collector, run: Run, counters: Counters, state):
-    """The collector's batches. If collecting fails (a SUMO error in the learner's own env,
-    workers that keep dying, Ctrl-C), the iterations done since the last checkpoint are saved
-    first: the failure comes between iterations, so `state()` is whole, and `resume=<run>`
-    goes on from there."""
+    """The collector's batches. If collecting fails from outside the learner (a SUMO error
+    in the learner's own env, workers that keep dying, Ctrl-C), the iterations done since the
+    last checkpoint are saved first: the failure comes between iterations, so `state()` is
+    whole, and `resume=<run>` goes on from there. Other errors (NaN actions from diverged
+    weights, for instance) save nothing: the last periodic checkpoint stays `latest`."""
+    from ..envs import SimulationError
+    from .workers import WorkerFault
+
+    if run.saved_iteration is None:
+        run.saved_iteration = counters.iterations  # fresh: nothing to save; resumed: its checkpoint
     iterator = iter(collector)
     while True:
         try:
             batch = next(iterator)
         except StopIteration:
             return
-        except BaseException as exc:
-            if counters.iterations and run.saved_iteration != counters.iterations:
-                path = save_checkpoint(run, state(), counters)
-                print(f"collection failed ({type(exc).__name__}); iterations up to {counters.iterations} are "
-                      f"saved in {path}; go on with resume={run.dir}", file=sys.stderr, flush=True)
+        except (KeyboardInterrupt, WorkerFault, SimulationError) as exc:
+            if run.saved_iteration != counters.iterations:
+                try:
+                    path = save_checkpoint(run, state(), counters)
+                    print(f"collection failed ({type(exc).__name__}); iterations up to {counters.iterations} "
+                          f"are saved in {path}; go on with resume={run.dir}", file=sys.stderr, flush=True)
+                except Exception as save_error:  # the collection error is the one to see
+                    print(f"collection failed ({type(exc).__name__}) and saving the iterations since the last "
+                          f"checkpoint failed too: {save_error!r}", file=sys.stderr, flush=True)
             raise
         yield batch
 

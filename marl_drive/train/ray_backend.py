@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import functools
 import os
+import sys
 
 from omegaconf import DictConfig
 
@@ -60,7 +61,8 @@ def disconnect() -> None:
         ray.shutdown()
 
 
-def ray_collector(cfg: DictConfig, factories: list, policy, *, frames: int, random_frames: int | None):
+def ray_collector(cfg: DictConfig, factories: list, policy, *, frames: int, random_frames: int | None,
+                  check_room: bool = True):
     """TorchRL's RayCollector: one actor per worker, each with its own env(s) and a copy of
     `policy`; batches are gathered synchronously (one slice of `frames_per_batch` per actor)."""
     from torchrl.collectors import Collector, MultiSyncCollector
@@ -71,18 +73,23 @@ def ray_collector(cfg: DictConfig, factories: list, policy, *, frames: int, rand
                "weight_updater": _object_store_weights(),
                "collector_class": MultiSyncCollector if r.envs_per_worker > 1 else Collector,
                "collector_kwargs": {"auto_register_policy_transforms": False}}
-    wait_for_room(cfg)
+    if r.envs_per_worker > 1:  # the actor's env processes share its factory: each gets its own seeds
+        options["collector_kwargs"]["create_env_kwargs"] = [{"sub_env": i} for i in range(r.envs_per_worker)]
+    if check_room:
+        wait_for_room(cfg)
     return Collector(factories, policy, backend="ray", num_collectors=c.workers, sync=True,
                      backend_options=options, frames_per_batch=c.frames_per_batch, total_frames=frames,
                      init_random_frames=random_frames)
 
 
 def wait_for_room(cfg: DictConfig) -> None:
-    """Check that the cluster's nodes, all together, have the CPUs and GPUs that the actors
-    ask for; if not, wait up to `ray.start_timeout_s` for nodes to join, then raise a
-    ConfigError saying what is needed and what is there. (Ray itself would queue an actor
-    that fits nowhere, and the run would wait for ever without a word.) Resources that other
-    jobs hold are not counted against the cluster: those actors just wait their turn."""
+    """At the start of a run, check that the cluster's nodes, all together, have the CPUs and
+    GPUs that the actors ask for; if not, wait up to `ray.start_timeout_s` for nodes to join
+    (a local instance, without `ray.address`, cannot grow: no wait), then raise a ConfigError
+    saying what is needed and what is there. Ray itself would queue an actor that fits
+    nowhere, and the run would wait for ever without a word. Resources that other jobs hold
+    are not counted against the cluster: those actors just wait their turn. An autoscaling
+    cluster adds nodes only for actors that wait, so give it ray.start_timeout_s=null."""
     import time
 
     import ray
@@ -90,14 +97,21 @@ def wait_for_room(cfg: DictConfig) -> None:
     r, c = cfg.ray, cfg.collector
     buffer_cpus = cfg.buffer.num_cpus if cfg.buffer.backend == "ray" else 0.0
     need = {"CPU": c.workers * r.num_cpus_per_worker + buffer_cpus, "GPU": c.workers * r.num_gpus_per_worker}
-    deadline = None if r.start_timeout_s is None else time.monotonic() + r.start_timeout_s
+    if r.start_timeout_s is None:
+        return  # wait as Ray does, for as long as it takes
+    deadline = time.monotonic() + (r.start_timeout_s if r.address is not None else 0.0)
+    said = False
     while True:
         have = ray.cluster_resources()
         short = {k: v for k, v in need.items() if v > have.get(k, 0.0) + 1e-9}
         if not short:
             return
-        if deadline is not None and time.monotonic() > deadline:
+        if time.monotonic() >= deadline:
             break
+        if not said:
+            print(f"waiting up to ray.start_timeout_s={r.start_timeout_s:g} s for nodes with "
+                  f"{', '.join(f'{need[k]:g} {k}s' for k in short)} in all", file=sys.stderr, flush=True)
+            said = True
         time.sleep(1.0)
     wanted = ", ".join(f"{need[k]:g} {k}s" for k in short)
     raise ConfigError(
@@ -105,9 +119,11 @@ def wait_for_room(cfg: DictConfig) -> None:
         f"collection actors need {wanted} (collector.workers={c.workers} x ray.num_cpus_per_worker="
         f"{r.num_cpus_per_worker:g} CPUs, ray.num_gpus_per_worker={r.num_gpus_per_worker:g} GPUs"
         + (f", plus buffer.num_cpus={buffer_cpus:g}" if buffer_cpus else "")
-        + f"); no node joined within ray.start_timeout_s={r.start_timeout_s:g} s. Lower collector.workers or "
-        "the per-worker resources, add nodes (`ray start --address=HEAD_IP:PORT`), or set "
-        "ray.start_timeout_s=null to wait for them")
+        + (f"); no node joined within ray.start_timeout_s={r.start_timeout_s:g} s. Lower collector.workers "
+           "or the per-worker resources, add nodes (`ray start --address=HEAD_IP:PORT`), or set "
+           "ray.start_timeout_s=null to wait for them" if r.address is not None else
+           "), and this machine's Ray instance cannot grow. Lower collector.workers or the per-worker "
+           "resources, or give the instance more with ray.num_cpus"))
 
 
 def _object_store_weights():
