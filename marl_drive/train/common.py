@@ -216,7 +216,7 @@ def make_collector(cfg: DictConfig, policy, counters: Counters, init_random_fram
         # a resumed run, and each set of replacement workers, starts new episodes with seeds of its own
         offset = counters.iterations + 7919 * generation
         factories = [env_factory(cfg, w, seed_offset=offset) for w in range(c.workers)]
-        if not (c.backend == "local" and c.workers == 1 and not c.isolate):  # they run in worker processes
+        if not collects_in_learner(cfg):  # the factories run in worker processes
             factories = [functools.partial(_seeding_worker, f, int(f.keywords["seed"])) for f in factories]
         frames = max(frames, c.frames_per_batch)
         if c.backend == "ray":
@@ -253,10 +253,16 @@ def _seeding_worker(factory, seed: int, sub_env: int = 0):
     processes of one Ray actor (ray.envs_per_worker), which share a factory."""
     seed += SUB_ENV_SEED_STRIDE * sub_env
     torch.manual_seed(seed)
-    return factory(seed=seed) if sub_env else factory()
+    return factory(seed=seed)
 
 
 SUB_ENV_SEED_STRIDE = 1_000_003  # a prime far above the worker (1000 x k) and restart (7919 x k) offsets
+
+
+def collects_in_learner(cfg: DictConfig) -> bool:
+    """Whether the learner's own process steps the env (one local worker, collector.isolate=false)."""
+    c = cfg.collector
+    return c.backend == "local" and c.workers == 1 and not c.isolate
 
 
 def local_collector(cfg: DictConfig, factories: list, policy, *, frames: int, random_frames: int | None):
@@ -269,7 +275,7 @@ def local_collector(cfg: DictConfig, factories: list, policy, *, frames: int, ra
 
     common = dict(frames_per_batch=cfg.collector.frames_per_batch, total_frames=frames,
                   init_random_frames=random_frames, auto_register_policy_transforms=False)
-    if len(factories) == 1 and not cfg.collector.isolate:
+    if collects_in_learner(cfg):
         return Collector(factories[0], policy, **common)
     scheme = SharedMemWeightSyncScheme(atomic=False, sync=False)
     return Collector(factories, policy, num_collectors=len(factories), sync=True,

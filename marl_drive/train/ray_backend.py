@@ -95,10 +95,10 @@ def wait_for_room(cfg: DictConfig) -> None:
     import ray
 
     r, c = cfg.ray, cfg.collector
-    buffer_cpus = cfg.buffer.num_cpus if cfg.buffer.backend == "ray" else 0.0
-    need = {"CPU": c.workers * r.num_cpus_per_worker + buffer_cpus, "GPU": c.workers * r.num_gpus_per_worker}
     if r.start_timeout_s is None:
         return  # wait as Ray does, for as long as it takes
+    buffer_cpus = cfg.buffer.num_cpus if cfg.buffer.backend == "ray" else 0.0
+    need = {"CPU": c.workers * r.num_cpus_per_worker + buffer_cpus, "GPU": c.workers * r.num_gpus_per_worker}
     deadline = time.monotonic() + (r.start_timeout_s if r.address is not None else 0.0)
     said = False
     while True:
