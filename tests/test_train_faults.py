@@ -13,7 +13,10 @@ from pathlib import Path
 import pytest
 import torch
 
-from marl_drive.train.common import find_checkpoint, load_checkpoint
+from tensordict.nn import TensorDictModule
+
+from marl_drive.train import compose
+from marl_drive.train.common import Counters, batches, find_checkpoint, load_checkpoint, make_collector, start_run
 
 FPB, BUDGET = 16, 16 * 12
 ARGS = ["scenario=loop", "env.n_agents=2", "model=small", "logger=csv", "algo.minibatch_size=8", "algo.epochs=1",
@@ -165,11 +168,6 @@ class NoisyKeepLane(torch.nn.Module):
 
 
 def test_workers_draw_their_exploration_noise_from_seeded_generators():
-    from tensordict.nn import TensorDictModule
-
-    from marl_drive.train import compose
-    from marl_drive.train.common import Counters, make_collector
-
     def noise(*extra):
         cfg = compose(["scenario=loop", "env.n_agents=2", "collector.frames_per_batch=16", "collector.total_frames=16",
                        *extra])
@@ -191,9 +189,6 @@ def test_only_failures_from_outside_the_learner_save_and_never_over_the_resumed_
     """`common.batches` over plain iterables that fail after some batches: a learner-side
     error (a ValueError, e.g. NaN logits) saves nothing; Ctrl-C before the first batch of a
     resumed run leaves its checkpoint alone; Ctrl-C after a new iteration saves that one."""
-    from marl_drive.train import compose
-    from marl_drive.train.common import Counters, batches, start_run
-
     cfg = compose(["scenario=loop", "logger=csv", f"run_dir={tmp_path / 'run'}"])
     folder = tmp_path / "run" / "checkpoints"
 
