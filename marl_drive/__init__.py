@@ -19,6 +19,9 @@ def make_env(scenario="loop", *, n_agents: int = 1, action: str = "lane",
     `marl_drive.scenarios.scenario_params(scenario)`); an unknown name is an error.
     `render_mode="rgb_array"` makes `env.render()` return an image of the whole scene.
     """
+    from .envs.spaces import check_one_scene
+
+    check_one_scene(overrides.get("num_envs", 1), overrides.get("respawn", False), "PettingZoo")
     env = DrivingParallelEnv(make_core(scenario, n_agents=n_agents, action=action,
                                        observations=observations, seed=seed, **overrides),
                              render_mode=render_mode)
@@ -30,7 +33,8 @@ def make_env(scenario="loop", *, n_agents: int = 1, action: str = "lane",
 
 def make_torchrl_env(scenario="loop", *, n_agents: int = 1, action: str = "lane",
                      observations=DEFAULT_OBSERVATIONS, seed: int | None = None, device="cpu", **overrides):
-    """The TorchRL `EnvBase` (group "agents", batch (n_agents,)); arguments as `make_env`."""
+    """The TorchRL `EnvBase`: batch (num_envs,) scenes, group "agents" of shape (num_envs, n_agents);
+    arguments as `make_env`, plus `num_envs` (scenes in one simulation) and `respawn`."""
     from .envs.torchrl_env import make_torchrl_env as make
 
     return make(scenario, n_agents=n_agents, action=action, observations=observations, seed=seed,

@@ -13,6 +13,7 @@ VECTOR_KINDS = ("ego", "neighbors", "waypoints", "events")
 IMAGE_KINDS = ("occupancy_grid", "drivable_area", "top_down_rgb")
 OBSERVATION_KINDS = VECTOR_KINDS + IMAGE_KINDS  # every valid kind
 DEFAULT_OBSERVATIONS = VECTOR_KINDS
+MAX_SCENES = 256
 
 # SUMO speed mode / lane-change mode bit fields for each safety level.
 # speed mode bits: 1 safe speed, 2 max accel, 4 max decel, 8 right of way, 16 red lights,
@@ -46,6 +47,12 @@ class EnvConfig:
     """
 
     n_agents: int = 1
+    # scenes in one SUMO simulation, each a copy of the scenario's network with its own
+    # traffic, egos and episode (TorchRL view and SB3 vector env only)
+    num_envs: int = 1
+    # an ego that terminates is replaced at once by a new one in its scene, whose episode
+    # then ends only at its time limit
+    respawn: bool = False
     action: str = "lane"
     observations: tuple[str, ...] = DEFAULT_OBSERVATIONS
     seed: int | None = None
@@ -81,6 +88,11 @@ class EnvConfig:
     def __post_init__(self) -> None:
         if not isinstance(self.n_agents, int) or isinstance(self.n_agents, bool) or not 1 <= self.n_agents <= 32:
             raise ValueError(f"n_agents={self.n_agents!r}: must be an integer from 1 to 32")
+        if not isinstance(self.num_envs, int) or isinstance(self.num_envs, bool) or not 1 <= self.num_envs <= MAX_SCENES:
+            raise ValueError(f"num_envs={self.num_envs!r}: must be an integer from 1 to {MAX_SCENES} "
+                             "(scenes in one simulation)")
+        if not isinstance(self.respawn, bool):
+            raise ValueError(f"respawn={self.respawn!r}: must be True or False")
         if self.action not in ACTION_TYPES:
             raise ValueError(f"action={self.action!r} is not known; valid action types: {list(ACTION_TYPES)}")
         if isinstance(self.observations, str):
@@ -123,6 +135,9 @@ class EnvConfig:
         self.social_agents = parse_list(SocialAgents, self.social_agents, "social_agents")
         if self.bubbles or self.social_agents:
             check_agents(self, self.n_agents)
+            if self.num_envs > 1:
+                raise ValueError(f"num_envs={self.num_envs} with bubbles or social agents is not supported yet; "
+                                 "use num_envs=1 (several envs in worker processes: collector.num_workers)")
         assert set(DEFAULT_DONE_ON) < set(EVENTS)
 
     @property

@@ -4,7 +4,7 @@ from __future__ import annotations
 import gymnasium as gym
 
 from .factory import make_core
-from .spaces import action_array, agent_infos, split_agents
+from .spaces import action_array, agent_infos, check_one_scene, split_agents
 
 
 class DrivingEnv(gym.Env):
@@ -17,6 +17,7 @@ class DrivingEnv(gym.Env):
             raise ValueError(f"render_mode={render_mode!r}: only 'rgb_array' (or None) is supported")
         if kwargs.pop("n_agents", 1) != 1:
             raise ValueError("the Gymnasium view drives one ego; use marl_drive.make_env for several")
+        check_one_scene(kwargs.get("num_envs", 1), kwargs.get("respawn", False), "Gymnasium")
         self.core = make_core(scenario, n_agents=1, **kwargs)
         self.observation_space = self.core.observation_space
         self.action_space = self.core.action_space

@@ -9,7 +9,7 @@ import numpy as np
 from pettingzoo import ParallelEnv
 
 from .core import DrivingCore
-from .spaces import action_array, agent_infos, split_agents
+from .spaces import action_array, agent_infos, check_one_scene, split_agents
 
 
 class DrivingParallelEnv(ParallelEnv):
@@ -18,6 +18,7 @@ class DrivingParallelEnv(ParallelEnv):
     def __init__(self, core: DrivingCore, render_mode: str | None = None):
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode={render_mode!r}: only 'rgb_array' (or None) is supported")
+        check_one_scene(core.config.num_envs, core.config.respawn, "PettingZoo")
         self.core = core
         self.possible_agents = list(core.agent_ids)
         self.agents: list[str] = []

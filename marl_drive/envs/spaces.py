@@ -45,3 +45,14 @@ def action_array(actions: dict, agents: list, alive: np.ndarray, space) -> np.nd
         integral &= a.dtype.kind != "f"
         values[i] = a
     return values.astype(np.int64) if integral else values
+
+
+def check_one_scene(num_envs, respawn, view: str) -> None:
+    """The dict views drive one scene whose agents leave as they finish: num_envs > 1 and
+    respawn are for the TorchRL view."""
+    if num_envs != 1:
+        raise ValueError(f"num_envs={num_envs!r}: the {view} view drives one scene; for several scenes in one "
+                         "simulation use marl_drive.make_torchrl_env(..., num_envs=K)")
+    if respawn:
+        raise ValueError(f"respawn=True: the {view} view ends an agent when it finishes (agents leave "
+                         "env.agents); for slots that respawn use marl_drive.make_torchrl_env(..., respawn=True)")

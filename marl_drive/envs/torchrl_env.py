@@ -1,17 +1,24 @@
 """The TorchRL view of the driving core: one TensorDict per step, group "agents".
 
-Keys (batch `(n_agents,)` under "agents"):
-  ("agents", "observation", kind[, sub])   as `core.observation_space` declares them
+Unbatched (`num_envs=None`, the default): batch `()`, one scene. Batched (`num_envs=K`):
+batch `(K,)`, one entry per scene of the simulation. With B the batch shape and N egos:
+  ("agents", "observation", kind[, sub])   (*B, N, ...) as `core.observation_space` declares them
   ("agents", "action")                     `core.action_space`, one per slot
-  ("agents", "reward")                     (n, 1), 0 for egos finished before the step
-  ("agents", "done" | "terminated" | "truncated")  (n, 1), sticky: True until reset
-  ("agents", "mask")                       (n,) bool, True while the ego is live (acts next)
+  ("agents", "reward")                     (*B, N, 1), 0 for egos finished before the step
+  ("agents", "done" | "terminated" | "truncated")  (*B, N, 1)
+  ("agents", "mask")                       (*B, N) bool, True while the ego is live (acts next)
   ("agents", "info", "events" | "route_progress" | "distance_to_goal" | "speed" | "episode_return")
-  "done" | "terminated" | "truncated"      (1,): every ego is done
+  "done" | "terminated" | "truncated"      (*B, 1): the scene's episode is over
 
-The slot of a finished ego stays: on the step it finishes it carries its real final
-observation (for bootstrapping after a time-limit), afterwards zeros. Actions for finished
-slots are ignored. Core arrays go straight into tensors (no per-agent dicts).
+A finished ego's slot carries its real final observation on the step it finishes (for
+bootstrapping after a time-limit), afterwards zeros; its dones stay True until its scene
+resets. With `respawn=True` a finished slot is refilled at once: the step after it
+finishes the slot is not live (mask False: SUMO inserts the new ego), then the new ego's
+trajectory starts; per-slot dones are True only on the step an ego finishes and a scene
+ends at its time limit. Batched, a reset with a root "_reset" entry (as collectors send)
+restarts the finished scenes alone (`DrivingCore.reset_scenes`): the restarted scenes'
+slots are not live until the next step brings their first observations. Actions for
+slots that are not live are ignored. Core arrays go straight into tensors.
 """
 from __future__ import annotations
 
@@ -39,27 +46,36 @@ class DrivingTorchEnv(EnvBase):
 
     batch_locked = True
 
-    def __init__(self, core: DrivingCore, device="cpu"):
-        super().__init__(device=device, batch_size=torch.Size([]))
+    def __init__(self, core: DrivingCore, device="cpu", batched: bool | None = None):
+        batched = core.num_envs > 1 if batched is None else bool(batched)
+        if core.num_envs > 1 and not batched:
+            raise ValueError(f"a core of {core.num_envs} scenes needs the batched view (batch ({core.num_envs},))")
+        self.batched = batched
+        B = (core.num_envs,) if batched else ()
+        super().__init__(device=device, batch_size=torch.Size(B))
         self.core = core
-        n = self.n_agents = core.n
-        self.agent_ids = list(core.agent_ids)
-        info = Composite(events=_flag((n, len(EVENTS))),
-                         **{k: Unbounded((n,), dtype=torch.float32) for k in INFO_FIELDS}, shape=(n,))
+        n = self.n_agents = core.n_agents
+        self.num_envs = core.num_envs
+        self.agent_ids = [f"ego_{i}" for i in range(n)]
+        g = (*B, n)
+        info = Composite(events=_flag((*g, len(EVENTS))),
+                         **{k: Unbounded(g, dtype=torch.float32) for k in INFO_FIELDS}, shape=g)
         self.observation_spec = Composite({GROUP: Composite(
-            observation=spec_from_space(core.observation_space, n), mask=_flag((n,)), info=info,
-            shape=(n,))})
-        self.action_spec = Composite({GROUP: Composite(action=spec_from_space(core.action_space, n),
-                                                       shape=(n,))})
-        self.reward_spec = Composite({GROUP: Composite(reward=Unbounded((n, 1), dtype=torch.float32),
-                                                       shape=(n,))})
+            observation=spec_from_space(core.observation_space, n, B), mask=_flag(g), info=info,
+            shape=g)}, shape=B)
+        self.action_spec = Composite({GROUP: Composite(action=spec_from_space(core.action_space, n, B),
+                                                       shape=g)}, shape=B)
+        self.reward_spec = Composite({GROUP: Composite(reward=Unbounded((*g, 1), dtype=torch.float32),
+                                                       shape=g)}, shape=B)
         dones = ("done", "terminated", "truncated")
-        self.done_spec = Composite({**{k: _flag((1,)) for k in dones},
-                                    GROUP: Composite({k: _flag((n, 1)) for k in dones}, shape=(n,))})
+        self.done_spec = Composite({**{k: _flag((*B, 1)) for k in dones},
+                                    GROUP: Composite({k: _flag((*g, 1)) for k in dones}, shape=g)}, shape=B)
+        self._shape = g
         self._seed: int | None = None
-        self._terminated = np.zeros(n, bool)
-        self._truncated = np.zeros(n, bool)
-        self._return = np.zeros(n, np.float32)  # each slot's reward summed since reset
+        slots = core.n
+        self._terminated = np.zeros(slots, bool)
+        self._truncated = np.zeros(slots, bool)
+        self._return = np.zeros(slots, np.float32)  # each slot's reward summed over its ego's episode
         self._last: TensorDictBase | None = None
 
     # -- EnvBase ---------------------------------------------------------------------
@@ -67,10 +83,21 @@ class DrivingTorchEnv(EnvBase):
         self._seed = None if seed is None else int(seed)
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
-        if self._last is not None and tensordict is not None and self._is_partial_reset(tensordict):
-            # per-agent dones ask for a reset, but the episode goes on until every ego is done
-            return self._last.clone()
-        step = self.core.reset(self._seed)
+        core = self.core
+        if tensordict is not None and core.sim.running and self._last is not None:
+            if self.batched:
+                scenes = tensordict.get("_reset", None)
+                if scenes is not None:  # restart the finished scenes alone
+                    mask = scenes.reshape(self.num_envs, -1).any(-1).cpu().numpy()
+                    step = core.reset_scenes(mask)
+                    slots = mask[core.scene]
+                    self._terminated[slots] = self._truncated[slots] = False
+                    self._return[slots] = 0.0
+                    return self._output(step, None)
+            elif self._is_partial_reset(tensordict):
+                # per-agent dones ask for a reset, but the episode goes on until every ego is done
+                return self._last.exclude((GROUP, "reward")).clone()
+        step = core.reset(self._seed)
         self._seed = None
         self._terminated[:] = False
         self._truncated[:] = False
@@ -79,9 +106,17 @@ class DrivingTorchEnv(EnvBase):
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         action = tensordict.get((GROUP, "action"))
-        step = self.core.step(action.detach().cpu().numpy())
-        self._terminated |= step.terminated
-        self._truncated |= step.truncated
+        a = action.detach().cpu().numpy()
+        step = self.core.step(a.reshape((self.core.n,) + a.shape[len(self._shape):]))
+        if self.core.respawn:  # a slot is done on the step its ego finishes; a new ego follows
+            self._return[self._terminated | self._truncated] = 0.0
+            self._terminated[:] = step.terminated
+            self._truncated[:] = step.truncated
+            time_up = self.core.scene_over[self.core.scene]
+            self._truncated |= time_up & ~step.terminated  # the scene is over: every slot is done
+        else:
+            self._terminated |= step.terminated
+            self._truncated |= step.truncated
         self._return += step.reward
         return self._output(step, step.active)
 
@@ -99,39 +134,46 @@ class DrivingTorchEnv(EnvBase):
         return agents is not None and not bool(agents.all())
 
     def _output(self, step, active: np.ndarray | None) -> TensorDictBase:
-        core, n = self.core, self.n_agents
-        keep = None if active is None or active.all() else active
-        term = torch.from_numpy(self._terminated.copy()).unsqueeze(-1)
-        trunc = torch.from_numpy(self._truncated.copy()).unsqueeze(-1)
+        core, g = self.core, self._shape
+        B = g[:-1]
+        keep = step.alive if active is None else (active | step.alive)
+        keep = None if keep.all() else keep
+        term = torch.from_numpy(self._terminated.reshape(*g, 1).copy())
+        trunc = torch.from_numpy(self._truncated.reshape(*g, 1).copy())
         done = term | trunc
         e = core.ego
-        info = {"events": torch.from_numpy(step.events.astype(bool, copy=True))}
-        info.update({k: torch.from_numpy(np.array(v, np.float32)) for k, v in  # copies: the core updates in place
+        info = {"events": torch.from_numpy(step.events.reshape(*g, -1).astype(bool, copy=True))}
+        info.update({k: torch.from_numpy(np.array(v, np.float32).reshape(g)) for k, v in  # copies: the core updates in place
                      zip(INFO_FIELDS, (e.progress, e.distance_to_goal, e.speed, self._return))})
         agents = {
-            "observation": arrays_to_tensors(step.obs, core.observation_space, keep),
-            "mask": torch.from_numpy(step.alive.copy()),
+            "observation": arrays_to_tensors(step.obs, core.observation_space, keep, g),
+            "mask": torch.from_numpy(step.alive.reshape(g)),
             "info": info,
-            "reward": torch.from_numpy(np.asarray(step.reward, np.float32)).reshape(n, 1),
             "done": done, "terminated": term, "truncated": trunc,
         }
-        if active is None:
-            del agents["reward"]  # reset output carries no reward
-        all_done, all_term = done.all().reshape(1), term.all().reshape(1)
-        out = TensorDict({GROUP: agents, "done": all_done, "terminated": all_term,
-                          "truncated": all_done & ~all_term}, batch_size=torch.Size([]))
-        out.get(GROUP).batch_size = torch.Size([n])
-        self._last = out.exclude((GROUP, "reward"))
+        if active is not None:  # reset output carries no reward
+            agents["reward"] = torch.from_numpy(np.asarray(step.reward, np.float32).reshape(*g, 1))
+        if self.batched:
+            over = torch.from_numpy(core.scene_over.reshape(*B, 1).copy())
+            all_term = term.all(-2)
+        else:
+            over, all_term = done.all().reshape(1), term.all().reshape(1)
+        out = TensorDict({GROUP: TensorDict(agents, batch_size=g), "done": over, "terminated": over & all_term,
+                          "truncated": over & ~all_term}, batch_size=torch.Size(B))
+        self._last = out
         return out
 
 
 def make_torchrl_env(scenario="loop", *, n_agents: int = 1, action: str = "lane",
                      observations=DEFAULT_OBSERVATIONS, seed: int | None = None, device="cpu",
-                     **overrides) -> DrivingTorchEnv:
+                     num_envs: int | None = None, **overrides) -> DrivingTorchEnv:
     """The TorchRL env for `scenario`; arguments as `marl_drive.make_env`.
 
-    SUMO starts at the first reset, so building one (for its specs) is cheap; libsumo
-    holds one simulation per process, so close it before starting another.
+    `num_envs=K` puts K scenes in the one simulation and batches the env `(K,)` (also for
+    K=1); the default `None` is one scene, unbatched. SUMO starts at the first reset, so
+    building one (for its specs) is cheap; libsumo holds one simulation per process, so
+    close it before starting another.
     """
-    return DrivingTorchEnv(make_core(scenario, n_agents=n_agents, action=action,
-                                     observations=observations, seed=seed, **overrides), device=device)
+    core = make_core(scenario, n_agents=n_agents, action=action, observations=observations, seed=seed,
+                     num_envs=1 if num_envs is None else num_envs, **overrides)
+    return DrivingTorchEnv(core, device=device, batched=num_envs is not None)

@@ -24,16 +24,17 @@ def torch_dtype(dtype) -> torch.dtype:
                          f"supported: {sorted(str(d) for d in _TORCH_DTYPES)}") from None
 
 
-def spec_from_space(space: gs.Space, n_agents: int) -> TensorSpec:
-    """The spec of `space` for `n_agents` slots: shape (n_agents, *space.shape).
+def spec_from_space(space: gs.Space, n_agents: int, batch: tuple = ()) -> TensorSpec:
+    """The spec of `space` for `n_agents` slots: shape (*batch, n_agents, *space.shape).
 
     Box -> Bounded (finite bounds) or Unbounded, keeping the dtype; Discrete -> Categorical;
     MultiDiscrete -> MultiCategorical; MultiBinary -> Binary (the space's dtype, int8);
     Dict -> Composite (nested, batch (n_agents,)).
     """
-    batch = (n_agents,)
+    lead = batch
+    batch = (*lead, n_agents)
     if isinstance(space, gs.Dict):
-        return Composite({k: spec_from_space(v, n_agents) for k, v in space.spaces.items()}, shape=batch)
+        return Composite({k: spec_from_space(v, n_agents, lead) for k, v in space.spaces.items()}, shape=batch)
     if isinstance(space, gs.Box):
         shape, dtype = batch + space.shape, torch_dtype(space.dtype)
         if np.isfinite(space.low).all() and np.isfinite(space.high).all():
@@ -53,15 +54,18 @@ def spec_from_space(space: gs.Space, n_agents: int) -> TensorSpec:
                      "MultiDiscrete, MultiBinary and Dict of those")
 
 
-def arrays_to_tensors(arrays, space: gs.Space, keep: np.ndarray | None = None):
-    """Core arrays (dict kind -> (n, ...) array, nested for Dict spaces) -> tensors.
+def arrays_to_tensors(arrays, space: gs.Space, keep: np.ndarray | None = None, shape: tuple | None = None):
+    """Core arrays (dict kind -> (n, ...) array, nested for Dict spaces) -> tensors, the slot
+    axis reshaped to `shape` (e.g. (scenes, agents)) when given.
 
     Zero copy where the dtype already matches; slots where `keep` is False are zeroed
     (a copy). Keys follow `space`, so kinds the space does not declare are not passed on.
     """
     if isinstance(space, gs.Dict):
-        return {k: arrays_to_tensors(arrays[k], sub, keep) for k, sub in space.spaces.items()}
+        return {k: arrays_to_tensors(arrays[k], sub, keep, shape) for k, sub in space.spaces.items()}
     a = np.asarray(arrays, dtype=space.dtype)
     if keep is not None:
         a = np.where(keep.reshape((-1,) + (1,) * (a.ndim - 1)), a, a.dtype.type(0))
+    if shape is not None:
+        a = a.reshape(tuple(shape) + a.shape[1:])
     return torch.from_numpy(a)

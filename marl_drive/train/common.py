@@ -177,9 +177,12 @@ def setup_torch(cfg: DictConfig) -> None:
     torch.set_num_threads(cfg.torch_threads)
 
 
-def env_factory(cfg: DictConfig, worker: int = 0, seed_offset: int = 0):
-    """A picklable factory of the TorchRL env for worker `worker` (its own seed)."""
+def env_factory(cfg: DictConfig, worker: int = 0, seed_offset: int = 0, scenes: bool = True):
+    """A picklable factory of the TorchRL env for worker `worker` (its own seed): batched
+    over env.num_envs scenes when that is above 1 (`scenes=False`: one scene, for specs)."""
     overrides = {**OmegaConf.to_container(cfg.scenario.params), **OmegaConf.to_container(cfg.env.overrides)}
+    if scenes and cfg.env.get("num_envs", 1) > 1:
+        overrides["num_envs"] = int(cfg.env.num_envs)
     return functools.partial(make_torchrl_env, cfg.scenario.name, n_agents=cfg.env.n_agents,
                              action=cfg.env.action, observations=tuple(cfg.env.observations),
                              seed=int(cfg.seed) + 1000 * worker + seed_offset, device=cfg.device, **overrides)
@@ -189,7 +192,9 @@ def spec_env(cfg: DictConfig):
     """An env to read specs from; it never resets, so it starts no SUMO. Every setting is
     validated here, before any simulation starts."""
     try:
-        return env_factory(cfg)()
+        if cfg.env.get("num_envs", 1) > 1:  # every setting checked with the scenes (their networks are built here)
+            env_factory(cfg)().close()
+        return env_factory(cfg, scenes=False)()
     except ValueError as exc:
         raise ConfigError(f"bad environment settings: {exc}") from None
 

@@ -38,6 +38,7 @@ class ScenarioConfig:
 @dataclass
 class EnvConfig:
     n_agents: int = 1
+    num_envs: int = 1  # scenes in each worker's simulation (> 1: the env is batched (num_envs,))
     action: str = "lane"
     observations: list[str] = field(default_factory=lambda: ["ego", "neighbors", "waypoints", "events"])
     overrides: dict[str, Any] = field(default_factory=dict)  # EnvConfig settings, e.g. {safety: "off"}
@@ -249,6 +250,11 @@ def check(cfg: DictConfig) -> None:
     if c.frames_per_batch % c.workers:
         raise ConfigError(f"collector.frames_per_batch={c.frames_per_batch} must be a multiple of "
                           f"collector.workers={c.workers}")
+    if cfg.env.num_envs < 1:
+        raise ConfigError(f"env.num_envs={cfg.env.num_envs}: must be at least 1")
+    if c.frames_per_batch % (c.workers * cfg.env.num_envs):
+        raise ConfigError(f"collector.frames_per_batch={c.frames_per_batch} must be a multiple of collector.workers x "
+                          f"env.num_envs = {c.workers * cfg.env.num_envs} (a frame is one step of one scene)")
     if c.backend not in BACKENDS:
         raise ConfigError(f"collector.backend={c.backend!r}; choose one of {list(BACKENDS)}")
     if cfg.buffer.backend not in BACKENDS:

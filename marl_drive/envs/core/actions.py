@@ -96,8 +96,9 @@ class LaneController:
         self.duration = lane_change_duration
         self.commanded = np.full(len(self.ids), np.nan)
 
-    def reset(self, ego) -> None:
-        self.commanded[:] = np.nan
+    def reset(self, ego, slots=None) -> None:
+        """Forget the speed commands sent (of `slots`, a bool mask or indices; default all)."""
+        self.commanded[slice(None) if slots is None else slots] = np.nan
 
     def apply(self, actions: np.ndarray, active: np.ndarray, speed: np.ndarray,
               speed_limit: np.ndarray) -> np.ndarray:
@@ -139,10 +140,11 @@ class DynamicsController:
         self.speed = np.zeros(n)
         self.steer = np.zeros(n)
 
-    def reset(self, ego) -> None:
-        """Start from where SUMO inserted the egos."""
-        self.z[:], self.heading[:], self.speed[:] = ego.z, ego.heading, ego.speed
-        self.steer[:] = 0.0
+    def reset(self, ego, slots=None) -> None:
+        """Start from where SUMO inserted the egos (of `slots`, a bool mask or indices; default all)."""
+        s = slice(None) if slots is None else slots
+        self.z[s], self.heading[s], self.speed[s] = ego.z[s], ego.heading[s], ego.speed[s]
+        self.steer[s] = 0.0
 
     def sync(self, slots: np.ndarray, z: np.ndarray, heading: np.ndarray, speed: np.ndarray) -> None:
         """Take the state of the egos in `slots` (n,) bool from SUMO (egos SUMO drives)."""

@@ -6,11 +6,13 @@
 """
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from itertools import repeat
 from typing import TYPE_CHECKING
 
 import numpy as np
+import sumolib
 
 from ...scenarios.spec import EGO_TYPE, BuiltScenario
 from . import kernels
@@ -23,6 +25,7 @@ from .roadmap import RoadMap
 from .raster import MapRaster, render_scene
 from .sim import Sim, SimulationError, StepReport, TraCIException, VehicleTable
 from .social import SocialFleet
+from ...scenarios.scenes import Scenes, replicate
 
 if TYPE_CHECKING:
     from ..config import EnvConfig
@@ -32,9 +35,17 @@ _INSERT_TRIES = 20  # SUMO steps to wait for all egos to be inserted at reset
 _PROJECTION_WINDOW = 20  # route path points searched around the last progress
 
 
+def scene_gap(config) -> float:
+    """Metres of empty ground between two scenes: more than anything an ego observes reaches."""
+    reach = max(config.neighbor_radius, config.occupancy_size * config.occupancy_resolution,
+                config.rgb_size * config.rgb_resolution, config.waypoints * config.waypoint_spacing)
+    return max(300.0, 4.0 * reach)
+
+
 @dataclass
 class CoreStep:
-    """One step's outcome, every array with a leading n_agents axis."""
+    """One step's outcome, every array with a leading slot axis (num_envs * n_agents slots,
+    scene-major: slot k * n_agents + i is ego i of scene k)."""
 
     obs: dict  # kind -> array or dict of arrays
     reward: np.ndarray  # (n,) float32, 0 for egos done before this step
@@ -42,38 +53,61 @@ class CoreStep:
     truncated: np.ndarray  # (n,) bool
     events: np.ndarray  # (n, len(EVENTS)) bool
     active: np.ndarray  # (n,) bool: egos that were live during this step
-    alive: np.ndarray  # (n,) bool: egos still live after it
+    alive: np.ndarray  # (n,) bool: egos live after it (they act next)
 
 
 class DrivingCore:
-    def __init__(self, built: BuiltScenario, config: EnvConfig):
+    """`num_envs` scenes of `n_agents` egos each, in one SUMO simulation.
+
+    Each scene is a copy of the scenario's network (`marl_drive.scenarios.scenes`) with its
+    own traffic, egos and episode clock. Slots are scene-major. A scene's episode ends when
+    all its egos are done (with `respawn`, at its time limit); `reset_scenes` restarts
+    finished scenes alone while the others go on, and `reset` restarts the whole
+    simulation. An ego added during the simulation (a scene reset, a respawn) is inserted
+    by SUMO in the next step: its slot is not live (`alive` False) until then.
+    """
+
+    def __init__(self, built: BuiltScenario, config: EnvConfig, scenes: Scenes | None = None):
         if len(built.missions) != config.n_agents:
             raise ValueError(f"scenario {built.name!r} gave {len(built.missions)} missions "
                              f"for {config.n_agents} agents")
-        self.built, self.config = built, config
-        self.n = config.n_agents
-        self.agent_ids = [f"ego_{i}" for i in range(self.n)]
+        if scenes is None:
+            scenes = replicate(built, config.num_envs, scene_gap(config))
+        self.source, self.scenes = built, scenes
+        self.built = built = scenes.built  # the simulated network: every scene
+        self.config = config
+        self.num_envs, self.n_agents = K, N = scenes.count, config.n_agents
+        self.n = K * N
+        self.scene = np.repeat(np.arange(K), N)  # scene of each slot
+        self.agent_ids = [f"{scenes.prefixes[k]}ego_{i}" for k in range(K) for i in range(N)]  # SUMO ids
+        self._slot_of = {vid: s for s, vid in enumerate(self.agent_ids)}
         self.dt = built.step_length * built.action_repeat
         self.map = RoadMap(built.net_file)
         self.paths = self.map.route_paths([m.route for m in built.missions], config.waypoint_spacing)
-        # route offsets padded to arrays, so progress is a vectorised lookup
+        # route offsets padded to arrays, so progress is a vectorised lookup (one row per mission)
+        rows = len(built.missions)
         longest = max(len(m.route) for m in built.missions)
-        self._offsets = np.zeros((self.n, longest + 1))
-        self._edge_len = np.zeros((self.n, longest))
+        self._offsets = np.zeros((rows, longest + 1))
+        self._edge_len = np.zeros((rows, longest))
         for a, (off, elen) in enumerate(zip(self.paths.offsets, self.paths.edge_length)):
             self._offsets[a, : len(off)] = off
             self._offsets[a, len(off):] = off[-1]
             self._edge_len[a, : len(elen)] = elen
-        self.goal_progress = np.array([
+        self._path_goal = np.array([
             self.paths.offsets[a][-2] + m.goal_pos if m.goal_pos is not None else self.paths.length[a]
             for a, m in enumerate(built.missions)])
-        self.has_goal = np.array([m.goal_pos is not None for m in built.missions])
+        self._path_has_goal = np.array([m.goal_pos is not None for m in built.missions])
+        self.path_of = np.arange(self.n)  # the mission (path row) each slot drives now
+        self.goal_progress = self._path_goal.copy()
+        self.has_goal = self._path_has_goal.copy()
+        self.scene_dx = scenes.pitch * self.scene  # x shift of each slot's scene
         self.observation_space = obs_lib.spaces(config.observations, config.neighbors, config.waypoints,
                                                 config.occupancy_size, config.rgb_size)
         self.action_space = action_space(config.action, config.max_steering_rate)
         self.dynamic = config.action in DYNAMIC_ACTIONS  # egos moved by our bicycle model
         self.terminating = terminating_mask(config.done_on)
         self.reward = Reward(config.reward_weights, config.reward_terms, len(EVENTS))
+        self.respawn = bool(config.respawn)
         self.sim = Sim(self._sumo_args())
         self.raster = None  # the static map raster, drawn when first needed
         if self.dynamic or set(config.observations) & {"occupancy_grid", "drivable_area", "top_down_rgb"}:
@@ -83,17 +117,34 @@ class DrivingCore:
         self.social = SocialFleet(self) if config.bubbles or config.social_agents else None
         self._seeds = np.random.default_rng(config.seed)
         self._first_seed = config.seed
+        self._spawn_rng = np.random.default_rng(config.seed)
+        self._spawn_failures = np.zeros(self.n, np.int64)  # respawns of each slot SUMO could not insert
         self.ego = EgoState.zeros(self.n)
         self.alive = np.zeros(self.n, bool)
+        self.pending = np.zeros(self.n, bool)  # added to SUMO, waiting to be inserted
+        self.waiting = np.zeros(self.n, bool)  # respawn: waiting for a free start
+        self._pending_steps = np.zeros(self.n, np.int64)
         self.sumo_driven = np.zeros(self.n, bool)  # egos SUMO's own models drive; actions ignored
         self._no_flags = np.zeros(self.n, bool)
         self._all_slots = np.arange(self.n)
-        self.steps = 0
+        self._live = np.zeros(0, np.int64)
+        self._init = np.zeros(self.n, bool)
+        self._given = np.zeros(self.n, bool)
+        self.scene_steps = np.zeros(K, np.int64)  # env steps of each scene's episode
+        self.scene_running = np.zeros(K, bool)  # the scene's episode is under way
+        self.scene_over = np.zeros(K, bool)  # the scene's episode has ended; it waits for a reset
         self.episode_seed: int | None = None
+
+    @property
+    def steps(self) -> int:
+        """Env steps of the current episode (of scene 0 when there are several)."""
+        return int(self.scene_steps[0])
 
     def _make_raster(self) -> MapRaster:
         c = self.config
-        return MapRaster(self.map.net, c.map_resolution, marking_width=max(0.15, c.rgb_resolution))
+        net = RoadMap(self.source.net_file).net if self.num_envs > 1 else self.map.net
+        return MapRaster(net, c.map_resolution, marking_width=max(0.15, c.rgb_resolution),
+                         pitch=self.scenes.pitch if self.num_envs > 1 else np.inf)
 
     def _sumo_args(self) -> list[str]:
         b, c = self.built, self.config
@@ -109,6 +160,7 @@ class DrivingCore:
 
     # -- episode ---------------------------------------------------------------------
     def reset(self, seed: int | None = None) -> CoreStep:
+        """Restart the whole simulation (every scene) with `seed`."""
         if seed is not None:
             self._seeds = np.random.default_rng(seed)
         elif self._first_seed is not None:
@@ -117,17 +169,14 @@ class DrivingCore:
             seed = int(self._seeds.integers(2**31 - 1))
         self._first_seed = None
         self.episode_seed = int(seed) % (2**31 - 1)
-        self.alive[:] = False  # until the new episode is fully set up
+        self._spawn_rng = np.random.default_rng(self.episode_seed)
+        self.alive[:] = self.pending[:] = self.waiting[:] = False  # until the new episode is set up
         self.sim.reset(self.episode_seed)
-        # egos we move ourselves take every command as given
-        own_modes = (0, 0) if self.dynamic else self.config.sumo_modes
-        for vid, m, by_sumo in zip(self.agent_ids, self.built.missions, self.sumo_driven):
-            speed_mode, lc_mode = SUMO_DRIVER_MODES if by_sumo else own_modes
-            try:
-                self.sim.add_vehicle(vid, m.route, type_id=EGO_TYPE, lane=m.start_lane, pos=m.start_pos,
-                                     speed=m.start_speed, speed_mode=speed_mode, lane_change_mode=lc_mode)
-            except TraCIException as exc:
-                raise SimulationError(f"could not add {vid} with mission {m}: {exc}") from exc
+        self.path_of[:] = self._all_slots
+        self._set_goals(self._all_slots)
+        for s in range(self.n):
+            self._add_ego(s)
+        self.pending[:] = False
         expected = self.agent_ids + (self.social.add_placed(self.episode_seed) if self.social else [])
         for _ in range(_INSERT_TRIES):
             self.sim.step(1)
@@ -142,10 +191,14 @@ class DrivingCore:
                 "start_lane/start_pos")
         self.ego = EgoState.zeros(self.n)
         self.alive = np.ones(self.n, bool)
-        self.steps = 0
+        self.scene_steps[:] = 0
+        self.scene_running[:] = True
+        self.scene_over[:] = False
         self._anchor_z = np.full(self.n, np.inf, complex)  # set on the first reading
         self._anchor_t = np.full(self.n, self.sim.time())
-        self._read_egos(table, self.alive, np.zeros((self.n, len(EVENTS)), bool), init=True)
+        self._init[:] = True
+        self._read_egos(table, self.alive, np.zeros((self.n, len(EVENTS)), bool))
+        self._init[:] = False
         self.controller.reset(self.ego)
         if self.social:
             self.social.start(table)
@@ -154,44 +207,181 @@ class DrivingCore:
         return CoreStep(self._observe(table, events), np.zeros(self.n, np.float32), zeros, zeros.copy(),
                         events, zeros.copy(), self.alive.copy())
 
+    def reset_scenes(self, scenes) -> CoreStep:
+        """Restart the episodes of `scenes` (indices, or a (num_envs,) bool mask) alone: their
+        vehicles are removed and the initial ones added again, their traffic lights
+        restarted and their egos given their missions; the other scenes go on untouched.
+        SUMO inserts the new vehicles in the next step, so the restarted scenes' slots are
+        not live in the returned outcome; their first observation comes with that step."""
+        if not self.sim.running:
+            raise RuntimeError("call reset() before reset_scenes(): the simulation is not running")
+        scenes = np.asarray(scenes)
+        scenes = np.flatnonzero(scenes) if scenes.dtype == bool else scenes.astype(np.int64).ravel()
+        if scenes.size and (scenes.min() < 0 or scenes.max() >= self.num_envs):
+            raise ValueError(f"reset_scenes: scene indices must be in 0..{self.num_envs - 1}, got {scenes.tolist()}")
+        if self.social and scenes.size:
+            raise NotImplementedError("resetting one scene alone is not supported with bubbles or social agents; "
+                                      "call reset()")
+        for k in scenes.tolist():
+            self.sim.remove_vehicles(self.sim.scene_vehicles(self.scenes.prefixes[k]))
+            self.sim.restart_lights(self.scenes.tls[k])
+            slots = np.flatnonzero(self.scene == k)
+            self.alive[slots] = self.waiting[slots] = False
+            self.path_of[slots] = slots
+            self._set_goals(slots)
+            for s in slots.tolist():  # egos first: SUMO inserts in the order vehicles were added
+                self._add_ego(s)
+            for entry in self.scenes.initial_vehicles[k]:
+                self.sim.add_background(entry)
+            self.scene_steps[k] = 0
+            self.scene_running[k] = False
+            self.scene_over[k] = False
+        return self._outcome_now()
+
+    def _outcome_now(self) -> CoreStep:
+        """The current observations (no step): for slots not live they are zeros."""
+        table = self.sim.read_table()
+        rows = np.fromiter(map(table.row.get, self.agent_ids, repeat(-1)), np.int64, self.n)
+        self.ego.row[:] = np.where(self.alive & (rows >= 0), rows, -1)
+        self._live = np.flatnonzero(self.ego.row >= 0)
+        events = np.zeros((self.n, len(EVENTS)), bool)
+        zeros = np.zeros(self.n, bool)
+        return CoreStep(self._observe(table, events), np.zeros(self.n, np.float32), zeros, zeros.copy(),
+                        events, zeros.copy(), self.alive.copy())
+
+    def _add_ego(self, s: int, pos=None, speed=None) -> None:
+        """Add slot s's ego to SUMO on its mission (inserted at the next step), at the
+        mission's start, or at SUMO departPos `pos` with departSpeed `speed`."""
+        m = self.built.missions[self.path_of[s]]
+        if pos is not None:
+            m = dataclasses.replace(m, start_pos=pos, start_speed=speed)
+        own_modes = (0, 0) if self.dynamic else self.config.sumo_modes  # we move dynamic egos ourselves
+        speed_mode, lc_mode = SUMO_DRIVER_MODES if self.sumo_driven[s] else own_modes
+        try:
+            self.sim.add_vehicle(self.agent_ids[s], m.route, type_id=EGO_TYPE, lane=m.start_lane, pos=m.start_pos,
+                                 speed=m.start_speed, speed_mode=speed_mode, lane_change_mode=lc_mode)
+        except TraCIException as exc:
+            raise SimulationError(f"could not add {self.agent_ids[s]} with mission {m}: {exc}") from exc
+        self.pending[s] = True
+        self._pending_steps[s] = 0
+
+    def _set_goals(self, slots) -> None:
+        self.goal_progress[slots] = self._path_goal[self.path_of[slots]]
+        self.has_goal[slots] = self._path_has_goal[self.path_of[slots]]
+
     def step(self, actions) -> CoreStep:
         if not self.sim.running:
             raise RuntimeError("call reset() before step(): the simulation is not running")
         active = self.alive.copy()
-        if not active.any():
+        if not (active.any() or self.pending.any() or self.waiting.any()):
             raise RuntimeError("every ego is done; call reset() to start a new episode")
         acts, failed, report = self._act(actions, active)
-        self.steps += 1
+        self.scene_steps += self.scene_running
         table = self.sim.read_table()
         prev_progress, prev_speed = self.ego.progress.copy(), self.ego.speed.copy()
         ev = np.zeros((self.n, len(EVENTS)), bool)
-        present = self._read_egos(table, active, ev)
+        joining = self.pending.copy()
+        if joining.any():  # egos added since the last step: a first reading if SUMO inserted them
+            self._init[:] = joining
+            self._anchor_z[joining] = np.inf
+            self._anchor_t[joining] = self.sim.time()
+        seen = self._read_egos(table, active | joining, ev)
+        present = seen & active
         if self.dynamic:  # our own geometry decides, not SUMO's lagging reports
             collided = self._free_ego_update(table, present, prev_speed, ev)
         else:
             collided = self._flag(report.collided)
         arrived = self._flag(report.arrived) & active
         if arrived.any():  # SUMO removed them at the end of their route
-            self.ego.progress[arrived] = self.paths.length[arrived]
+            self.ego.progress[arrived] = self.paths.length[self.path_of[arrived]]
             self.ego.distance_to_goal[arrived] = 0.0
             ev[arrived, REACHED_GOAL] = True
         ev[:, COLLISION] = collided
         ev[:, LOST] = (active & ~present & ~arrived & ~collided) | failed | self._flag(report.teleported)
-        if self.steps >= self.built.episode_steps:
-            ev[:, MAX_STEPS] = True
+        time_up = self.scene_running & (self.scene_steps >= self.built.episode_steps)
+        if time_up.any():
+            ev[time_up[self.scene], MAX_STEPS] = True
         ev &= active[:, None]
 
         terminated, truncated = done_masks(ev, self.terminating)
         ctx = StepContext(self.ego, table, ev, self.ego.progress - prev_progress, active, acts, self.dt)
         reward = self.reward(ctx)
+        joined = np.zeros(self.n, bool)
+        if joining.any():
+            joined = seen & joining
+            self._init[:] = False
+            self.pending &= ~joined
+            if joined.any():
+                self.controller.reset(self.ego, joined)
+            self._check_pending()
         obs = self._observe(table, ev)
         if self.social:  # after the egos' update: a bubble may follow an ego
             self.social.update(table, report)
         done = terminated | truncated
-        self.alive &= ~done
-        for i in np.flatnonzero(done & present):
-            self.sim.remove(self.agent_ids[i])
+        self.alive = (self.alive & ~done) | joined
+        if done.any():
+            self.sim.remove_vehicles([self.agent_ids[i] for i in np.flatnonzero(done).tolist()])
+        # scenes whose egos all joined start their clock; scenes with no ego left are over
+        starting = ~self.scene_running & ~self.scene_over
+        if starting.any():
+            waiting = (self.pending | self.waiting).reshape(self.num_envs, self.n_agents).any(axis=1)
+            self.scene_running |= starting & ~waiting
+        if self.respawn:
+            self.scene_over |= time_up
+            self._cancel(time_up)
+            self._spawn_failures[joined] = 0
+            again = (done | self.waiting) & ~time_up[self.scene]
+            if again.any():
+                self._respawn(np.flatnonzero(again))
+        else:
+            left = (self.alive | self.pending).reshape(self.num_envs, self.n_agents).any(axis=1)
+            over = self.scene_running & ~left
+            self.scene_over |= over
+            self.scene_running &= ~over
+        self.scene_running &= ~self.scene_over
         return CoreStep(obs, reward, terminated, truncated, ev, active, self.alive.copy())
+
+    def _check_pending(self) -> None:
+        """Egos SUMO has not inserted for too long: a respawn tries another start; a scene
+        start that cannot place its egos is an error, as at reset()."""
+        self._pending_steps[self.pending] += 1
+        stuck = self.pending & (self._pending_steps > _INSERT_TRIES)
+        if not stuck.any():
+            return
+        ids = [self.agent_ids[i] for i in np.flatnonzero(stuck).tolist()]
+        starting = ~self.scene_running[self.scene] & stuck
+        if starting.any():
+            raise SimulationError(
+                f"SUMO could not insert {ids} in scenario {self.built.name!r} within {_INSERT_TRIES} "
+                "steps after a scene reset: their start positions are blocked; check the missions' "
+                "start_lane/start_pos")
+        self.sim.remove_vehicles(ids)
+        self.pending &= ~stuck
+        self.waiting |= stuck
+        self._spawn_failures[stuck] += 1
+
+    def _cancel(self, scenes: np.ndarray) -> None:
+        """Drop the respawns still to come in `scenes` (their episode has ended)."""
+        slots = scenes[self.scene] & (self.pending | self.waiting)
+        if slots.any():
+            self.sim.remove_vehicles([self.agent_ids[i] for i in np.flatnonzero(slots & self.pending).tolist()])
+            self.pending &= ~slots
+            self.waiting &= ~slots
+
+    def _respawn(self, slots: np.ndarray) -> None:
+        """A new ego for each finished slot, on its own mission's start lane (after an
+        insertion SUMO could not make, another mission of its scene at random), at a free
+        place SUMO picks on that lane (`departPos="random_free"`) and the fastest safe
+        speed: SUMO's own insertion checks keep it clear of every vehicle."""
+        N = self.n_agents
+        for s in slots.tolist():
+            k = int(self.scene[s])
+            row = s if self._spawn_failures[s] == 0 else int(self._spawn_rng.integers(k * N, (k + 1) * N))
+            self.path_of[s] = row
+            self._set_goals(np.array([s]))
+            self.ego.progress[s] = 0.0
+            self.waiting[s] = False
+            self._add_ego(s, pos="random_free", speed="max")
 
     def set_sumo_driven(self, mask) -> None:
         """Hand the egos where `mask` (n,) is True to SUMO's own car-following and lane-change
@@ -220,14 +410,25 @@ class DrivingCore:
         by vehicle id."""
         return self.social.summary() if self.social else {}
 
-    def render(self, max_size: int = 800) -> np.ndarray:
-        """An RGB image (H, W, 3) of the whole scene: the map, all vehicles, egos with ids."""
+    def render(self, max_size: int = 800, scene: int = 0) -> np.ndarray:
+        """An RGB image (H, W, 3) of one scene: the map, its vehicles, egos with their ids."""
         if not self.sim.running:
             raise RuntimeError("call reset() before render(): the simulation is not running")
+        if not 0 <= scene < self.num_envs:
+            raise ValueError(f"render: scene must be in 0..{self.num_envs - 1}, got {scene!r}")
         if self.raster is None:
             self.raster = self._make_raster()
         table = self.sim.read_table()
-        egos = {v: table.row[v] for v in self.agent_ids if v in table.row}
+        if self.num_envs > 1:  # this scene's vehicles, moved onto the raster of scene 0
+            prefix = self.scenes.prefixes[scene]
+            keep = np.fromiter((v.startswith(prefix) for v in table.ids), bool, len(table.ids))
+            ids = tuple(v for v, k in zip(table.ids, keep) if k)
+            table = VehicleTable(ids, dict(zip(ids, range(len(ids)))), table.z[keep] - scene * self.scenes.pitch,
+                                 table.u[keep], table.heading[keep], table.speed[keep], table.length[keep],
+                                 table.width[keep])
+        N = self.n_agents
+        egos = {v[len(self.scenes.prefixes[scene]):]: table.row[v]
+                for v in self.agent_ids[scene * N:(scene + 1) * N] if v in table.row}
         return render_scene(self.raster, table, egos, max_size)
 
     def close(self) -> None:
@@ -261,9 +462,10 @@ class DrivingCore:
         collided = np.zeros(self.n, bool)
         kernels.box_collisions(live, e.row, table.z, table.u, table.length, table.width, collided)
         surface = np.ones(self.n, np.uint8)
-        kernels.map_lookup(raster.codes, raster.origin, raster.resolution, e.z, live, surface)
+        kernels.map_lookup(raster.codes, raster.origin, raster.resolution, raster.pitch, e.z, live, surface)
         events[:, OFF_ROAD] = present & (surface == 0)
-        e.accel[live] = (e.speed[live] - prev_speed[live]) / self.dt
+        moved = live[~self._init[live]]  # not the egos SUMO has just inserted
+        e.accel[moved] = (e.speed[moved] - prev_speed[moved]) / self.dt
         by_sumo = np.zeros(self.n, bool)
         by_sumo[live] = self.sumo_driven[live]
         if by_sumo.any():  # the bicycle state follows what SUMO did
@@ -275,12 +477,18 @@ class DrivingCore:
         """(n,) bool: which ego slots are in `vehicle_ids`."""
         if not vehicle_ids:
             return self._no_flags
-        return np.fromiter((v in vehicle_ids for v in self.agent_ids), bool, self.n)
+        flags = np.zeros(self.n, bool)
+        slot_of = self._slot_of
+        for v in vehicle_ids:
+            s = slot_of.get(v)
+            if s is not None:
+                flags[s] = True
+        return flags
 
-    def _read_egos(self, table: VehicleTable, active: np.ndarray, events: np.ndarray,
-                   init: bool = False) -> np.ndarray:
-        """Update ego state from SUMO for live egos, flag their geometric events in `events`;
-        returns which of them are present in SUMO."""
+    def _read_egos(self, table: VehicleTable, active: np.ndarray, events: np.ndarray) -> np.ndarray:
+        """Update ego state from SUMO for the `active` slots present in SUMO (a first reading
+        where `self._init` is set), flag their geometric events in `events`; returns which of
+        them are present."""
         rows = np.fromiter(map(table.row.get, self.agent_ids, repeat(-1)), np.int64, self.n)
         present = active & (rows >= 0)
         e, m, p = self.ego, self.map, self.paths
@@ -291,17 +499,21 @@ class DrivingCore:
             ids = [self.agent_ids[i] for i in live]
         e.row[:] = np.where(present, rows, -1)
         r = self.sim.read_egos(ids, m.lane_row)
-        if self.dynamic and not init and live.size:  # SUMO may remap a free ego's route: project
-            front = table.z[rows] + 0.5 * table.length[rows] * table.u[rows]  # like SUMO's lane position
-            kernels.project_progress(p.points, p.n_points, p.spacing, front, live, self._all_slots,
-                                     e.progress, _PROJECTION_WINDOW)
+        given = self._given
+        if self.dynamic and live.size:  # SUMO may remap a free ego's route: project
+            given[:] = ~self._init
+            moved = live[given[live]]
+            if moved.size:
+                front = table.z[rows] + 0.5 * table.length[rows] * table.u[rows]  # like SUMO's lane position
+                kernels.project_progress(p.points, p.n_points, p.spacing, front, moved, self.path_of,
+                                         e.progress, _PROJECTION_WINDOW)
         kernels.update_egos(
-            live, self._all_slots, rows, table.z, table.u, table.heading, table.speed,
+            live, self.path_of, rows, table.z, table.u, table.heading, table.speed,
             r.lane_row, r.lane_index, r.lane_pos, r.lateral, r.route_index, r.accel,
             m.lane_speed, m.lane_internal, m.lane_edge, m.lane_junction_offset,
             p.on_route, self._offsets, self._edge_len, p.track_of,
-            self.goal_progress, self.has_goal, p.points, p.n_points, p.spacing, self.dt, np.full(self.n, init),
-            self.sim.time(), np.full(self.n, self.dynamic and not init), self.config.not_moving_distance,
+            self.goal_progress, self.has_goal, p.points, p.n_points, p.spacing, self.dt, self._init,
+            self.sim.time(), given, self.config.not_moving_distance,
             self.config.not_moving_seconds,
             e.z, e.u, e.heading, e.speed, e.accel, e.yaw_rate, e.lane_index, e.tracks, e.lateral,
             e.speed_limit, e.progress, e.distance_to_goal, self._anchor_z, self._anchor_t, events)
@@ -309,5 +521,8 @@ class DrivingCore:
         return present
 
     def _observe(self, table: VehicleTable, events: np.ndarray) -> dict:
-        return obs_lib.observe(self.config.observations, self.config, self.ego, self._live, table, events,
-                               self.paths, self.raster)
+        obs = obs_lib.observe(self.config.observations, self.config, self.ego, self._live, table, events,
+                              self.paths, self.raster, self.path_of)
+        if self.num_envs > 1 and "ego" in obs:  # x in the scene's own coordinates
+            obs["ego"][:, 0] -= self.scene_dx
+        return obs

@@ -284,13 +284,23 @@ def box_collisions(live, ego_row, z, u, length, width, hit):
 
 
 @njit(cache=True, nogil=True)
-def map_lookup(codes, origin, resolution, z, live, out):
-    """out[a] = the static map code under the centre of ego a (0 when outside the map)."""
+def _map_code(codes, origin, resolution, pitch, p):
+    """The static map code at world point p (0 outside the map). Scenes are copies of the
+    map every `pitch` metres along x, so x is taken modulo `pitch` (inf: one scene)."""
+    dx = p.real - origin.real
+    if pitch < np.inf:
+        dx -= pitch * np.floor(dx / pitch)
+    col = int(np.floor(dx / resolution))
+    row = int(np.floor((origin.imag - p.imag) / resolution))
     h, w = codes.shape
+    return codes[row, col] if 0 <= row < h and 0 <= col < w else 0
+
+
+@njit(cache=True, nogil=True)
+def map_lookup(codes, origin, resolution, pitch, z, live, out):
+    """out[a] = the static map code under the centre of ego a (0 when outside the map)."""
     for a in live:
-        col = int((z[a].real - origin.real) / resolution)
-        row = int((origin.imag - z[a].imag) / resolution)
-        out[a] = codes[row, col] if 0 <= row < h and 0 <= col < w else 0
+        out[a] = _map_code(codes, origin, resolution, pitch, z[a])
 
 
 @njit(cache=True, nogil=True)
@@ -315,12 +325,11 @@ def _paint_box(img, colour, cz, cu, hl, hw, ez, eu_conj, res, size):
 
 
 @njit(cache=True, nogil=True)
-def occupancy(codes, origin, map_res, ego_z, ego_u, ego_row, live, z, u, length, width,
+def occupancy(codes, origin, map_res, pitch, ego_z, ego_u, ego_row, live, z, u, length, width,
               res, occ, drivable):
     """Ego-centred, ego-aligned grids (ego heading up): vehicles occ (n, S, S, 1) and
     drivable area (n, S, S, 1), cells of `res` metres."""
     size = occ.shape[1]
-    h, w = codes.shape
     one = np.ones(1, np.uint8)
     reach = 0.75 * size * res + 10.0
     for a in live:
@@ -330,9 +339,7 @@ def occupancy(codes, origin, map_res, ego_z, ego_u, ego_row, live, z, u, length,
             for j in range(size):
                 fy = (0.5 * size - j - 0.5) * res
                 p = ego_z[a] + complex(fx, fy) * ego_u[a]
-                col = int((p.real - origin.real) / map_res)
-                row = int((origin.imag - p.imag) / map_res)
-                if 0 <= row < h and 0 <= col < w and codes[row, col] > 0:
+                if _map_code(codes, origin, map_res, pitch, p) > 0:
                     drivable[a, i, j, 0] = 1
         for k in range(z.size):
             if abs(z[k] - ego_z[a]) > reach:
@@ -342,7 +349,7 @@ def occupancy(codes, origin, map_res, ego_z, ego_u, ego_row, live, z, u, length,
 
 
 @njit(cache=True, nogil=True)
-def top_down(palette, codes, origin, map_res, ego_z, ego_u, ego_row, live, z, u, length, width,
+def top_down(palette, codes, origin, map_res, pitch, ego_z, ego_u, ego_row, live, z, u, length, width,
              is_ego, points, n_points, spacing, tracks, progress, path_of, res, img):
     """Ego-centred, ego-aligned RGB images (n, S, S, 3): map, the ego's route, vehicles.
 
@@ -350,7 +357,6 @@ def top_down(palette, codes, origin, map_res, ego_z, ego_u, ego_row, live, z, u,
     6 background vehicles.
     """
     size = img.shape[1]
-    h, w = codes.shape
     reach = 0.75 * size * res + 10.0
     for a in live:
         eu = ego_u[a]
@@ -360,9 +366,7 @@ def top_down(palette, codes, origin, map_res, ego_z, ego_u, ego_row, live, z, u,
             for j in range(size):
                 fy = (0.5 * size - j - 0.5) * res
                 p = ego_z[a] + complex(fx, fy) * eu
-                col = int((p.real - origin.real) / map_res)
-                row = int((origin.imag - p.imag) / map_res)
-                code = codes[row, col] if 0 <= row < h and 0 <= col < w else 0
+                code = _map_code(codes, origin, map_res, pitch, p)
                 for ch in range(3):
                     img[a, i, j, ch] = palette[code, ch]
         # the route along the ego's lane, drawn from a little behind to past the image edge

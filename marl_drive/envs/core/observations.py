@@ -120,7 +120,7 @@ def grid_features(raster, ego: EgoState, live: np.ndarray, table, size: int,
     occ = np.zeros((n, size, size, 1), np.uint8)
     drivable = np.zeros((n, size, size, 1), np.uint8)
     if live.size:
-        kernels.occupancy(raster.codes, raster.origin, raster.resolution, ego.z, ego.u, ego.row, live,
+        kernels.occupancy(raster.codes, raster.origin, raster.resolution, raster.pitch, ego.z, ego.u, ego.row, live,
                           table.z, table.u, table.length, table.width, resolution, occ, drivable)
     return occ, drivable
 
@@ -136,7 +136,7 @@ def top_down_rgb(raster, paths: RoutePaths, ego: EgoState, live: np.ndarray, tab
     if live.size:
         is_ego = np.zeros(len(table.z), np.bool_)
         is_ego[ego.row[live]] = True
-        kernels.top_down(PALETTE, raster.codes, raster.origin, raster.resolution, ego.z, ego.u, ego.row,
+        kernels.top_down(PALETTE, raster.codes, raster.origin, raster.resolution, raster.pitch, ego.z, ego.u, ego.row,
                          live, table.z, table.u, table.length, table.width, is_ego, paths.points,
                          paths.n_points, paths.spacing, ego.tracks, ego.progress, path_of, resolution, img)
     return img

@@ -41,7 +41,10 @@ class MapRaster:
     """
 
     def __init__(self, net, resolution: float = 0.25, max_pixels: int = 8192, margin: float = 30.0,
-                 marking_width: float = 0.15):
+                 marking_width: float = 0.15, pitch: float = np.inf):
+        # scenes: copies of `net` every `pitch` metres along x share this raster (lookups
+        # take x modulo pitch); inf for one scene
+        self.pitch = float(pitch)
         xmin, ymin, xmax, ymax = net.getBoundary()
         xmin, ymin, xmax, ymax = xmin - margin, ymin - margin, xmax + margin, ymax + margin
         resolution = max(resolution, (xmax - xmin) / max_pixels, (ymax - ymin) / max_pixels)

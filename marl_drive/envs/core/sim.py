@@ -90,6 +90,7 @@ class Sim:
         self._vtypes: dict[str, int] = {}  # vehicle id -> vType code
         self.vtype_code: dict[str, int] = {}  # SUMO vType id -> code (kept across resets)
         self._last_ids = None
+        self._route_ids: dict[tuple, str] = {}  # ego routes added to this simulation
         # the compiled functions behind libsumo's Python wrappers: same results, less overhead
         self._get_pos, self._get_angle, self._get_speed = (
             _libsumo.vehicle_getPosition, _libsumo.vehicle_getAngle, _libsumo.vehicle_getSpeed)
@@ -118,6 +119,7 @@ class Sim:
             raise SimulationError(f"SUMO failed to start with arguments {args}: {exc}") from exc
         self._sizes.clear()
         self._vtypes.clear()
+        self._route_ids.clear()
         self._last_ids = None
 
     def close(self) -> None:
@@ -220,9 +222,12 @@ class Sim:
     # -- ego commands ----------------------------------------------------------------
     def add_vehicle(self, vid: str, route: Iterable[str], *, type_id: str, lane: int,
                     pos: float, speed: float, speed_mode: int, lane_change_mode: int) -> None:
-        route_id = f"{vid}__route"
+        route = list(route)
+        route_id = self._route_ids.get(tuple(route))
         try:
-            libsumo.route.add(route_id, list(route))
+            if route_id is None:  # each distinct route is added once per simulation
+                route_id = self._route_ids[tuple(route)] = f"{vid}__route{len(self._route_ids)}"
+                libsumo.route.add(route_id, route)
             libsumo.vehicle.add(vid, route_id, typeID=type_id, depart="now", departLane=str(lane),
                                 departPos=str(pos), departSpeed=str(speed))
             libsumo.vehicle.setSpeedMode(vid, speed_mode)
@@ -292,6 +297,45 @@ class Sim:
             _libsumo.vehicle_changeLaneRelative(vid, direction, duration)
         except FatalTraCIError as exc:
             self._fatal(exc, f"changing the lane of {vid}")
+
+    def scene_vehicles(self, prefix: str) -> list[str]:
+        """Ids of every vehicle whose id starts with `prefix`, in the network or waiting to be
+        inserted ("" = all)."""
+        try:
+            ids = chain(libsumo.vehicle.getIDList(), libsumo.simulation.getPendingVehicles())
+            return [v for v in ids if v.startswith(prefix)]
+        except FatalTraCIError as exc:
+            self._fatal(exc, "listing vehicles")
+
+    def remove_vehicles(self, ids: Sequence[str]) -> None:
+        """Remove vehicles (present or pending) and forget what was cached about their ids, so
+        that a vehicle later added under the same id is read afresh."""
+        for vid in ids:
+            self.remove(vid)
+            self._sizes.pop(vid, None)
+            self._vtypes.pop(vid, None)
+        self._last_ids = None
+
+    def restart_lights(self, tls_ids: Sequence[str]) -> None:
+        """Put traffic lights back at the start of their first phase."""
+        try:
+            for tls in tls_ids:
+                libsumo.trafficlight.setPhase(tls, 0)
+        except FatalTraCIError as exc:
+            self._fatal(exc, "restarting traffic lights")
+
+    def add_background(self, entry: dict) -> None:
+        """Insert a background vehicle now: `entry` has id, route (a loaded route id), type,
+        and optionally departLane, departPos, departSpeed as SUMO strings."""
+        try:
+            libsumo.vehicle.add(entry["id"], entry["route"], typeID=entry.get("type", "DEFAULT_VEHTYPE"),
+                                depart="now", departLane=str(entry.get("departLane", "first")),
+                                departPos=str(entry.get("departPos", "base")),
+                                departSpeed=str(entry.get("departSpeed", "0")))
+        except TraCIException:
+            pass  # a vehicle SUMO refuses (e.g. an unknown route) is skipped, as SUMO would
+        except FatalTraCIError as exc:
+            self._fatal(exc, f"adding {entry.get('id')}")
 
     def remove(self, vid: str) -> None:
         try:

@@ -432,7 +432,7 @@ class SocialFleet:
             ev[:, COLLISION] |= hit
             surface = np.ones(self.n, np.uint8)
             raster = self.core.raster
-            kernels.map_lookup(raster.codes, raster.origin, raster.resolution, self.ego.z, own, surface)
+            kernels.map_lookup(raster.codes, raster.origin, raster.resolution, raster.pitch, self.ego.z, own, surface)
             ev[own, OFF_ROAD] = surface[own] == 0
         ended = np.zeros(self.n, bool)
         ended[driven] = ev[driven][:, [COLLISION, OFF_ROAD]].any(axis=1) | (
