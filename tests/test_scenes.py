@@ -326,7 +326,7 @@ def test_inline_routes_get_ids(tmp_path):
     assert one.initial_vehicles[0][-1]["route"] == "b__route"
     assert one.initial_vehicles[0][-2] == {"id": "a", "route": "r", "type": "car",
                                            "departLane": "first", "departPos": "20",
-                                           "departSpeed": "0", "depart": "0.1"}
+                                           "departSpeed": "0", "depart": "0.1", "stops": []}
     two = replicate(custom, 2)
     assert [d["id"] for d in two.initial_vehicles[1][-2:]] == ["s1_a", "s1_b"]
     root = ET.parse(two.built.route_files[1]).getroot()

@@ -308,3 +308,91 @@ def test_respawn_keeps_the_pettingzoo_rule_out_of_the_core_and_counts_live_egos(
         assert finished >= 1
     finally:
         core.close()
+
+
+def test_a_custom_sumocfg_runs_as_scenes_and_a_scene_reset_brings_its_stops_back(torchrl_env, straight_road):
+    """A user's .sumocfg with its own vehicle (stopped on lane 0 by a <stop>): every scene
+    has it, and a scene restarted alone gets it back, still stopped, so the scene's keep_lane
+    ego halts behind it as the other scene's does."""
+    from conftest import BLOCKER_POS, road_mission
+
+    env = torchrl_env(straight_road(1).blocked, n_agents=1, num_envs=2, missions=[road_mission(lane=0)],
+                      safety="on", seed=0, episode_steps=400)
+    core = env.core
+    core.reset()
+    for _ in range(5):
+        core.step(np.zeros(2, np.int64))
+    core.reset_scenes([1])
+    for _ in range(150):
+        core.step(np.zeros(2, np.int64))
+    stopped = {v: libsumo.vehicle.getLanePosition(v) for v in libsumo.vehicle.getIDList() if "blocker" in v}
+    assert sorted(stopped) == ["s0_blocker", "s1_blocker"]
+    assert all(abs(p - BLOCKER_POS) < 1.0 for p in stopped.values())
+    front = core.ego.progress + 0.5 * 5.0
+    assert (front < BLOCKER_POS).all() and (core.ego.speed < 0.5).all()  # both egos wait behind it
+
+
+def test_unbatched_respawn_ends_the_episode_only_at_its_time_limit(torchrl_env):
+    env = torchrl_env("loop", n_agents=1, respawn=True, safety="off", seed=0, episode_steps=60)
+    steps = torch.stack(rollout(env, 60, seed=2))
+    term = steps["next", GROUP, "terminated"].squeeze(-1)
+    assert term.sum() >= 1  # the ego crashed at least once and was replaced
+    root = steps["next", "done"].squeeze(-1)
+    assert root.nonzero().flatten().tolist() == [59]
+
+
+def test_a_batched_single_scene_with_bubbles_restarts_whole(torchrl_env):
+    from test_bubbles import BUBBLE
+
+    env = torchrl_env("loop", n_agents=1, num_envs=1, seed=0, episode_steps=5, bubbles=[BUBBLE])
+    steps = rollout(env, 12, seed=0)
+    assert sum(int(s["next", "done"].sum()) for s in steps) == 2
+
+
+def test_background_sizes_are_read_afresh_after_a_scene_reset(torchrl_env):
+    """A vehicle re-added by a scene reset draws its vType again: its size is read again."""
+    env = torchrl_env("merge", n_agents=2, num_envs=2, seed=0, episode_steps=60)
+    core = env.core
+    core.reset()
+    for t in range(300):
+        if core.scene_over.any():
+            core.reset_scenes(core.scene_over)
+        core.step(np.zeros(core.n, np.int64))
+        if t % 20 == 0:
+            table = core.sim.read_table()
+            sumo_lengths = np.array([libsumo.vehicle.getLength(v) for v in table.ids])
+            assert np.allclose(table.length, sumo_lengths)
+
+
+def test_a_restarted_scene_starts_with_straight_wheels(torchrl_env):
+    env = torchrl_env("loop", n_agents=1, num_envs=2, action="continuous", seed=0)
+    core = env.core
+    core.reset()
+    for _ in range(3):
+        core.step(np.tile([0.5, 0.0, 0.8], (2, 1)))
+    core.reset_scenes([1])
+    step = core.step(np.tile([0.5, 0.0, 0.8], (2, 1)))
+    assert step.alive[1] and step.obs["ego"][1, 11] == 0.0  # the steering field
+    assert step.obs["ego"][0, 11] != 0.0
+
+
+def test_one_scene_runs_route_files_that_cannot_be_copied_into_scenes(tmp_path):
+    """A .sumocfg whose routes hold a walking person: fine for one scene, as before scenes
+    existed; several scenes of it are refused with a message that says so."""
+    built = marl_drive.scenarios.build("loop", 1)
+    (tmp_path / "r.rou.xml").write_text(
+        '<routes><vType id="car"/><route id="r" edges="ring_0 ring_1"/>'
+        '<vehicle id="v" type="car" route="r" depart="1"/>'
+        '<person id="p" depart="0"><walk edges="ring_0 ring_1"/></person></routes>')
+    cfg = tmp_path / "c.sumocfg"
+    cfg.write_text(f'<configuration><input><net-file value="{built.net_file}"/>'
+                   '<route-files value="r.rou.xml"/></input></configuration>')
+    env = marl_drive.make_env(str(cfg), n_agents=1, seed=0)
+    try:
+        env.reset(seed=0)
+        for _ in range(5):
+            env.step({a: 0 for a in env.agents})
+    finally:
+        env.close()
+    with pytest.raises(marl_drive.scenarios.ScenarioError, match="num_envs=1"):
+        marl_drive.make_torchrl_env(str(cfg), n_agents=1, num_envs=2)

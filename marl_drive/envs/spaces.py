@@ -8,18 +8,22 @@ from .core import EVENTS
 
 def split_agents(obs: dict) -> list[dict]:
     """Per-slot observations from the core's (n_agents, ...) arrays: views, not copies."""
-    parts = [split_agents(v) if isinstance(v, dict) else list(v) for v in obs.values()]
-    keys = list(obs)
+    parts = [split_agents(v) if type(v) is dict else list(v) for v in obs.values()]
+    keys = tuple(obs)
     return [dict(zip(keys, values)) for values in zip(*parts)]
+
+
+_NO_EVENTS = dict.fromkeys(EVENTS, False)
 
 
 def agent_infos(step, core, slots) -> list[dict]:
     """infos entries of `slots`: each agent's events by name and its route progress."""
-    events = step.events.tolist()
+    events = step.events
+    happened = events.any(axis=1).tolist()
     progress = core.ego.progress.tolist()
     to_goal = core.ego.distance_to_goal.tolist()
-    return [{"events": dict(zip(EVENTS, events[i])), "route_progress": progress[i],
-             "distance_to_goal": to_goal[i]} for i in slots]
+    return [{"events": dict(zip(EVENTS, events[i].tolist())) if happened[i] else _NO_EVENTS.copy(),
+             "route_progress": progress[i], "distance_to_goal": to_goal[i]} for i in slots]
 
 
 def action_array(actions: dict, agents: list, alive: np.ndarray, space) -> np.ndarray:

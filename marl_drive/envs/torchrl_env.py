@@ -24,14 +24,14 @@ from __future__ import annotations
 
 import numpy as np
 import torch
-from tensordict import TensorDict, TensorDictBase
+from tensordict import TensorDictBase
 from torchrl.data import Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from .config import DEFAULT_OBSERVATIONS
 from .core import EVENTS, DrivingCore
 from .factory import make_core
-from .torchrl_specs import arrays_to_tensors, spec_from_space
+from .torchrl_specs import arrays_to_tensors, fast_tensordict, spec_from_space
 
 GROUP = "agents"
 INFO_FIELDS = ("route_progress", "distance_to_goal", "speed", "episode_return")
@@ -85,7 +85,7 @@ class DrivingTorchEnv(EnvBase):
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
         core = self.core
         if tensordict is not None and core.sim.running and self._last is not None:
-            if self.batched:
+            if self.batched and core.social is None:  # (scenes with social vehicles restart together)
                 scenes = tensordict.get("_reset", None)
                 if scenes is not None:  # restart the finished scenes alone
                     mask = scenes.reshape(self.num_envs, -1).any(-1).cpu().numpy()
@@ -143,8 +143,11 @@ class DrivingTorchEnv(EnvBase):
         done = term | trunc
         e = core.ego
         info = {"events": torch.from_numpy(step.events.reshape(*g, -1).astype(bool, copy=True))}
+        fields = (e.progress, e.distance_to_goal, e.speed, self._return)
+        if keep is not None:  # slots not live carry no stale values (also copies)
+            fields = [np.where(keep, v, 0.0) for v in fields[:3]] + [fields[3]]
         info.update({k: torch.from_numpy(np.array(v, np.float32).reshape(g)) for k, v in  # copies: the core updates in place
-                     zip(INFO_FIELDS, (e.progress, e.distance_to_goal, e.speed, self._return))})
+                     zip(INFO_FIELDS, fields)})
         agents = {
             "observation": arrays_to_tensors(step.obs, core.observation_space, keep, g),
             "mask": torch.from_numpy(step.alive.reshape(g)),
@@ -153,13 +156,11 @@ class DrivingTorchEnv(EnvBase):
         }
         if active is not None:  # reset output carries no reward
             agents["reward"] = torch.from_numpy(np.asarray(step.reward, np.float32).reshape(*g, 1))
-        if self.batched:
-            over = torch.from_numpy(core.scene_over.reshape(*B, 1).copy())
-            all_term = term.all(-2)
-        else:
-            over, all_term = done.all().reshape(1), term.all().reshape(1)
-        out = TensorDict({GROUP: TensorDict(agents, batch_size=g), "done": over, "terminated": over & all_term,
-                          "truncated": over & ~all_term}, batch_size=torch.Size(B))
+        # the scene's episode is over: every ego done (with respawn: its time limit)
+        over = torch.from_numpy(core.scene_over.reshape(*B, 1).copy())
+        all_term = term.all(-2)
+        out = fast_tensordict({GROUP: fast_tensordict(agents, g), "done": over, "terminated": over & all_term,
+                               "truncated": over & ~all_term}, B)
         self._last = out
         return out
 

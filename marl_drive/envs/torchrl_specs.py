@@ -8,6 +8,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 from gymnasium import spaces as gs
+from tensordict import TensorDict
 from torchrl.data import Binary, Bounded, Categorical, Composite, MultiCategorical, TensorSpec, Unbounded
 
 _TORCH_DTYPES = {np.dtype(k): v for k, v in {
@@ -69,3 +70,17 @@ def arrays_to_tensors(arrays, space: gs.Space, keep: np.ndarray | None = None, s
     if shape is not None:
         a = a.reshape(tuple(shape) + a.shape[1:])
     return torch.from_numpy(a)
+
+
+def fast_tensordict(source: dict, batch_size) -> TensorDict:
+    """A TensorDict of `source` (nested dicts of tensors whose leading dims are
+    `batch_size`) without the constructor's per-entry checks: the per-step output of the
+    TorchRL view, whose shapes the specs already fix. Uses tensordict's `_new_unsafe`
+    (what TorchRL's own envs use), or the checked constructor where it is missing."""
+    batch_size = torch.Size(batch_size)
+    if _NEW_UNSAFE is None:
+        return TensorDict(source, batch_size=batch_size)
+    return _NEW_UNSAFE(source, batch_size=batch_size)
+
+
+_NEW_UNSAFE = getattr(TensorDict, "_new_unsafe", None)

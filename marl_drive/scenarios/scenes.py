@@ -442,7 +442,9 @@ def _initial(vehicle: ET.Element) -> dict | None:
             "departLane": vehicle.get("departLane", "first"),
             "departPos": vehicle.get("departPos", "base"),
             "departSpeed": vehicle.get("departSpeed", "0"),
-            "depart": vehicle.get("depart")}
+            "depart": vehicle.get("depart"),
+            # stops on a lane, kept so that a lone scene reset brings them back
+            "stops": [dict(stop.attrib) for stop in vehicle.findall("stop") if stop.get("lane")]}
 
 
 def _defined_ids(roots: Iterable[ET.Element]) -> set:
@@ -525,9 +527,13 @@ def replicate(built: BuiltScenario, count: int, gap: float = 300.0) -> Scenes:
     arg_at, additional = _additional_files(built.sumo_args)
     if count == 1:
         xmin, xmax, tls = _net_facts(*_stat_key(source))
-        routes, initial = _rewrite_files(built.route_files, ("",), 0, ROUTE_RULES,
-                                         cache_dir() / "scenes" / "single", ".rou.xml",
-                                         DEMAND_ONCE, force=False)
+        try:
+            routes, initial = _rewrite_files(built.route_files, ("",), 0, ROUTE_RULES,
+                                             cache_dir() / "scenes" / "single", ".rou.xml",
+                                             DEMAND_ONCE, force=False)
+        except ScenarioError:  # what cannot be copied into scenes still runs as one scene, as
+            # given; a lone reset of it then re-adds no route-file vehicles (reset() reloads them)
+            routes, initial = list(built.route_files), [[]]
         if routes != list(built.route_files):
             built = dataclasses.replace(built, route_files=tuple(routes))
         return Scenes(built=built, count=1, prefixes=("",),

@@ -12,13 +12,12 @@ from itertools import repeat
 from typing import TYPE_CHECKING
 
 import numpy as np
-import sumolib
 
 from ...scenarios.spec import EGO_TYPE, BuiltScenario
 from . import kernels
 from . import observations as obs_lib
 from .actions import DYNAMIC_ACTIONS, action_space, check_box_actions, check_lane_actions, make_controller
-from .events import COLLISION, EVENTS, LOST, MAX_STEPS, OFF_ROAD, REACHED_GOAL, done_masks, terminating_mask
+from .events import EVENTS, OFF_ROAD, TRUNCATING, terminating_mask
 from .observations import EgoState
 from .rewards import Reward, StepContext
 from .roadmap import RoadMap
@@ -31,6 +30,7 @@ if TYPE_CHECKING:
     from ..config import EnvConfig
 
 SUMO_DRIVER_MODES = (31, 1621)  # speed mode: every safety check; lane changes: SUMO's default
+_INITIAL_DEPART = 1.0  # seconds: route-file vehicles departing by then start each episode
 _INSERT_TRIES = 20  # SUMO steps to wait for all egos to be inserted at reset
 _PROJECTION_WINDOW = 20  # route path points searched around the last progress
 
@@ -119,6 +119,10 @@ class DrivingCore:
         self._first_seed = config.seed
         self._spawn_rng = np.random.default_rng(config.seed)
         self._spawn_failures = np.zeros(self.n, np.int64)  # respawns of each slot SUMO could not insert
+        # a scene reset adds back the vehicles that start an episode (departing in its first
+        # second); later departures of the route files keep SUMO's clock, shared by the scenes
+        self._initial = [[v for v in vehicles if float(v.get("depart", 0.0)) <= _INITIAL_DEPART]
+                         for vehicles in scenes.initial_vehicles]
         self.ego = EgoState.zeros(self.n)
         self.alive = np.zeros(self.n, bool)
         self.pending = np.zeros(self.n, bool)  # added to SUMO, waiting to be inserted
@@ -161,7 +165,10 @@ class DrivingCore:
     # -- episode ---------------------------------------------------------------------
     def reset(self, seed: int | None = None) -> CoreStep:
         """Restart the whole simulation (every scene) with `seed`."""
+        if seed is not None and (not isinstance(seed, (int, np.integer)) or isinstance(seed, bool)):
+            raise ValueError(f"reset(seed={seed!r}): seed must be an int or None")
         if seed is not None:
+            seed = int(seed)
             self._seeds = np.random.default_rng(seed)
         elif self._first_seed is not None:
             seed = self._first_seed
@@ -171,6 +178,7 @@ class DrivingCore:
         self.episode_seed = int(seed) % (2**31 - 1)
         self._spawn_rng = np.random.default_rng(self.episode_seed)
         self.alive[:] = self.pending[:] = self.waiting[:] = False  # until the new episode is set up
+        self._spawn_failures[:] = 0
         self.sim.reset(self.episode_seed)
         self.path_of[:] = self._all_slots
         self._set_goals(self._all_slots)
@@ -224,14 +232,16 @@ class DrivingCore:
                                       "call reset()")
         for k in scenes.tolist():
             self.sim.remove_vehicles(self.sim.scene_vehicles(self.scenes.prefixes[k]))
+            self.sim.forget(v["id"] for v in self._initial[k])  # re-added ones may draw other vTypes
             self.sim.restart_lights(self.scenes.tls[k])
             slots = np.flatnonzero(self.scene == k)
             self.alive[slots] = self.waiting[slots] = False
+            self._spawn_failures[slots] = 0
             self.path_of[slots] = slots
             self._set_goals(slots)
             for s in slots.tolist():  # egos first: SUMO inserts in the order vehicles were added
                 self._add_ego(s)
-            for entry in self.scenes.initial_vehicles[k]:
+            for entry in self._initial[k]:
                 self.sim.add_background(entry)
             self.scene_steps[k] = 0
             self.scene_running[k] = False
@@ -273,73 +283,94 @@ class DrivingCore:
         if not self.sim.running:
             raise RuntimeError("call reset() before step(): the simulation is not running")
         active = self.alive.copy()
-        if not (active.any() or self.pending.any() or self.waiting.any()):
+        joining = self.pending.copy()  # egos added since the last step: in SUMO once it inserted them
+        n_joining = np.count_nonzero(joining)
+        if not (np.count_nonzero(active) or n_joining or np.count_nonzero(self.waiting)):
             raise RuntimeError("every ego is done; call reset() to start a new episode")
         acts, failed, report = self._act(actions, active)
         self.scene_steps += self.scene_running
         table = self.sim.read_table()
-        prev_progress, prev_speed = self.ego.progress.copy(), self.ego.speed.copy()
-        ev = np.zeros((self.n, len(EVENTS)), bool)
-        joining = self.pending.copy()
-        if joining.any():  # egos added since the last step: a first reading if SUMO inserted them
+        e, n = self.ego, self.n
+        prev_progress, prev_speed = e.progress.copy(), e.speed.copy()
+        ev = np.zeros((n, len(EVENTS)), bool)
+        if n_joining:  # a first reading for them
             self._init[:] = joining
             self._anchor_z[joining] = np.inf
             self._anchor_t[joining] = self.sim.time()
-        seen = self._read_egos(table, active | joining, ev)
-        present = seen & active
+            seen = self._read_egos(table, active | joining, ev)
+            present = seen & active
+        else:
+            present = seen = self._read_egos(table, active, ev)
         if self.dynamic:  # our own geometry decides, not SUMO's lagging reports
             collided = self._free_ego_update(table, present, prev_speed, ev)
         else:
             collided = self._flag(report.collided)
-        arrived = self._flag(report.arrived) & active
-        if arrived.any():  # SUMO removed them at the end of their route
-            self.ego.progress[arrived] = self.paths.length[self.path_of[arrived]]
-            self.ego.distance_to_goal[arrived] = 0.0
-            ev[arrived, REACHED_GOAL] = True
-        ev[:, COLLISION] = collided
-        ev[:, LOST] = (active & ~present & ~arrived & ~collided) | failed | self._flag(report.teleported)
+        lost = self._flag(report.teleported) | failed
         time_up = self.scene_running & (self.scene_steps >= self.built.episode_steps)
-        if time_up.any():
-            ev[time_up[self.scene], MAX_STEPS] = True
-        ev &= active[:, None]
-
-        terminated, truncated = done_masks(ev, self.terminating)
-        ctx = StepContext(self.ego, table, ev, self.ego.progress - prev_progress, active, acts, self.dt)
-        reward = self.reward(ctx)
-        joined = np.zeros(self.n, bool)
-        if joining.any():
+        delta = np.empty(n)
+        reward = np.empty(n, np.float32)
+        terminated, truncated = np.empty(n, bool), np.empty(n, bool)
+        alive = self.alive  # updated in place: egos that finished leave
+        finished = kernels.settle(active, present, collided, self._flag(report.arrived), lost, time_up, self.scene,
+                                  self.terminating, TRUNCATING, self.reward.event_weights, self.reward.progress_weight,
+                                  self.paths.length, self.path_of, e.speed, self.dt, e.progress, prev_progress,
+                                  e.distance_to_goal,
+                                  ev, delta, reward, terminated, truncated, alive)
+        if self.reward.user_terms:
+            ctx = StepContext(e, table, ev, delta, active, acts, self.dt)
+            reward = self.reward.add_user_terms(ctx, reward)
+        joined = None
+        if n_joining:
             joined = seen & joining
             self._init[:] = False
             self.pending &= ~joined
-            if joined.any():
-                self.controller.reset(self.ego, joined)
+            if np.count_nonzero(joined):
+                self.controller.reset(e, joined)
+                if self.dynamic:
+                    e.steering[joined] = self.controller.steer[joined]  # 0, as after reset()
+                alive |= joined
             self._check_pending()
         obs = self._observe(table, ev)
         if self.social:  # after the egos' update: a bubble may follow an ego
             self.social.update(table, report)
-        done = terminated | truncated
-        self.alive = (self.alive & ~done) | joined
-        if done.any():
+        if finished:
+            done = terminated | truncated
             self.sim.remove_vehicles([self.agent_ids[i] for i in np.flatnonzero(done).tolist()])
-        # scenes whose egos all joined start their clock; scenes with no ego left are over
+        if self.num_envs == 1 and not self.respawn:  # the plain case: the episode ends with its last ego
+            if self.scene_running[0] and not (np.count_nonzero(alive) or np.count_nonzero(self.pending)):
+                self.scene_running[0], self.scene_over[0] = False, True
+            elif not self.scene_running[0] and not self.scene_over[0] and not np.count_nonzero(self.pending):
+                self.scene_running[0] = True
+        else:
+            self._scene_bookkeeping(time_up, finished, terminated, truncated, joined)
+        return CoreStep(obs, reward, terminated, truncated, ev, active, alive.copy())
+
+    def _scene_bookkeeping(self, time_up, finished, terminated, truncated, joined) -> None:
+        """Scenes whose egos all joined start their clock; with respawn, finished egos are
+        replaced and a scene ends at its time limit; without, a scene with no ego left is over."""
+        K, N = self.num_envs, self.n_agents
         starting = ~self.scene_running & ~self.scene_over
         if starting.any():
-            waiting = (self.pending | self.waiting).reshape(self.num_envs, self.n_agents).any(axis=1)
+            waiting = (self.pending | self.waiting).reshape(K, N).any(axis=1)
             self.scene_running |= starting & ~waiting
         if self.respawn:
             self.scene_over |= time_up
-            self._cancel(time_up)
-            self._spawn_failures[joined] = 0
-            again = (done | self.waiting) & ~time_up[self.scene]
+            if time_up.any():
+                self._cancel(time_up)
+            if joined is not None:
+                self._spawn_failures[joined] = 0
+            again = self.waiting.copy()
+            if finished:
+                again |= terminated | truncated
+            again &= ~time_up[self.scene]
             if again.any():
                 self._respawn(np.flatnonzero(again))
         else:
-            left = (self.alive | self.pending).reshape(self.num_envs, self.n_agents).any(axis=1)
+            left = (self.alive | self.pending).reshape(K, N).any(axis=1)
             over = self.scene_running & ~left
             self.scene_over |= over
             self.scene_running &= ~over
         self.scene_running &= ~self.scene_over
-        return CoreStep(obs, reward, terminated, truncated, ev, active, self.alive.copy())
 
     def _check_pending(self) -> None:
         """Egos SUMO has not inserted for too long: a respawn tries another start; a scene
@@ -492,12 +523,13 @@ class DrivingCore:
         rows = np.fromiter(map(table.row.get, self.agent_ids, repeat(-1)), np.int64, self.n)
         present = active & (rows >= 0)
         e, m, p = self.ego, self.map, self.paths
-        if present.all():
+        if np.count_nonzero(present) == self.n:
             live, ids = self._all_slots, self.agent_ids
+            e.row[:] = rows
         else:
             live = np.flatnonzero(present)
             ids = [self.agent_ids[i] for i in live]
-        e.row[:] = np.where(present, rows, -1)
+            e.row[:] = np.where(present, rows, -1)
         r = self.sim.read_egos(ids, m.lane_row)
         given = self._given
         if self.dynamic and live.size:  # SUMO may remap a free ego's route: project
@@ -508,9 +540,9 @@ class DrivingCore:
                 kernels.project_progress(p.points, p.n_points, p.spacing, front, moved, self.path_of,
                                          e.progress, _PROJECTION_WINDOW)
         kernels.update_egos(
-            live, self.path_of, rows, table.z, table.u, table.heading, table.speed,
+            live, self.path_of, rows, table.z, table.u, table.heading, table.speed, table.length,
             r.lane_row, r.lane_index, r.lane_pos, r.lateral, r.route_index, r.accel,
-            m.lane_speed, m.lane_internal, m.lane_edge, m.lane_junction_offset,
+            m.lane_speed, m.lane_internal, m.lane_edge, m.lane_junction_offset, m.lane_chain_length,
             p.on_route, self._offsets, self._edge_len, p.track_of,
             self.goal_progress, self.has_goal, p.points, p.n_points, p.spacing, self.dt, self._init,
             self.sim.time(), given, self.config.not_moving_distance,

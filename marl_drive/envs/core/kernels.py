@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from .events import NOT_MOVING, OFF_ROAD, OFF_ROUTE, REACHED_GOAL, WRONG_WAY
+from .events import COLLISION, LOST, MAX_STEPS, NOT_MOVING, OFF_ROAD, OFF_ROUTE, REACHED_GOAL, WRONG_WAY
 
 SLOW_DOWN, CHANGE_LEFT, CHANGE_RIGHT = 1, 2, 3  # lane action codes (see actions.LANE_ACTIONS)
 
@@ -56,6 +56,17 @@ def neighbors(ego_z, ego_u, ego_row, live, z, u, speed, length, width, k, radius
 
 
 @njit(cache=True, nogil=True)
+def vehicle_frames(front, angle, half_length, z, u, heading):
+    """From SUMO's readings (front bumper x + iy, compass angle in degrees) to box centres
+    z, unit headings u and yaw (radians, counter-clockwise from +x, in [-pi, pi))."""
+    for j in range(front.size):
+        h = np.radians((270.0 - angle[j]) % 360.0 - 180.0)
+        heading[j] = h
+        u[j] = complex(np.cos(h), np.sin(h))
+        z[j] = front[j] - half_length[j] * u[j]
+
+
+@njit(cache=True, nogil=True)
 def waypoints(points, n_points, spacing, ego_z, ego_u, tracks, progress, live, path_of, feats, mask):
     """Fill feats (n, 3, L, 5) / mask (n, 3, L) with the next L route points of each live ego
     on the tracks of its left, current and right lane (path fields: x, y, ux, uy, width,
@@ -88,9 +99,9 @@ def waypoints(points, n_points, spacing, ego_z, ego_u, tracks, progress, live, p
 
 
 @njit(cache=True, nogil=True)
-def update_egos(live, path_of, rows, t_z, t_u, t_heading, t_speed,
+def update_egos(live, path_of, rows, t_z, t_u, t_heading, t_speed, t_length,
                 lane_row, lane_index_in, lane_pos, lateral_in, route_index, accel_in,
-                lane_speed, lane_internal, lane_edge, lane_junction_offset,
+                lane_speed, lane_internal, lane_edge, lane_junction_offset, lane_chain_length,
                 on_route, offsets, edge_len, track_of,
                 goal_progress, has_goal, points, n_points, spacing, dt, init, now, given_progress,
                 not_moving_distance, not_moving_seconds,
@@ -133,8 +144,13 @@ def update_egos(live, path_of, rows, t_z, t_u, t_heading, t_speed,
         else:
             ri = max(0, min(route_index[j], last_edge))
             p = offsets[pr, ri] + lane_pos[j]
-            if internal:  # on a junction: past the end of route edge ri, not beyond the next one
-                p = min(p + edge_len[pr, ri] + lane_junction_offset[lr], offsets[pr, ri + 1])
+            if internal:  # on a junction: its chain of lanes scaled onto the route's gap (so that
+                # every connection between two route edges spans the same route metres)
+                start = offsets[pr, ri] + edge_len[pr, ri]
+                gap = offsets[pr, ri + 1] - start
+                along = lane_junction_offset[lr] + lane_pos[j]
+                chain = lane_chain_length[lr]
+                p = min(start + (along * gap / chain if chain > gap else along), offsets[pr, ri + 1])
             progress[a] = p
         k = lane_index_in[j]
         if lr >= 0 and not internal and 0 <= k < max_track_lanes and track_of[pr, ri, k] >= 0:
@@ -144,8 +160,8 @@ def update_egos(live, path_of, rows, t_z, t_u, t_heading, t_speed,
         distance_to_goal[a] = max(goal_progress[a] - p, 0.0)
         events[a, OFF_ROAD] = lr < 0
         events[a, OFF_ROUTE] = lr >= 0 and not internal and not on_route[pr, lane_edge[lr]]
-        if lr >= 0 and not internal:
-            i = min(int(np.ceil(p / spacing)), n_points[pr] - 1)
+        if lr >= 0 and not internal:  # the lane direction at the centre of the vehicle's box
+            i = min(max(int(round((p - 0.5 * t_length[r]) / spacing)), 0), n_points[pr] - 1)
             pt = points[pr, tracks[a, 1], i]
             events[a, WRONG_WAY] = pt[2] * new_u.real + pt[3] * new_u.imag < 0.0
         if abs(z[a] - anchor_z[a]) > not_moving_distance:
@@ -153,6 +169,56 @@ def update_egos(live, path_of, rows, t_z, t_u, t_heading, t_speed,
             anchor_t[a] = now
         events[a, NOT_MOVING] = now - anchor_t[a] >= not_moving_seconds
         events[a, REACHED_GOAL] = has_goal[a] and p >= goal_progress[a]
+
+
+@njit(cache=True, nogil=True)
+def settle(active, present, collided, arrived, lost, time_up, scene, terminating, truncating, event_weights,
+           progress_weight, path_length, path_of, speed, dt, progress, prev_progress, distance_to_goal,
+           events, delta, reward, terminated, truncated, alive):
+    """The end of a step in one pass over the slots: the events SUMO reported (collided,
+    arrived: the metres driven in the step, at the last speed, up to the route's end; lost: gone without either, or `lost` set; the
+    scene's time limit), the built-in reward (event weights + progress_weight * metres
+    gained, into `delta`), terminated / truncated (never both) and `alive` cleared for the
+    egos that finished. Slots not `active` get no events, reward or dones. Returns how
+    many egos finished."""
+    n_events = events.shape[1]
+    finished = 0
+    for a in range(active.size):
+        if not active[a]:
+            for e in range(n_events):
+                events[a, e] = False
+            delta[a] = 0.0
+            reward[a] = 0.0
+            terminated[a] = False
+            truncated[a] = False
+            continue
+        if arrived[a]:  # SUMO removed it at the end of its route
+            progress[a] = min(progress[a] + speed[a] * dt, path_length[path_of[a]])
+            distance_to_goal[a] = 0.0
+            events[a, REACHED_GOAL] = True
+        events[a, COLLISION] = collided[a]
+        events[a, LOST] = (not present[a] and not arrived[a] and not collided[a]) or lost[a]
+        if time_up[scene[a]]:
+            events[a, MAX_STEPS] = True
+        term = False
+        trunc = False
+        r = 0.0
+        for e in range(n_events):
+            if events[a, e]:
+                r += event_weights[e]
+                if terminating[e]:
+                    term = True
+                elif truncating[e]:
+                    trunc = True
+        d = progress[a] - prev_progress[a]
+        delta[a] = d
+        reward[a] = r + progress_weight * d
+        terminated[a] = term
+        truncated[a] = trunc and not term
+        if term or trunc:
+            alive[a] = False
+            finished += 1
+    return finished
 
 
 @njit(cache=True, nogil=True)

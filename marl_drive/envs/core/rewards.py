@@ -48,6 +48,23 @@ class Reward:
         self.progress_weight = weights.get("progress", 0.0)
         self.user_terms = [(name, fn, weights[name]) for name, fn in user_terms.items() if weights[name] != 0.0]
 
+    def add_user_terms(self, ctx: StepContext, total: np.ndarray) -> np.ndarray:
+        """`total` (the built-in terms, zero where not active) plus the user's terms."""
+        if not self.user_terms:
+            return total
+        n = len(total)
+        total = total.astype(float)
+        for name, fn, weight in self.user_terms:
+            value = np.asarray(fn(ctx), dtype=float)
+            if value.shape not in ((n,), ()):
+                raise ValueError(f"reward term {name!r} returned shape {value.shape}; expected ({n},), "
+                                 "one value per agent")
+            total = total + weight * value
+            if not np.isfinite(total).all():
+                raise ValueError(f"reward term {name!r} returned a value that is not finite: {value}")
+        total[~ctx.active] = 0.0
+        return total.astype(np.float32)
+
     def __call__(self, ctx: StepContext) -> np.ndarray:
         """(n_agents,) float32 reward; zero for egos that were already done."""
         total = ctx.events @ self.event_weights + self.progress_weight * ctx.progress_delta

@@ -1,7 +1,10 @@
 """The static map: lane attributes and each mission's route geometry, computed once.
 
 A route is measured in *route metres*: edge `i` of the route starts at `offsets[i]`, and
-consecutive edges are joined by the longest chain of junction lanes between them.
+consecutive edges are joined by the shortest chain of junction lanes between them. On a
+longer chain (another connection between the same two edges) route metres advance slower
+than the vehicle, scaled by chain length, so that progress never runs ahead of the metres
+driven and never jumps where the vehicle leaves the junction.
 
 A *track* is a sequence of lanes, one per route edge, linked by SUMO's connections: it is
 where a vehicle that keeps its lane goes. Every lane of every route edge lies on a track
@@ -62,16 +65,21 @@ class RoadMap:
         self.lane_speed = np.array(speed + [0.0])
         self.lane_internal = np.array(internal + [False])
         self.lane_edge = np.array(edge_row + [len(self.edge_row)])
-        # junction lanes: metres from the start of their chain (a connection's via lanes)
+        # junction lanes: metres from the start of their chain (a connection's via lanes), and
+        # the chain's whole length
         offset = np.zeros(len(speed) + 1)
+        chain_length = np.ones(len(speed) + 1)
         for edge in self.net.getEdges(withInternal=False):
             for conns in edge.getOutgoing().values():
                 for conn in conns:
-                    start = 0.0
-                    for lane in self._chain(conn):
+                    chain = self._chain(conn)
+                    start, total = 0.0, sum(lane.getLength() for lane in chain)
+                    for lane in chain:
                         offset[self.lane_row[lane.getID()]] = start
+                        chain_length[self.lane_row[lane.getID()]] = max(total, 1e-6)
                         start += lane.getLength()
         self.lane_junction_offset = offset
+        self.lane_chain_length = chain_length
         self.max_lanes = max(len(e.getLanes()) for e in self.net.getEdges(withInternal=False))
 
     def _chain(self, conn) -> list:
@@ -98,7 +106,7 @@ class RoadMap:
             elen = np.array([e.getLength() for e in edges])
             gaps = np.zeros(len(edges))
             for i in range(len(edges) - 1):
-                gaps[i] = max(sum(lane.getLength() for lane in self._chain(c))
+                gaps[i] = min(sum(lane.getLength() for lane in self._chain(c))
                               for c in self._connections(edges[i], edges[i + 1]))
             off = np.concatenate(([0.0], np.cumsum(elen + gaps)))
             offsets.append(off)

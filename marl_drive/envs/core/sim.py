@@ -19,6 +19,7 @@ import libsumo
 from libsumo import _libsumo
 
 from ...scenarios.cache import sumo_binary
+from .kernels import vehicle_frames
 
 SUMO_BINARY = sumo_binary("sumo")
 
@@ -193,11 +194,10 @@ class Sim:
             self._rows = dict(zip(ids, range(n)))
             self._last_ids = ids
         lw = self._lw
-        heading = np.radians((270.0 - angle) % 360.0 - 180.0)  # SUMO's compass angle -> [-pi, pi)
-        u = np.exp(1j * heading)
-        # SUMO reports the front bumper; the box centre is half a length behind it.
-        return VehicleTable(ids, self._rows, front - self._half_len * u, u, heading, speed, lw[:, 0], lw[:, 1],
-                            self._vt)
+        # SUMO reports the front bumper and a compass angle; the box centre is half a length behind
+        z, u, heading = np.empty(n, complex), np.empty(n, complex), np.empty(n)
+        vehicle_frames(front, angle, self._half_len, z, u, heading)
+        return VehicleTable(ids, self._rows, z, u, heading, speed, lw[:, 0], lw[:, 1], self._vt)
 
     def read_egos(self, ids: list[str], lane_row: dict) -> EgoReadings:
         """Ego-only readings; `lane_row` maps lane ids to map rows (-1 for no lane)."""
@@ -310,8 +310,14 @@ class Sim:
     def remove_vehicles(self, ids: Sequence[str]) -> None:
         """Remove vehicles (present or pending) and forget what was cached about their ids, so
         that a vehicle later added under the same id is read afresh."""
+        ids = list(ids)
         for vid in ids:
             self.remove(vid)
+        self.forget(ids)
+
+    def forget(self, ids: Iterable[str]) -> None:
+        """Drop the cached size and vType of these vehicle ids (read again when next seen)."""
+        for vid in ids:
             self._sizes.pop(vid, None)
             self._vtypes.pop(vid, None)
         self._last_ids = None
@@ -332,6 +338,11 @@ class Sim:
                                 depart="now", departLane=str(entry.get("departLane", "first")),
                                 departPos=str(entry.get("departPos", "base")),
                                 departSpeed=str(entry.get("departSpeed", "0")))
+            for stop in entry.get("stops", ()):
+                edge, _, lane = stop["lane"].rpartition("_")
+                libsumo.vehicle.setStop(entry["id"], edge, pos=float(stop.get("endPos", 1.0)),
+                                        laneIndex=int(lane), duration=float(stop.get("duration", -1)),
+                                        until=float(stop.get("until", -1)))
         except TraCIException:
             pass  # a vehicle SUMO refuses (e.g. an unknown route) is skipped, as SUMO would
         except FatalTraCIError as exc:

@@ -406,9 +406,9 @@ class SocialFleet:
                 kernels.project_progress(p.points, p.n_points, p.spacing, z, moved, self.path_of, e.progress,
                                          _PROJECTION_WINDOW)
         kernels.update_egos(
-            live, self.path_of, rows, table.z, table.u, table.heading, table.speed,
+            live, self.path_of, rows, table.z, table.u, table.heading, table.speed, table.length,
             r.lane_row, r.lane_index, r.lane_pos, r.lateral, r.route_index, r.accel,
-            m.lane_speed, m.lane_internal, m.lane_edge, m.lane_junction_offset,
+            m.lane_speed, m.lane_internal, m.lane_edge, m.lane_junction_offset, m.lane_chain_length,
             p.on_route, p.offsets, p.edge_len, p.track_of,
             self.goal_progress, self.has_goal, p.points, p.n_points, p.spacing, self.core.dt, init,
             self.sim.time(), given, self.config.not_moving_distance, self.config.not_moving_seconds,
