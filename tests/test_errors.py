@@ -171,6 +171,95 @@ def test_bad_environment_settings(kwargs, words):
     assert not libsumo.simulation.isLoaded()
 
 
+NAN = float("nan")
+
+
+# issue 13: inputs that passed silently or failed badly; each must name the field, the value
+# and what is allowed, before SUMO starts
+@pytest.mark.parametrize("kwargs,words", [
+    (dict(reward_weights={"goal": NAN}), ["reward_weights['goal']", "nan", "finite number"]),
+    (dict(reward_weights={"progress": "1"}), ["reward_weights['progress']", "'1'", "finite number"]),
+    (dict(reward_weights={"goal": float("inf")}), ["reward_weights['goal']", "inf", "finite number"]),
+    (dict(reward_weights={"goal": True}), ["reward_weights['goal']", "True", "finite number"]),
+    (dict(reward_weights="goal"), ["reward_weights='goal'", "dict", "progress"]),
+    (dict(not_moving_seconds=-1, done_on={"not_moving": True}), ["not_moving_seconds=-1", "positive number"]),
+    (dict(not_moving_seconds="60"), ["not_moving_seconds='60'", "positive number"]),
+    (dict(not_moving_distance=0.0), ["not_moving_distance=0.0", "positive number"]),
+    (dict(not_moving_distance=NAN), ["not_moving_distance=nan", "positive number"]),
+    (dict(sumo_args="--begin 5"), ["sumo_args='--begin 5'", "list of strings", "['--begin', '5']"]),
+    (dict(sumo_args=["--begin", 5]), ["sumo_args=['--begin', 5]", "strings", "['--begin', '5']"]),
+    (dict(sumo_args=None), ["sumo_args=None", "list or tuple of strings"]),
+    (dict(time_to_teleport="soon"), ["time_to_teleport='soon'", "number of seconds"]),
+    (dict(time_to_teleport=NAN), ["time_to_teleport=nan", "finite number"]),
+    (dict(speed_mode=-7), ["speed_mode=-7", "0 to 127"]),
+    (dict(speed_mode=128), ["speed_mode=128", "0 to 127"]),
+    (dict(speed_mode=31.0), ["speed_mode=31.0", "integer"]),
+    (dict(speed_mode=True), ["speed_mode=True", "integer"]),
+    (dict(lane_change_mode=4096), ["lane_change_mode=4096", "0 to 4095"]),
+    (dict(lane_change_mode=-1), ["lane_change_mode=-1", "0 to 4095"]),
+    (dict(done_on="collision"), ["done_on='collision'", "dict", "True/False", "off_road"]),
+    (dict(done_on={"collision": "yes"}), ["done_on['collision']='yes'", "True or False"]),
+    (dict(done_on={"not_moving": 1}), ["done_on['not_moving']=1", "True or False"]),
+    (dict(seed=1.5), ["seed=1.5", "int or None"]),
+    (dict(seed=True), ["seed=True", "int or None"]),
+    (dict(seed="1"), ["seed='1'", "int or None"]),
+    (dict(n_agents=np.float64(2.0)), ["n_agents=", "2.0", "integer"]),
+    (dict(num_envs=True), ["num_envs=True", "integer"]),
+    (dict(neighbors=True), ["neighbors=True", "at least 1"]),
+    (dict(waypoints=np.float64(3.0)), ["waypoints=", "3.0", "integer"]),
+    (dict(occupancy_size=2.0), ["occupancy_size=2.0", "integer"]),
+    (dict(rgb_size=False), ["rgb_size=False", "integer"]),
+    (dict(neighbor_radius=NAN), ["neighbor_radius=nan", "positive number"]),
+    (dict(neighbor_radius="50"), ["neighbor_radius='50'", "positive number"]),
+    (dict(lane_change_duration=-1.0), ["lane_change_duration=-1.0", "at least 0"]),
+    (dict(wheelbase="3"), ["wheelbase='3'", "positive"]),
+    (dict(safety=["on"]), ["safety=['on']", "relaxed"]),
+    (dict(density=NAN), ["'density'", "nan", "finite number"]),
+    (dict(flow_rate=float("inf")), ["'flow_rate'", "inf", "finite number"]),
+    (dict(vehicle_types={"car": {"probability": NAN}}), ["'probability'", "nan", "finite number"]),
+    (dict(vehicle_types={"car": {"probability": -1.0}}), ["'probability'", "-1.0", "> 0"]),
+], ids=lambda v: repr(v) if not isinstance(v, dict) else repr(v)[:60])
+def test_bad_values_name_the_field_the_value_and_what_is_allowed(kwargs, words):
+    with pytest.raises(ValueError) as err:  # ScenarioError (a ValueError) for scenario parameters
+        marl_drive.make_env("loop", **kwargs)
+    assert_words(err.value, *words)
+    assert "['c', 'o'" not in str(err.value) and "'-', '-'" not in str(err.value)  # no string split up
+    assert not libsumo.simulation.isLoaded()
+
+
+@pytest.mark.parametrize("integer", [np.int64, np.int32, np.uint16, int])
+def test_integers_of_any_type_are_accepted_and_made_ints(integer):
+    config = marl_drive.EnvConfig(n_agents=integer(2), num_envs=integer(3), seed=integer(7),
+                                  neighbors=integer(4), waypoints=integer(5), occupancy_size=integer(16),
+                                  rgb_size=integer(8), speed_mode=integer(31), lane_change_mode=integer(513),
+                                  reward_weights={"goal": integer(5)}, not_moving_seconds=integer(10))
+    for name in ("n_agents", "num_envs", "seed", "neighbors", "waypoints", "occupancy_size", "rgb_size",
+                 "speed_mode", "lane_change_mode"):
+        assert type(getattr(config, name)) is int and getattr(config, name) > 0, name
+    assert type(config.reward_weights["goal"]) is float and config.reward_weights["goal"] == 5.0
+    assert config.sumo_modes == (31, 513)
+    built = marl_drive.scenarios.build("loop", integer(2), seed=integer(3), lanes=integer(2))
+    assert len(built.missions) == 2
+
+
+def test_numpy_integer_settings_work_through_make_env(make):
+    env = make("loop", n_agents=np.int64(2), num_envs=np.int64(1), seed=np.int64(0), neighbors=np.int32(4),
+               sumo_args=["--begin", "0"], reward_weights={"goal": np.float32(10.0)})
+    assert env.core.config.n_agents == 2 and type(env.core.config.n_agents) is int
+    assert env.possible_agents == ["ego_0", "ego_1"]
+    assert env.core.config.sumo_args == ("--begin", "0")
+    with pytest.raises(ValueError) as err:
+        env.reset(seed=1.5)
+    assert_words(err.value, "seed=1.5", "int or None")
+    with pytest.raises(ValueError) as err:
+        env.reset(seed=True)
+    assert_words(err.value, "seed=True", "int or None")
+    assert not libsumo.simulation.isLoaded()  # rejected before SUMO starts
+    obs, infos = env.reset(seed=np.int64(3))
+    assert env.core.episode_seed == 3 and set(obs) == {"ego_0", "ego_1"}
+    env.step({a: KEEP_LANE for a in env.agents})
+
+
 def test_gymnasium_view_is_for_one_ego(make):
     import gymnasium
 
@@ -233,7 +322,7 @@ def test_ego_removed_behind_the_envs_back_is_lost(make):
     obs, rewards, terms, truncs, infos = env.step({a: KEEP_LANE for a in env.agents})
     assert truncs["ego_0"] and not terms["ego_0"]
     assert events_of(infos["ego_0"]) == {"lost"}
-    assert rewards["ego_0"] == 0.0 or np.isfinite(rewards["ego_0"])
+    assert rewards["ego_0"] == 0.0  # gone from SUMO: no progress read, and "lost" carries no reward weight
     assert env.agents == ["ego_1", "ego_2"]
     assert not any(terms[a] or truncs[a] for a in ("ego_1", "ego_2"))
     steps = 6

@@ -2,6 +2,8 @@
 from __future__ import annotations
 
 import dataclasses
+import math
+import numbers
 from dataclasses import dataclass, field
 from typing import Any, Callable, Mapping
 
@@ -36,6 +38,20 @@ DEFAULT_DONE_ON = {
 }
 
 DEFAULT_REWARD_WEIGHTS = {"progress": 1.0, "collision": -20.0, "off_road": -20.0, "goal": 20.0}
+
+# largest values of SUMO's bit fields: speed mode bits 0-6, lane-change mode bits 0-11
+MAX_SPEED_MODE = 127
+MAX_LANE_CHANGE_MODE = 4095
+
+
+def is_int(value: Any) -> bool:
+    """An integer of any type (int, numpy integers), but not a bool."""
+    return isinstance(value, numbers.Integral) and not isinstance(value, bool)
+
+
+def is_number(value: Any) -> bool:
+    """A finite real number of any type (int, float, numpy), but not a bool."""
+    return isinstance(value, numbers.Real) and not isinstance(value, bool) and math.isfinite(value)
 
 
 @dataclass
@@ -86,11 +102,17 @@ class EnvConfig:
     social_agents: tuple[SocialAgents, ...] = ()
 
     def __post_init__(self) -> None:
-        if not isinstance(self.n_agents, int) or isinstance(self.n_agents, bool) or not 1 <= self.n_agents <= 32:
+        if not is_int(self.n_agents) or not 1 <= self.n_agents <= 32:
             raise ValueError(f"n_agents={self.n_agents!r}: must be an integer from 1 to 32")
-        if not isinstance(self.num_envs, int) or isinstance(self.num_envs, bool) or not 1 <= self.num_envs <= MAX_SCENES:
+        self.n_agents = int(self.n_agents)
+        if not is_int(self.num_envs) or not 1 <= self.num_envs <= MAX_SCENES:
             raise ValueError(f"num_envs={self.num_envs!r}: must be an integer from 1 to {MAX_SCENES} "
                              "(scenes in one simulation)")
+        self.num_envs = int(self.num_envs)
+        if self.seed is not None:
+            if not is_int(self.seed):
+                raise ValueError(f"seed={self.seed!r}: must be an int or None")
+            self.seed = int(self.seed)
         if not isinstance(self.respawn, bool):
             raise ValueError(f"respawn={self.respawn!r}: must be True or False")
         if self.action not in ACTION_TYPES:
@@ -102,12 +124,32 @@ class EnvConfig:
         if bad or not self.observations:
             raise ValueError(f"observations={list(self.observations)!r}: unknown kind(s) {bad}; "
                              f"choose one or more of {list(OBSERVATION_KINDS)}")
-        if self.safety not in SAFETY_MODES:
+        if not isinstance(self.safety, str) or self.safety not in SAFETY_MODES:
             raise ValueError(f"safety={self.safety!r} is not known; choose one of {list(SAFETY_MODES)}")
+        for name, mode, high in (("speed_mode", self.speed_mode, MAX_SPEED_MODE),
+                                 ("lane_change_mode", self.lane_change_mode, MAX_LANE_CHANGE_MODE)):
+            if mode is not None:
+                if not is_int(mode) or not 0 <= mode <= high:
+                    raise ValueError(f"{name}={mode!r}: must be None or a SUMO {name.replace('_', ' ')} "
+                                     f"bit field, an integer from 0 to {high}")
+                setattr(self, name, int(mode))
+        if not isinstance(self.done_on, Mapping):
+            raise ValueError(f"done_on={self.done_on!r}: must be a dict event -> True/False, e.g. "
+                             f"{{'collision': True}}; events: {list(DEFAULT_DONE_ON)}")
         unknown = set(self.done_on) - set(DEFAULT_DONE_ON)
         if unknown:
-            raise ValueError(f"done_on has unknown event(s) {sorted(unknown)}; valid: {list(DEFAULT_DONE_ON)}")
+            raise ValueError(f"done_on has unknown event(s) {sorted(unknown, key=repr)}; valid: {list(DEFAULT_DONE_ON)}")
+        for event, value in self.done_on.items():
+            if not isinstance(value, bool):
+                raise ValueError(f"done_on[{event!r}]={value!r}: must be True or False")
         self.done_on = {**DEFAULT_DONE_ON, **self.done_on}
+        for name in ("not_moving_seconds", "not_moving_distance"):
+            value = getattr(self, name)
+            if not is_number(value) or not value > 0:
+                raise ValueError(f"{name}={value!r}: must be a positive number")
+            setattr(self, name, float(value))
+        if not isinstance(self.reward_terms, Mapping):
+            raise ValueError(f"reward_terms={self.reward_terms!r}: must be a dict name -> function")
         for name, fn in self.reward_terms.items():
             if name in DEFAULT_REWARD_WEIGHTS:
                 raise ValueError(f"reward_terms[{name!r}] shadows a built-in term; give it another name")
@@ -115,22 +157,44 @@ class EnvConfig:
                 raise ValueError(f"reward_terms[{name!r}]={fn!r} is not callable; give a function "
                                  "of the step context returning one value per agent")
         valid_terms = set(DEFAULT_REWARD_WEIGHTS) | set(self.reward_terms)
+        if not isinstance(self.reward_weights, Mapping):
+            raise ValueError(f"reward_weights={self.reward_weights!r}: must be a dict term -> weight, e.g. "
+                             f"{{'goal': 20.0}}; terms: {sorted(valid_terms)}")
         unknown = set(self.reward_weights) - valid_terms
         if unknown:
-            raise ValueError(f"reward_weights has unknown term(s) {sorted(unknown)}; valid: {sorted(valid_terms)}")
+            raise ValueError(f"reward_weights has unknown term(s) {sorted(unknown, key=repr)}; "
+                             f"valid: {sorted(valid_terms)}")
+        for name, weight in self.reward_weights.items():
+            if not is_number(weight):
+                raise ValueError(f"reward_weights[{name!r}]={weight!r}: must be a finite number (int or float)")
         self.reward_weights = {**DEFAULT_REWARD_WEIGHTS, **{k: 1.0 for k in self.reward_terms},
-                               **self.reward_weights}
+                               **{k: float(w) for k, w in self.reward_weights.items()}}
         for name in ("neighbors", "waypoints", "occupancy_size", "rgb_size"):
             value = getattr(self, name)
-            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+            if not is_int(value) or value < 1:
                 raise ValueError(f"{name}={value!r}: must be an integer of at least 1")
+            setattr(self, name, int(value))
         for name in ("waypoint_spacing", "neighbor_radius", "occupancy_resolution", "rgb_resolution",
                      "map_resolution", "max_steering", "max_steering_rate"):
             value = getattr(self, name)
-            if not isinstance(value, (int, float)) or isinstance(value, bool) or not value > 0:
+            if not is_number(value) or not value > 0:
                 raise ValueError(f"{name}={value!r}: must be a positive number")
-        if self.wheelbase is not None and not self.wheelbase > 0:
+        for name in ("lane_change_duration", "slow_down_delta"):
+            value = getattr(self, name)
+            if not is_number(value) or value < 0:
+                raise ValueError(f"{name}={value!r}: must be a number of at least 0")
+        if self.wheelbase is not None and (not is_number(self.wheelbase) or not self.wheelbase > 0):
             raise ValueError(f"wheelbase={self.wheelbase!r}: must be positive metres (or None)")
+        if not is_number(self.time_to_teleport):
+            raise ValueError(f"time_to_teleport={self.time_to_teleport!r}: must be a finite number of seconds "
+                             "(negative disables SUMO's jam teleports)")
+        if isinstance(self.sumo_args, str):
+            raise ValueError(f"sumo_args={self.sumo_args!r}: must be a list of strings, one per option and "
+                             f"value, e.g. {self.sumo_args.split()!r}, not one string")
+        if not isinstance(self.sumo_args, (list, tuple)) or not all(isinstance(a, str) for a in self.sumo_args):
+            raise ValueError(f"sumo_args={self.sumo_args!r}: must be a list or tuple of strings, one per option "
+                             "and value, e.g. ['--begin', '5']")
+        self.sumo_args = tuple(self.sumo_args)
         self.bubbles = parse_list(Bubble, self.bubbles, "bubbles")
         self.social_agents = parse_list(SocialAgents, self.social_agents, "social_agents")
         if self.bubbles or self.social_agents:

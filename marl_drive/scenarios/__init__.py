@@ -90,6 +90,7 @@ def build(scenario: str | Path, n_agents: int, *, seed: int | None = None, n_soc
         spec = info(scenario)
         name, resolved, builder = spec.name, resolve(spec.name, spec.defaults, params), spec.builder
     n_agents, n_social = int(n_agents), int(n_social)
+    seed = None if seed is None else int(seed)
     if n_social == 0:
         return builder(resolved, n_agents, seed)
     if resolved["social_missions"] is not None:  # the user's, checked with the egos' for overlaps

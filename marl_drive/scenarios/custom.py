@@ -75,6 +75,11 @@ def _read_sumocfg(path: Path) -> tuple[Path, list[Path], list[Path]]:
     return nets[0], files("route-files"), files("additional-files")
 
 
+def _allowed_classes(edge) -> set:
+    """The vehicle classes some lane of `edge` allows."""
+    return {c for lane in edge.getLanes() for c in lane.getPermissions()}
+
+
 def _route(net: sumolib.net.Net, start, end, vclass: str,
            min_length: float) -> tuple[str, ...] | None:
     """Shortest drivable path start -> end if it is at least `min_length` metres long."""
@@ -158,8 +163,11 @@ def build_custom(path: Path, params: dict, n_agents: int, seed: int | None) -> B
     drivable = [e for e in net.getEdges(withInternal=False)
                 if e.getFunction() == "" and e.allows(vclass)]
     if not drivable:
+        classes = sorted({c for e in net.getEdges(withInternal=False) for c in _allowed_classes(e)} - {vclass})
+        hint = (f", or make the egos a class the network allows with ego_type={{'vClass': ...}} "
+                f"(its edges allow: {', '.join(classes[:8])})") if classes else ""
         raise ScenarioError(f"network {str(net_file)!r} has no drivable edges (none allows "
-                            f"{vclass} vehicles); give a road network for cars")
+                            f"{vclass} vehicles); give a road network for cars{hint}")
     if params["missions"] is not None:
         missions = choose_missions(net, params, n_agents, ())
     else:

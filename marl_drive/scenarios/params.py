@@ -7,6 +7,7 @@ valid names, so a typo never becomes a silent default.
 from __future__ import annotations
 
 import copy
+import math
 import numbers
 from typing import Any, Mapping
 
@@ -88,6 +89,9 @@ def resolve(scenario: str, defaults: Mapping[str, Any],
                                 f"{_type_name(default)} (default {default!r}), got "
                                 f"{type(value).__name__} {value!r}")
         if isinstance(default, float):
+            if not math.isfinite(value):
+                raise ScenarioError(f"parameter {name!r} of scenario {scenario!r} must be a finite "
+                                    f"number (default {default!r}), got {value!r}")
             value = float(value)
         elif isinstance(default, int) and not isinstance(default, bool):
             value = int(value)
@@ -104,10 +108,15 @@ def check_range(scenario: str, params: Mapping[str, Any], name: str, low: float,
                 high: float | None = None) -> None:
     """Raise unless low <= params[name] (<= high)."""
     value = params[name]
-    if value < low or (high is not None and value > high):
+    if not value >= low or (high is not None and not value <= high):  # NaN fails both
         valid = f">= {low}" if high is None else f"between {low} and {high}"
         raise ScenarioError(f"parameter {name!r} of scenario {scenario!r} must be {valid}, "
                             f"got {value!r}")
+
+
+def _finite(value: Any) -> bool:
+    """A finite real number of any type (int, float, numpy), but not a bool."""
+    return isinstance(value, numbers.Real) and not isinstance(value, bool) and math.isfinite(value)
 
 
 def _check_vtype(scenario: str, where: str, attrs: Any) -> None:
@@ -118,11 +127,11 @@ def _check_vtype(scenario: str, where: str, attrs: Any) -> None:
         if key == "id" or not isinstance(key, str):
             raise ScenarioError(f"{where} of scenario {scenario!r}: attribute {key!r} is not "
                                 "allowed (ids come from the dict keys / EGO_TYPE)")
-        if not isinstance(value, (str, int, float)):
+        if not isinstance(value, (str, bool)) and not _finite(value):
             raise ScenarioError(f"{where} attribute {key!r} of scenario {scenario!r} must be a "
-                                f"string or number, got {type(value).__name__} {value!r}")
+                                f"string or finite number, got {type(value).__name__} {value!r}")
     for key in ("length", "minGap"):
-        if key in attrs and not isinstance(attrs[key], numbers.Real):
+        if key in attrs and not _finite(attrs[key]):
             raise ScenarioError(f"{where} attribute {key!r} of scenario {scenario!r} must be a "
                                 f"number (metres), got {attrs[key]!r}")
 
@@ -143,7 +152,7 @@ def _check_common(scenario: str, params: dict[str, Any]) -> None:
                                 f"(a non-empty string other than {EGO_TYPE!r})")
         _check_vtype(scenario, f"vehicle_types[{name!r}]", attrs)
         prob = attrs.get("probability", 1.0)
-        if not isinstance(prob, numbers.Real) or prob <= 0:
+        if not _finite(prob) or not prob > 0:
             raise ScenarioError(f"vehicle_types[{name!r}]['probability'] of scenario "
                                 f"{scenario!r} must be a number > 0, got {prob!r}")
     _check_vtype(scenario, "ego_type", params["ego_type"])
