@@ -3,11 +3,11 @@
   marl-drive scenarios                     list the built-in scenarios
   marl-drive run [SCENARIO] [--agents N]   drive episodes with a baseline policy or zoo agent, print outcomes
   marl-drive demo [SCENARIO] [--out demo.gif]  drive one episode and write a GIF
-  marl-drive train algo=ppo [key=value ...]  train (Hydra overrides; see marl_drive.train)
-  marl-drive eval checkpoint=PATH [episodes=N]  evaluate a checkpoint
+  marl-drive train algo=ppo [key=value ...]  train (Hydra overrides; `marl-drive train --help`: every key)
+  marl-drive eval checkpoint=PATH [episodes=N]  evaluate a checkpoint or a baseline (eval --help)
   marl-drive zoo list                      the social agent zoo
   marl-drive zoo add CHECKPOINT NAME       freeze a trained checkpoint as a zoo agent
-  marl-drive study scaling [key=value ...]  the agent-count scaling study (report.md, PNGs)
+  marl-drive study scaling [key=value ...]  the agent-count scaling study (report.md, PNGs; --help)
 """
 from __future__ import annotations
 

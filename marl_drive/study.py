@@ -30,17 +30,18 @@ from .train.config import ConfigError
 
 @dataclass
 class ScalingConfig:
-    name: str = "scaling"
-    n_agents: list = field(default_factory=lambda: [1, 2, 4, 8, 16])
-    share_params: list = field(default_factory=lambda: [True, False])
-    seeds: list = field(default_factory=lambda: [0, 1, 2])
-    algo: str = "ppo"
-    scenario: str = "merge"
+    """`marl-drive study scaling` arguments (key=value)."""
+    name: str = "scaling"  # the study's folder: <root>/<name>
+    n_agents: list = field(default_factory=lambda: [1, 2, 4, 8, 16])  # ego counts N, one cell row each
+    share_params: list = field(default_factory=lambda: [True, False])  # shared and / or per-ego networks
+    seeds: list = field(default_factory=lambda: [0, 1, 2])  # a cell per seed
+    algo: str = "ppo"  # dqn, ppo, mappo or sac
+    scenario: str = "merge"  # a scenario preset (configs/scenario)
     frames: int = 20_000  # training frames (env steps) per cell
     env_steps: int = 300  # env steps of the random-action throughput measurement
-    eval_episodes: int = 3
+    eval_episodes: int = 3  # deterministic episodes per evaluated checkpoint
     eval_points: int = 3  # checkpoints evaluated per cell, spread over the frame budget (the last included)
-    root: str = "study"
+    root: str = "study"  # where study folders go
     train_args: list = field(default_factory=list)  # more training overrides, e.g. ["model=small"]
     timeout_s: float = 0.0  # per cell; 0 = none
 
@@ -364,12 +365,37 @@ def write_report(cfg: ScalingConfig, root: Path) -> Path:
     return report
 
 
+USAGE = ("usage: marl-drive study scaling [key=value ...] (name=, n_agents=[..], share_params=[..], "
+         "seeds=[..], algo=, scenario=, frames=, eval_episodes=, train_args=[..]); --help: every key")
+
+SCALING_EXAMPLES = (
+    "marl-drive study scaling name=quick n_agents=[1,2,4] seeds=[0] frames=2000",
+    "marl-drive study scaling name=scaling n_agents=[1,2,4,8,16] share_params=[true,false] seeds=[0,1,2] "
+    "algo=ppo scenario=merge frames=20000",
+    "marl-drive study scaling name=sac-cont algo=sac 'train_args=[env.action=continuous, model=small]' timeout_s=1800",
+)
+
+
+def scaling_help() -> str:
+    """`marl-drive study scaling --help`: the module docstring, every key (defaults and
+    descriptions from ScalingConfig) and examples."""
+    from .train.config import schema_help
+
+    return "\n".join(["usage: marl-drive study scaling [key=value ...]", "", __doc__.strip(), "",
+                      "keys (ScalingConfig in marl_drive/study.py):", *schema_help(ScalingConfig), "",
+                      "examples:", *(f"  {e}" for e in SCALING_EXAMPLES)])
+
+
 def main(argv=()) -> int:
     argv = list(argv)
+    wants_help = any(a in ("-h", "--help") for a in argv)
+    if argv and argv[0] == "scaling" and wants_help:
+        print(scaling_help())
+        return 0
     if not argv or argv[0] != "scaling":
-        print("usage: marl-drive study scaling [key=value ...] (name=, n_agents=[..], share_params=[..], "
-              "seeds=[..], algo=, scenario=, frames=, eval_episodes=, train_args=[..])", file=sys.stderr)
-        return 2
+        print(USAGE + "\n  scaling: how cost and learning change with the number of egos", file=sys.stdout
+              if wants_help else sys.stderr)
+        return 0 if wants_help else 2
     try:
         cfg = parse(argv[1:])
         result = sweep(cfg, log=lambda m: print(m, flush=True))

@@ -10,6 +10,9 @@ from marl_drive.losses import (ComposedLoss, Term, dqn_loss, keep_lane_bc, ppo_l
                                terms_from_config)
 from marl_drive.models import ModelConfig, greedy_q_policy, q_network, state_value_critic, stochastic_actor
 from marl_drive.models.policies import action_spec
+from marl_drive.train import compose
+from marl_drive.train import sac as sac_script
+from marl_drive.train.config import loss_terms
 
 N = 3
 CFG = ModelConfig(hidden=32)
@@ -83,6 +86,7 @@ def test_dqn_loss_masks_finished_egos(lane_episode):
     loss = dqn_loss(greedy_q_policy(env, qnet), action_spec(env))
     assert loss.loss_mask_key == ("agents", "mask")
     assert_masked(loss, data)
+    assert loss_term_names(loss, data) == set(loss_terms(compose(["algo=dqn"]).algo))
     with pytest.raises(ValueError, match="DQN needs discrete"):
         dqn_loss(greedy_q_policy(env, qnet), marl_drive.make_torchrl_env("loop", action="continuous").full_action_spec[
             "agents", "action"])
@@ -99,6 +103,9 @@ def test_ppo_loss_masks_finished_egos(lane_episode):
     out = loss(data.clone())
     assert {"loss_objective", "loss_critic", "loss_entropy"} <= set(out.keys())
     assert_masked(loss, data)
+    assert loss_term_names(loss, data) == set(loss_terms(compose(["algo=ppo"]).algo))
+    no_entropy = ppo_loss(actor, critic, entropy_coeff=0.0)
+    assert loss_term_names(no_entropy, data) == set(loss_terms(compose(["algo=ppo", "algo.entropy_coeff=0"]).algo))
 
 
 @pytest.mark.parametrize("action", ["lane", "continuous"])
@@ -111,6 +118,54 @@ def test_sac_losses_mask_finished_egos(request, action):
     out = loss(data.clone())
     assert {"loss_actor", "loss_qvalue", "loss_alpha"} <= set(out.keys())
     assert_masked(loss, data)
+    assert loss_term_names(loss, data) == set(loss_terms(compose(["algo=sac"]).algo))
+
+
+def loss_term_names(loss, data) -> set[str]:
+    """The terms `loss.weights` may name: what the config check accepts must be what the loss returns."""
+    return {k for k in loss(data.clone()).keys() if k.startswith("loss")}
+
+
+def q_value_term(batch, *, modules):
+    """A user term on SAC's critic: the mean Q of the replayed actions (Q(o, a)) or of every
+    lane action (Q(o, .)), over live egos."""
+    qnet = modules["qnet"]
+    q = qnet(batch.select(*qnet.in_keys).copy()).get(qnet.out_keys[0])  # (..., n, 1) or (..., n, actions)
+    mask = batch.get(("agents", "mask")).unsqueeze(-1).expand_as(q).to(q.dtype)
+    return (q * mask).sum() / mask.sum().clamp_min(1.0)
+
+
+@pytest.mark.parametrize("action", ["lane", "continuous"])
+def test_sac_user_terms_get_the_critic_the_optimiser_trains(request, action):
+    """SACLoss trains its own re-sampled twin copies of the Q network (qvalue_network_params),
+    never the module it was given: a user term's `qnet` must run those, so that its gradient
+    reaches parameters in the optimiser, and an optimiser step moves the term."""
+    env, data = request.getfixturevalue(f"{action}_episode")
+    actor, qnet = stochastic_actor(env, CFG), q_network(env, CFG)
+    base = sac_loss(actor, qnet, action_spec(env))
+    target_updater(base, "soft", tau=0.01)
+    modules = sac_script.term_modules(actor, base)  # what sac.py hands to loss.extra_terms
+    terms = terms_from_config([{"target": "test_losses.q_value_term", "weight": 1.0, "name": "q"}], modules)
+    loss = ComposedLoss(base, extra=terms)
+    optim = torch.optim.Adam(loss.parameters(), lr=0.05)
+    optimised = {id(p) for group in optim.param_groups for p in group["params"]}
+    trained_q = {id(p) for p in base.qvalue_network_params.values(True, True)}
+    assert trained_q <= optimised and not {id(p) for p in qnet.parameters()} & optimised  # the bug's premise
+
+    optim.zero_grad()
+    before = loss(data.clone())["loss_q"]
+    before.backward()
+    reached = {id(p) for p in loss.parameters() if p.grad is not None and p.grad.abs().sum() > 0}
+    assert reached and reached <= trained_q, "the term's gradient must reach SACLoss's trained Q parameters"
+    assert all(p.grad is None for p in qnet.parameters())
+    grads = base.qvalue_network_params.apply(lambda p: p.grad, filter_empty=True)
+    first_twin = grads[0].apply(lambda g: g.abs().sum()).values(True, True)
+    assert sum(first_twin) > 0 and sum(grads[1].apply(lambda g: g.abs().sum()).values(True, True)) == 0
+    optim.step()
+    with torch.no_grad():
+        after = loss(data.clone())["loss_q"]
+    assert after < before - 1e-3, (before, after)  # gradient descent on mean Q lowers it
+    assert modules["qnet"].copies == 2 and "qvalue_network" in repr(modules["qnet"])
 
 
 def grads(loss, data) -> torch.Tensor:

@@ -50,20 +50,31 @@ def test_resume_continues_from_the_checkpoint(tmp_path):
     assert not libsumo.simulation.isLoaded()
 
 
+def logged_episodes(run: Path, up_to_frames: int | None = None) -> int:
+    """The sum of the per-batch episode counts the CSV logger wrote (a row per batch in which
+    episodes ended)."""
+    rows = [line.split(",") for line in (run / "csv" / "scalars" / "episodes.csv").read_text().splitlines()]
+    return int(sum(float(v) for step, v in rows if up_to_frames is None or int(step) <= up_to_frames))
+
+
 @pytest.mark.parametrize("algo", ["dqn", "sac"])
 def test_off_policy_resume_restores_counters_and_buffer_and_reaches_the_budget(tmp_path, algo):
-    first = train_from_config(fast_config(tmp_path, algo, "env.n_agents=2"))
+    short = "scenario.params.episode_steps=10"  # episodes end within the 16-frame batches
+    first = train_from_config(fast_config(tmp_path, algo, "env.n_agents=2", short))
     run = Path(first["run_dir"])
     saved = torch.load(find_checkpoint(run), weights_only=False)
     assert saved["counters"]["frames"] == 32 and saved["counters"]["iterations"] == 2
-    resumed = train_from_config(fast_config(tmp_path, algo, "env.n_agents=2", f"resume={run}",
+    assert saved["counters"]["episodes"] >= 3 and saved["counters"]["episodes"] == logged_episodes(run)
+    resumed = train_from_config(fast_config(tmp_path, algo, "env.n_agents=2", short, f"resume={run}",
                                             "collector.total_frames=64"))
     c = resumed["counters"]
     assert (c.frames, c.iterations) == (64, 4)
     assert c.updates == saved["counters"]["updates"] + 2 * 2  # updates_per_batch=2, two more iterations
-    assert c.episodes >= saved["counters"]["episodes"]
+    # episodes counted on from the checkpoint's, as the CSV logged them batch by batch
+    assert c.episodes > saved["counters"]["episodes"] and c.episodes == logged_episodes(run)
+    assert logged_episodes(run, up_to_frames=32) == saved["counters"]["episodes"]
     last = torch.load(find_checkpoint(run), weights_only=False)
-    assert last["counters"]["frames"] == 64
+    assert last["counters"]["frames"] == 64 and last["counters"]["episodes"] == c.episodes
     # the replay buffer came back with the checkpoint: 32 saved + 32 new transitions (capacity 64)
     from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
     buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(64), batch_size=8)
@@ -101,11 +112,62 @@ def test_eval_reads_a_checkpoint(tmp_path, capsys):
     assert (run / "eval_episode.gif").stat().st_size > 0
 
 
-def test_two_collector_workers(tmp_path):
+def test_batched_scenes_count_every_episode(tmp_path):
+    """env.num_envs=2: batches are (num_envs, T); every scene's ended episodes are counted."""
+    result = train_from_config(fast_config(tmp_path, "ppo", "env.num_envs=2", "scenario.params.episode_steps=10"))
+    c = result["counters"]
+    assert c.frames == 32 and c.episodes >= 2 and c.episodes == logged_episodes(Path(result["run_dir"]))
+
+
+def test_sac_user_term_trains_the_critic_sac_uses(tmp_path):
+    """With SAC's own terms weighted 0, only a user term on `modules["qnet"]` sends gradients:
+    the Q parameters SACLoss trains (and acts on) must move, from that term alone."""
+    zero = "loss.weights={loss_actor: 0.0, loss_qvalue: 0.0, loss_alpha: 0.0}"
+    term = "loss.extra_terms=[{target: test_losses.q_value_term, weight: 1.0, name: q}]"
+    run = Path(train_from_config(fast_config(tmp_path, "sac", zero, term))["run_dir"])
+    first, second = (torch.load(run / "checkpoints" / f"iter_{i:06d}.pt", weights_only=False)["loss"]
+                     for i in (1, 2))
+    q_keys = [k for k in first if k.startswith("base.qvalue_network_params.")]
+    assert q_keys and any(not torch.equal(first[k], second[k]) for k in q_keys)
+    actor_keys = [k for k in first if k.startswith("base.actor_network_params.")]
+    assert all(torch.equal(first[k], second[k]) for k in actor_keys)  # no other gradient
+    assert (run / "csv" / "scalars" / "loss_q.csv").is_file()
+
+
+def test_two_collector_workers(tmp_path, monkeypatch):
+    from marl_drive.train import common
+
+    seeds, batches = [], []
+    env_factory, episode_metrics = common.env_factory, common.episode_metrics
+
+    def recording_factory(cfg, worker=0, *args, **kwargs):
+        factory = env_factory(cfg, worker, *args, **kwargs)
+        if "seed_offset" in kwargs:  # the collector's envs (spec_env reads specs from another)
+            seeds.append((worker, factory.keywords["seed"]))
+        return factory
+
+    def recording_metrics(batch):  # the learner's view of each collected batch
+        batches.append(batch.clone())
+        return episode_metrics(batch)
+
+    monkeypatch.setattr(common, "env_factory", recording_factory)
+    monkeypatch.setattr(common, "episode_metrics", recording_metrics)
     cfg = fast_config(tmp_path, "ppo", "env.n_agents=2", "collector.workers=2", "collector.frames_per_batch=32",
                       "collector.total_frames=64")
     result = train_from_config(cfg)
     assert result["counters"].frames == 64 and result["counters"].iterations == 2
+    # one env per worker, each with a seed of its own
+    assert sorted(w for w, _ in seeds) == [0, 1] and len({s for _, s in seeds}) == 2, seeds
+    assert len(batches) == 2
+    for batch in batches:
+        assert batch.shape == (2, 16)  # (worker, step): 16 frames from each worker's env
+        traj = batch["collector", "traj_ids"]
+        assert not set(traj[0].tolist()) & set(traj[1].tolist()), "each worker's frames are its own trajectories"
+        assert batch["agents", "mask"].any(-1).all(), "every frame of each worker has a live ego"
+        # two simulations with different traffic, not one trajectory cut in two or copied
+        a, b = (batch["agents", "observation", "neighbors", "features"][w].flatten(1) for w in (0, 1))
+        differ = ((a - b).abs().max(-1).values > 1.0).sum()
+        assert differ >= 12, f"only {int(differ)} of 16 steps differ between the workers' envs"
 
 
 @pytest.mark.parametrize("argv, message", [
@@ -116,6 +178,8 @@ def test_two_collector_workers(tmp_path):
     (["+algo.momentum=0.9"], "momentum"),
     (["resume=/no/such/checkpoint.pt"], "does not exist"),
     (["scenario=merge", "scenario.params.densty=3"], "densty"),
+    (["algo=ppo", "loss.weights={loss_entopy: 2.0}"], "unknown term(s) ['loss_entopy'] for algo=ppo"),
+    (["loss.extra_terms=[{target: marl_drive.losses.examples.keep_lane_bc, wieght: 1}]"], "wieght"),
 ])
 def test_bad_input_is_an_error_before_any_simulation(tmp_path, capsys, argv, message):
     assert cli_main(["train", *argv, f"run_dir={tmp_path / 'run'}", "logger=csv"]) == 2

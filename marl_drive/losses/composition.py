@@ -33,7 +33,8 @@ class Term:
 @dataclass
 class TermConfig:
     """A config entry of `loss.extra_terms`: `target` is "package.module.name" of a function
-    `fn(batch, *, modules, **kwargs)` or of a class `Cls(*, modules, **kwargs)` (nn.Module)."""
+    `fn(batch, *, modules, **kwargs)` or of a class `Cls(*, modules, **kwargs)` (nn.Module);
+    `modules` are the networks being trained (see `terms_from_config`)."""
 
     target: str
     weight: float = 1.0
@@ -86,6 +87,51 @@ class ComposedLoss(nn.Module):
         return self.base.value_estimator
 
 
+class LossNetwork:
+    """A network as a TorchRL loss trains it: `net(td)` runs `loss.<name>` with the loss's
+    own parameters `loss.<name>_params`, the ones in `loss.parameters()` and so in the
+    optimiser, and gradients through it reach them.
+
+    SACLoss (and DiscreteSACLoss) with `num_qvalue_nets=2` trains stacked, re-sampled copies
+    of the Q network it is given; that module's own parameters are never updated. `index`
+    picks one copy of stacked parameters (the first twin by default; `copies` says how
+    many); networks a loss uses as they are (DQN's, PPO's) have no copies and ignore it.
+    Not an nn.Module, so a term that keeps it registers no parameters a second time.
+    """
+
+    def __init__(self, loss: nn.Module, name: str = "qvalue_network", index: int = 0):
+        self.loss, self.name, self.index = loss, name, index
+        self.module = getattr(loss, name)
+        if self.copies and not -self.copies <= index < self.copies:
+            raise ValueError(f"{type(loss).__name__} has {self.copies} copies of {name}, no index {index}")
+
+    @property
+    def copies(self) -> int:
+        """How many stacked copies of the parameters the loss trains (0: a single set)."""
+        params = getattr(self.loss, f"{self.name}_params")
+        return int(params.batch_size[0]) if params.batch_dims else 0
+
+    @property
+    def params(self) -> TensorDictBase:
+        params = getattr(self.loss, f"{self.name}_params")
+        return params[self.index] if params.batch_dims else params
+
+    @property
+    def in_keys(self):
+        return self.module.in_keys
+
+    @property
+    def out_keys(self):
+        return self.module.out_keys
+
+    def __call__(self, td: TensorDictBase) -> TensorDictBase:
+        with self.params.to_module(self.module):
+            return self.module(td)
+
+    def __repr__(self) -> str:
+        return f"LossNetwork({type(self.loss).__name__}.{self.name}, index={self.index})"
+
+
 def resolve_target(path: str):
     """'package.module.attr' -> the object; errors name the path and what failed."""
     module_name, _, attr = path.rpartition(".")
@@ -101,9 +147,12 @@ def resolve_target(path: str):
         raise ValueError(f"loss term target {path!r}: module {module_name!r} has no {attr!r}") from None
 
 
-def terms_from_config(entries: Sequence[Mapping | TermConfig], modules: Mapping[str, nn.Module]) -> list[Term]:
+def terms_from_config(entries: Sequence[Mapping | TermConfig], modules: Mapping[str, Any]) -> list[Term]:
     """Build `Term`s from config entries; `modules` (actor, critic, qnet, loss ...) is passed
-    to every target as `modules=` so it can run the networks being trained."""
+    to every target as `modules=` so it can run the networks being trained. The training
+    scripts hand: DQN {qnet, loss}, PPO {actor, critic, loss}, SAC {actor, qnet, loss}, where
+    SAC's qnet is a `LossNetwork` of the loss's trained first Q twin (the module given to
+    SACLoss is never trained), and `loss` the algorithm's TorchRL loss itself."""
     terms = []
     for i, entry in enumerate(entries):
         if not isinstance(entry, TermConfig):

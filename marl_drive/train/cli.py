@@ -15,7 +15,7 @@ from typing import Optional
 from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
-from .config import ConfigError, compose
+from .config import ConfigError, compose, format_value
 
 
 def train_from_config(cfg: DictConfig) -> dict:
@@ -29,9 +29,112 @@ def train_from_config(cfg: DictConfig) -> dict:
             sys.modules["marl_drive.train.ray_backend"].disconnect()
 
 
+HELP_FLAGS = ("-h", "--help")
+
+TRAIN_EXAMPLES = (
+    "marl-drive train algo=ppo scenario=merge env.n_agents=4 collector.total_frames=200000",
+    "marl-drive train algo=sac env.action=continuous logger=csv run_dir=runs/sac-merge",
+    "marl-drive train algo=mappo scenario=roundabout env.n_agents=8 collector.workers=4 "
+    "collector.frames_per_batch=4000",
+    "marl-drive train algo=ppo 'loss.weights={loss_entropy: 2.0}' "
+    "'loss.extra_terms=[{target: marl_drive.losses.examples.keep_lane_bc, weight: 0.1}]'",
+    "marl-drive train resume=runs/ppo-merge-20250101-120000 collector.total_frames=400000",
+    "marl-drive train algo=dqn scenario=merge algo.lr=1e-3 --help   (the defaults under these overrides)",
+)
+
+
+def _preset_note(group: str, name: str) -> str:
+    """What a preset file is: its leading comment, or a built-in scenario's description."""
+    from .config import CONFIG_DIR
+
+    if group == "scenario":
+        from .. import scenarios
+
+        if name in scenarios.names():
+            return scenarios.info(name).description
+    path = CONFIG_DIR / group / f"{name}.yaml"
+    lines = path.read_text().splitlines()
+    note = " ".join(line.lstrip("#").strip() for line in lines[:3] if line.startswith("#"))
+    if note:
+        return note
+    settings = {k: v for k, v in OmegaConf.to_container(OmegaConf.load(path)).items() if k != "defaults"}
+    return ", ".join(f"{k}={format_value(v)}" for k, v in settings.items())
+
+
+def train_help(argv=(), algo: str | None = None) -> str:
+    """`marl-drive train --help`: what it does, the preset groups, every key with its default
+    (the composed config under `argv`, e.g. algo=sac) and description (from the schemas in
+    train/config.py), examples."""
+    import dataclasses
+
+    from . import config as C
+    from ..envs.config import EnvConfig as CoreEnvConfig
+
+    chosen = algo or next((a.split("=", 1)[1] for a in argv if a.split("=", 1)[0] == "algo"), None)
+    cfg = compose(argv, algo=algo)
+    prog = "marl-drive train" if algo is None else f"python -m marl_drive.train.{algo}"
+    out = [f"usage: {prog} [key=value ...]" + ("   (or: python -m marl_drive.train.{dqn,ppo,sac} [key=value ...])"
+                                              if algo is None else ""),
+           "",
+           ("Train egos with DQN, PPO / MAPPO or SAC" if algo is None else f"Train egos with {algo.upper()}")
+           + " on SUMO scenarios (TorchRL). Each argument is a Hydra override of",
+           f"{C.CONFIG_DIR / 'train.yaml'}: GROUP=PRESET picks a preset file, KEY=VALUE sets one key. Every section is",
+           "checked against its schema (marl_drive/train/config.py): an unknown key, a wrong type or a bad value is an",
+           "error (exit 2) before any simulation starts. The run folder (run_dir) gets config.yaml, provenance.json,",
+           "checkpoints/, csv/ and wandb/ (offline); progress goes to stderr.", "",
+           "config groups (GROUP=PRESET, a file in configs/GROUP/):"]
+    defaults = {}
+    for item in OmegaConf.load(C.CONFIG_DIR / "train.yaml").defaults:
+        if isinstance(item, DictConfig):
+            defaults.update(OmegaConf.to_container(item))
+    for group in ("algo", "scenario", "model", "logger") if algo is None else ("scenario", "model", "logger"):
+        out.append(f"  {group}:")
+        for name in sorted(C._options(group)):
+            mark = " (default)" if defaults.get(group) == name else ""
+            out.append(f"    {name + mark:<32} {_preset_note(group, name)}".rstrip())
+    algos = [chosen] if chosen else list(C.ALGOS)
+    for name in algos:
+        a = cfg.algo if chosen else compose([*argv, f"algo={name}"]).algo
+        schema = {"dqn": C.DQNConfig, "ppo": C.PPOConfig, "sac": C.SACConfig}[a.name]
+        out += ["", f"algo={name}: {_preset_note('algo', name)}"]
+        out += C.schema_help(schema, a, prefix="algo.")
+        out.append(f"  loss.weights may reweight: {', '.join(C.loss_terms(a))}")
+    sections = [f for f in dataclasses.fields(C.TrainConfig) if dataclasses.is_dataclass(f.default_factory)]
+    for f in sections:
+        schema = f.default_factory
+        doc = (schema.__doc__ or "").strip().splitlines()[0] if schema.__doc__ else ""
+        out += ["", f"{f.name}: {doc}".rstrip()]
+        out += C.schema_help(schema, cfg[f.name], prefix=f"{f.name}.")
+        if f.name == "scenario":
+            out += _scenario_params_help(str(cfg.scenario.name))
+        if f.name == "env":
+            own = {g.name for g in dataclasses.fields(C.EnvConfig)} | {"seed"}
+            keys = [g.name for g in dataclasses.fields(CoreEnvConfig) if g.name not in own]
+            out.append(f"  env.overrides keys: {', '.join(keys)}")
+    out += ["", "top-level keys: the run as a whole"]
+    out += C.schema_help(C.TrainConfig, cfg, skip={"algo", *(f.name for f in sections)})
+    out += ["", "examples:"] + [f"  {e}" for e in TRAIN_EXAMPLES]
+    return "\n".join(out)
+
+
+def _scenario_params_help(name: str) -> list[str]:
+    from .. import scenarios
+
+    try:
+        params = scenarios.scenario_params(name)
+    except Exception:  # a custom path not there (yet): nothing to list
+        return []
+    shown = [f"{k}={format_value(v)}" if not isinstance(v, dict) else f"{k}={{...}}" for k, v in params.items()]
+    return [f"  scenario.params of {name} (scenario.params.KEY=VALUE): {', '.join(shown)}"]
+
+
 def train(argv=(), algo: str | None = None) -> int:
     """`marl-drive train key=value ...`; `algo` fixes the algorithm (the per-algorithm scripts)."""
+    argv = [str(a) for a in argv]
     try:
+        if any(a in HELP_FLAGS for a in argv):
+            print(train_help([a for a in argv if a not in HELP_FLAGS], algo=algo))
+            return 0
         cfg = compose(argv, algo=algo)
         result = train_from_config(cfg)
     except (ConfigError, FileNotFoundError) as exc:
@@ -43,6 +146,7 @@ def train(argv=(), algo: str | None = None) -> int:
 
 @dataclass
 class EvalConfig:
+    """`marl-drive eval` arguments (key=value)."""
     checkpoint: Optional[str] = None  # a checkpoint file or a run folder (its latest checkpoint)
     policy: Optional[str] = None  # or a baseline (random, keep_lane, sumo) or zoo agent name
     episodes: int = 5  # per seed
@@ -50,7 +154,7 @@ class EvalConfig:
     seeds: Optional[list[int]] = None  # several seeds: `episodes` episodes each, pooled
     video: bool = True  # a GIF of the first episode, if the env can render
     out: Optional[str] = None  # default: <run folder>/eval.json, runs/eval-<policy>-<scenario>/eval.json
-    env_args: tuple = ()  # policies: training-config overrides (scenario=..., env.n_agents=...)
+    env_args: tuple = ()  # policies: training-config overrides (scenario=..., env.n_agents=...); not a key
 
 
 _EVAL_KEYS = ("checkpoint", "policy", "episodes", "seed", "seeds", "video", "out")
@@ -138,7 +242,45 @@ def _fmt(value, spec: str) -> str:
     return "-" if value is None else format(value, spec)
 
 
+EVAL_EXAMPLES = (
+    "marl-drive eval checkpoint=runs/ppo-merge-20250101-120000 episodes=10",
+    "marl-drive eval checkpoint=runs/ppo-merge-20250101-120000/checkpoints/iter_000010.pt seeds=[0,1,2] video=false",
+    "marl-drive eval policy=sumo scenario=merge env.n_agents=4 episodes=10 seeds=[0,1,2]",
+    "marl-drive eval policy=keep_lane scenario=roundabout env.n_agents=2 out=results/keep_lane.json",
+)
+
+
+def eval_help() -> str:
+    """`marl-drive eval --help`: what it does, its keys with defaults and descriptions, examples."""
+    from ..policies import POLICIES
+    from .config import schema_help
+
+    return "\n".join([
+        "usage: marl-drive eval checkpoint=PATH [key=value ...]",
+        "       marl-drive eval policy=NAME [key=value ...] [training overrides: scenario=... env.n_agents=... ...]",
+        "",
+        "Evaluate a trained checkpoint, or a baseline policy or zoo agent, on deterministic episodes: per ego and",
+        "overall success, collision and off-road rates, mean speed, route progress and completion, return, with 95%",
+        "bootstrap confidence intervals over episodes. Writes eval.json (and a GIF of the first episode); exit 2 on",
+        "bad arguments, before any simulation starts.",
+        "",
+        "keys (EvalConfig in marl_drive/train/cli.py):",
+        *schema_help(EvalConfig, skip={"env_args"}),
+        "",
+        "A checkpoint brings its own scenario and env. With policy=NAME every other key=value is a training-config",
+        "override choosing them (scenario=merge env.n_agents=4 env.action=continuous ...; see marl-drive train --help).",
+        f"policies: {', '.join(POLICIES)}, or a zoo agent name (marl-drive zoo list)",
+        "",
+        "examples:",
+        *(f"  {e}" for e in EVAL_EXAMPLES),
+    ])
+
+
 def evaluate(argv=()) -> int:
+    argv = [str(a) for a in argv]
+    if any(a in HELP_FLAGS for a in argv):
+        print(eval_help())
+        return 0
     try:
         args = _eval_config(argv)
         summary = evaluate_checkpoint(args)

@@ -41,13 +41,20 @@ class Counters:
     worker_restarts: int = 0  # dead collection workers replaced (their batch dropped)
 
 
+PROGRESS_EVERY_S = 2.0  # progress lines (logger.progress_bar=false): at most one per this many seconds
+
+
 class Run:
-    """A run folder with its loggers (wandb offline, CSV) and a progress bar."""
+    """A run folder with its loggers (wandb offline, CSV) and progress on stderr, whatever
+    the loggers: a tqdm bar (logger.progress_bar=true) or else a line per iteration (the
+    first and the last always, the others at most one per PROGRESS_EVERY_S seconds)."""
 
     def __init__(self, cfg: DictConfig, directory: Path, loggers: list, total_frames: int, initial_frames: int):
         self.cfg, self.dir, self.loggers = cfg, directory, loggers
         self.t0, self.frames0 = time.perf_counter(), initial_frames
+        self.total_frames = total_frames
         self.saved_iteration: int | None = None  # the iteration of the last checkpoint written
+        self.last_line: float | None = None  # when the last progress line was printed
         self.bar = None
         if cfg.logger.progress_bar:
             from tqdm import tqdm
@@ -65,11 +72,24 @@ class Run:
             for key, value in metrics.items():
                 if value is not None and np.isfinite(value):
                     logger.log_scalar(key, float(value), step=counters.frames)
+        ret = metrics.get("episode_return")
         if self.bar is not None:
             self.bar.n = counters.frames
-            ret = metrics.get("episode_return")
             self.bar.set_postfix(fps=f"{fps:.0f}", ret="-" if ret is None else f"{ret:.2f}", refresh=False)
             self.bar.refresh()
+        else:
+            self.progress_line(counters, fps, ret)
+
+    def progress_line(self, counters: Counters, fps: float, ret: float | None) -> None:
+        now = time.perf_counter()
+        last = counters.frames >= self.total_frames
+        if self.last_line is not None and not last and now - self.last_line < PROGRESS_EVERY_S:
+            return
+        self.last_line = now
+        print(f"{self.cfg.algo.name} {self.cfg.scenario.name}: {counters.frames}/{self.total_frames} frames "
+              f"({100 * counters.frames / max(self.total_frames, 1):.0f}%), iteration {counters.iterations}, "
+              f"{fps:.0f} fps, return {'-' if ret is None else f'{ret:.2f}'}, episodes {counters.episodes}, "
+              f"updates {counters.updates}, {now - self.t0:.0f} s", file=sys.stderr, flush=True)
 
     def close(self) -> None:
         if self.bar is not None:
@@ -306,6 +326,20 @@ def model_config(cfg: DictConfig, centralised_critic: bool = False) -> ModelConf
 
 
 # -- metrics ------------------------------------------------------------------------------
+def count_batch(counters: Counters, batch: TensorDictBase) -> None:
+    """Count a collected batch: its frames (a step of one scene each), the iteration, and the
+    episodes that ended in it (every True of the root ("next", "done"), whatever the batch's
+    dims: (T,), (workers, T), (num_envs, T) ...)."""
+    counters.frames += batch.numel()
+    counters.iterations += 1
+    counters.episodes += episodes_ended(batch)
+
+
+def episodes_ended(batch: TensorDictBase) -> int:
+    """Episodes that ended in a batch: one per True of the root ("next", "done")."""
+    return int(batch.get(("next", "done")).sum())
+
+
 def episode_metrics(batch: TensorDictBase) -> dict:
     """Training metrics of a collected batch: episodes that ended in it (return per ego,
     success / collision / off-road rates per ego) and the reward per live agent-step."""
@@ -316,7 +350,7 @@ def episode_metrics(batch: TensorDictBase) -> dict:
     ended = nxt.get("done").squeeze(-1)  # (...,) the whole episode ended at this step
     if ended.any():
         out["episode_return"] = float(nxt.get((GROUP, "info", "episode_return"))[ended].mean())
-        out["episodes"] = int(ended.sum())
+        out["episodes"] = episodes_ended(batch)
     events = nxt.get((GROUP, "info", "events"))  # (..., n, E): True on the step it happened
     finished = nxt.get((GROUP, "done")).squeeze(-1) & live  # egos that finished at this step
     if finished.any():

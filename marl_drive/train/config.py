@@ -7,7 +7,13 @@ turns `key=value` overrides into a validated config; it is what `marl-drive trai
 """
 from __future__ import annotations
 
+import ast
+import dataclasses
+import inspect
+import io
 import os
+import textwrap
+import tokenize
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Optional
@@ -16,7 +22,7 @@ from hydra import compose as hydra_compose
 from hydra import initialize_config_dir
 from hydra.core.config_store import ConfigStore
 from hydra.errors import HydraException
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig, ListConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
 ALGOS = ("dqn", "ppo", "sac")
@@ -31,31 +37,37 @@ class ConfigError(ValueError):
 
 @dataclass
 class ScenarioConfig:
+    """The road network and its traffic."""
     name: str = "loop"  # a built-in scenario or a path to a .net.xml / .sumocfg
     params: dict[str, Any] = field(default_factory=dict)  # scenario parameters, e.g. {density: 20}
 
 
 @dataclass
 class EnvConfig:
-    n_agents: int = 1
+    """The driving environment the egos learn in."""
+    n_agents: int = 1  # egos (learning agents) per scene
     num_envs: int = 1  # scenes in each worker's simulation (> 1: the env is batched (num_envs,))
-    action: str = "lane"
-    observations: list[str] = field(default_factory=lambda: ["ego", "neighbors", "waypoints", "events"])
-    overrides: dict[str, Any] = field(default_factory=dict)  # EnvConfig settings, e.g. {safety: "off"}
+    action: str = "lane"  # lane (discrete lane changes), continuous or actuator_dynamic (acceleration, steering)
+    observations: list[str] = field(  # from ego, neighbors, waypoints, events, occupancy_grid, drivable_area,
+        #                                     top_down_rgb
+        default_factory=lambda: ["ego", "neighbors", "waypoints", "events"])
+    overrides: dict[str, Any] = field(default_factory=dict)  # marl_drive.envs.EnvConfig settings, e.g. {safety: "off"}
 
 
 @dataclass
 class ModelConfig:
-    share_params: bool = True
-    hidden: int = 128
-    depth: int = 2
-    cnn_channels: int = 16
+    """The networks: MLPs over the vector observations, CNNs for image ones."""
+    share_params: bool = True  # one network for every ego (false: a network per ego)
+    hidden: int = 128  # units per hidden layer
+    depth: int = 2  # hidden layers
+    cnn_channels: int = 16  # channels of the image encoders (image observations only)
 
 
 @dataclass
 class CollectorConfig:
+    """Collection of experience: how much, in which processes."""
     total_frames: int = 100_000  # env steps (each holds n_agents agent-steps)
-    frames_per_batch: int = 1_000
+    frames_per_batch: int = 1_000  # env steps collected per training iteration
     workers: int = 1  # local: k worker processes (one SUMO each); ray: k actors
     isolate: bool = True  # local, 1 worker: in a worker process (a SUMO crash kills it, and it is
     #                       replaced, not the learner); false: in the learner's own process
@@ -68,8 +80,8 @@ class RayConfig:
     """Collection on Ray (`collector.backend=ray`): one actor per `collector.workers`."""
     address: Optional[str] = None  # null: start a local Ray instance; HOST:PORT: join that cluster
     num_cpus: Optional[int] = None  # CPUs of the local instance (null: all); ignored with an address
-    num_cpus_per_worker: float = 1.0
-    num_gpus_per_worker: float = 0.0
+    num_cpus_per_worker: float = 1.0  # CPUs each collection actor reserves
+    num_gpus_per_worker: float = 0.0  # GPUs each collection actor reserves
     envs_per_worker: int = 1  # > 1: each actor steps that many env processes (one SUMO each)
     log_to_driver: bool = False  # print the actors' stdout/stderr in this process
     start_timeout_s: Optional[float] = 120.0  # cluster too small for the actors that long: an error (null: wait)
@@ -84,70 +96,77 @@ class BufferConfig:
 
 @dataclass
 class LoggerConfig:
+    """Metrics and progress: wandb (offline) and CSV under run_dir; progress on stderr."""
     wandb: bool = True  # offline: <run_dir>/wandb/offline-run-*, `wandb sync` uploads later
-    csv: bool = True
-    project: str = "marl_drive"
-    progress_bar: bool = True
+    csv: bool = True  # <run_dir>/csv/scalars/<metric>.csv (step = frames, value)
+    project: str = "marl_drive"  # the wandb project
+    progress_bar: bool = True  # a tqdm bar; false: a progress line per iteration (at most one per 2 s)
 
 
 @dataclass
 class LossConfig:
-    weights: dict[str, float] = field(default_factory=dict)  # e.g. {loss_entropy: 2.0}
+    """The algorithm's loss: reweighted terms and terms of your own (marl_drive.losses)."""
+    weights: dict[str, float] = field(default_factory=dict)  # factors of the algorithm's terms: {loss_entropy: 2.0}
     extra_terms: list[Any] = field(default_factory=list)  # [{target: pkg.mod.fn, weight: 0.1, kwargs: {}}]
 
 
 @dataclass
 class AlgoBase:
-    name: str = "?"
-    gamma: float = 0.99
-    lr: float = 3e-4
-    max_grad_norm: float = 1.0
+    """Keys every algorithm has."""
+    name: str = "?"  # the algorithm (set by the algo= preset)
+    gamma: float = 0.99  # discount factor
+    lr: float = 3e-4  # Adam learning rate
+    max_grad_norm: float = 1.0  # gradients clipped to this global norm
 
 
 @dataclass
 class DQNConfig(AlgoBase):
+    """Double DQN (lane actions only)."""
     name: str = "dqn"
     lr: float = 5e-4
     buffer_size: int = 50_000  # transitions; each holds every ego's observation twice
-    batch_size: int = 128
-    updates_per_batch: int = 8
+    batch_size: int = 128  # transitions per update
+    updates_per_batch: int = 8  # optimiser updates per collected batch
     warmup_frames: int = 500  # random actions before learning starts
-    eps_init: float = 1.0
-    eps_end: float = 0.05
-    eps_anneal_frames: int = 20_000
+    eps_init: float = 1.0  # epsilon-greedy: exploration rate at the start
+    eps_end: float = 0.05  # epsilon-greedy: exploration rate after the annealing
+    eps_anneal_frames: int = 20_000  # frames over which epsilon falls linearly
     target_update_interval: int = 100  # optimiser updates between hard target copies (N^-)
-    double_dqn: bool = True
+    double_dqn: bool = True  # the online network's argmax, scored by the target network
     max_grad_norm: float = 10.0
 
 
 @dataclass
 class PPOConfig(AlgoBase):
+    """Clipped PPO with GAE: IPPO, or MAPPO with a centralised critic."""
     name: str = "ppo"
-    lmbda: float = 0.95
-    clip_epsilon: float = 0.2
-    entropy_coeff: float = 0.01
-    critic_coeff: float = 1.0
-    epochs: int = 4
+    lmbda: float = 0.95  # GAE lambda
+    clip_epsilon: float = 0.2  # the clipped objective's ratio bound
+    entropy_coeff: float = 0.01  # entropy bonus (0: no loss_entropy term)
+    critic_coeff: float = 1.0  # factor of the value loss
+    epochs: int = 4  # passes over each collected batch
     minibatch_size: int = 256  # env steps per minibatch
     normalize_advantage: bool = True  # over live egos only
-    centralised_critic: bool = False  # MAPPO
+    centralised_critic: bool = False  # MAPPO: each ego's value sees every ego's observation
 
 
 @dataclass
 class SACConfig(AlgoBase):
+    """SAC (continuous) or discrete SAC (lane actions): twin Q, learned alpha."""
     name: str = "sac"
-    buffer_size: int = 50_000
-    batch_size: int = 256
-    updates_per_batch: int = 8
-    warmup_frames: int = 500
-    tau: float = 0.005
-    alpha_init: float = 1.0
-    centralised_critic: bool = False
+    buffer_size: int = 50_000  # transitions in the replay buffer
+    batch_size: int = 256  # transitions per update
+    updates_per_batch: int = 8  # optimiser updates per collected batch
+    warmup_frames: int = 500  # random actions before learning starts
+    tau: float = 0.005  # soft target update rate
+    alpha_init: float = 1.0  # initial entropy temperature (learned)
+    centralised_critic: bool = False  # the critics see every ego's observation
 
 
 @dataclass
 class TrainConfig:
-    algo: Any = None
+    """The training run as a whole (top-level keys)."""
+    algo: Any = None  # the algorithm's section: a preset of configs/algo (algo=dqn, ppo, mappo, sac)
     scenario: ScenarioConfig = field(default_factory=ScenarioConfig)
     env: EnvConfig = field(default_factory=EnvConfig)
     model: ModelConfig = field(default_factory=ModelConfig)
@@ -156,12 +175,12 @@ class TrainConfig:
     loss: LossConfig = field(default_factory=LossConfig)
     ray: RayConfig = field(default_factory=RayConfig)
     buffer: BufferConfig = field(default_factory=BufferConfig)
-    seed: int = 0
+    seed: int = 0  # seeds torch, the envs (worker k: seed + 1000 k) and evaluation
     run_dir: Optional[str] = None  # default: runs/<algo>-<scenario>-<time>
     resume: Optional[str] = None  # a checkpoint file (or a run dir: its latest checkpoint)
     checkpoint_every: int = 10  # iterations; the last iteration is always saved
-    keep_checkpoints: int = 3
-    device: str = "cpu"
+    keep_checkpoints: int = 3  # the newest checkpoints kept in <run_dir>/checkpoints
+    device: str = "cpu"  # torch device of the networks and the env's tensors
     torch_threads: int = 1  # torch threads of the training process
 
 
@@ -284,7 +303,126 @@ def check(cfg: DictConfig) -> None:
                           "use env.action=lane, or algo=ppo / algo=sac for continuous actions")
     if cfg.checkpoint_every < 1:
         raise ConfigError(f"checkpoint_every={cfg.checkpoint_every}: must be at least 1")
+    check_loss(cfg)
+
+
+def loss_terms(algo: DictConfig | Any) -> list[str]:
+    """The "loss*" terms the algorithm's TorchRL loss returns, which `loss.weights` may
+    reweight: DQNLoss's `loss`; ClipPPOLoss's objective, critic and (with an entropy bonus)
+    entropy; (discrete) SACLoss's actor, twin Q and temperature losses. tests/test_losses.py
+    checks this list against the losses themselves."""
+    name = algo.name
+    if name == "dqn":
+        return ["loss"]
+    if name == "ppo":
+        return ["loss_objective", "loss_critic"] + (["loss_entropy"] if algo.entropy_coeff > 0 else [])
+    if name == "sac":
+        return ["loss_actor", "loss_qvalue", "loss_alpha"]
+    raise ConfigError(f"algo.name={name!r}; choose one of {list(ALGOS)}")
+
+
+def check_loss(cfg: DictConfig) -> None:
+    """`loss.weights` names terms of this algorithm's loss; `loss.extra_terms` entries are
+    well formed and their targets import (before any simulation starts)."""
+    valid = loss_terms(cfg.algo)
+    unknown = sorted(set(cfg.loss.weights) - set(valid))
+    if unknown:
+        hint = (" (algo.entropy_coeff=0: no entropy bonus)" if cfg.algo.name == "ppo" and "loss_entropy" in unknown
+                and cfg.algo.entropy_coeff <= 0 else "")
+        raise ConfigError(f"loss.weights names unknown term(s) {unknown} for algo={cfg.algo.name}; valid: {valid}"
+                          f"{hint} (loss.extra_terms take their own weight)")
+    if not cfg.loss.extra_terms:
+        return
+    from ..losses.composition import TermConfig, resolve_target  # imports torchrl: only when needed
+
+    fields = list(TermConfig.__dataclass_fields__)
+    for i, entry in enumerate(cfg.loss.extra_terms):
+        if not isinstance(entry, DictConfig):
+            raise ConfigError(f"loss.extra_terms[{i}]={entry!r}: give a mapping {{target: pkg.mod.fn, weight: 0.1}}")
+        unknown = sorted(set(entry) - set(fields))
+        if unknown:
+            raise ConfigError(f"loss.extra_terms[{i}] has unknown key(s) {unknown}; valid: {fields}")
+        if "target" not in entry:
+            raise ConfigError(f"loss.extra_terms[{i}] has no target (pkg.mod.fn); valid keys: {fields}")
+        try:
+            resolve_target(str(entry.target))
+        except ValueError as exc:
+            raise ConfigError(f"loss.extra_terms[{i}]: {exc}") from None
 
 
 def to_dict(cfg: DictConfig) -> dict:
     return OmegaConf.to_container(cfg, resolve=True)
+
+
+# -- help text from the schemas (`marl-drive train --help`, `eval --help`, `study scaling --help`)
+def field_docs(schema) -> dict[str, str]:
+    """A one-line description of each field of a dataclass schema: `field(metadata={"help": ...})`,
+    else the comment on the field's lines with the comment-only lines continuing it (indented
+    under it); a field a subclass redefines without a comment keeps its base class's."""
+    docs: dict[str, str] = {}
+    for klass in reversed(schema.__mro__):
+        if dataclasses.is_dataclass(klass):
+            docs.update(_field_comments(klass))
+    for f in dataclasses.fields(schema):
+        if f.metadata.get("help"):
+            docs[f.name] = str(f.metadata["help"])
+    return docs
+
+
+def _field_comments(klass) -> dict[str, str]:
+    try:
+        source = textwrap.dedent(inspect.getsource(klass))
+    except (OSError, TypeError):
+        return {}
+    comments = {tok.start[0]: tok.string for tok in tokenize.generate_tokens(io.StringIO(source).readline)
+                if tok.type == tokenize.COMMENT}
+    lines = source.splitlines()
+    body = ast.parse(source).body[0].body
+    fields = [n for n in body if isinstance(n, ast.AnnAssign) and isinstance(n.target, ast.Name)]
+    out = {}
+    for node in fields:
+        parts = [comments[i].lstrip("#").strip() for i in range(node.lineno, node.end_lineno + 1) if i in comments]
+        line = node.end_lineno + 1  # comment-only lines right after it, their text indented ("#    ..."), continue it
+        while line in comments and lines[line - 1].strip() == comments[line] and comments[line].startswith("#  "):
+            parts.append(comments[line].lstrip("#").strip())
+            line += 1
+        if parts:
+            out[node.target.id] = " ".join(p for p in parts if p)
+    return out
+
+
+def format_value(value) -> str:
+    """A value as it is written in a key=value override."""
+    if isinstance(value, (DictConfig, ListConfig)):
+        value = OmegaConf.to_container(value)
+    if value is None:
+        return "null"
+    if isinstance(value, bool):
+        return str(value).lower()
+    if isinstance(value, (list, tuple)):
+        return "[" + ", ".join(format_value(v) for v in value) + "]"
+    if isinstance(value, dict):
+        return "{" + ", ".join(f"{k}: {format_value(v)}" for k, v in value.items()) + "}"
+    return str(value)
+
+
+def schema_help(schema, values=None, prefix: str = "", skip=(), width: int = 40) -> list[str]:
+    """`  prefix.key = default   description` for each field of `schema`; `values` (a config
+    node or a mapping) gives the defaults to show, else the schema's own."""
+    docs = field_docs(schema)
+    out = []
+    for f in dataclasses.fields(schema):
+        if f.name in skip:
+            continue
+        if values is not None:
+            value = values[f.name]
+        elif f.default is not dataclasses.MISSING:
+            value = f.default
+        elif f.default_factory is not dataclasses.MISSING:
+            value = f.default_factory()
+        else:
+            value = "???"
+        head = f"  {prefix}{f.name} = {format_value(value)}"
+        doc = docs.get(f.name, "")
+        out.append(f"{head:<{width}} {doc}".rstrip() if len(head) < width else f"{head}\n{'':<{width}} {doc}".rstrip())
+    return out

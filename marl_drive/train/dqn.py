@@ -52,8 +52,7 @@ def main(cfg: DictConfig) -> dict:
     metrics = {}
     try:
         for batch in common.batches(collector, run, counters, checkpoint_state):
-            counters.frames += batch.numel()
-            counters.iterations += 1
+            common.count_batch(counters, batch)  # frames, iterations, episodes ended
             buffer.extend(batch.reshape(-1).exclude("collector"))
             explore[-1].step(batch.numel())
 

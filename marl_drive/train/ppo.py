@@ -47,8 +47,7 @@ def main(cfg: DictConfig) -> dict:
     metrics = {}
     try:
         for batch in common.batches(collector, run, counters, checkpoint_state):
-            counters.frames += batch.numel()
-            counters.iterations += 1
+            common.count_batch(counters, batch)  # frames, iterations, episodes ended
 
             # 4. advantages with GAE, per ego; normalised over the egos that were live
             with torch.no_grad():

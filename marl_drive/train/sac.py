@@ -10,10 +10,17 @@ import sys
 import torch
 from omegaconf import DictConfig
 
-from ..losses import ComposedLoss, sac_loss, target_updater, terms_from_config
+from ..losses import ComposedLoss, LossNetwork, sac_loss, target_updater, terms_from_config
 from ..models import q_network, stochastic_actor
 from ..models.policies import action_spec
 from . import common
+
+
+def term_modules(actor, base) -> dict:
+    """What user loss terms get as `modules`: the actor (SACLoss trains that module's own parameters),
+    `qnet` the critic as the loss trains it (its first Q twin: SACLoss trains re-sampled
+    copies, `base.qvalue_network_params`, not the module it was given) and the loss itself."""
+    return {"actor": actor, "qnet": LossNetwork(base, "qvalue_network", index=0), "loss": base}
 
 
 def main(cfg: DictConfig) -> dict:
@@ -29,7 +36,7 @@ def main(cfg: DictConfig) -> dict:
 
     # 2. loss: SAC (twin Q, learned alpha) + user terms; finished egos masked; soft targets
     base = sac_loss(actor, qnet, spec, gamma=a.gamma, alpha_init=a.alpha_init)
-    extra = terms_from_config(cfg.loss.extra_terms, {"actor": actor, "qnet": qnet, "loss": base})
+    extra = terms_from_config(cfg.loss.extra_terms, term_modules(actor, base))
     loss = ComposedLoss(base, cfg.loss.weights, extra)
     target = target_updater(base, "soft", tau=a.tau)
     optim = torch.optim.Adam(loss.parameters(), lr=a.lr)
@@ -49,8 +56,7 @@ def main(cfg: DictConfig) -> dict:
     metrics = {}
     try:
         for batch in common.batches(collector, run, counters, checkpoint_state):
-            counters.frames += batch.numel()
-            counters.iterations += 1
+            common.count_batch(counters, batch)  # frames, iterations, episodes ended
             buffer.extend(batch.reshape(-1).exclude("collector"))
 
             # 4. updates from replayed transitions: critic, actor and alpha in one step
