@@ -292,8 +292,15 @@ def test_different_seeds_give_different_traffic(make, name):
         return [np.concatenate([t[1][a]["neighbors"]["features"].ravel() for a in sorted(t[1])])
                 for t in episode.trace]
 
-    a, b = neighbours(0), neighbours(1)
-    assert any(x.shape != y.shape or not np.array_equal(x, y) for x, y in zip(a, b))
+    a, b, again = neighbours(0), neighbours(1), neighbours(0)
+    # the same seed: the very same neighbour arrays at every step
+    assert len(again) == len(a) and all(np.array_equal(x, y) for x, y in zip(a, again))
+    # another seed: other traffic, not a rounding difference: at most steps the whole neighbour
+    # array differs by more than 1 (metre, m/s) somewhere (every step does on the built-ins)
+    steps = min(len(a), len(b))
+    assert steps >= 50, steps
+    differ = [x.shape != y.shape or not np.allclose(x, y, rtol=0.0, atol=1.0) for x, y in zip(a, b)]
+    assert sum(differ) >= 0.8 * steps, f"{sum(differ)} of {steps} steps differ beyond 1.0"
 
 
 # ----------------------------------------------------------------- rewards and done criteria

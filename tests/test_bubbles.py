@@ -5,6 +5,8 @@ the start; the egos' API untouched; clear errors for bad settings; a short PPO r
 social agents."""
 from __future__ import annotations
 
+from pathlib import Path
+
 import libsumo
 import numpy as np
 import pytest
@@ -324,22 +326,61 @@ def test_social_missions_from_the_scenario_and_their_errors(make):
         scenarios.build("merge", 1, n_social=1, missions=[given[0] | {"start_pos": 150.0}])
 
 
-def test_ppo_trains_against_social_agents(tmp_path):
+@pytest.fixture(scope="module")
+def ppo_against_social_agents(tmp_path_factory):
+    """A short PPO run (collecting in the test's process) with 2 social agents placed from
+    the start and a bubble; every SocialFleet step of the training env is recorded."""
+    from marl_drive.envs.core import social
     from marl_drive.train import train_from_config
+    from marl_drive.train.common import spec_env
 
     from test_train_algorithms import fast_config
 
-    cfg = fast_config(tmp_path, "ppo", "env.n_agents=2",
+    cfg = fast_config(tmp_path_factory.mktemp("social"), "ppo", "env.n_agents=2",
                       "env.overrides={social_agents: [{agent: keep_lane-v0, count: 2}], "
                       "bubbles: [{zone: {circle: [100, 0, 30]}, airlock: 10, agent: random-v0, capacity: 5}]}")
-    from marl_drive.train.common import spec_env
-
     env = spec_env(cfg)  # the training env has them
     assert [g.count for g in env.core.config.social_agents] == [2] and len(env.core.config.bubbles) == 1
     env.close()
-    result = train_from_config(cfg)
-    assert result["counters"].iterations == 2
+    steps, commands = [], []
+    update, apply = social.SocialFleet.update, social.SocialFleet.apply
+
+    def recording_update(self, table, report):
+        update(self, table, report)
+        steps.append({"driven": {v for v, state in self.vehicles().items() if state == "driven"},
+                      "driven_steps": self.stats["driven_steps"]})
+
+    def recording_apply(self):
+        driven = (self.state == social.DRIVEN) & ~self.sumo_driven
+        commands.append({self.ids[s] for s in np.flatnonzero(driven).tolist()})
+        apply(self)
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(social.SocialFleet, "update", recording_update)
+        mp.setattr(social.SocialFleet, "apply", recording_apply)
+        result = train_from_config(cfg)
     assert not libsumo.simulation.isLoaded()
+    return result, steps, commands
+
+
+def test_ppo_trains_against_social_agents(ppo_against_social_agents):
+    result, steps, commands = ppo_against_social_agents
+    assert result["counters"].iterations == 2 and result["counters"].frames == 32
+    # the training env's social vehicles were driven by their zoo agent all along: one fleet
+    # update per env step (and one at reset), both placed vehicles driven at every one of them
+    assert len(steps) >= 32, len(steps)
+    assert all({"social_0", "social_1"} <= s["driven"] for s in steps), [sorted(s["driven"]) for s in steps]
+    assert all(s["driven_steps"] >= 2 for s in steps)
+    # and their zoo agent's actions were sent to SUMO for both of them, step after step
+    assert len(commands) >= 32 and all({"social_0", "social_1"} <= c for c in commands)
+
+
+@pytest.mark.xfail(strict=True, reason="training logs no social-vehicle counts: common.episode_metrics reads only the "
+                                       "egos' batch, and DrivingCore.social_stats() is used only by evaluation")
+def test_ppo_training_metrics_report_the_social_vehicles(ppo_against_social_agents):
+    result, _, _ = ppo_against_social_agents
+    logged = {p.stem for p in (Path(result["run_dir"]) / "csv" / "scalars").glob("*.csv")}
+    assert any("social" in k for k in result) and any("social" in k for k in logged), (sorted(result), sorted(logged))
 
 
 def test_eval_reports_social_vehicles_apart_from_the_egos(tmp_path):
