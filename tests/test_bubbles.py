@@ -375,12 +375,11 @@ def test_ppo_trains_against_social_agents(ppo_against_social_agents):
     assert len(commands) >= 32 and all({"social_0", "social_1"} <= c for c in commands)
 
 
-@pytest.mark.xfail(strict=True, reason="training logs no social-vehicle counts: common.episode_metrics reads only the "
-                                       "egos' batch, and DrivingCore.social_stats() is used only by evaluation")
 def test_ppo_training_metrics_report_the_social_vehicles(ppo_against_social_agents):
     result, _, _ = ppo_against_social_agents
     logged = {p.stem for p in (Path(result["run_dir"]) / "csv" / "scalars").glob("*.csv")}
-    assert any("social" in k for k in result) and any("social" in k for k in logged), (sorted(result), sorted(logged))
+    assert result["social_driven_per_step"] >= 2.0  # the two placed vehicles every step, and captured ones
+    assert {"social_driven_per_step", "social_collision"} <= logged
 
 
 def test_eval_reports_social_vehicles_apart_from_the_egos(tmp_path):

@@ -35,6 +35,7 @@ from .torchrl_specs import arrays_to_tensors, fast_tensordict, spec_from_space
 
 GROUP = "agents"
 INFO_FIELDS = ("route_progress", "distance_to_goal", "speed", "episode_return")
+SOCIAL_FIELDS = ("driven", "collision", "off_road", "reached_goal", "lost")  # per step: driven_steps and outcomes
 
 
 def _flag(shape) -> Categorical:
@@ -60,9 +61,12 @@ class DrivingTorchEnv(EnvBase):
         g = (*B, n)
         info = Composite(events=_flag((*g, len(EVENTS))),
                          **{k: Unbounded(g, dtype=torch.float32) for k in INFO_FIELDS}, shape=g)
-        self.observation_spec = Composite({GROUP: Composite(
-            observation=spec_from_space(core.observation_space, n, B), mask=_flag(g), info=info,
-            shape=g)}, shape=B)
+        groups = {GROUP: Composite(observation=spec_from_space(core.observation_space, n, B), mask=_flag(g),
+                                   info=info, shape=g)}
+        if core.social is not None:  # vehicles zoo agents drove in the step, and their outcomes
+            groups["social"] = Composite({k: Unbounded((*B, 1), dtype=torch.float32) for k in SOCIAL_FIELDS},
+                                         shape=B)
+        self.observation_spec = Composite(groups, shape=B)
         self.action_spec = Composite({GROUP: Composite(action=spec_from_space(core.action_space, n, B),
                                                        shape=g)}, shape=B)
         self.reward_spec = Composite({GROUP: Composite(reward=Unbounded((*g, 1), dtype=torch.float32),
@@ -159,8 +163,17 @@ class DrivingTorchEnv(EnvBase):
         # the scene's episode is over: every ego done (with respawn: its time limit)
         over = torch.from_numpy(core.scene_over.reshape(*B, 1).copy())
         all_term = term.all(-2)
-        out = fast_tensordict({GROUP: fast_tensordict(agents, g), "done": over, "terminated": over & all_term,
-                               "truncated": over & ~all_term}, B)
+        root = {GROUP: fast_tensordict(agents, g), "done": over, "terminated": over & all_term,
+                "truncated": over & ~all_term}
+        if core.social is not None:
+            stats = core.social.stats
+            last = getattr(self, "_social_last", None) if active is not None else None
+            keys = ("driven_steps",) + SOCIAL_FIELDS[1:]
+            values = [stats[k] - (last[k] if last else 0) for k in keys] if active is not None else [0] * len(keys)
+            self._social_last = {k: stats[k] for k in keys}
+            root["social"] = fast_tensordict({f: torch.full((*B, 1), float(v)) for f, v in zip(SOCIAL_FIELDS, values)},
+                                             B)
+        out = fast_tensordict(root, B)
         self._last = out
         return out
 

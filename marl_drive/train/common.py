@@ -356,6 +356,11 @@ def episode_metrics(batch: TensorDictBase) -> dict:
     if finished.any():
         for name in ("reached_goal", "collision", "off_road"):
             out[f"rate_{name}"] = float(events[..., EVENTS.index(name)][finished].float().mean())
+    social = nxt.get("social", None)  # vehicles zoo agents drive, apart from the egos
+    if social is not None:
+        out["social_driven_per_step"] = float(social.get("driven").mean())
+        for name in ("collision", "off_road", "reached_goal", "lost"):
+            out[f"social_{name}"] = int(social.get(name).sum())
     return out
 
 
