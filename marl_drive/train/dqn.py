@@ -8,13 +8,13 @@ from __future__ import annotations
 
 import sys
 
-import torch
 from omegaconf import DictConfig
 
 from ..losses import ComposedLoss, dqn_loss, target_updater, terms_from_config
 from ..models import epsilon_greedy, greedy_q_policy, q_network
 from ..models.policies import action_spec
 from . import common
+from .updates import Optimisers, replay_updates
 
 
 def main(cfg: DictConfig) -> dict:
@@ -35,7 +35,7 @@ def main(cfg: DictConfig) -> dict:
     extra = terms_from_config(cfg.loss.extra_terms, {"qnet": qnet, "loss": base})
     loss = ComposedLoss(base, cfg.loss.weights, extra)
     target = target_updater(base, "hard", interval=a.target_update_interval)
-    optim = torch.optim.Adam(loss.parameters(), lr=a.lr)
+    optim = Optimisers.for_loss(loss, {}, lr=a.lr, max_grad_norm=a.max_grad_norm)  # one Adam
     buffer = common.replay_buffer(cfg, a.buffer_size, a.batch_size)  # with the learner, or on Ray
 
     counters = common.start_or_resume(cfg, lr=a.lr, loss=loss, optim=optim, buffer=buffer)
@@ -59,15 +59,7 @@ def main(cfg: DictConfig) -> dict:
             # 4. updates from replayed transitions
             losses = {}
             if counters.frames >= a.warmup_frames:
-                for _ in range(a.updates_per_batch):
-                    out = loss(buffer.sample())
-                    total = loss.total(out)
-                    optim.zero_grad()
-                    total.backward()
-                    torch.nn.utils.clip_grad_norm_(loss.parameters(), a.max_grad_norm)
-                    optim.step()
-                    target.step()
-                    counters.updates += 1
+                out = replay_updates(loss, optim, buffer, target, a.updates_per_batch, counters)
                 losses = {k: float(v.detach()) for k, v in out.items() if k.startswith("loss")}
             collector.update_policy_weights_()
 

@@ -13,6 +13,7 @@ from omegaconf import DictConfig
 from ..losses import ComposedLoss, ppo_loss, terms_from_config
 from ..models import state_value_critic, stochastic_actor
 from . import common
+from .updates import Optimisers
 
 ADVANTAGE = ("agents", "advantage")
 
@@ -32,7 +33,7 @@ def main(cfg: DictConfig) -> dict:
                     entropy_coeff=a.entropy_coeff, critic_coeff=a.critic_coeff)
     extra = terms_from_config(cfg.loss.extra_terms, {"actor": actor, "critic": critic, "loss": base})
     loss = ComposedLoss(base, cfg.loss.weights, extra)
-    optim = torch.optim.Adam(loss.parameters(), lr=a.lr)
+    optim = Optimisers.for_loss(loss, {}, lr=a.lr, max_grad_norm=a.max_grad_norm)  # one Adam
 
     counters = common.start_or_resume(cfg, lr=a.lr, loss=loss, optim=optim)
 
@@ -63,11 +64,7 @@ def main(cfg: DictConfig) -> dict:
             for _ in range(a.epochs):
                 for idx in torch.randperm(data.numel()).split(a.minibatch_size):
                     out = loss(data[idx])
-                    total = loss.total(out)
-                    optim.zero_grad()
-                    total.backward()
-                    torch.nn.utils.clip_grad_norm_(loss.parameters(), a.max_grad_norm)
-                    optim.step()
+                    optim.step(loss.total(out))
                     counters.updates += 1
             collector.update_policy_weights_()
 

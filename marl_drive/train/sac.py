@@ -7,13 +7,15 @@ from __future__ import annotations
 
 import sys
 
-import torch
 from omegaconf import DictConfig
 
 from ..losses import ComposedLoss, LossNetwork, sac_loss, target_updater, terms_from_config
 from ..models import q_network, stochastic_actor
 from ..models.policies import action_spec
 from . import common
+from .updates import Optimisers, replay_updates
+
+SAC_PARTS = {"actor": "actor_network_params", "critic": "qvalue_network_params", "alpha": "log_alpha"}
 
 
 def term_modules(actor, base) -> dict:
@@ -39,7 +41,8 @@ def main(cfg: DictConfig) -> dict:
     extra = terms_from_config(cfg.loss.extra_terms, term_modules(actor, base))
     loss = ComposedLoss(base, cfg.loss.weights, extra)
     target = target_updater(base, "soft", tau=a.tau)
-    optim = torch.optim.Adam(loss.parameters(), lr=a.lr)
+    # actor, critic and temperature: an optimiser each, each clipped on its own
+    optim = Optimisers.for_loss(loss, SAC_PARTS, lr=a.lr, max_grad_norm=a.max_grad_norm)
     buffer = common.replay_buffer(cfg, a.buffer_size, a.batch_size)  # with the learner, or on Ray
 
     counters = common.start_or_resume(cfg, lr=a.lr, loss=loss, optim=optim, buffer=buffer)
@@ -59,18 +62,10 @@ def main(cfg: DictConfig) -> dict:
             common.count_batch(counters, batch)  # frames, iterations, episodes ended
             buffer.extend(batch.reshape(-1).exclude("collector"))
 
-            # 4. updates from replayed transitions: critic, actor and alpha in one step
+            # 4. updates from replayed transitions: critic, actor and alpha in one backward pass
             losses = {}
             if counters.frames >= a.warmup_frames:
-                for _ in range(a.updates_per_batch):
-                    out = loss(buffer.sample())
-                    total = loss.total(out)
-                    optim.zero_grad()
-                    total.backward()
-                    torch.nn.utils.clip_grad_norm_(loss.parameters(), a.max_grad_norm)
-                    optim.step()
-                    target.step()
-                    counters.updates += 1
+                out = replay_updates(loss, optim, buffer, target, a.updates_per_batch, counters)
                 losses = {k: float(v.detach()) for k, v in out.items() if k.startswith("loss")}
                 losses["alpha"] = float(out.get("alpha"))
             collector.update_policy_weights_()
