@@ -128,7 +128,9 @@ def test_csv_run_prints_progress_while_it_runs(tmp_path, capsys, monkeypatch):
         return end_iteration(run, cfg, counters, state)
 
     monkeypatch.setattr(common, "end_iteration", spy)
-    monkeypatch.setattr(common, "PROGRESS_EVERY_S", 0.0)  # every iteration, however fast
+    from marl_drive.train import run as runs
+
+    monkeypatch.setattr(runs, "PROGRESS_EVERY_S", 0.0)  # every iteration, however fast
     cfg = fast_config(tmp_path, "ppo", "scenario.params.episode_steps=10", "collector.total_frames=48")
     assert not cfg.logger.progress_bar and not cfg.logger.wandb  # the csv preset
     result = train_from_config(cfg)

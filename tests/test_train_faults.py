@@ -16,7 +16,8 @@ import torch
 from tensordict.nn import TensorDictModule
 
 from marl_drive.train import compose
-from marl_drive.train.common import Counters, batches, find_checkpoint, load_checkpoint, make_collector, start_run
+from marl_drive.collectors import make_collector
+from marl_drive.train.common import Counters, batches, find_checkpoint, load_checkpoint, start_run, worker_envs
 
 FPB, BUDGET = 16, 16 * 12
 ARGS = ["scenario=loop", "env.n_agents=2", "model=small", "logger=csv", "algo.minibatch_size=8", "algo.epochs=1",
@@ -173,7 +174,7 @@ def test_workers_draw_their_exploration_noise_from_seeded_generators():
                        *extra])
         policy = TensorDictModule(NoisyKeepLane(), in_keys=[("agents", "mask")],
                                   out_keys=[("agents", "action"), "noise"])
-        collector = make_collector(cfg, policy, Counters())
+        collector = make_collector(cfg, worker_envs(cfg), policy, Counters())
         try:
             return next(iter(collector)).get("noise").reshape(cfg.collector.workers, -1)  # (worker, step)
         finally:

@@ -17,6 +17,7 @@ import torch
 ray = pytest.importorskip("ray")
 from ray.cluster_utils import Cluster  # noqa: E402
 
+from marl_drive.collectors import make_collector  # noqa: E402
 from marl_drive.models import stochastic_actor  # noqa: E402
 from marl_drive.train import ConfigError, compose, train_from_config  # noqa: E402
 from marl_drive.train import common  # noqa: E402
@@ -87,7 +88,7 @@ def test_weights_reach_the_workers_after_each_update(tmp_path, cluster, backend)
     env = common.spec_env(cfg)
     actor = stochastic_actor(env, common.model_config(cfg))
     env.close()
-    collector = common.make_collector(cfg, actor, common.Counters())
+    collector = make_collector(cfg, common.worker_envs(cfg), actor, common.Counters())
     try:
         versions = []
         for k, batch in enumerate(collector):
@@ -156,7 +157,7 @@ def test_each_actor_can_step_several_envs(tmp_path, cluster):
     env = common.spec_env(cfg)
     actor = stochastic_actor(env, common.model_config(cfg))
     env.close()
-    collector = common.make_collector(cfg, actor, common.Counters())
+    collector = make_collector(cfg, common.worker_envs(cfg), actor, common.Counters())
     try:
         batch = next(iter(collector))
     finally:

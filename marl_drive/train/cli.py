@@ -25,8 +25,8 @@ def train_from_config(cfg: DictConfig) -> dict:
     try:
         return importlib.import_module(f"marl_drive.train.{cfg.algo.name}").main(cfg)
     finally:  # a run that failed before its collector existed must not leave a Ray it started
-        if "marl_drive.train.ray_backend" in sys.modules:
-            sys.modules["marl_drive.train.ray_backend"].disconnect()
+        if "marl_drive.collectors.ray" in sys.modules:
+            sys.modules["marl_drive.collectors.ray"].disconnect()
 
 
 HELP_FLAGS = ("-h", "--help")

@@ -7,6 +7,8 @@ turns `key=value` overrides into a validated config; it is what `marl-drive trai
 """
 from __future__ import annotations
 
+from ..errors import ConfigError  # noqa: F401 - re-exported: train.config.ConfigError
+
 import ast
 import dataclasses
 import inspect
@@ -30,9 +32,6 @@ BACKENDS = ("local", "ray")
 # the repository's configs/ (an editable install); MARL_DRIVE_CONFIG_DIR points elsewhere
 CONFIG_DIR = Path(os.environ.get("MARL_DRIVE_CONFIG_DIR", Path(__file__).resolve().parents[2] / "configs"))
 
-
-class ConfigError(ValueError):
-    """A bad training config: unknown key, wrong type, bad value or combination."""
 
 
 @dataclass
@@ -295,7 +294,7 @@ def check(cfg: DictConfig) -> None:
         raise ConfigError(f"collector.frames_per_batch={c.frames_per_batch} must be a multiple of collector.workers x "
                           f"ray.envs_per_worker = {c.workers * r.envs_per_worker}")
     if "ray" in (c.backend, cfg.buffer.backend):
-        from .ray_backend import require_ray
+        from ..collectors.ray import require_ray
 
         require_ray(f"collector.backend={c.backend}, buffer.backend={cfg.buffer.backend}")
     if a.name == "dqn" and cfg.env.action != "lane":

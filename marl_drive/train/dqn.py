@@ -13,6 +13,7 @@ from omegaconf import DictConfig
 from ..losses import ComposedLoss, dqn_loss, target_updater, terms_from_config
 from ..models import epsilon_greedy, greedy_q_policy, q_network
 from ..models.policies import action_spec
+from ..collectors import make_collector
 from . import common
 from .updates import Optimisers, replay_updates
 
@@ -47,7 +48,7 @@ def main(cfg: DictConfig) -> dict:
                 "networks": {"qnet": qnet.state_dict()}}
 
     # 3. collection: random actions for the warm-up, then epsilon-greedy
-    collector = common.make_collector(cfg, explore, counters, init_random_frames=a.warmup_frames)
+    collector = make_collector(cfg, common.worker_envs(cfg), explore, counters, init_random_frames=a.warmup_frames)
     run = common.start_run(cfg, counters.frames)
     metrics = {}
     try:

@@ -12,6 +12,7 @@ from omegaconf import DictConfig
 from ..losses import ComposedLoss, LossNetwork, sac_loss, target_updater, terms_from_config
 from ..models import q_network, stochastic_actor
 from ..models.policies import action_spec
+from ..collectors import make_collector
 from . import common
 from .updates import Optimisers, replay_updates
 
@@ -54,7 +55,7 @@ def main(cfg: DictConfig) -> dict:
                 "networks": {"actor": actor.state_dict()}}
 
     # 3. collection: random actions for the warm-up, then the stochastic actor
-    collector = common.make_collector(cfg, actor, counters, init_random_frames=a.warmup_frames)
+    collector = make_collector(cfg, common.worker_envs(cfg), actor, counters, init_random_frames=a.warmup_frames)
     run = common.start_run(cfg, counters.frames)
     metrics = {}
     try:

@@ -10,7 +10,7 @@ import sys
 
 from omegaconf import DictConfig
 
-from .config import ConfigError
+from ..errors import ConfigError
 
 INSTALL = 'pip install "marl_drive[ray]"  (or: pip install "ray>=2.40,<3")'
 # variables the actors need to see what this process sees (scenario cache, SUMO home)

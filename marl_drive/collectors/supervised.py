@@ -16,27 +16,11 @@ import sys
 import time
 from typing import Callable
 
+from .internals import dead_worker_processes, kill_worker_processes, shutdown_now
+
 
 class WorkerFault(RuntimeError):
     """Collection workers kept dying: more restarts than `collector.max_worker_restarts`."""
-
-
-def _dead_processes(collector) -> list[str]:
-    """Worker processes of a multi-process TorchRL collector that have exited."""
-    dead = []
-    for i, proc in enumerate(getattr(collector, "procs", ())):
-        if getattr(proc, "_closed", False):  # TorchRL closes every process once one died
-            dead.append(f"worker {i} (closed)")
-        elif not proc.is_alive():
-            dead.append(f"worker {i} (pid {proc.pid}, exit code {proc.exitcode})")
-    return dead
-
-
-def _kill_processes(collector) -> None:
-    for proc in getattr(collector, "procs", ()):
-        if not getattr(proc, "_closed", False) and proc.is_alive():
-            proc.kill()
-            proc.join(timeout=5)
 
 
 class SupervisedCollector:
@@ -110,7 +94,7 @@ class SupervisedCollector:
         return self._build(remaining, random_frames, self.restarts)
 
     def _fault(self) -> str | None:
-        dead = _dead_processes(self.collector) if self.backend == "local" else []
+        dead = dead_worker_processes(self.collector) if self.backend == "local" else []
         return "dead " + ", ".join(dead) if dead else None
 
     def _is_worker_death(self, exc: BaseException) -> bool:
@@ -118,11 +102,11 @@ class SupervisedCollector:
         error in the env or the policy for instance, is the learner's to see."""
         if self.backend == "ray":
             return isinstance(exc, self._ray_errors)
-        return isinstance(exc, RuntimeError) and "process failed" in str(exc)
+        return False  # local: dead worker processes are found by asking them (`_fault`)
 
     def _worker_errors(self) -> tuple[type[BaseException], ...]:
         if self.backend == "ray":
-            from .ray_backend import worker_errors
+            from .ray import worker_errors
 
             return worker_errors()
         return ()
@@ -130,12 +114,9 @@ class SupervisedCollector:
     def _shutdown_collector(self, hard: bool) -> None:
         collector, self.collector, self._iterator = self.collector, None, None
         if hard:
-            _kill_processes(collector)
+            kill_worker_processes(collector)
         try:
-            if self.backend == "local" and hasattr(collector, "procs"):
-                collector.shutdown(timeout=5, raise_on_error=not hard)
-            else:
-                collector.shutdown()
+            shutdown_now(collector, raise_on_error=not hard)
         except Exception:
             if not hard:
                 raise

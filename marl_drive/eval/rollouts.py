@@ -1,0 +1,129 @@
+"""Evaluation rollouts: a checkpoint's deterministic policy or a baseline, driven through
+the TorchRL view, per episode and ego outcomes; an optional GIF of the first episode."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+from omegaconf import OmegaConf
+from tensordict import TensorDictBase
+
+from ..envs.core import EVENTS
+from ..envs.torchrl_env import GROUP
+
+MASK = (GROUP, "mask")
+
+
+def model_config(cfg, centralised_critic: bool = False):
+    from ..train.common import model_config as make
+
+    return make(cfg, centralised_critic)
+
+
+def eval_policy(state: dict, env):
+    """The deterministic policy of a checkpoint, rebuilt from its config and weights."""
+    from ..models import greedy_q_policy, q_network, stochastic_actor
+
+    cfg = OmegaConf.create(state["config"])
+    algo = state["algo"]
+    model = model_config(cfg, centralised_critic=bool(cfg.algo.get("centralised_critic", False)))
+    if algo == "dqn":
+        qnet = q_network(env, model)
+        qnet.load_state_dict(state["networks"]["qnet"])
+        return greedy_q_policy(env, qnet)
+    actor = stochastic_actor(env, model)
+    actor.load_state_dict(state["networks"]["actor"])
+    return actor
+
+
+def baseline_policy(name: str, env, seed: int | None = None):
+    """A TensorDict policy for the TorchRL `env` from a baseline name (random, keep_lane,
+    sumo) or any zoo agent: one batched `act` over every slot per step. A `sumo_driven`
+    agent hands the egos to SUMO's own models (its actions are ignored)."""
+    from .. import zoo
+    from ..policies import ZOO_NAMES
+
+    try:
+        agent = zoo.make(ZOO_NAMES.get(name, name), env=env)
+    except ValueError as exc:
+        raise ValueError(f"policy {name!r}: {exc}") from None
+    agent.reset(seed)
+    env.core.set_sumo_driven(np.full(env.core.n, bool(agent.sumo_driven)))
+    dtype = env.action_spec[(GROUP, "action")].dtype
+
+    def policy(td: TensorDictBase) -> TensorDictBase:
+        obs = td.get((GROUP, "observation")).to_dict()
+        obs = {k: ({kk: vv.numpy() for kk, vv in v.items()} if isinstance(v, dict) else v.numpy())
+               for k, v in obs.items()}
+        td.set((GROUP, "action"), torch.as_tensor(np.asarray(agent.act(obs)), dtype=dtype))
+        return td
+
+    return policy
+
+
+def run_episodes(env, policy, episodes: int, *, seed: int, video_path: Path | None = None,
+                 video_every: int = 2, video_size: int = 400) -> tuple[list[dict], str | None]:
+    """Drive `episodes` episodes deterministically (episode k with seed `seed + k`); per
+    episode and ego: return, outcome flags, mean speed while live, final route progress and
+    route completion (progress / route length to the goal, goal missions only). Optionally
+    a GIF of the first. Success is reaching the goal; on an endless mission (the loop) it is
+    reaching the time limit with no collision, no leaving the road and not being lost."""
+    from tensordict.nn import set_interaction_type
+    from torchrl.envs.utils import ExplorationType, step_mdp
+
+    results, frames, video_note = [], [], None
+    can_render = video_path is not None and callable(getattr(env.core, "render", None))
+    if video_path is not None and not can_render:
+        video_note = "no video: this environment cannot render"
+    ev = {name: EVENTS.index(name) for name in ("reached_goal", "collision", "off_road", "lost", "reached_max_steps")}
+    goal, has_goal = env.core.goal_progress.tolist(), env.core.has_goal.tolist()
+    with torch.no_grad(), set_interaction_type(ExplorationType.DETERMINISTIC):
+        for episode in range(episodes):
+            env.set_seed(seed + episode)
+            td = env.reset()
+            n = env.n_agents
+            flags = torch.zeros(n, len(ev), dtype=torch.bool)
+            speed_sum, live_steps, steps = torch.zeros(n), torch.zeros(n), 0
+            while True:
+                if episode == 0 and can_render and steps % video_every == 0:
+                    try:
+                        frames.append(env.core.render(max_size=video_size))
+                    except Exception as exc:  # a render failure must not lose the evaluation
+                        can_render, video_note = False, f"no video: rendering failed ({exc})"
+                live = td.get(MASK).clone()
+                td = env.step(policy(td))
+                nxt = td.get("next")
+                info = nxt.get((GROUP, "info"))
+                flags |= info.get("events")[:, list(ev.values())]
+                speed_sum += info.get("speed") * live
+                live_steps += live
+                steps += 1
+                if bool(nxt.get("done").all()):
+                    break
+                td = step_mdp(td)
+            social = env.core.social_stats() if callable(getattr(env.core, "social_stats", None)) else {}
+            results.append({"episode": episode, "steps": steps, **_social_counts(social), "agents": [
+                {"agent": f"ego_{i}", "return": float(info.get("episode_return")[i]),
+                 "success": bool(flags[i, 0]) if has_goal[i] else bool(flags[i, 4]) and not bool(flags[i, 1:4].any()),
+                 "collision": bool(flags[i, 1]), "off_road": bool(flags[i, 2]),
+                 "mean_speed": float(speed_sum[i] / max(float(live_steps[i]), 1.0)),
+                 "route_progress": float(info.get("route_progress")[i]),
+                 "route_completion": (min(1.0, float(info.get("route_progress")[i]) / goal[i])
+                                      if has_goal[i] else None)} for i in range(n)]})
+    if frames:
+        import imageio.v2 as imageio
+
+        imageio.mimsave(video_path, frames, duration=0.1 * video_every, loop=0)
+        video_note = f"video of episode 0: {video_path}"
+    return results, video_note
+
+
+SOCIAL_COUNTS = ("captured", "released", "driven_steps", "max_driven", "collision", "off_road", "reached_goal", "lost")
+
+
+def _social_counts(stats: dict) -> dict:
+    """An episode's social-vehicle counts (bubbles, social agents), kept apart from the egos'."""
+    return {"social": {k: int(stats[k]) for k in SOCIAL_COUNTS if k in stats}} if stats else {}
+
+

@@ -1,0 +1,58 @@
+"""Evaluation statistics: rates and means per ego and overall, with bootstrap and Wilson
+confidence intervals."""
+from __future__ import annotations
+
+import numpy as np
+
+from .rollouts import SOCIAL_COUNTS
+
+
+METRICS = ("success", "collision", "off_road", "mean_speed", "route_progress", "route_completion", "return")
+CI_METHOD = "percentile bootstrap over episodes (episode = mean over its egos), 95 %, 2000 resamples"
+
+
+def summarise(results: list[dict], resamples: int = 2000) -> dict:
+    """Per ego and overall: success, collision and off-road rates, mean speed, route
+    progress and completion, return; overall also with a 95 % confidence interval: a
+    percentile bootstrap over episodes (pooled over seeds), each episode's value the mean
+    over its egos (egos of one episode are not independent, episodes are)."""
+    n = len(results[0]["agents"])
+    per_agent = {}
+    for i in range(n):
+        rows = [r["agents"][i] for r in results]
+        per_agent[f"ego_{i}"] = {k: _mean([row.get(k) for row in rows]) for k in METRICS}
+    overall, ci = {}, {}
+    rng = np.random.default_rng(0)
+    picks = rng.integers(len(results), size=(resamples, len(results)))
+    for k in METRICS:
+        per_episode = np.array([_mean([a.get(k) for a in r["agents"]]) for r in results], float)
+        ok = np.isfinite(per_episode)
+        overall[k] = float(per_episode[ok].mean()) if ok.any() else None
+        if ok.all():
+            means = per_episode[picks].mean(axis=1)
+            ci[k] = [float(np.percentile(means, 2.5)), float(np.percentile(means, 97.5))]
+        else:
+            ci[k] = None
+    wilson = {}  # rates over every ego-episode: never degenerate at 0 or 1, but treats egos as independent
+    for k in ("success", "collision", "off_road"):
+        flags = [bool(a[k]) for r in results for a in r["agents"]]
+        wilson[k] = wilson_interval(sum(flags), len(flags))
+    out = {"episodes": len(results), "per_agent": per_agent, "overall": overall, "ci95": ci,
+           "ci_method": CI_METHOD, "wilson95": wilson}
+    social = [r["social"] for r in results if "social" in r]
+    if social:  # totals over the episodes; max_driven is the most at once in any episode
+        out["social"] = {k: (max if k == "max_driven" else sum)(s.get(k, 0) for s in social) for k in SOCIAL_COUNTS}
+    return out
+
+
+def wilson_interval(successes: int, trials: int, z: float = 1.96) -> list[float]:
+    """The Wilson score interval of a binomial rate (95 % by default)."""
+    p, n = successes / trials, trials
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return [float(max(0.0, centre - half)), float(min(1.0, centre + half))]
+
+
+def _mean(values) -> float | None:
+    values = [float(v) for v in values if v is not None]
+    return float(np.mean(values)) if values else None  # None: no value (JSON null)

@@ -1,0 +1,162 @@
+"""Checkpoints (atomic, the last few kept), resuming a run, and the batch loop that saves
+what it has when collection fails."""
+from __future__ import annotations
+
+import os
+import sys
+from dataclasses import asdict
+from pathlib import Path
+
+import torch
+from omegaconf import DictConfig
+
+from .config import ConfigError, to_dict
+from .run import Counters, Run
+
+
+def save_checkpoint(run: Run, state: dict, counters: Counters) -> Path:
+    """Write <run>/checkpoints/iter_<k>.pt atomically (tmp + rename), keep the last few."""
+    folder = run.dir / "checkpoints"
+    folder.mkdir(exist_ok=True)
+    path = folder / f"iter_{counters.iterations:06d}.pt"
+    payload = {**state, "counters": asdict(counters), "config": to_dict(run.cfg), "algo": run.cfg.algo.name,
+               "torch_rng": torch.get_rng_state(), "format": 1}
+    tmp = path.with_suffix(".pt.tmp")
+    torch.save(payload, tmp)
+    os.replace(tmp, path)
+    latest = folder / "latest"
+    latest_tmp = folder / "latest.tmp"
+    latest_tmp.write_text(path.name)
+    os.replace(latest_tmp, latest)
+    for old in sorted(folder.glob("iter_*.pt"))[: -run.cfg.keep_checkpoints]:
+        old.unlink()
+    run.saved_iteration = counters.iterations
+    return path
+
+
+def batches(collector, run: Run, counters: Counters, state):
+    """The collector's batches. If collecting fails from outside the learner (a SUMO error
+    in the learner's own env, workers that keep dying, Ctrl-C), the iterations done since the
+    last checkpoint are saved first: the failure comes between iterations, so `state()` is
+    whole, and `resume=<run>` goes on from there. Other errors (NaN actions from diverged
+    weights, for instance) save nothing: the last periodic checkpoint stays `latest`."""
+    from ..envs import SimulationError
+    from ..collectors import WorkerFault
+
+    if run.saved_iteration is None:
+        run.saved_iteration = counters.iterations  # fresh: nothing to save; resumed: its checkpoint
+    iterator = iter(collector)
+    while True:
+        try:
+            batch = next(iterator)
+        except StopIteration:
+            return
+        except (KeyboardInterrupt, WorkerFault, SimulationError) as exc:
+            if run.saved_iteration != counters.iterations:
+                try:
+                    path = save_checkpoint(run, state(), counters)
+                    print(f"collection failed ({type(exc).__name__}); iterations up to {counters.iterations} "
+                          f"are saved in {path}; go on with resume={run.dir}", file=sys.stderr, flush=True)
+                except Exception as save_error:  # the collection error is the one to see
+                    print(f"collection failed ({type(exc).__name__}) and saving the iterations since the last "
+                          f"checkpoint failed too: {save_error!r}", file=sys.stderr, flush=True)
+            raise
+        yield batch
+
+
+def find_checkpoint(path) -> Path:
+    """A checkpoint file, or a run folder / its checkpoints folder (-> the latest)."""
+    p = Path(path)
+    if p.is_dir():
+        folder = p / "checkpoints" if (p / "checkpoints").is_dir() else p
+        latest = folder / "latest"
+        if latest.is_file() and (folder / latest.read_text().strip()).is_file():
+            return folder / latest.read_text().strip()
+        found = sorted(folder.glob("iter_*.pt"))
+        if found:
+            return found[-1]
+        raise FileNotFoundError(f"no checkpoint in {p} (expected checkpoints/iter_*.pt)")
+    if not p.is_file():
+        raise FileNotFoundError(f"checkpoint {str(path)!r} does not exist; give a .pt file or a run folder")
+    return p
+
+
+def load_checkpoint(path) -> dict:
+    p = find_checkpoint(path)
+    state = torch.load(p, map_location="cpu", weights_only=False)
+    if not isinstance(state, dict) or state.get("format") != 1:
+        raise ValueError(f"{p} is not a marl_drive checkpoint")
+    state["path"] = str(p)
+    return state
+
+
+def check_resume_matches(cfg: DictConfig, state: dict) -> None:
+    """A resumed run must build the same networks: same algorithm, agents, spaces, model."""
+    saved = state["config"]
+    current = to_dict(cfg)
+    keys = [("algo", "name"), ("env", "n_agents"), ("env", "action"), ("env", "observations"),
+            ("model", None), ("scenario", "name")]
+    for section, key in keys:
+        a = saved[section] if key is None else saved[section][key]
+        b = current[section] if key is None else current[section][key]
+        if a != b:
+            where = section if key is None else f"{section}.{key}"
+            raise ConfigError(f"resume={state['path']}: the checkpoint has {where}={a!r}, this run {b!r}")
+
+
+def restore(state: dict, counters: Counters, lr: float | None = None, **modules) -> None:
+    """Load state dicts saved under the same names (loss, optim, buffer ...) and counters;
+    `lr` (this run's learning rate) replaces the optimiser's saved one."""
+    for name, module in modules.items():
+        if module is not None:
+            if isinstance(module, torch.nn.Module):
+                load_module_state(module, state[name])
+            else:
+                module.load_state_dict(state[name])
+    if lr is not None and "optim" in modules:
+        for group in modules["optim"].param_groups:
+            group["lr"] = lr
+    for k, v in state["counters"].items():
+        setattr(counters, k, v)
+    torch.set_rng_state(state["torch_rng"])
+
+
+def load_module_state(module: torch.nn.Module, saved: dict) -> None:
+    """`load_state_dict`, also for buffers a module registers on first use (SACLoss's
+    `_target_entropy`): a fresh module lacks them, so they are registered from the saved state."""
+    missing, unexpected = module.load_state_dict(saved, strict=False)
+    if missing:
+        raise RuntimeError(f"the checkpoint lacks {missing} of {type(module).__name__}")
+    for key in unexpected:
+        owner, _, name = key.rpartition(".")
+        target = module.get_submodule(owner)
+        known = name in target._parameters or name in target._buffers or name in target._modules
+        if known or not isinstance(saved[key], torch.Tensor):
+            raise RuntimeError(f"the checkpoint has {key!r}, which {type(module).__name__} does not")
+        if hasattr(target, name):  # the plain setting the buffer is computed from ("auto")
+            delattr(target, name)
+        target.register_buffer(name, saved[key].clone())
+
+
+def start_or_resume(cfg: DictConfig, lr: float, **modules) -> Counters:
+    """Fresh counters, or with `resume=PATH` the checkpoint's counters and the state of
+    `modules` (loss, optim, buffer ...), after checking it builds the same networks."""
+    counters = Counters()
+    if cfg.resume:
+        state = load_checkpoint(cfg.resume)
+        check_resume_matches(cfg, state)
+        restore(state, counters, lr=lr, **modules)
+        print(f"resumed from {state['path']}: iteration {counters.iterations}, {counters.frames} frames",
+              file=sys.stderr, flush=True)
+    return counters
+
+
+def end_iteration(run: Run, cfg: DictConfig, counters: Counters, state) -> bool:
+    """Checkpoint every `checkpoint_every` iterations and at the end (`state()` gives what to
+    save); True once the frame budget is spent."""
+    done = counters.frames >= cfg.collector.total_frames
+    if counters.iterations % cfg.checkpoint_every == 0 or done:
+        save_checkpoint(run, state(), counters)
+    return done
+
+

@@ -1,0 +1,85 @@
+"""Collection (`marl_drive.collectors`): batched scenes with partial resets through each
+backend give exactly the frames of a rollout done by hand, and the TorchRL internals the
+package relies on (collectors/internals.py) are still there."""
+from __future__ import annotations
+
+import inspect
+import multiprocessing
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from marl_drive.collectors import make_collector
+from marl_drive.envs.torchrl_env import GROUP
+from marl_drive.train import common
+from marl_drive.train.config import compose
+
+
+def test_the_torchrl_internals_relied_on_are_there():
+    """If a TorchRL upgrade changes one of these, supervision of worker processes breaks:
+    see marl_drive/collectors/internals.py."""
+    from torchrl.collectors import MultiSyncCollector
+    from torchrl.collectors import _multi_base  # noqa: F401 - where the multi-process loop lives
+
+    params = inspect.signature(MultiSyncCollector.shutdown).parameters
+    assert {"timeout", "raise_on_error"} <= set(params)
+    source = inspect.getsource(inspect.getmodule(MultiSyncCollector.__mro__[1]))
+    assert "self.procs" in source  # the worker processes
+    proc = multiprocessing.get_context("spawn").Process(target=print)
+    assert hasattr(proc, "_closed")  # set once TorchRL closes the processes
+
+
+class ConstantPolicy(torch.nn.Module):
+    """Action 0 (keep lane) for every slot: deterministic, so any backend's frames can be
+    compared with a rollout by hand. (A module: worker processes share its weights.)"""
+
+    def __init__(self):
+        super().__init__()
+        self.unused = torch.nn.Parameter(torch.zeros(1))
+
+    def forward(self, td):
+        shape = td.get((GROUP, "mask")).shape
+        td.set((GROUP, "action"), torch.zeros(shape, dtype=torch.int64))
+        return td
+
+
+def _by_hand(cfg, steps: int, worker: int = 0) -> TensorDict:
+    env = common.worker_envs(cfg)(worker, seed_offset=0)()
+    policy = ConstantPolicy()
+    try:
+        td = env.reset()
+        out = []
+        for _ in range(steps):
+            td, nxt = env.step_and_maybe_reset(policy(td))
+            out.append(td.clone())
+            td = nxt
+        return torch.stack(out, -1)  # (scenes, T) like a collector's batch
+    finally:
+        env.close()
+
+
+KEYS = [(GROUP, "observation", "ego"), (GROUP, "mask"), ("next", GROUP, "reward"), ("next", GROUP, "mask"),
+        ("next", "done"), ("next", GROUP, "info", "episode_return")]
+
+
+@pytest.mark.parametrize("where", ["in_learner", "worker_process"])
+def test_collection_of_scenes_matches_a_rollout_by_hand(tmp_path, where):
+    steps, scenes = 40, 3
+    cfg = compose(["algo=ppo", "scenario=loop", "env.n_agents=2", f"env.num_envs={scenes}",
+                   f"collector.frames_per_batch={steps * scenes}", f"collector.total_frames={steps * scenes}",
+                   f"collector.isolate={'false' if where == 'in_learner' else 'true'}",
+                   "scenario.params.episode_steps=15", "env.overrides={safety: 'off'}", f"run_dir={tmp_path}"])
+    counters = common.Counters()
+    collector = make_collector(cfg, common.worker_envs(cfg), ConstantPolicy(), counters)
+    try:
+        (batch,) = list(collector)
+    finally:
+        collector.shutdown()
+    if where == "worker_process":  # a one-worker MultiSyncCollector: (workers, scenes, T)
+        batch = batch.squeeze(0) if batch.batch_dims == 3 else batch
+    assert batch.batch_size == (scenes, steps)
+    assert int(batch["next", "done"].sum()) >= scenes * 2  # every scene ended and restarted alone
+    expected = _by_hand(cfg, steps)
+    for key in KEYS:
+        assert torch.equal(batch[key], expected[key]), key
