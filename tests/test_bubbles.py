@@ -13,7 +13,7 @@ import pytest
 from pettingzoo.test import parallel_api_test
 
 from marl_drive import zoo
-from marl_drive.envs import EnvConfig
+from marl_drive.envs import EnvConfig, make_core
 from marl_drive.envs.config import SAFETY_MODES
 from marl_drive.policies import make_policy
 from marl_drive.zoo import registry
@@ -275,6 +275,16 @@ def test_parallel_api_with_bubbles_and_social_agents(make):
                                                          r"\(did you mean 'keep_lane-v0'\?\); registered: \["),
     ({"social_agents": [{"agent": "nobody-v0"}]}, r"social_agents\[0\].agent: unknown zoo agent 'nobody-v0'"),
     ({"bubbles": [{**BUBBLE, "agent": "keep_lane"}]}, "no version"),
+])
+def test_bad_zoo_names_are_named_before_sumo_starts(settings, message):
+    """EnvConfig does not consult the zoo (it is above the env); make_core checks the names."""
+    EnvConfig(**settings)
+    with pytest.raises(ValueError, match=message):
+        make_core("loop", **settings)
+    assert not libsumo.simulation.isLoaded()
+
+
+@pytest.mark.parametrize("settings, message", [
     ({"bubbles": [{**BUBBLE, "zone": {"circle": [1, 2]}}]}, r"circle=\[1, 2\]: must be \[x, y, radius\]"),
     ({"bubbles": [{**BUBBLE, "zone": {"circle": [1, 2, -5]}}]}, "radius=-5: must be > 0"),
     ({"bubbles": [{**BUBBLE, "zone": {"square": [1, 2, 3]}}]}, r"needs exactly one of \['circle', 'polygon'\]"),

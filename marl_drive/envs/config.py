@@ -7,14 +7,11 @@ import numbers
 from dataclasses import dataclass, field
 from typing import Any, Callable, Mapping
 
-from .core.events import EVENTS
-from .social import Bubble, SocialAgents, check_agents, parse_list
+# the env's vocabulary lives in marl_drive.constants (shared with the zoo); re-exported here
+from ..constants import (ACTION_TYPES, DEFAULT_OBSERVATIONS, EVENTS, IMAGE_KINDS, MAX_AGENTS,  # noqa: F401
+                         MAX_STEERING, MAX_STEERING_RATE, OBSERVATION_KINDS, VECTOR_KINDS)
+from .social import Bubble, SocialAgents, check_social, parse_list
 
-ACTION_TYPES = ("lane", "continuous", "actuator_dynamic")
-VECTOR_KINDS = ("ego", "neighbors", "waypoints", "events")
-IMAGE_KINDS = ("occupancy_grid", "drivable_area", "top_down_rgb")
-OBSERVATION_KINDS = VECTOR_KINDS + IMAGE_KINDS  # every valid kind
-DEFAULT_OBSERVATIONS = VECTOR_KINDS
 MAX_SCENES = 256
 
 # SUMO speed mode / lane-change mode bit fields for each safety level.
@@ -87,8 +84,8 @@ class EnvConfig:
     rgb_resolution: float = 0.5  # metres per pixel
     map_resolution: float = 0.25  # metres per pixel of the static map raster they sample
     wheelbase: float | None = None  # continuous actions: metres; None = 0.6 * ego length
-    max_steering: float = 0.6  # radians of front-wheel angle at steering = +-1
-    max_steering_rate: float = 1.0  # rad/s, the bound of actuator_dynamic's steering rate
+    max_steering: float = MAX_STEERING  # radians of front-wheel angle at steering = +-1
+    max_steering_rate: float = MAX_STEERING_RATE  # rad/s, the bound of actuator_dynamic's steering rate
     done_on: Mapping[str, bool] = field(default_factory=lambda: dict(DEFAULT_DONE_ON))
     not_moving_seconds: float = 60.0  # not_moving: less than not_moving_distance in this time
     not_moving_distance: float = 1.0
@@ -96,14 +93,15 @@ class EnvConfig:
     reward_terms: Mapping[str, Callable] = field(default_factory=dict)
     time_to_teleport: float = -1.0  # SUMO jam teleport delay, seconds; negative disables
     sumo_args: tuple[str, ...] = ()  # extra SUMO options, e.g. ("--lateral-resolution", "0.8")
-    # zones where zoo agents take over background vehicles (Bubble or dicts; docs/bubbles.md)
+    # zones where zoo agents take over background vehicles (Bubble or dicts; docs/bubbles.md);
+    # make_core checks their zoo names and makes the agents
     bubbles: tuple[Bubble, ...] = ()
     # vehicles zoo agents drive from the start (SocialAgents or dicts {agent, count})
     social_agents: tuple[SocialAgents, ...] = ()
 
     def __post_init__(self) -> None:
-        if not is_int(self.n_agents) or not 1 <= self.n_agents <= 32:
-            raise ValueError(f"n_agents={self.n_agents!r}: must be an integer from 1 to 32")
+        if not is_int(self.n_agents) or not 1 <= self.n_agents <= MAX_AGENTS:
+            raise ValueError(f"n_agents={self.n_agents!r}: must be an integer from 1 to {MAX_AGENTS}")
         self.n_agents = int(self.n_agents)
         if not is_int(self.num_envs) or not 1 <= self.num_envs <= MAX_SCENES:
             raise ValueError(f"num_envs={self.num_envs!r}: must be an integer from 1 to {MAX_SCENES} "
@@ -197,8 +195,8 @@ class EnvConfig:
         self.sumo_args = tuple(self.sumo_args)
         self.bubbles = parse_list(Bubble, self.bubbles, "bubbles")
         self.social_agents = parse_list(SocialAgents, self.social_agents, "social_agents")
-        if self.bubbles or self.social_agents:
-            check_agents(self, self.n_agents)
+        if self.bubbles or self.social_agents:  # the zoo names are checked by make_core (the zoo is above us)
+            check_social(self, self.n_agents)
             if self.num_envs > 1:
                 raise ValueError(f"num_envs={self.num_envs} with bubbles or social agents is not supported yet; "
                                  "use num_envs=1 (several envs in worker processes: collector.num_workers)")

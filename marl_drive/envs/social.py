@@ -18,8 +18,9 @@ import numbers
 from dataclasses import dataclass, fields
 from typing import Any, Mapping
 
+from ..constants import MAX_SOCIAL
+
 ZONE_SHAPES = ("circle", "polygon")
-MAX_SOCIAL = 1024  # social slots in one env (bubble capacities plus placed social vehicles)
 
 
 def _number(value, where: str, positive: bool = False, allow_zero: bool = True) -> float:
@@ -159,24 +160,21 @@ def parse_list(cls, value, name: str) -> tuple:
     return tuple(out)
 
 
-def check_agents(config, n_agents: int) -> None:
-    """Every zoo name exists and can emit the env's action type; followed egos exist."""
-    from ..zoo import registry
-
-    total = 0
+def social_items(config):
+    """(where, index, item) of every bubble, then every social agent group: the order of their slots."""
     for where, items in (("bubbles", config.bubbles), ("social_agents", config.social_agents)):
         for i, item in enumerate(items):
-            try:
-                spec = registry.info(item.agent)
-            except ValueError as exc:
-                raise ValueError(f"{where}[{i}].agent: {exc}") from None
-            if config.action not in spec.actions:
-                raise ValueError(f"{where}[{i}].agent: zoo agent {item.agent!r} cannot emit {config.action!r} "
-                                 f"actions (the env's action type); it emits {list(spec.actions)}")
-            total += item.capacity if isinstance(item, Bubble) else item.count
-            follow = getattr(getattr(item, "zone", None), "follow", None)
-            if follow is not None and follow not in {f"ego_{k}" for k in range(n_agents)}:
-                raise ValueError(f"{where}[{i}].zone.follow={follow!r}: no such ego; egos are "
-                                 f"{[f'ego_{k}' for k in range(n_agents)]}")
+            yield where, i, item
+
+
+def check_social(config, n_agents: int) -> None:
+    """Followed egos exist and the social slots fit (the zoo names are checked by `make_core`)."""
+    total = 0
+    for where, i, item in social_items(config):
+        total += item.capacity if isinstance(item, Bubble) else item.count
+        follow = getattr(getattr(item, "zone", None), "follow", None)
+        if follow is not None and follow not in {f"ego_{k}" for k in range(n_agents)}:
+            raise ValueError(f"{where}[{i}].zone.follow={follow!r}: no such ego; egos are "
+                             f"{[f'ego_{k}' for k in range(n_agents)]}")
     if total > MAX_SOCIAL:
         raise ValueError(f"bubble capacities and social_agents counts add up to {total}; at most {MAX_SOCIAL}")

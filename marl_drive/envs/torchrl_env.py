@@ -30,12 +30,13 @@ from torchrl.envs import EnvBase
 
 from .config import DEFAULT_OBSERVATIONS
 from .core import EVENTS, DrivingCore
+from .core.social_outcomes import OUTCOMES
 from .factory import make_core
 from .torchrl_specs import arrays_to_tensors, fast_tensordict, spec_from_space
 
 GROUP = "agents"
 INFO_FIELDS = ("route_progress", "distance_to_goal", "speed", "episode_return")
-SOCIAL_FIELDS = ("driven", "collision", "off_road", "reached_goal", "lost")  # per step: driven_steps and outcomes
+SOCIAL_FIELDS = ("driven",) + OUTCOMES  # per step: driven_steps and the outcomes of driven vehicles
 
 
 def _flag(shape) -> Categorical:
@@ -148,8 +149,9 @@ class DrivingTorchEnv(EnvBase):
         e = core.ego
         info = {"events": torch.from_numpy(step.events.reshape(*g, -1).astype(bool, copy=True))}
         fields = (e.progress, e.distance_to_goal, e.speed, self._return)
-        if keep is not None:  # slots not live carry no stale values (also copies)
-            fields = [np.where(keep, v, 0.0) for v in fields[:3]] + [fields[3]]
+        waiting = core.pending | core.waiting  # slots whose new ego SUMO has not inserted yet
+        if waiting.any():  # carry nothing of the ego before (finished egos keep their last values)
+            fields = [np.where(waiting, 0.0, v) for v in fields[:3]] + [fields[3]]
         info.update({k: torch.from_numpy(np.array(v, np.float32).reshape(g)) for k, v in  # copies: the core updates in place
                      zip(INFO_FIELDS, fields)})
         agents = {
@@ -168,7 +170,7 @@ class DrivingTorchEnv(EnvBase):
         if core.social is not None:
             stats = core.social.stats
             last = getattr(self, "_social_last", None) if active is not None else None
-            keys = ("driven_steps",) + SOCIAL_FIELDS[1:]
+            keys = ("driven_steps",) + OUTCOMES
             values = [stats[k] - (last[k] if last else 0) for k in keys] if active is not None else [0] * len(keys)
             self._social_last = {k: stats[k] for k in keys}
             root["social"] = fast_tensordict({f: torch.full((*B, 1), float(v)) for f, v in zip(SOCIAL_FIELDS, values)},

@@ -17,6 +17,7 @@ import numbers
 from pathlib import Path
 from typing import Any
 
+from ..constants import MAX_AGENTS, MAX_SOCIAL
 from .builtin import BUILTINS
 from .custom import CUSTOM_DEFAULTS, build_custom, resolve_path
 from .errors import ScenarioError
@@ -27,9 +28,6 @@ from .spec import EGO_TYPE, BuiltScenario, Mission, ScenarioInfo
 
 __all__ = ["names", "info", "build", "scenario_params", "Mission", "BuiltScenario",
            "ScenarioInfo", "EGO_TYPE", "ScenarioError", "MAX_AGENTS"]
-
-MAX_AGENTS = 32
-MAX_SOCIAL = 1024
 
 
 def names() -> list[str]:
@@ -62,7 +60,7 @@ def scenario_params(scenario: str | Path) -> dict[str, Any]:
 
 def build(scenario: str | Path, n_agents: int, *, seed: int | None = None, n_social: int = 0,
           **params: Any) -> BuiltScenario:
-    """Build `scenario` for `n_agents` egos (1..32): network, route files and one mission each.
+    """Build `scenario` for `n_agents` egos (1..MAX_AGENTS): network, route files and one mission each.
 
     `scenario` is a built-in name (see `names()`) or a path to a `.net.xml` / `.sumocfg`.
     `params` override the defaults from `scenario_params(scenario)`. `seed` draws the random

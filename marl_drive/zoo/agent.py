@@ -20,7 +20,7 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
-from ..envs.config import EnvConfig
+from ..constants import MAX_STEERING, MAX_STEERING_RATE
 
 
 @dataclass(frozen=True)
@@ -34,8 +34,8 @@ class EnvInterface:
 
     dt: float = 0.1  # seconds per env step (step_length * action_repeat)
     wheelbase: float = 3.0  # metres, of the bicycle model
-    max_steering: float = EnvConfig.max_steering  # radians of front-wheel angle at steering = +-1
-    max_steering_rate: float = EnvConfig.max_steering_rate  # rad/s, the actuator_dynamic bound
+    max_steering: float = MAX_STEERING  # radians of front-wheel angle at steering = +-1
+    max_steering_rate: float = MAX_STEERING_RATE  # rad/s, the actuator_dynamic bound
     observations: tuple[str, ...] | None = None  # the kinds the env provides
     observation_space: object | None = None  # gymnasium Dict space of one vehicle's observation
 
@@ -58,17 +58,7 @@ def core_of(env):
 def interface_of(env, **overrides) -> tuple[str, EnvInterface]:
     """(the env's action type, its interface); `overrides` replace single fields."""
     core = core_of(env)
-    c = core.config
-    wheelbase = getattr(core.controller, "wheelbase", None)  # the bicycle model's, where it has one
-    if wheelbase is not None:
-        wheelbase = float(np.asarray(wheelbase).flat[0])
-    else:  # lane actions: the value continuous actions would use
-        length = float(dict(core.built.params.get("ego_type", {})).get("length", 5.0))
-        wheelbase = float(c.wheelbase or 0.6 * length)
-    interface = EnvInterface(dt=float(core.dt), wheelbase=wheelbase, max_steering=float(c.max_steering),
-                             max_steering_rate=float(c.max_steering_rate), observations=tuple(c.observations),
-                             observation_space=core.observation_space)
-    return c.action, make_interface(interface, overrides)
+    return core.config.action, make_interface(EnvInterface(**core.agent_interface()), overrides)
 
 
 def make_interface(base: EnvInterface | None = None, overrides: Mapping | None = None) -> EnvInterface:

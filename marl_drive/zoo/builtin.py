@@ -6,16 +6,13 @@ from typing import Mapping
 
 import numpy as np
 
-from ..envs.config import ACTION_TYPES
-from ..envs.core import EGO_FIELDS, WAYPOINT_FIELDS, WAYPOINT_LANES
-from ..envs.core.actions import KEEP_LANE, action_space
+from ..constants import ACTION_TYPES, EGO_FIELDS, KEEP_LANE, WAYPOINT_FIELDS, WAYPOINT_LANES, action_space
 from .agent import EnvInterface, ZooAgent, batch_size
 from .registry import register
 
 _E = {name: i for i, name in enumerate(EGO_FIELDS)}
 _W = {name: i for i, name in enumerate(WAYPOINT_FIELDS)}
 _CURRENT = WAYPOINT_LANES.index("current")
-_STEERED = ("continuous", "actuator_dynamic")
 # lane actions need nothing (SUMO follows the lane); steering needs the ego state and the lane ahead
 _FOLLOW_OBS = {"lane": (), "continuous": ("ego", "waypoints"), "actuator_dynamic": ("ego", "waypoints")}
 

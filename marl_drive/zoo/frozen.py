@@ -23,7 +23,7 @@ from typing import Mapping
 import numpy as np
 
 from .agent import EnvInterface, ZooAgent, batch_size
-from ..envs.config import OBSERVATION_KINDS
+from ..constants import OBSERVATION_KINDS
 from . import registry
 from .registry import AgentSpec, check_name, zoo_dir
 

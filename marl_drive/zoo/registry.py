@@ -24,7 +24,7 @@ from importlib import metadata
 from pathlib import Path
 from typing import Callable, Mapping, Sequence
 
-from ..envs.config import ACTION_TYPES, OBSERVATION_KINDS
+from ..constants import ACTION_TYPES, OBSERVATION_KINDS
 from .agent import EnvInterface, interface_of, make_interface
 
 ENTRY_POINT_GROUP = "marl_drive.zoo"

@@ -15,28 +15,33 @@ from __future__ import annotations
 import numpy as np
 from gymnasium import spaces as gs
 
+# names and spaces live in marl_drive.constants (the zoo reads them there); re-exported here
+from ...constants import CONTINUOUS_FIELDS, DYNAMIC_ACTIONS, KEEP_LANE, LANE_ACTIONS, action_space  # noqa: F401
+from ...scenarios.params import DEFAULT_EGO_TYPE
+from .kernels import bicycle_step, lane_commands
 from .sim import TraCIException
-
-from .kernels import CHANGE_LEFT, CHANGE_RIGHT, SLOW_DOWN, bicycle_step, lane_commands
-
-LANE_ACTIONS = ("keep_lane", "slow_down", "change_lane_left", "change_lane_right")
-KEEP_LANE = 0
-assert (SLOW_DOWN, CHANGE_LEFT, CHANGE_RIGHT) == (1, 2, 3)
+DEFAULT_MAX_SPEED = 55.55  # m/s, SUMO's default maxSpeed of a passenger car (not in DEFAULT_EGO_TYPE)
+SUMO_DRIVER_MODES = (31, 1621)  # vehicles SUMO drives: speed mode every safety check; lane changes SUMO's default
 
 
-CONTINUOUS_FIELDS = ("throttle", "brake", "steering")
-DYNAMIC_ACTIONS = ("continuous", "actuator_dynamic")
+def ego_vtype(built) -> dict:
+    """The SUMO vType attributes of the egos of a built scenario, over `DEFAULT_EGO_TYPE`."""
+    return {**DEFAULT_EGO_TYPE, **dict(built.params.get("ego_type", {}))}
 
 
-def action_space(action: str, max_steering_rate: float = 1.0) -> gs.Space:
-    if action == "lane":
-        return gs.Discrete(len(LANE_ACTIONS))
-    if action == "continuous":
-        return gs.Box(np.array([0, 0, -1], np.float32), np.array([1, 1, 1], np.float32), dtype=np.float32)
-    if action == "actuator_dynamic":
-        r = np.float32(max_steering_rate)
-        return gs.Box(np.array([0, 0, -r], np.float32), np.array([1, 1, r], np.float32), dtype=np.float32)
-    raise ValueError(f"unknown action type {action!r}")
+def wheelbase_of(config, built) -> float:
+    """Metres between the axles of the bicycle model: `config.wheelbase`, else 0.6 of the ego's length
+    (the value continuous actions use; zoo agents get it under lane actions too)."""
+    return float(config.wheelbase or 0.6 * float(ego_vtype(built)["length"]))
+
+
+def agent_interface(config, built, observations, observation_space) -> dict:
+    """What a zoo agent needs to know about an env with `config` on `built` (the fields of
+    `zoo.EnvInterface`): seconds per env step, the bicycle model's wheelbase and steering
+    limits, and the observation kinds served with their space."""
+    return {"dt": float(built.step_length * built.action_repeat), "wheelbase": wheelbase_of(config, built),
+            "max_steering": float(config.max_steering), "max_steering_rate": float(config.max_steering_rate),
+            "observations": tuple(observations), "observation_space": observation_space}
 
 
 def check_box_actions(actions, active: np.ndarray, agent_names, space: gs.Box) -> np.ndarray:
@@ -171,12 +176,11 @@ def make_controller(sim, ids, config, built, dt: float):
     """The controller of `config.action` for the vehicles `ids` (egos or social vehicles):
     a DynamicsController sized from the scenario's ego vType, or a LaneController."""
     if config.action in DYNAMIC_ACTIONS:
-        ego_type = dict(built.params.get("ego_type", {}))
-        length = float(ego_type.get("length", 5.0))
+        ego_type = ego_vtype(built)
         return DynamicsController(
             sim, ids, steering_is_rate=config.action == "actuator_dynamic",
-            wheelbase=config.wheelbase or 0.6 * length, max_steering=config.max_steering,
-            max_steering_rate=config.max_steering_rate, accel=float(ego_type.get("accel", 2.6)),
-            decel=float(ego_type.get("decel", 4.5)), max_speed=float(ego_type.get("maxSpeed", 55.55)),
-            length=length, step_length=built.step_length)
+            wheelbase=wheelbase_of(config, built), max_steering=config.max_steering,
+            max_steering_rate=config.max_steering_rate, accel=float(ego_type["accel"]),
+            decel=float(ego_type["decel"]), max_speed=float(ego_type.get("maxSpeed", DEFAULT_MAX_SPEED)),
+            length=float(ego_type["length"]), step_length=built.step_length)
     return LaneController(sim, ids, config.slow_down_delta, max(config.lane_change_duration, dt))

@@ -9,30 +9,30 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass
 from itertools import repeat
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Mapping
 
 import numpy as np
 
 from ...scenarios.spec import EGO_TYPE, BuiltScenario
 from . import kernels
 from . import observations as obs_lib
-from .actions import DYNAMIC_ACTIONS, action_space, check_box_actions, check_lane_actions, make_controller
+from .actions import (DYNAMIC_ACTIONS, SUMO_DRIVER_MODES, action_space, agent_interface, check_box_actions,
+                      check_lane_actions, make_controller)
 from .events import EVENTS, OFF_ROAD, TRUNCATING, terminating_mask
-from .observations import EgoState
+from .observations import EgoState, needs_raster
 from .rewards import Reward, StepContext
 from .roadmap import RoadMap
 from .raster import MapRaster, render_scene
 from .sim import Sim, SimulationError, StepReport, TraCIException, VehicleTable
 from .social import SocialFleet
+from .tracking import collisions_and_off_road, project_fronts, update_state
 from ...scenarios.scenes import Scenes, replicate
 
 if TYPE_CHECKING:
     from ..config import EnvConfig
 
-SUMO_DRIVER_MODES = (31, 1621)  # speed mode: every safety check; lane changes: SUMO's default
 _INITIAL_DEPART = 1.0  # seconds: route-file vehicles departing by then start each episode
 _INSERT_TRIES = 20  # SUMO steps to wait for all egos to be inserted at reset
-_PROJECTION_WINDOW = 20  # route path points searched around the last progress
 
 
 def scene_gap(config) -> float:
@@ -65,12 +65,22 @@ class DrivingCore:
     finished scenes alone while the others go on, and `reset` restarts the whole
     simulation. An ego added during the simulation (a scene reset, a respawn) is inserted
     by SUMO in the next step: its slot is not live (`alive` False) until then.
+
+    With bubbles or social agents in `config`, `social_agents` maps each of their zoo names
+    to its agent (an object with `act`, `reset`, `observations`, `sumo_driven`, `name`):
+    `marl_drive.envs.make_core` makes them; the core never imports the zoo.
     """
 
-    def __init__(self, built: BuiltScenario, config: EnvConfig, scenes: Scenes | None = None):
+    def __init__(self, built: BuiltScenario, config: EnvConfig, scenes: Scenes | None = None,
+                 social_agents: Mapping[str, object] | None = None):
         if len(built.missions) != config.n_agents:
             raise ValueError(f"scenario {built.name!r} gave {len(built.missions)} missions "
                              f"for {config.n_agents} agents")
+        has_social = bool(config.bubbles or config.social_agents)
+        if has_social and social_agents is None:
+            raise ValueError("this config has bubbles or social agents, but no zoo agents were handed to "
+                             "DrivingCore: build the core with marl_drive.envs.make_core(...), which makes "
+                             "them (or pass social_agents={zoo name: agent})")
         if scenes is None:
             scenes = replicate(built, config.num_envs, scene_gap(config))
         self.source, self.scenes = built, scenes
@@ -110,11 +120,11 @@ class DrivingCore:
         self.respawn = bool(config.respawn)
         self.sim = Sim(self._sumo_args())
         self.raster = None  # the static map raster, drawn when first needed
-        if self.dynamic or set(config.observations) & {"occupancy_grid", "drivable_area", "top_down_rgb"}:
+        if needs_raster(config.observations, self.dynamic):
             self.raster = self._make_raster()
         self.controller = make_controller(self.sim, self.agent_ids, config, built, self.dt)
         # vehicles zoo agents drive: taken over in bubbles, or placed by the scenario
-        self.social = SocialFleet(self) if config.bubbles or config.social_agents else None
+        self.social = SocialFleet(self, social_agents) if has_social else None
         self._seeds = np.random.default_rng(config.seed)
         self._first_seed = config.seed
         self._spawn_rng = np.random.default_rng(config.seed)
@@ -433,6 +443,10 @@ class DrivingCore:
         if not self.dynamic:
             self.controller.reset(self.ego)  # no stale speed commands
 
+    def agent_interface(self) -> dict:
+        """What a zoo agent needs to know about this env: the fields of `zoo.EnvInterface`."""
+        return agent_interface(self.config, self.built, self.config.observations, self.observation_space)
+
     def social_stats(self) -> dict:
         """Social vehicles this episode, apart from the egos (empty without bubbles or social
         agents): counts of vehicles captured / handed back, driven vehicle-steps, the most
@@ -489,12 +503,9 @@ class DrivingCore:
                          events: np.ndarray) -> np.ndarray:
         """Collisions (oriented boxes) and off-road (map raster) of egos we move ourselves,
         and the state SUMO does not know; returns the (n,) collision flags."""
-        live, e, raster = self._live, self.ego, self.raster
-        collided = np.zeros(self.n, bool)
-        kernels.box_collisions(live, e.row, table.z, table.u, table.length, table.width, collided)
-        surface = np.ones(self.n, np.uint8)
-        kernels.map_lookup(raster.codes, raster.origin, raster.resolution, raster.pitch, e.z, live, surface)
-        events[:, OFF_ROAD] = present & (surface == 0)
+        live, e = self._live, self.ego
+        collided, off_road = collisions_and_off_road(live, e, table, self.raster)
+        events[:, OFF_ROAD] = present & off_road
         moved = live[~self._init[live]]  # not the egos SUMO has just inserted
         e.accel[moved] = (e.speed[moved] - prev_speed[moved]) / self.dt
         by_sumo = np.zeros(self.n, bool)
@@ -536,19 +547,10 @@ class DrivingCore:
             given[:] = ~self._init
             moved = live[given[live]]
             if moved.size:
-                front = table.z[rows] + 0.5 * table.length[rows] * table.u[rows]  # like SUMO's lane position
-                kernels.project_progress(p.points, p.n_points, p.spacing, front, moved, self.path_of,
-                                         e.progress, _PROJECTION_WINDOW)
-        kernels.update_egos(
-            live, self.path_of, rows, table.z, table.u, table.heading, table.speed, table.length,
-            r.lane_row, r.lane_index, r.lane_pos, r.lateral, r.route_index, r.accel,
-            m.lane_speed, m.lane_internal, m.lane_edge, m.lane_junction_offset, m.lane_chain_length,
-            p.on_route, self._offsets, self._edge_len, p.track_of,
-            self.goal_progress, self.has_goal, p.points, p.n_points, p.spacing, self.dt, self._init,
-            self.sim.time(), given, self.config.not_moving_distance,
-            self.config.not_moving_seconds,
-            e.z, e.u, e.heading, e.speed, e.accel, e.yaw_rate, e.lane_index, e.tracks, e.lateral,
-            e.speed_limit, e.progress, e.distance_to_goal, self._anchor_z, self._anchor_t, events)
+                project_fronts(p, table, rows, moved, self.path_of, e.progress)
+        update_state(e, live, rows, table, r, m, p, self._offsets, self._edge_len, self.path_of, self.goal_progress,
+                     self.has_goal, self._anchor_z, self._anchor_t, dt=self.dt, now=self.sim.time(),
+                     init=self._init, given=given, config=self.config, events=events)
         self._live = live
         return present
 

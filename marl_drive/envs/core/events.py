@@ -8,16 +8,8 @@ from __future__ import annotations
 
 import numpy as np
 
-EVENTS = (
-    "collision",
-    "off_road",
-    "off_route",
-    "wrong_way",
-    "not_moving",
-    "reached_goal",
-    "reached_max_steps",
-    "lost",
-)
+from ...constants import EVENTS
+
 EVENT_INDEX = {name: i for i, name in enumerate(EVENTS)}
 COLLISION, OFF_ROAD, OFF_ROUTE, WRONG_WAY, NOT_MOVING, REACHED_GOAL, MAX_STEPS, LOST = range(len(EVENTS))
 TRUNCATING = np.zeros(len(EVENTS), bool)

@@ -10,9 +10,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from ...constants import CHANGE_LEFT, CHANGE_RIGHT, SLOW_DOWN  # lane action codes
 from .events import COLLISION, LOST, MAX_STEPS, NOT_MOVING, OFF_ROAD, OFF_ROUTE, REACHED_GOAL, WRONG_WAY
-
-SLOW_DOWN, CHANGE_LEFT, CHANGE_RIGHT = 1, 2, 3  # lane action codes (see actions.LANE_ACTIONS)
 
 
 @njit(cache=True, nogil=True)

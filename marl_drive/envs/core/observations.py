@@ -11,15 +11,16 @@ from dataclasses import dataclass
 import numpy as np
 from gymnasium import spaces as gs
 
+# the layouts live in marl_drive.constants (the zoo reads them there); re-exported here
+from ...constants import EGO_FIELDS, EVENTS, IMAGE_KINDS, NEIGHBOR_FIELDS, WAYPOINT_FIELDS, WAYPOINT_LANES  # noqa: F401
 from . import kernels
-from .events import EVENTS
 from .roadmap import RoutePaths
 
-EGO_FIELDS = ("x", "y", "heading", "speed", "acceleration", "yaw_rate", "lane_index",
-              "lateral_offset", "speed_limit", "route_progress", "distance_to_goal", "steering")
-NEIGHBOR_FIELDS = ("rel_x", "rel_y", "rel_heading", "speed", "length", "width")
-WAYPOINT_FIELDS = ("rel_x", "rel_y", "rel_heading", "lane_width", "speed_limit")
-WAYPOINT_LANES = ("left", "current", "right")  # lane offsets +1, 0, -1
+
+def needs_raster(kinds, dynamic: bool) -> bool:
+    """Whether vehicles observing `kinds` (and moved by the bicycle model when `dynamic`, whose
+    off-road test reads the map) need the static map raster."""
+    return dynamic or bool(set(IMAGE_KINDS) & set(kinds))
 
 
 @dataclass

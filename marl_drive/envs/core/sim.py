@@ -7,6 +7,8 @@ libsumo) and are converted with `np.fromiter`.
 """
 from __future__ import annotations
 
+import functools
+import inspect
 import weakref
 from dataclasses import dataclass
 from itertools import chain, repeat
@@ -31,6 +33,26 @@ _owner = lambda: None  # noqa: E731 - weak reference to the Sim holding this pro
 
 class SimulationError(RuntimeError):
     """SUMO failed in a way the current episode cannot recover from; `reset()` restarts it."""
+
+
+def _fatal_while(doing: str):
+    """Decorator of `Sim` methods: a FatalTraCIError (the simulation is gone) closes the Sim
+    and becomes a SimulationError "SUMO failed while <doing>: ..."; `doing` is formatted with
+    the call's arguments by name ("adding {vid}")."""
+
+    def decorate(method):
+        signature = inspect.signature(method)
+
+        @functools.wraps(method)
+        def guarded(self, *args, **kwargs):
+            try:
+                return method(self, *args, **kwargs)
+            except FatalTraCIError as exc:
+                self._fatal(exc, doing.format(**signature.bind(self, *args, **kwargs).arguments))
+
+        return guarded
+
+    return decorate
 
 
 @dataclass
@@ -138,11 +160,9 @@ class Sim:
     def running(self) -> bool:
         return self._running
 
+    @_fatal_while("reading the time")
     def time(self) -> float:
-        try:
-            return libsumo.simulation.getTime()
-        except FatalTraCIError as exc:
-            self._fatal(exc, "reading the time")
+        return libsumo.simulation.getTime()
 
     # -- stepping --------------------------------------------------------------------
     def step(self, n: int = 1) -> StepReport:
@@ -170,13 +190,8 @@ class Sim:
         raise SimulationError(f"SUMO failed while {doing}: {exc}; call reset() to start a new "
                               "simulation") from exc
 
+    @_fatal_while("reading vehicles")
     def read_table(self) -> VehicleTable:
-        try:
-            return self._read_table()
-        except FatalTraCIError as exc:
-            self._fatal(exc, "reading vehicles")
-
-    def _read_table(self) -> VehicleTable:
         ids = libsumo.vehicle.getIDList()
         n = len(ids)
         front = np.fromiter(chain.from_iterable(map(self._get_pos, ids)), float, 2 * n).view(np.complex128)
@@ -199,14 +214,9 @@ class Sim:
         vehicle_frames(front, angle, self._half_len, z, u, heading)
         return VehicleTable(ids, self._rows, z, u, heading, speed, lw[:, 0], lw[:, 1], self._vt)
 
+    @_fatal_while("reading the egos")
     def read_egos(self, ids: list[str], lane_row: dict) -> EgoReadings:
         """Ego-only readings; `lane_row` maps lane ids to map rows (-1 for no lane)."""
-        try:
-            return self._read_egos(ids, lane_row)
-        except FatalTraCIError as exc:
-            self._fatal(exc, "reading the egos")
-
-    def _read_egos(self, ids: list[str], lane_row: dict) -> EgoReadings:
         v = _libsumo
         k = len(ids)
         return EgoReadings(
@@ -220,92 +230,70 @@ class Sim:
         )
 
     # -- ego commands ----------------------------------------------------------------
+    @_fatal_while("adding {vid}")
     def add_vehicle(self, vid: str, route: Iterable[str], *, type_id: str, lane: int,
                     pos: float, speed: float, speed_mode: int, lane_change_mode: int) -> None:
         route = list(route)
         route_id = self._route_ids.get(tuple(route))
-        try:
-            if route_id is None:  # each distinct route is added once per simulation
-                route_id = self._route_ids[tuple(route)] = f"{vid}__route{len(self._route_ids)}"
-                libsumo.route.add(route_id, route)
-            libsumo.vehicle.add(vid, route_id, typeID=type_id, depart="now", departLane=str(lane),
-                                departPos=str(pos), departSpeed=str(speed))
-            libsumo.vehicle.setSpeedMode(vid, speed_mode)
-            libsumo.vehicle.setLaneChangeMode(vid, lane_change_mode)
-        except FatalTraCIError as exc:
-            self._fatal(exc, f"adding {vid}")
+        if route_id is None:  # each distinct route is added once per simulation
+            route_id = self._route_ids[tuple(route)] = f"{vid}__route{len(self._route_ids)}"
+            libsumo.route.add(route_id, route)
+        libsumo.vehicle.add(vid, route_id, typeID=type_id, depart="now", departLane=str(lane),
+                            departPos=str(pos), departSpeed=str(speed))
+        libsumo.vehicle.setSpeedMode(vid, speed_mode)
+        libsumo.vehicle.setLaneChangeMode(vid, lane_change_mode)
 
+    @_fatal_while("reading the driving modes of {vid}")
     def modes(self, vid: str) -> tuple[int, int]:
         """(speed mode, lane-change mode) of a vehicle."""
-        try:
-            return libsumo.vehicle.getSpeedMode(vid), libsumo.vehicle.getLaneChangeMode(vid)
-        except FatalTraCIError as exc:
-            self._fatal(exc, f"reading the driving modes of {vid}")
+        return libsumo.vehicle.getSpeedMode(vid), libsumo.vehicle.getLaneChangeMode(vid)
 
+    @_fatal_while("reading the route of {vid}")
     def route(self, vid: str) -> tuple[tuple[str, ...], int]:
         """(the edges of a vehicle's route, the index of its current edge in it)."""
-        try:
-            return tuple(libsumo.vehicle.getRoute(vid)), libsumo.vehicle.getRouteIndex(vid)
-        except FatalTraCIError as exc:
-            self._fatal(exc, f"reading the route of {vid}")
+        return tuple(libsumo.vehicle.getRoute(vid)), libsumo.vehicle.getRouteIndex(vid)
 
+    @_fatal_while("reading the route of {vid}")
     def route_id(self, vid: str) -> str:
-        try:
-            return _libsumo.vehicle_getRouteID(vid)
-        except FatalTraCIError as exc:
-            self._fatal(exc, f"reading the route of {vid}")
+        return _libsumo.vehicle_getRouteID(vid)
 
+    @_fatal_while("reading the road of {vid}")
     def road(self, vid: str) -> str:
         """The id of the edge a vehicle is on (junction edges start with ':')."""
-        try:
-            return libsumo.vehicle.getRoadID(vid)
-        except FatalTraCIError as exc:
-            self._fatal(exc, f"reading the road of {vid}")
+        return libsumo.vehicle.getRoadID(vid)
 
+    @_fatal_while("setting the route of {vid}")
     def set_route(self, vid: str, edges: Sequence[str]) -> None:
         """Replace a vehicle's route; the first edge must be the one it is on."""
-        try:
-            libsumo.vehicle.setRoute(vid, list(edges))
-        except FatalTraCIError as exc:
-            self._fatal(exc, f"setting the route of {vid}")
+        libsumo.vehicle.setRoute(vid, list(edges))
 
+    @_fatal_while("setting the driving modes of {vid}")
     def set_modes(self, vid: str, speed_mode: int, lane_change_mode: int) -> None:
         """Speed and lane-change modes; any speed command is dropped (SUMO's own speed)."""
-        try:
-            libsumo.vehicle.setSpeedMode(vid, speed_mode)
-            libsumo.vehicle.setLaneChangeMode(vid, lane_change_mode)
-            libsumo.vehicle.setSpeed(vid, -1)
-        except FatalTraCIError as exc:
-            self._fatal(exc, f"setting the driving modes of {vid}")
+        libsumo.vehicle.setSpeedMode(vid, speed_mode)
+        libsumo.vehicle.setLaneChangeMode(vid, lane_change_mode)
+        libsumo.vehicle.setSpeed(vid, -1)
 
+    @_fatal_while("placing {vid}")
     def place(self, vid: str, x: float, y: float, angle: float, speed: float) -> None:
         """Put a vehicle's front bumper at (x, y) with SUMO angle `angle` (degrees) and speed."""
-        try:
-            _libsumo.vehicle_moveToXY(vid, "", -1, x, y, angle, 2)
-            _libsumo.vehicle_setSpeed(vid, speed)
-        except FatalTraCIError as exc:
-            self._fatal(exc, f"placing {vid}")
+        _libsumo.vehicle_moveToXY(vid, "", -1, x, y, angle, 2)
+        _libsumo.vehicle_setSpeed(vid, speed)
 
+    @_fatal_while("setting the speed of {vid}")
     def set_speed(self, vid: str, speed: float) -> None:
-        try:
-            _libsumo.vehicle_setSpeed(vid, speed)
-        except FatalTraCIError as exc:
-            self._fatal(exc, f"setting the speed of {vid}")
+        _libsumo.vehicle_setSpeed(vid, speed)
 
+    @_fatal_while("changing the lane of {vid}")
     def change_lane(self, vid: str, direction: int, duration: float) -> None:
-        try:
-            _libsumo.vehicle_changeLaneRelative(vid, direction, duration)
-        except FatalTraCIError as exc:
-            self._fatal(exc, f"changing the lane of {vid}")
+        _libsumo.vehicle_changeLaneRelative(vid, direction, duration)
 
+    @_fatal_while("listing vehicles")
     def scene_vehicles(self, prefix: str) -> list[str]:
         """Ids of every vehicle whose id starts with `prefix`, in the network or waiting to be
         inserted ("" = all)."""
-        try:
-            ids = chain(libsumo.vehicle.getIDList(), libsumo.simulation.getPendingVehicles())
-            return [v for v in ids if v.startswith(prefix)]
-        except FatalTraCIError as exc:
-            self._fatal(exc, "listing vehicles")
+        ids = chain(libsumo.vehicle.getIDList(), libsumo.simulation.getPendingVehicles())
+        return [v for v in ids if v.startswith(prefix)]
 
     def remove_vehicles(self, ids: Sequence[str]) -> None:
         """Remove vehicles (present or pending) and forget what was cached about their ids, so
@@ -322,14 +310,13 @@ class Sim:
             self._vtypes.pop(vid, None)
         self._last_ids = None
 
+    @_fatal_while("restarting traffic lights")
     def restart_lights(self, tls_ids: Sequence[str]) -> None:
         """Put traffic lights back at the start of their first phase."""
-        try:
-            for tls in tls_ids:
-                libsumo.trafficlight.setPhase(tls, 0)
-        except FatalTraCIError as exc:
-            self._fatal(exc, "restarting traffic lights")
+        for tls in tls_ids:
+            libsumo.trafficlight.setPhase(tls, 0)
 
+    @_fatal_while("adding {entry[id]}")
     def add_background(self, entry: dict) -> None:
         """Insert a background vehicle now: `entry` has id, route (a loaded route id), type,
         and optionally departLane, departPos, departSpeed as SUMO strings."""
@@ -345,13 +332,10 @@ class Sim:
                                         until=float(stop.get("until", -1)))
         except TraCIException:
             pass  # a vehicle SUMO refuses (e.g. an unknown route) is skipped, as SUMO would
-        except FatalTraCIError as exc:
-            self._fatal(exc, f"adding {entry.get('id')}")
 
+    @_fatal_while("removing {vid}")
     def remove(self, vid: str) -> None:
         try:
             libsumo.vehicle.remove(vid)
         except TraCIException:
             pass  # already gone (arrived or removed by SUMO)
-        except FatalTraCIError as exc:
-            self._fatal(exc, f"removing {vid}")

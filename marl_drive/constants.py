@@ -1,0 +1,58 @@
+"""The env's vocabulary, shared by the env and the zoo: action types, observation kinds and
+their layouts, event names, limits. A leaf: it imports nothing of marl_drive, so the zoo
+can speak the env's language without importing the env (and the env never imports the zoo).
+"""
+from __future__ import annotations
+
+import numpy as np
+from gymnasium import spaces as gs
+
+# -- actions -----------------------------------------------------------------------------
+ACTION_TYPES = ("lane", "continuous", "actuator_dynamic")
+DYNAMIC_ACTIONS = ("continuous", "actuator_dynamic")  # moved by the bicycle model (moveToXY)
+LANE_ACTIONS = ("keep_lane", "slow_down", "change_lane_left", "change_lane_right")
+KEEP_LANE, SLOW_DOWN, CHANGE_LEFT, CHANGE_RIGHT = range(len(LANE_ACTIONS))  # lane action codes
+CONTINUOUS_FIELDS = ("throttle", "brake", "steering")
+MAX_STEERING = 0.6  # default radians of front-wheel angle at steering = +-1
+MAX_STEERING_RATE = 1.0  # default rad/s, the bound of actuator_dynamic's steering rate
+
+
+def action_space(action: str, max_steering_rate: float = MAX_STEERING_RATE) -> gs.Space:
+    """The gymnasium space of one vehicle's action of type `action`."""
+    if action == "lane":
+        return gs.Discrete(len(LANE_ACTIONS))
+    if action == "continuous":
+        return gs.Box(np.array([0, 0, -1], np.float32), np.array([1, 1, 1], np.float32), dtype=np.float32)
+    if action == "actuator_dynamic":
+        r = np.float32(max_steering_rate)
+        return gs.Box(np.array([0, 0, -r], np.float32), np.array([1, 1, r], np.float32), dtype=np.float32)
+    raise ValueError(f"unknown action type {action!r}")
+
+
+# -- observations ------------------------------------------------------------------------
+VECTOR_KINDS = ("ego", "neighbors", "waypoints", "events")
+IMAGE_KINDS = ("occupancy_grid", "drivable_area", "top_down_rgb")  # drawn from the map raster
+OBSERVATION_KINDS = VECTOR_KINDS + IMAGE_KINDS  # every valid kind
+DEFAULT_OBSERVATIONS = VECTOR_KINDS
+
+EGO_FIELDS = ("x", "y", "heading", "speed", "acceleration", "yaw_rate", "lane_index",
+              "lateral_offset", "speed_limit", "route_progress", "distance_to_goal", "steering")
+NEIGHBOR_FIELDS = ("rel_x", "rel_y", "rel_heading", "speed", "length", "width")
+WAYPOINT_FIELDS = ("rel_x", "rel_y", "rel_heading", "lane_width", "speed_limit")
+WAYPOINT_LANES = ("left", "current", "right")  # lane offsets +1, 0, -1
+
+# -- events ------------------------------------------------------------------------------
+EVENTS = (
+    "collision",
+    "off_road",
+    "off_route",
+    "wrong_way",
+    "not_moving",
+    "reached_goal",
+    "reached_max_steps",
+    "lost",
+)
+
+# -- limits ------------------------------------------------------------------------------
+MAX_AGENTS = 32  # egos in one scene
+MAX_SOCIAL = 1024  # social slots in one env (bubble capacities plus placed social vehicles)
