@@ -5,7 +5,7 @@ evaluated by the same code (`marl_drive.train.common.run_episodes` / `summarise`
 evaluation of `marl-drive eval`).
 
   python benchmarks/sb3_compare.py [--scenario merge] [--agents 4] [--frames 20000] [--seed 0]
-      [--episodes 10] [--eval-seeds S ...] [--frames-per-batch N] [--minibatch N]
+      [--episodes 10] [--eval-seeds S ...] [--frames-per-batch N] [--minibatch N] [--num-envs K]
       [--env KEY=VALUE ...] [--out FILE]
 
 Needs Stable-Baselines3 and SuperSuit, best in a venv of their own:
@@ -96,6 +96,8 @@ def make_config(args, run_dir: str | None = None):
             "checkpoint_every=1000000"]
     if args.frames_per_batch:
         over.append(f"collector.frames_per_batch={args.frames_per_batch}")
+    if args.num_envs > 1:  # marl_drive only: libsumo runs one simulation per process, so SuperSuit's
+        over.append(f"env.num_envs={args.num_envs}")  # vectorisation in one process holds one env
     if args.minibatch:
         over.append(f"algo.minibatch_size={args.minibatch}")
     over += [f"env.overrides.{kv}" for kv in args.env or ()]
@@ -404,6 +406,7 @@ def compare(args, *, isolate: bool = True) -> dict:
     hp = sb3_hyperparameters(cfg)
     hp["policy_kwargs"] = {**hp["policy_kwargs"], "activation_fn": "Tanh", "features_extractor_class": "symlog"}
     return {"scenario": args.scenario, "n_agents": args.agents, "seed": args.seed, "env_overrides": args.env or [],
+            "num_envs": args.num_envs,
             "budget": {"env_steps": args.frames, "agent_steps": args.frames * args.agents},
             "eval": {"episodes_per_seed": args.episodes, "first_episode_seeds": episode_seeds(args)},
             "marl_drive_config": {"algo": dict(cfg.algo), "model": dict(cfg.model),
@@ -418,6 +421,8 @@ def _argv(args) -> list[str]:
            "--seed", str(args.seed), "--episodes", str(args.episodes)]
     if args.eval_seeds:
         out += ["--eval-seeds", *map(str, args.eval_seeds)]
+    if args.num_envs > 1:
+        out += ["--num-envs", str(args.num_envs)]
     if args.frames_per_batch:
         out += ["--frames-per-batch", str(args.frames_per_batch)]
     if args.minibatch:
@@ -465,6 +470,10 @@ def parse_args(argv=None):
     parser.add_argument("--frames-per-batch", type=int, default=None,
                         help="env steps per PPO iteration (default: collector.frames_per_batch)")
     parser.add_argument("--minibatch", type=int, default=None, help="env steps per minibatch (default: algo.minibatch_size)")
+    parser.add_argument("--num-envs", type=int, default=1,
+                        help="marl_drive: scenes in its one simulation (env.num_envs); a frame is one step of one "
+                             "scene, so the budget in agent-steps stays the same. SB3 + SuperSuit keeps one env: "
+                             "libsumo allows one simulation per process")
     parser.add_argument("--env", action="append", metavar="KEY=VALUE",
                         help="an environment setting or scenario parameter for both (env.overrides), e.g. "
                              "--env safety=off --env episode_steps=300; repeatable")

@@ -62,6 +62,8 @@ def main(cfg: DictConfig) -> dict:
 
             # 5. a few epochs of minibatch updates on this batch
             data = batch.reshape(-1)
+            if not extra:  # PPO's terms read only this step's entries: lighter minibatches
+                data = data.exclude("next", "collector")
             for _ in range(a.epochs):
                 for idx in torch.randperm(data.numel()).split(a.minibatch_size):
                     out = loss(data[idx])
