@@ -82,6 +82,34 @@ class EnvMaker:
 
 
 @pytest.fixture
+def torchrl_env():
+    """make(...) builds a TorchRL env, closing the previous one first (one SUMO per process)."""
+    made = []
+
+    def make(*args, **kwargs):
+        while made:
+            made.pop().close()
+        env = marl_drive.make_torchrl_env(*args, **kwargs)
+        made.append(env)
+        return env
+
+    yield make
+    while made:
+        made.pop().close()
+
+
+@pytest.fixture
+def one_thread():
+    """torch on one thread for the test (small networks, steadier timings), restored after."""
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+@pytest.fixture
 def make():
     maker = EnvMaker()
     yield maker

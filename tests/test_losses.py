@@ -19,11 +19,8 @@ CFG = ModelConfig(hidden=32)
 
 
 @pytest.fixture(autouse=True)
-def one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+def _one_thread(one_thread):
+    """Every test here on one torch thread (conftest's one_thread)."""
 
 
 def episode(action: str):

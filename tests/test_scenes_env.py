@@ -23,23 +23,6 @@ GAME = os.path.join(sumo.SUMO_HOME, "tools", "game")
 CROSS = glob.glob(os.path.join(GAME, "cross", "*.net.xml"))[0]  # a real signalised crossing
 
 
-@pytest.fixture
-def torchrl_env():
-    """make(...) builds a TorchRL env, closing the previous one first (one SUMO per process)."""
-    made = []
-
-    def make(*args, **kwargs):
-        while made:
-            made.pop().close()
-        env = marl_drive.make_torchrl_env(*args, **kwargs)
-        made.append(env)
-        return env
-
-    yield make
-    while made:
-        made.pop().close()
-
-
 def scene_positions(prefix: str) -> dict:
     return {v: libsumo.vehicle.getPosition(v) for v in libsumo.vehicle.getIDList() if v.startswith(prefix)}
 

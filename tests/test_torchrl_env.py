@@ -18,23 +18,6 @@ from marl_drive.envs.torchrl_env import GROUP
 BUILTINS = marl_drive.scenarios.names()
 
 
-@pytest.fixture
-def torchrl_env():
-    """make(...) builds a TorchRL env, closing the previous one first (one SUMO per process)."""
-    made = []
-
-    def make(*args, **kwargs):
-        while made:
-            made.pop().close()
-        env = marl_drive.make_torchrl_env(*args, **kwargs)
-        made.append(env)
-        return env
-
-    yield make
-    while made:
-        made.pop().close()
-
-
 @pytest.mark.parametrize("scenario", BUILTINS)
 def test_specs_pass_check_env_specs_for_every_scenario(torchrl_env, scenario):
     env = torchrl_env(scenario, n_agents=2, seed=0)

@@ -79,15 +79,21 @@ def build_net(name: str, inputs: dict[str, str]) -> Path:
         if done.returncode != 0 or not (tmp / NET_FILE).is_file():
             raise ScenarioError(f"netconvert failed building scenario {name!r} "
                                 f"(exit {done.returncode}):\n{done.stderr.strip()}")
-        os.chmod(tmp, 0o755)  # mkdtemp makes it private
-        try:
-            os.replace(tmp, final)
-        except OSError:  # another process put the same network in place first
-            if not (final / NET_FILE).is_file():
-                raise
+        publish(tmp, final, NET_FILE)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     return final / NET_FILE
+
+
+def publish(tmp: Path, final: Path, marker: str) -> None:
+    """Move the folder `tmp`, built in full, to `final` in one rename; if another process put
+    its own there first (its `marker` file exists), theirs stays."""
+    os.chmod(tmp, 0o755)  # mkdtemp makes it private
+    try:
+        os.replace(tmp, final)
+    except OSError:  # another process put the same thing in place first
+        if not (final / marker).is_file():
+            raise
 
 
 def write_cached(folder: Path, prefix: str, suffix: str, text: str) -> Path:

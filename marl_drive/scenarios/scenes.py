@@ -43,7 +43,7 @@ from decimal import Decimal, InvalidOperation
 from pathlib import Path
 from typing import Iterable, Sequence
 
-from .cache import cache_dir, sumo_binary, sumo_version, write_cached
+from .cache import cache_dir, publish, sumo_binary, sumo_version, write_cached
 from .errors import ScenarioError
 from .spec import BuiltScenario
 
@@ -358,12 +358,7 @@ def _build_net(source: Path, name: str, count: int, gap: float) -> tuple[Path, d
         (tmp / NET_FILE).write_text(_merged_net(_parse(source), count, pitch, source))
         _check_loads(tmp / NET_FILE, tmp)
         (tmp / META_FILE).write_text(json.dumps(meta, indent=1))
-        os.chmod(tmp, 0o755)  # mkdtemp makes it private
-        try:
-            os.replace(tmp, final)
-        except OSError:  # another process put the same network in place first
-            if not (final / NET_FILE).is_file():
-                raise
+        publish(tmp, final, NET_FILE)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     return final / NET_FILE, meta

@@ -68,14 +68,5 @@ class Reward:
     def __call__(self, ctx: StepContext) -> np.ndarray:
         """(n_agents,) float32 reward; zero for egos that were already done."""
         total = ctx.events @ self.event_weights + self.progress_weight * ctx.progress_delta
-        n = len(total)
-        for name, fn, weight in self.user_terms:
-            value = np.asarray(fn(ctx), dtype=float)
-            if value.shape not in ((n,), ()):
-                raise ValueError(f"reward term {name!r} returned shape {value.shape}; expected ({n},), "
-                                 "one value per agent")
-            total = total + weight * value
-            if not np.isfinite(total).all():
-                raise ValueError(f"reward term {name!r} returned a value that is not finite: {value}")
         total[~ctx.active] = 0.0
-        return total.astype(np.float32)
+        return self.add_user_terms(ctx, total).astype(np.float32)
