@@ -1,6 +1,7 @@
 """Collection (`marl_drive.collectors`): batched scenes with partial resets through each
 backend give exactly the frames of a rollout done by hand, and the TorchRL internals the
-package relies on (collectors/internals.py) are still there."""
+package relies on (collectors/internals.py, and the WeightSyncScheme extension points that
+collectors/ray.py implements) are still there."""
 from __future__ import annotations
 
 import inspect
@@ -28,6 +29,68 @@ def test_the_torchrl_internals_relied_on_are_there():
     assert "self.procs" in source  # the worker processes
     proc = multiprocessing.get_context("spawn").Process(target=print)
     assert hasattr(proc, "_closed")  # set once TorchRL closes the processes
+
+
+def test_the_torchrl_weight_sync_protocol_the_ray_scheme_relies_on(monkeypatch):
+    """marl_drive/collectors/ray.py's ObjectStoreWeightSync implements TorchRL's WeightSyncScheme
+    through its subclass hooks (`_init_on_sender_impl`, `_init_on_receiver_impl`,
+    `_register_worker_sender`, `prepare_weights`, transports with `send_weights_async` and
+    `wait_ack`), called the way RayCollector calls them. If a TorchRL upgrade changes that
+    protocol, weights stop reaching the Ray actors: this fails first, without a Ray cluster
+    (Ray's put/get and the actor handles are stand-ins that record the calls)."""
+    ray = pytest.importorskip("ray")
+    import pickle
+
+    from torchrl.collectors.distributed import RayCollector
+    from torchrl.weight_update import WeightSyncScheme
+
+    from marl_drive.collectors.ray import ObjectStoreWeightSync, _object_store_weights
+
+    assert {"weight_sync_schemes", "weight_updater"} <= set(inspect.signature(RayCollector.__init__).parameters)
+    assert isinstance(RayCollector.remote_collectors, property)
+    hooks = {"_init_on_sender_impl", "_init_on_receiver_impl", "prepare_weights", "create_transport"}
+    assert hooks <= set(vars(WeightSyncScheme)), hooks - set(vars(WeightSyncScheme))
+    assert {"worker_idx", "transport"} <= set(inspect.signature(WeightSyncScheme._register_worker_sender).parameters)
+
+    events = []
+    monkeypatch.setattr(ray, "put", lambda value: events.append(("put", value)) or "ref")
+    monkeypatch.setattr(ray, "get", lambda ref: events.append(("get", ref)))
+
+    class Method:
+        def __init__(self, actor):
+            self.actor = actor
+
+        def remote(self, *args, **kwargs):
+            events.append((self.actor, args, kwargs))
+            return f"done {self.actor}"
+
+    class FakeActorHandle:  # a Ray actor handle: handle.method.remote(...)
+        def __init__(self, name):
+            self.update_policy_weights_ = Method(name)
+
+    policy = torch.nn.Linear(2, 1)
+    scheme = _object_store_weights()
+    assert isinstance(scheme, ObjectStoreWeightSync) and isinstance(scheme, WeightSyncScheme)
+    actors = [FakeActorHandle("a0"), FakeActorHandle("a1")]
+    # as RayCollector.__init__ does (its context: the collector)
+    scheme.init_on_sender(model_id="policy", remote_collectors=actors, model=policy, context=None)
+    scheme.connect()  # as its first update_policy_weights_ does
+    assert not events, "connecting sent something"
+    scheme.send(weights=TensorDict.from_module(policy))
+    (put, value), *rest = events
+    assert put == "put", events
+    assert not isinstance(value["weight"], torch.nn.Parameter) and torch.equal(value["weight"], policy.weight)
+    assert rest == [("a0", ("ref",), {"model_id": "policy"}), ("a1", ("ref",), {"model_id": "policy"}),
+                    ("get", "done a0"), ("get", "done a1")], "one put, every actor called, then every call waited for"
+    # the copy each actor gets (RayCollector: register_scheme_receiver) leaves the handles behind,
+    # and is pickled by reference to marl_drive.collectors.ray
+    blob = pickle.dumps(scheme)
+    assert b"FakeActorHandle" not in blob
+    copy = pickle.loads(blob)
+    assert type(copy) is ObjectStoreWeightSync
+    copy.init_on_receiver(model_id="policy", context=None, worker_idx=1)
+    copy.connect(worker_idx=1)
+    assert copy.worker_idx == 1 and copy.receive() is None
 
 
 class ConstantPolicy(torch.nn.Module):

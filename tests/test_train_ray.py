@@ -1,8 +1,9 @@
 """Training on Ray: a real local Ray cluster (a head and a second node, each with its own
 raylet, on loopback) runs the collection workers as actors. PPO trains through it, the
 learner's weights reach the actors after each update (the actions of the next batch come
-from the new weights), DQN keeps its replay buffer in a Ray actor, and a SIGKILLed actor is
-replaced while the run reaches its frame budget."""
+from the new weights; the actors' parameters equal the learner's; they go through Ray's object
+store, without TorchRL's deprecated weight updaters), DQN keeps its replay buffer in a Ray
+actor, and a SIGKILLed actor is replaced while the run reaches its frame budget."""
 from __future__ import annotations
 
 import os
@@ -13,9 +14,14 @@ from pathlib import Path
 
 import pytest
 import torch
+from tensordict import TensorDict
 
 ray = pytest.importorskip("ray")
 from ray.cluster_utils import Cluster  # noqa: E402
+# TorchRL's own modules define its deprecated WeightUpdaterBase classes, and each definition
+# warns once, when the module is imported: import them here, so that the warnings a run
+# records are the run's own
+import torchrl.collectors.distributed  # noqa: E402, F401
 
 from marl_drive.collectors import make_collector  # noqa: E402
 from marl_drive.models import stochastic_actor  # noqa: E402
@@ -70,9 +76,18 @@ def actors_gone(timeout: float = 60.0) -> bool:
     return True
 
 
-def test_ppo_trains_through_a_ray_cluster(tmp_path, cluster):
+def weight_sync_warnings(recorded) -> list[str]:
+    """TorchRL's warnings about how weights reach the workers: a deprecated WeightUpdaterBase
+    (the old RayWeightUpdater, or a subclass of it), or a RayCollector iterating before its
+    weight sync scheme was connected."""
+    return [f"{w.category.__name__}: {w.message}" for w in recorded
+            if "WeightUpdaterBase" in str(w.message) or "weight synchronization" in str(w.message)]
+
+
+def test_ppo_trains_through_a_ray_cluster(tmp_path, cluster, recwarn):
     cfg = fast_config(tmp_path, "ppo", "env.n_agents=2", *on_ray(cluster))
     result = train_from_config(cfg)
+    assert not weight_sync_warnings(recwarn.list)
     assert result["counters"].frames == 32 and result["counters"].iterations == 2
     assert result["counters"].worker_restarts == 0
     assert_parameters_moved(Path(result["run_dir"]))
@@ -106,6 +121,40 @@ def test_weights_reach_the_workers_after_each_update(tmp_path, cluster, backend)
     finally:
         collector.shutdown()
     assert versions == [True, True, True], "a batch was collected with stale weights"
+
+
+def test_the_actors_policy_weights_equal_the_learners_after_an_update(tmp_path, cluster):
+    cfg = compose(["algo=ppo", "scenario=loop", "env.n_agents=2", "model=small", "logger=csv",
+                   "collector.frames_per_batch=32", "collector.total_frames=64", f"run_dir={tmp_path}",
+                   *on_ray(cluster)])
+    env = common.spec_env(cfg)
+    actor = stochastic_actor(env, common.model_config(cfg))
+    env.close()
+    collector = make_collector(cfg, common.worker_envs(cfg), actor, common.Counters())
+    try:
+        ray_collector = collector.collector  # TorchRL's RayCollector, under the supervisor
+
+        def actors_weights() -> list[TensorDict]:
+            return [TensorDict.from_module(p).data for p in ray_collector.get_distant_attr("policy")]
+
+        learner = TensorDict.from_module(actor).data
+        before = actors_weights()
+        assert len(before) == 2 and all((w == learner).all() for w in before), "actors built with other weights"
+        with torch.no_grad():
+            for p in actor.parameters():
+                p.add_(torch.randn_like(p))
+        assert not any((w == learner).all() for w in actors_weights()), "an actor shares the learner's tensors"
+        collector.update_policy_weights_()
+        after = actors_weights()
+        for w in after:
+            assert set(w.keys(True, True)) == set(learner.keys(True, True))
+            assert (w == learner).all(), "an actor's policy differs from the learner's after update_policy_weights_"
+        # through the object store: no torch.distributed group, whose rendezvous actor
+        # TorchRL's RayWeightSyncScheme names torchrl_weight_sync_*
+        named = [a["name"] if isinstance(a, dict) else a for a in ray.util.list_named_actors(all_namespaces=True)]
+        assert not [n for n in named if n.startswith("torchrl_weight_sync")], named
+    finally:
+        collector.shutdown()
 
 
 def test_dqn_replay_buffer_on_ray_and_a_killed_actor_is_replaced(tmp_path, cluster):

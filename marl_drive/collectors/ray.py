@@ -64,22 +64,33 @@ def disconnect() -> None:
 def ray_collector(cfg: DictConfig, factories: list, policy, *, frames: int, random_frames: int | None,
                   check_room: bool = True):
     """TorchRL's RayCollector: one actor per worker, each with its own env(s) and a copy of
-    `policy`; batches are gathered synchronously (one slice of `frames_per_batch` per actor)."""
+    `policy`; batches are gathered synchronously (one slice of `frames_per_batch` per actor).
+    Weights go to the actors through Ray's object store (`_object_store_weights`)."""
     from torchrl.collectors import Collector, MultiSyncCollector
 
     r, c = cfg.ray, cfg.collector
     remote = {"num_cpus": r.num_cpus_per_worker, "num_gpus": r.num_gpus_per_worker, "memory": None}
     options = {"remote_configs": remote, "num_workers_per_collector": r.envs_per_worker,
-               "weight_updater": _object_store_weights(),
+               "weight_sync_schemes": {"policy": _object_store_weights()},
                "collector_class": MultiSyncCollector if r.envs_per_worker > 1 else Collector,
                "collector_kwargs": {"auto_register_policy_transforms": False}}
     if r.envs_per_worker > 1:  # the actor's env processes share its factory: each gets its own seeds
         options["collector_kwargs"]["create_env_kwargs"] = [{"sub_env": i} for i in range(r.envs_per_worker)]
     if check_room:
         wait_for_room(cfg)
-    return Collector(factories, policy, backend="ray", num_collectors=c.workers, sync=True,
-                     backend_options=options, frames_per_batch=c.frames_per_batch, total_frames=frames,
-                     init_random_frames=random_frames)
+    collector = Collector(factories, policy, backend="ray", num_collectors=c.workers, sync=True,
+                          backend_options=options, frames_per_batch=c.frames_per_batch, total_frames=frames,
+                          init_random_frames=random_frames)
+    try:
+        # connects the scheme (RayCollector warns when it iterates before the first update)
+        # and sends the learner's weights, those the actors were just built with
+        collector.update_policy_weights_()
+    except worker_errors():
+        pass  # an actor is gone already: its first batch raises the same, and the supervisor replaces it
+    except BaseException:
+        collector.shutdown()
+        raise
+    return collector
 
 
 def wait_for_room(cfg: DictConfig) -> None:
@@ -127,23 +138,118 @@ def wait_for_room(cfg: DictConfig) -> None:
 
 
 def _object_store_weights():
-    """The weight updater for RayCollector: TorchRL's RayWeightUpdater, which puts the weights
-    in Ray's object store once per update and has each actor load them before its next batch
-    (actor calls run in order). TorchRL's default for Ray, RayWeightSyncScheme, opens a
-    torch.distributed (gloo) group between learner and actors instead: it took ~17 s to set
-    up on 2 cores, needs open ports between machines besides Ray's, and a dead actor breaks
-    the group (gloo "Connection closed by peer") rather than raising Ray's actor error."""
-    from torchrl.collectors.weight_update import RayWeightUpdater
+    """The weight sync scheme for RayCollector (its `weight_sync_schemes={"policy": ...}`):
+    `ObjectStoreWeightSync`, which puts the weights in Ray's object store once per update and
+    has each actor load them before its next batch (actor calls run in order). TorchRL's
+    default for Ray, RayWeightSyncScheme, opens a torch.distributed (gloo) group between
+    learner and actors instead: it took ~17 s to set up on 2 cores, needs open ports between
+    machines besides Ray's, and a dead actor breaks the group (gloo "Connection closed by
+    peer") rather than raising Ray's actor error. No scheme of TorchRL's goes through the
+    object store, hence this one. A fresh scheme per collector: a scheme holds its actors."""
+    return _weight_sync_classes()["ObjectStoreWeightSync"]()
 
-    class ObjectStoreWeights(RayWeightUpdater):
-        def __init__(self):  # built by the collector (a constructor argument), filled in below
-            pass
 
-        def register_collector(self, collector):
-            super().register_collector(collector)
-            RayWeightUpdater.__init__(self, collector.policy_weights, collector.remote_collectors)
+@functools.cache
+def _weight_sync_classes() -> dict[str, type]:
+    """`ObjectStoreWeightSync` and its transport, built on first use (TorchRL is imported only
+    when Ray training starts) and then module attributes (`__getattr__` below), so that the
+    copy of the scheme sent to each actor is pickled by reference to this module."""
+    from tensordict import TensorDictBase
+    from torchrl.weight_update import WeightSyncScheme
 
-    return ObjectStoreWeights
+    class ObjectStoreTransport:
+        """The learner's end for one collection actor (a TorchRL `TransportBackend`): hands it
+        the weights' object-store reference in a call to its collector's public
+        `update_policy_weights_`; Ray resolves the reference, and the actor's collector loads
+        the weights into its policy (a single Collector) or passes them on to its env
+        processes (a MultiSyncCollector), the same call TorchRL's receiving schemes end in."""
+
+        def __init__(self, actor, model_id: str):
+            self.actor, self.model_id = actor, model_id
+            self._pending = None
+
+        def send_weights_async(self, weights) -> None:
+            self._pending = self.actor.update_policy_weights_.remote(weights, model_id=self.model_id)
+
+        def wait_ack(self) -> None:
+            """Wait for the actor to have loaded them: the actors are idle between synchronous
+            batches, so this costs a round trip, and an actor that died (or could not load the
+            weights) raises Ray's error here, in the learner, not on the next batch."""
+            import ray
+
+            pending, self._pending = self._pending, None
+            if pending is not None:
+                ray.get(pending)
+
+        def send_weights(self, weights) -> None:
+            self.send_weights_async(weights)
+            self.wait_ack()
+
+        def receive_weights(self, timeout=None, *, weights=None, model=None, strategy=None):
+            return None  # nothing to fetch on the actor: the weights come with the call
+
+        def setup_connection_and_weights_on_sender(self) -> None:
+            pass  # no connection to open; the actors were built with the learner's weights
+
+        def setup_connection_and_weights_on_receiver(self, *, worker_idx, weights=None, model=None, strategy=None):
+            return None
+
+    class ObjectStoreWeightSync(WeightSyncScheme):
+        """A TorchRL `WeightSyncScheme` for RayCollector that sends the weights through Ray's
+        object store: `ray.put` once per update (the detached tensors, on the learner's
+        device), then one `update_policy_weights_` call per actor with the reference. No
+        process group, no ports of its own; a dead actor raises Ray's actor error."""
+
+        def create_transport(self, *, actor=None, **kwargs) -> ObjectStoreTransport:
+            return ObjectStoreTransport(actor, self.model_id or "policy")
+
+        def _init_on_sender_impl(self, model_id: str, context=None, *, remote_collectors=None, model=None,
+                                 **kwargs) -> None:
+            if remote_collectors is None:
+                remote_collectors = getattr(context, "remote_collectors", None)
+            if remote_collectors is None:
+                raise ValueError(f"{type(self).__name__} needs the collector's remote_collectors (its Ray actors)")
+            self.model_id = model_id
+            if context is not None:
+                self.context = context
+            if model is not None:
+                self.model = model
+            for worker_idx, actor in enumerate(remote_collectors):
+                self._register_worker_sender(worker_idx=worker_idx, transport=self.create_transport(actor=actor))
+
+        def _init_on_receiver_impl(self, model_id: str, context=None, **kwargs) -> None:
+            # the actor's collector applies the weights itself (ObjectStoreTransport): the
+            # receiving copy only records where it is
+            self.model_id = model_id
+            self.context = context
+            self.worker_idx = kwargs.get("worker_idx")
+
+        def prepare_weights(self, weights, model_id: str, strategy, context=None):
+            import ray
+
+            if isinstance(weights, ray.ObjectRef):
+                return weights
+            weights = super().prepare_weights(weights, model_id, strategy, context)
+            if weights is None:
+                raise RuntimeError(f"{type(self).__name__}: no weights to send for model {model_id!r}")
+            if isinstance(weights, TensorDictBase):
+                weights = weights.data  # plain tensors, not the learner's Parameters
+            return ray.put(weights)
+
+        def __getstate__(self):
+            state = super().__getstate__()
+            state["_sender_transports"] = None  # the actors' handles stay with the learner
+            return state
+
+    for cls in (ObjectStoreTransport, ObjectStoreWeightSync):
+        cls.__module__, cls.__qualname__ = __name__, cls.__name__
+    return {"ObjectStoreTransport": ObjectStoreTransport, "ObjectStoreWeightSync": ObjectStoreWeightSync}
+
+
+def __getattr__(name: str):
+    if name in ("ObjectStoreTransport", "ObjectStoreWeightSync"):
+        return _weight_sync_classes()[name]
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 def worker_errors() -> tuple[type[BaseException], ...]:
