@@ -7,19 +7,16 @@ import torch
 
 import marl_drive
 from marl_drive.envs import OBSERVATION_KINDS
-from marl_drive.models import (ModelConfig, ObservationEncoder, greedy_q_policy, observation_inputs, q_network,
-                               state_value_critic, stochastic_actor)
+from marl_drive.models import (ModelConfig, MultiAgentNet, ObservationEncoder, greedy_q_policy, observation_inputs,
+                               q_network, state_value_critic, stochastic_actor)
 from marl_drive.models.encoders import ImageEncoder
 
 N = 3
 
 
 @pytest.fixture(autouse=True)
-def one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+def _one_thread(one_thread):
+    """Every test here on one torch thread (conftest's one_thread)."""
 
 
 def spec_env(action="lane", observations=None, n=N):
@@ -105,3 +102,285 @@ def test_centralised_critic_sees_every_ego(share):
         v0 = critic(td.clone())["agents", "state_value"][:, 0]
         v1 = critic(other.clone())["agents", "state_value"][:, 0]
         assert torch.allclose(v0, v1) != centralised  # ego_0's value moves only when centralised
+
+
+# --------------------------------------------------------------------- one network per ego, vectorised
+
+class OldPerAgent(torch.nn.Module):
+    """PerAgent before the networks were stacked (one module per ego in a ModuleList, a loop):
+    checkpoints of that layout must still load."""
+
+    def __init__(self, make, n_agents, share_params, event_dims, method="auto"):
+        super().__init__()
+        self.n_agents, self.share_params, self.event_dims = n_agents, share_params, tuple(event_dims)
+        if share_params:
+            self.net = make()
+        else:
+            self.nets = torch.nn.ModuleList(make() for _ in range(n_agents))
+
+    def forward(self, *inputs):
+        if self.share_params:
+            return self.net(*inputs)
+        outs = [net(*(x.select(x.ndim - 1 - d, i) for x, d in zip(inputs, self.event_dims)))
+                for i, net in enumerate(self.nets)]
+        return torch.stack(outs, -2)
+
+
+@pytest.fixture
+def old_layout(monkeypatch):
+    """Build networks with the old PerAgent inside `with old_layout():`."""
+    import contextlib
+
+    from marl_drive.models import multiagent
+
+    @contextlib.contextmanager
+    def use():
+        with monkeypatch.context() as m:
+            m.setattr(multiagent, "PerAgent", OldPerAgent)
+            yield
+    return use
+
+
+OBS_SETS = {"vector": None, "image": OBSERVATION_KINDS}
+SMALL = dict(hidden=16, depth=2, cnn_channels=4)
+
+
+def leaves_and_inputs(obs, batch=(2, 3), n=N, seed=0):
+    """An env's leaves and inputs (scenes, T, n_agents, ...) from its spec."""
+    env = spec_env(observations=OBS_SETS[obs], n=n)
+    keys, leaves = observation_inputs(env)
+    torch.manual_seed(seed)
+    td = env.full_observation_spec.rand(batch)
+    return env, keys, leaves, [td[k] for k in keys]
+
+
+def reference_outputs(copies, inputs, leaves, centralised):
+    """N separate shared networks, agent i's output from copy i: every ego's features from
+    its own copy's encoder, then copy i's head (on every ego's features when centralised)."""
+    n = len(copies)
+    event = [len(leaf.shape) for leaf in leaves]
+    feats = torch.stack([copies[j].encoder.net(*(x.select(x.ndim - 1 - d, j) for x, d in zip(inputs, event)))
+                         for j in range(n)], -2)
+    outs = []
+    for i, net in enumerate(copies):
+        own = feats[..., i, :]
+        outs.append(net.head.net(torch.cat([own, feats.flatten(-2)], -1) if centralised else own))
+    return torch.stack(outs, -2)
+
+
+@pytest.mark.parametrize("method", ["auto", "vmap"])
+@pytest.mark.parametrize("centralised", [False, True], ids=["decentralised", "centralised"])
+@pytest.mark.parametrize("obs", ["vector", "image"])
+def test_vectorised_independent_networks_match_separate_shared_copies(obs, centralised, method):
+    """The stacked per-ego model == N separate copies of the shared network holding the same
+    per-ego weights, outputs and gradients, over (scenes, T, n_agents, ...) inputs."""
+    _, _, leaves, inputs = leaves_and_inputs(obs)
+    torch.manual_seed(1)
+    copies = [MultiAgentNet(leaves, 4, N, share_params=True, centralised=centralised, **SMALL) for _ in range(N)]
+    net = MultiAgentNet(leaves, 4, N, share_params=False, centralised=centralised, method=method, **SMALL)
+    assert net.encoder.method == net.head.method == ("batched" if method == "auto" else "vmap")
+    # the stacked layout by hand: encoder.stack.<name> = the copies' encoder.net.<name>, stacked
+    stacked = {k.replace(".net.", ".stack.", 1): torch.stack([c.state_dict()[k] for c in copies])
+               for k in copies[0].state_dict()}
+    assert set(stacked) == set(net.state_dict())
+    net.load_state_dict(stacked)
+    out = net(*inputs)
+    ref = reference_outputs(copies, inputs, leaves, centralised)
+    assert out.shape == (2, 3, N, 4)
+    torch.testing.assert_close(out, ref, rtol=1e-5, atol=1e-5)
+    # gradients: the stack's slice i is copy i's gradient
+    weights = torch.randn_like(out)
+    (out * weights).sum().backward()
+    (ref * weights).sum().backward()
+    grads = dict(net.named_parameters())
+    for name, _ in copies[0].named_parameters():
+        expected = torch.stack([dict(c.named_parameters())[name].grad for c in copies])
+        torch.testing.assert_close(grads[name.replace(".net.", ".stack.", 1)].grad, expected, rtol=1e-4, atol=1e-5)
+    # a batch without leading dims, and one agent's network in the shared layout
+    single = [x[0, 0] for x in inputs]
+    torch.testing.assert_close(net(*single), out[0, 0], rtol=1e-5, atol=1e-5)
+    if not centralised:
+        one = MultiAgentNet(leaves, 4, 1, share_params=True, **SMALL)
+        one.load_state_dict(net.agent_state_dict(2))  # what a zoo agent of ego_2 holds
+        torch.testing.assert_close(one(*(x[..., 2:3, *([slice(None)] * len(leaf.shape))] for x, leaf in
+                                         zip(inputs, leaves)))[..., 0, :], out[..., 2, :], rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("where", ["layer", "sequential"])
+def test_grouped_convolution_matches_one_per_agent(where):
+    """Stacked convolutions: one grouped convolution (off the CPU) == agent by agent (the
+    CPU's way: through the whole Sequential, or layer by layer), outputs and gradients."""
+    from marl_drive.models.multiagent import _StackedConv2d, _StackedConvs
+
+    _, _, leaves, inputs = leaves_and_inputs("image")
+    net = MultiAgentNet(leaves, 4, N, share_params=False, **SMALL)
+    convs = [m for m in net.modules() if isinstance(m, _StackedConv2d)]
+    sequentials = [m for m in net.modules() if isinstance(m, _StackedConvs)]
+    assert len(convs) == 9 and len(sequentials) == 3  # three images, three layers each
+    outs = []
+    for grouped in (None, True):  # None: the CPU's default, agent by agent
+        for m in sequentials:
+            m.grouped = True if where == "layer" else grouped  # "layer": the Sequential defers to its layers
+        for m in convs:
+            m.grouped = grouped
+        net.zero_grad()
+        out = net(*inputs)
+        out.square().sum().backward()
+        outs.append((out, [p.grad.clone() for p in net.parameters()]))
+    (a, grads_a), (b, grads_b) = outs
+    torch.testing.assert_close(b, a, rtol=1e-5, atol=1e-5)
+    for ga, gb in zip(grads_a, grads_b):
+        torch.testing.assert_close(gb, ga, rtol=1e-4, atol=1e-5)
+
+
+@pytest.mark.parametrize("centralised", [False, True], ids=["decentralised", "centralised"])
+@pytest.mark.parametrize("obs", ["vector", "image"])
+def test_checkpoints_of_the_old_per_agent_layout_still_load(tmp_path, old_layout, obs, centralised):
+    env, keys, leaves, inputs = leaves_and_inputs(obs)
+    cfg = ModelConfig(share_params=False, centralised_critic=centralised, **SMALL)
+    with old_layout():
+        old = state_value_critic(env, cfg)
+    old_keys = list(old.state_dict())
+    assert any(".encoder.nets.2." in k for k in old_keys) and any(".head.nets.0." in k for k in old_keys)
+    torch.save(old.state_dict(), tmp_path / "old.pt")
+    new = state_value_critic(env, cfg)
+    new.load_state_dict(torch.load(tmp_path / "old.pt", weights_only=True))  # strict
+    assert not any(".nets." in k for k in new.state_dict())
+    td = env.full_observation_spec.rand((2, 3))
+    torch.testing.assert_close(new(td.clone())["agents", "state_value"], old(td.clone())["agents", "state_value"],
+                               rtol=1e-5, atol=1e-5)
+    # old-layout egos that do not match this network are reported, not stacked
+    with old_layout():
+        other = state_value_critic(spec_env(observations=OBS_SETS[obs], n=N + 1), cfg)
+    with pytest.raises(RuntimeError, match="(?s)Missing key.*stack.*Unexpected key.*nets"):
+        new.load_state_dict(other.state_dict())
+
+
+@pytest.mark.parametrize("obs", ["vector", "image"])
+def test_shared_parameters_keep_their_state_dict(old_layout, obs):
+    env, keys, leaves, inputs = leaves_and_inputs(obs)
+    cfg = ModelConfig(share_params=True, **SMALL)
+    with old_layout():
+        old = stochastic_actor(env, cfg)
+    new = stochastic_actor(env, cfg)
+    assert [(k, v.shape) for k, v in new.state_dict().items()] == [(k, v.shape) for k, v in old.state_dict().items()]
+    new.load_state_dict(old.state_dict())
+    td = env.full_observation_spec.rand((3,))
+    torch.testing.assert_close(new.module[0](td.clone())["agents", "logits"],
+                               old.module[0](td.clone())["agents", "logits"])
+
+
+def test_per_agent_views_write_through_to_the_stack():
+    """`head.nets[i]` (the old ModuleList's place) gives views of the stacked weights."""
+    env = spec_env()
+    net = state_value_critic(env, ModelConfig(share_params=False, hidden=16)).module
+    last = [agent[-1] for agent in net.head.nets]
+    assert len(last) == N and type(last[0]) is torch.nn.Linear and last[0].out_features == 1
+    with torch.no_grad():
+        last[1].weight.zero_()
+        last[1].bias.fill_(3.0)
+    td = env.full_observation_spec.rand((4,))
+    v = net(*(td[k] for k in observation_inputs(env)[0]))
+    assert torch.equal(v[:, 1], torch.full((4, 1), 3.0)) and not torch.equal(v[:, 0], v[:, 1])
+
+
+def transitions_from_specs(env, batch=(6,)):
+    td = env.full_observation_spec.rand(batch).update(env.full_action_spec.rand(batch))
+    td.update(env.full_done_spec.zero(batch))
+    nxt = env.full_observation_spec.rand(batch).update(env.full_reward_spec.rand(batch))
+    nxt.update(env.full_done_spec.zero(batch))
+    td["next"] = nxt
+    td["agents", "mask"] = td["next", "agents", "mask"] = torch.ones(*batch, N, dtype=torch.bool)
+    return td
+
+
+def params_of(loss, name):
+    return [p for p in getattr(loss, f"{name}_params").values(True, True) if p.requires_grad]
+
+
+@pytest.mark.parametrize("algo", ["mappo", "sac", "discrete_sac", "dqn"])
+def test_independent_networks_train_in_the_torchrl_losses(algo, tmp_path):
+    """Stacked parameters through TorchRL's functionalised losses (the twin Q networks of
+    SAC vmapped over their stacked copies, deep-copied targets), an optimiser and torch.save."""
+    import copy
+
+    from marl_drive.losses import dqn_loss, ppo_loss, sac_loss, target_updater
+    from marl_drive.models.policies import action_spec
+
+    env = spec_env("continuous" if algo == "sac" else "lane")
+    cfg = ModelConfig(share_params=False, centralised_critic=algo == "mappo", hidden=16)
+    torch.manual_seed(0)
+    td = transitions_from_specs(env)
+    if algo == "mappo":
+        actor, critic = stochastic_actor(env, cfg), state_value_critic(env, cfg)
+        loss, trained = ppo_loss(actor, critic), ("actor_network", "critic_network")
+        with torch.no_grad():
+            actor(td)
+    elif algo in ("sac", "discrete_sac"):
+        actor, qnet = stochastic_actor(env, cfg), q_network(env, cfg)
+        loss, trained = sac_loss(actor, qnet, action_spec(env)), ("actor_network", "qvalue_network")
+        updater = target_updater(loss, "soft", tau=0.5)
+    else:
+        qnet = q_network(env, cfg)
+        loss, trained = dqn_loss(greedy_q_policy(env, qnet), action_spec(env)), ("value_network",)
+        updater = target_updater(loss, "hard", interval=1)
+    optim = torch.optim.Adam(loss.parameters(), lr=1e-2)
+    before = {name: [p.detach().clone() for p in params_of(loss, name)] for name in trained}
+    out = loss(td.clone())
+    terms = [k for k, v in out.items() if k.startswith("loss") and v.requires_grad]
+    total = sum(out[k] for k in terms)
+    assert torch.isfinite(total)
+    total.backward()
+    for name in trained:
+        params = params_of(loss, name)
+        assert params and all(p.grad is not None and p.grad.abs().sum() > 0 for p in params), name
+        assert all(N in p.shape[:2] for p in params)  # (N, ...), or (twins, N, ...) for SAC's Q nets
+    optim.step()
+    for name in trained:
+        assert all(not torch.equal(a, b) for a, b in zip(before[name], params_of(loss, name)))
+    if algo != "mappo":
+        updater.step()
+    networks = {name: getattr(loss, name) for name in trained}  # modules holding the stacked parameters
+    torch.save({"loss": loss.state_dict(), "networks": networks}, tmp_path / "saved.pt")
+    saved = torch.load(tmp_path / "saved.pt", weights_only=False)
+    copy.deepcopy(loss).load_state_dict(saved["loss"])
+    for name, module in networks.items():
+        outs = []
+        for net in (module, saved["networks"][name]):
+            torch.manual_seed(2)
+            outs.append(net(td.clone()))
+        for key in module.out_keys:
+            torch.testing.assert_close(outs[1].get(key), outs[0].get(key))
+
+
+@pytest.mark.parametrize("method", ["auto", "vmap"])
+def test_stacked_networks_under_an_outer_vmap(method):
+    """A per-ego network vmapped over copies of its parameters (as TorchRL runs twin Q nets)
+    == each copy on its own, outputs and gradients."""
+    from tensordict import TensorDict
+
+    _, _, leaves, inputs = leaves_and_inputs("image", batch=(2,))
+    net = MultiAgentNet(leaves, 2, N, share_params=False, centralised=True, method=method, **SMALL)
+    params = TensorDict.from_module(net).data
+    twins = torch.stack([params, params.apply(lambda x: x + 0.01 * torch.randn_like(x))]).requires_grad_()
+
+    def call(p):
+        with p.to_module(net):
+            return net(*inputs)
+    out = torch.vmap(call)(twins)
+    out.square().sum().backward()
+    for k in range(2):
+        one = twins[k].detach().clone().requires_grad_()
+        alone = call(one)
+        torch.testing.assert_close(out[k], alone, rtol=1e-5, atol=1e-5)
+        alone.square().sum().backward()
+        for key, grad in one.grad.items(True, True):
+            torch.testing.assert_close(twins.grad[k][key], grad, rtol=1e-4, atol=1e-5)
+
+
+def test_batched_linear_gradients():
+    from marl_drive.models.multiagent import _BatchedLinear
+
+    x, w, b = (torch.randn(*s, dtype=torch.float64, requires_grad=True) for s in ((3, 5, 4), (3, 2, 4), (3, 2)))
+    assert torch.autograd.gradcheck(_BatchedLinear.apply, (x, w, b))
+    assert torch.autograd.gradcheck(_BatchedLinear.apply, (x, w, None))

@@ -15,7 +15,6 @@ Q values for lane actions, the TanhNormal's deterministic sample for continuous 
 from __future__ import annotations
 
 import os
-import re
 from functools import lru_cache
 from pathlib import Path
 from typing import Mapping
@@ -141,14 +140,12 @@ def _one_vehicle_weights(net, agent: str | None, n_agents: int, where: str) -> d
     valid = [f"ego_{i}" for i in range(n_agents)]
     if agent is not None and agent not in valid:
         raise ValueError(f"agent={agent!r}: the checkpoint {where} has the egos {valid}")
-    sd = net.state_dict()
     if net.encoder.share_params:
-        return sd
+        return net.state_dict()
     if agent is None:
         raise ValueError(f"{where} has one network per ego (model.share_params=false); choose one with "
                          f"--agent (agent=), one of {valid}")
-    slot = re.compile(rf"^(encoder|head)\.nets\.{valid.index(agent)}\.")
-    return {slot.sub(r"\1.net.", k): v for k, v in sd.items() if slot.match(k)}
+    return net.agent_state_dict(valid.index(agent))  # the stacked weights' slice of that ego
 
 
 # -- reading ----------------------------------------------------------------------------
