@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import inspect
 import multiprocessing
+import sys
 
 import pytest
 import torch
@@ -126,23 +127,38 @@ KEYS = [(GROUP, "observation", "ego"), (GROUP, "mask"), ("next", GROUP, "reward"
         ("next", "done"), ("next", GROUP, "info", "episode_return")]
 
 
-@pytest.mark.parametrize("where", ["in_learner", "worker_process"])
+WHERE = {
+    "in_learner": ["collector.isolate=false"],
+    "worker_process": ["collector.isolate=true"],
+    "two_workers": ["collector.workers=2"],
+    "ray": ["collector.backend=ray", "collector.workers=2", "ray.num_cpus=2"],
+}
+
+
+@pytest.mark.parametrize("where", [
+    "in_learner", "worker_process",
+    pytest.param("two_workers", marks=pytest.mark.slow),
+    pytest.param("ray", marks=pytest.mark.slow)])
 def test_collection_of_scenes_matches_a_rollout_by_hand(tmp_path, where):
+    """Each backend's batch of 3 scenes, with partial resets, holds exactly the frames of
+    each worker's env driven by hand (same seeds, a deterministic policy)."""
+    if where == "ray":  # the actors unpickle the test's policy class by value
+        cloudpickle = pytest.importorskip("ray.cloudpickle")
+        cloudpickle.register_pickle_by_value(sys.modules[__name__])
     steps, scenes = 40, 3
+    workers = 2 if where in ("two_workers", "ray") else 1
     cfg = compose(["algo=ppo", "scenario=loop", "env.n_agents=2", f"env.num_envs={scenes}",
-                   f"collector.frames_per_batch={steps * scenes}", f"collector.total_frames={steps * scenes}",
-                   f"collector.isolate={'false' if where == 'in_learner' else 'true'}",
+                   f"collector.frames_per_batch={steps * scenes * workers}",
+                   f"collector.total_frames={steps * scenes * workers}", *WHERE[where],
                    "scenario.params.episode_steps=15", "env.overrides={safety: 'off'}", f"run_dir={tmp_path}"])
-    counters = common.Counters()
-    collector = make_collector(cfg, common.worker_envs(cfg), ConstantPolicy(), counters)
+    collector = make_collector(cfg, common.worker_envs(cfg), ConstantPolicy(), common.Counters())
     try:
         (batch,) = list(collector)
     finally:
         collector.shutdown()
-    if where == "worker_process":  # a one-worker MultiSyncCollector: (workers, scenes, T)
-        batch = batch.squeeze(0) if batch.batch_dims == 3 else batch
-    assert batch.batch_size == (scenes, steps)
-    assert int(batch["next", "done"].sum()) >= scenes * 2  # every scene ended and restarted alone
-    expected = _by_hand(cfg, steps)
-    for key in KEYS:
-        assert torch.equal(batch[key], expected[key]), key
+    batch = batch.reshape(workers, scenes, steps)  # (worker, scene, step)
+    assert int(batch["next", "done"].sum()) >= workers * scenes * 2  # every scene ended and restarted alone
+    for w in range(workers):
+        expected = _by_hand(cfg, steps, worker=w)
+        for key in KEYS:
+            assert torch.equal(batch[w][key], expected[key]), (w, key)
