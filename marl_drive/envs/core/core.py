@@ -242,7 +242,6 @@ class DrivingCore:
                                       "call reset()")
         for k in scenes.tolist():
             self.sim.remove_vehicles(self.sim.scene_vehicles(self.scenes.prefixes[k]))
-            self.sim.forget(v["id"] for v in self._initial[k])  # re-added ones may draw other vTypes
             self.sim.restart_lights(self.scenes.tls[k])
             slots = np.flatnonzero(self.scene == k)
             self.alive[slots] = self.waiting[slots] = False

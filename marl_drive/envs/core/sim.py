@@ -182,6 +182,9 @@ class Sim:
             self.close()
             raise SimulationError(f"SUMO failed during a simulation step: {exc}") from exc
         self.sumo_seconds += perf_counter() - start
+        for vid in arrived:  # gone: an id added again later (a scene reset) is read afresh
+            self._sizes.pop(vid, None)
+            self._vtypes.pop(vid, None)
         return StepReport(collided, arrived, teleported)
 
     # -- reading ---------------------------------------------------------------------
