@@ -82,6 +82,7 @@ class DrivingTorchEnv(EnvBase):
         self._truncated = np.zeros(slots, bool)
         self._return = np.zeros(slots, np.float32)  # each slot's reward summed over its ego's episode
         self._last: TensorDictBase | None = None
+        self._social_last: dict | None = None  # the social fleet's counts at the last output
 
     # -- EnvBase ---------------------------------------------------------------------
     def _set_seed(self, seed: int | None) -> None:
@@ -169,7 +170,7 @@ class DrivingTorchEnv(EnvBase):
                 "truncated": over & ~all_term}
         if core.social is not None:
             stats = core.social.stats
-            last = getattr(self, "_social_last", None) if active is not None else None
+            last = self._social_last if active is not None else None
             keys = ("driven_steps",) + OUTCOMES
             values = [stats[k] - (last[k] if last else 0) for k in keys] if active is not None else [0] * len(keys)
             self._social_last = {k: stats[k] for k in keys}
