@@ -130,13 +130,14 @@ KEYS = [(GROUP, "observation", "ego"), (GROUP, "mask"), ("next", GROUP, "reward"
 WHERE = {
     "in_learner": ["collector.isolate=false"],
     "worker_process": ["collector.isolate=true"],
+    "worker_process_async": ["collector.isolate=true", "collector.sync=false"],
     "two_workers": ["collector.workers=2"],
     "ray": ["collector.backend=ray", "collector.workers=2", "ray.num_cpus=2"],
 }
 
 
 @pytest.mark.parametrize("where", [
-    "in_learner", "worker_process",
+    "in_learner", "worker_process", "worker_process_async",
     pytest.param("two_workers", marks=pytest.mark.slow),
     pytest.param("ray", marks=pytest.mark.slow)])
 def test_collection_of_scenes_matches_a_rollout_by_hand(tmp_path, where):

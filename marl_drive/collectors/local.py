@@ -37,5 +37,5 @@ def local_collector(cfg: DictConfig, factories: list, policy, *, frames: int, ra
     if collects_in_learner(cfg):
         return Collector(factories[0], policy, **common)
     scheme = SharedMemWeightSyncScheme(atomic=False, sync=False)
-    return Collector(factories, policy, num_collectors=len(factories), sync=True,
+    return Collector(factories, policy, num_collectors=len(factories), sync=bool(cfg.collector.sync),
                      backend_options={"weight_sync_schemes": {"policy": scheme}}, **common)

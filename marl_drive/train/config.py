@@ -71,6 +71,8 @@ class CollectorConfig:
     isolate: bool = True  # local, 1 worker: in a worker process (a SUMO crash kills it, and it is
     #                       replaced, not the learner); false: in the learner's own process
     backend: str = "local"  # local (this machine's processes) or ray (Ray actors, see `ray`)
+    sync: bool = True  # local workers: false lets them collect the next batch while the learner
+    #                    updates (a batch then comes from the weights of the iteration before)
     max_worker_restarts: int = 20  # dead collection workers replaced before the run gives up
 
 
@@ -279,6 +281,9 @@ def check(cfg: DictConfig) -> None:
         raise ConfigError(f"buffer.backend={cfg.buffer.backend!r}; choose one of {list(BACKENDS)}")
     if cfg.buffer.backend == "ray" and a.name == "ppo":
         raise ConfigError("buffer.backend=ray: PPO keeps no replay buffer; use it with algo=dqn or algo=sac")
+    if not c.sync and (c.backend != "local" or (c.workers == 1 and not c.isolate)):
+        raise ConfigError("collector.sync=false needs worker processes that collect while the learner updates: "
+                          "collector.backend=local with collector.isolate=true or collector.workers>1")
     if c.max_worker_restarts < 0:
         raise ConfigError(f"collector.max_worker_restarts={c.max_worker_restarts}: must be 0 or more")
     r = cfg.ray
