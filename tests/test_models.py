@@ -7,8 +7,8 @@ import torch
 
 import marl_drive
 from marl_drive.envs import OBSERVATION_KINDS
-from marl_drive.models import (ModelConfig, MultiAgentNet, ObservationEncoder, greedy_q_policy, observation_inputs,
-                               q_network, state_value_critic, stochastic_actor)
+from marl_drive.models import (CategoricalSampler, ModelConfig, MultiAgentNet, ObservationEncoder, collection_policy,
+                               greedy_q_policy, observation_inputs, q_network, state_value_critic, stochastic_actor)
 from marl_drive.models.encoders import ImageEncoder
 
 N = 3
@@ -57,6 +57,34 @@ def test_declared_keys_and_shapes(action):
     else:
         assert ("agents", "action") in qnet.in_keys
         assert td["agents", "state_action_value"].shape == (5, N, 1)
+
+
+@pytest.mark.parametrize("share", [True, False])
+def test_the_collection_sampler_draws_what_the_actor_draws(share):
+    """CategoricalSampler (what the collectors step with) gives the actor's actions, log
+    probabilities and logits, for the same RNG state, sampling and deterministic; it holds
+    the actor's parameters, not copies; other actors are used as they are."""
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    env = spec_env()
+    actor = stochastic_actor(env, ModelConfig(hidden=32, share_params=share))
+    sampler = collection_policy(actor)
+    assert isinstance(sampler, CategoricalSampler)
+    assert {id(p) for p in sampler.parameters()} == {id(p) for p in actor.parameters()}
+    td = sample(env, (64,))
+    for kind in (ExplorationType.RANDOM, ExplorationType.DETERMINISTIC):
+        with set_exploration_type(kind), torch.no_grad():
+            torch.manual_seed(7)
+            want = actor(td.clone())
+            torch.manual_seed(7)
+            got = sampler(td.clone())
+        for key in (("agents", "action"), ("agents", "action_log_prob"), ("agents", "logits")):
+            assert torch.equal(got[key], want[key]), (kind, key)
+    with set_exploration_type(ExplorationType.RANDOM), torch.no_grad():
+        drawn = sampler(td.clone())["agents", "action"]
+    assert len(drawn.unique()) > 1, "sampling draws more than the most likely action"
+    assert collection_policy(stochastic_actor(spec_env("continuous"), ModelConfig(hidden=32))).__class__ \
+        is not CategoricalSampler
 
 
 def test_image_kinds_get_a_cnn_and_vector_kinds_an_mlp():

@@ -9,9 +9,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from tensordict.nn import NormalParamExtractor, TensorDictModule, TensorDictSequential
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import NormalParamExtractor, TensorDictModule, TensorDictModuleBase, TensorDictSequential
 from torch import distributions as D
 from torchrl.data import Bounded, Categorical
+from torchrl.envs.utils import ExplorationType, exploration_type
 from torchrl.modules import EGreedyModule, ProbabilisticActor, QValueModule, TanhNormal
 
 from .encoders import Leaf
@@ -91,6 +94,46 @@ def stochastic_actor(env, cfg: ModelConfig) -> ProbabilisticActor:
                               spec=env.full_action_spec, distribution_class=TanhNormal,
                               distribution_kwargs={"low": spec.space.low[0], "high": spec.space.high[0]},
                               return_log_prob=True, log_prob_key=LOG_PROB)
+
+
+class CategoricalSampler(TensorDictModuleBase):
+    """The Categorical `stochastic_actor` as a collector calls it, in one forward: the same
+    network (its parameters, not a copy), logits -> action and its log-probability, written
+    to the same keys. Under `ExplorationType.RANDOM` (what collectors set) it draws the action
+    as `torch.distributions.Categorical` does, the same draw for the same RNG state; otherwise
+    the most likely action (the actor's default, deterministic). It skips the distribution
+    object and TensorDict bookkeeping that the loss needs and a step does not: a collection
+    step of 4 egos costs about half the actor's call."""
+
+    def __init__(self, actor: ProbabilisticActor):
+        super().__init__()
+        module = actor.module[0]
+        self.net = module.module
+        self.in_keys = list(module.in_keys)
+        self.out_keys = [(GROUP, "logits"), ACTION, LOG_PROB]
+
+    def forward(self, td: TensorDictBase) -> TensorDictBase:
+        logits = self.net(*(td.get(k) for k in self.in_keys))
+        log_p = logits - logits.logsumexp(-1, keepdim=True)  # as Categorical normalises them
+        if exploration_type() == ExplorationType.RANDOM:
+            n = logits.shape[-1]
+            probs = torch.softmax(logits, -1).reshape(-1, n)
+            action = torch.multinomial(probs, 1, True).reshape(logits.shape[:-1])
+        else:
+            action = logits.argmax(-1)
+        td.set(self.out_keys[0], logits)
+        td.set(ACTION, action)
+        td.set(LOG_PROB, log_p.gather(-1, action.unsqueeze(-1)).squeeze(-1))
+        return td
+
+
+def collection_policy(actor):
+    """What a collector should step the env with: `CategoricalSampler` for a Categorical
+    `stochastic_actor`, any other policy as it is."""
+    if (isinstance(actor, ProbabilisticActor) and actor.module[-1].distribution_class is D.Categorical
+            and isinstance(actor.module[0], TensorDictModule) and len(actor.module) == 2):
+        return CategoricalSampler(actor)
+    return actor
 
 
 def state_value_critic(env, cfg: ModelConfig) -> TensorDictModule:

@@ -11,7 +11,7 @@ import torch
 from omegaconf import DictConfig
 
 from ..losses import ComposedLoss, ppo_loss, terms_from_config
-from ..models import state_value_critic, stochastic_actor
+from ..models import collection_policy, state_value_critic, stochastic_actor
 from ..collectors import make_collector
 from . import common
 from .updates import Optimisers
@@ -44,7 +44,7 @@ def main(cfg: DictConfig) -> dict:
                 "networks": {"actor": actor.state_dict()}}
 
     # 3. on-policy collection with the current actor
-    collector = make_collector(cfg, common.worker_envs(cfg), actor, counters)
+    collector = make_collector(cfg, common.worker_envs(cfg), collection_policy(actor), counters)
     run = common.start_run(cfg, counters.frames)
     metrics = {}
     try:

@@ -10,7 +10,7 @@ import sys
 from omegaconf import DictConfig
 
 from ..losses import ComposedLoss, LossNetwork, sac_loss, target_updater, terms_from_config
-from ..models import q_network, stochastic_actor
+from ..models import collection_policy, q_network, stochastic_actor
 from ..models.policies import action_spec
 from ..collectors import make_collector
 from . import common
@@ -55,7 +55,8 @@ def main(cfg: DictConfig) -> dict:
                 "networks": {"actor": actor.state_dict()}}
 
     # 3. collection: random actions for the warm-up, then the stochastic actor
-    collector = make_collector(cfg, common.worker_envs(cfg), actor, counters, init_random_frames=a.warmup_frames)
+    collector = make_collector(cfg, common.worker_envs(cfg), collection_policy(actor), counters,
+                               init_random_frames=a.warmup_frames)
     run = common.start_run(cfg, counters.frames)
     metrics = {}
     try:
