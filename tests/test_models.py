@@ -412,3 +412,28 @@ def test_batched_linear_gradients():
     x, w, b = (torch.randn(*s, dtype=torch.float64, requires_grad=True) for s in ((3, 5, 4), (3, 2, 4), (3, 2)))
     assert torch.autograd.gradcheck(_BatchedLinear.apply, (x, w, b))
     assert torch.autograd.gradcheck(_BatchedLinear.apply, (x, w, None))
+
+
+def test_an_old_per_ego_optimiser_state_is_refused_with_the_reason(old_layout):
+    """Resuming from a checkpoint of per-ego networks saved before they were stacked: the
+    networks convert (test above), the Adam state does not, and loading it says so instead of
+    torch's size mismatch."""
+    from marl_drive.losses import ppo_loss
+    from marl_drive.train.updates import Optimisers
+
+    env = spec_env()
+    cfg = ModelConfig(share_params=False, **{k: v for k, v in SMALL.items() if k != "cnn_channels"})
+
+    def optimisers():
+        loss = ppo_loss(stochastic_actor(env, cfg), state_value_critic(env, cfg))
+        opt = Optimisers.for_loss(loss, {}, lr=1e-3, max_grad_norm=1.0)
+        total = sum(p.sum() for p in loss.parameters())
+        opt.step(total)  # one step, so that Adam has moments to save
+        return opt
+
+    with old_layout():
+        old = optimisers().state_dict()
+    new = optimisers()
+    new.load_state_dict(new.state_dict())  # the same layout loads
+    with pytest.raises(ValueError, match="before per-ego networks were stacked"):
+        new.load_state_dict(old)

@@ -75,6 +75,7 @@ class Optimisers:
                 raise ValueError(f"the checkpoint's optimisers are for the parts {sorted(state['parts'])}, this "
                                  f"run has {sorted(self.optims)}: resume with the same algorithm and loss terms")
             for name, opt in self.optims.items():
+                _check_layout(name, state["parts"][name], self.groups[name])
                 opt.load_state_dict(state["parts"][name])
             return
         # one optimiser over every parameter (`order`): each parameter's state goes to its part
@@ -88,6 +89,24 @@ class Optimisers:
             group = {**state["param_groups"][0], "params": list(range(len(old_ids)))}
             opt.load_state_dict({"state": {i: old[j] for i, j in enumerate(old_ids) if j in old},
                                  "param_groups": [group]})
+
+
+LAYOUT_HINT = ("resume with the same algorithm, model and loss terms. A checkpoint from before per-ego networks were "
+               "stacked into one (model.share_params=false) has one optimiser entry per ego's layer: its networks "
+               "load for evaluation and the zoo, but its optimiser state does not convert; train a new run")
+
+
+def _check_layout(name: str, saved: dict, params: list[nn.Parameter]) -> None:
+    """The saved Adam state of part `name` fits these parameters, or a ValueError that says why not."""
+    ids = [i for g in saved["param_groups"] for i in g["params"]]
+    if len(ids) != len(params):
+        raise ValueError(f"the checkpoint's {name!r} optimiser holds {len(ids)} parameters, this run's "
+                         f"{len(params)}: {LAYOUT_HINT}")
+    for i, p in zip(ids, params):
+        moment = saved["state"].get(i, {}).get("exp_avg")
+        if moment is not None and moment.shape != p.shape:
+            raise ValueError(f"the checkpoint's {name!r} optimiser has a parameter of shape {tuple(moment.shape)} "
+                             f"where this run's is {tuple(p.shape)}: {LAYOUT_HINT}")
 
 
 def replay_updates(loss, optimisers: Optimisers, buffer, target, n: int, counters):
