@@ -7,7 +7,8 @@ Each cell (N egos x shared / per-ego parameters x seed) runs in its own subproce
 SUMO per process; a crash loses only that cell) and writes study/<name>/cells/<cell>.json:
 env agent-steps/s (random actions, no learning), training frames/s, peak RSS, wall time,
 the training episode metrics per iteration (the learning curve) and an evaluation of the
-final checkpoint. A cell whose JSON exists is done: a rerun skips it (resume). At the end
+final checkpoint. A cell whose JSON exists is done: a rerun skips it (resume); a cell without
+one (failed, timed out, interrupted) starts again from an empty run folder. At the end
 study/<name>/report.md gathers the cells into tables and PNG plots, with results.csv.
 """
 from __future__ import annotations
@@ -16,6 +17,7 @@ import csv
 import json
 import os
 import resource
+import shutil
 import subprocess
 import sys
 import time
@@ -40,7 +42,9 @@ class ScalingConfig:
     frames: int = 20_000  # training frames (env steps) per cell
     env_steps: int = 300  # env steps of the random-action throughput measurement
     eval_episodes: int = 3  # deterministic episodes per evaluated checkpoint
-    eval_points: int = 3  # checkpoints evaluated per cell, spread over the frame budget (the last included)
+    # checkpoints evaluated per cell at most, evenly spread over the training iterations (the
+    # last included); fewer when the iterations do not split into that many equal parts
+    eval_points: int = 3
     root: str = "study"  # where study folders go
     train_args: list = field(default_factory=list)  # more training overrides, e.g. ["model=small"]
     timeout_s: float = 0.0  # per cell; 0 = none
@@ -61,6 +65,8 @@ def parse(argv) -> ScalingConfig:
         raise ConfigError(f"n_agents={out.n_agents}: give a non-empty list of positive counts")
     if not out.seeds or not out.share_params or out.frames < 1:
         raise ConfigError("seeds and share_params must be non-empty lists and frames at least 1")
+    if out.eval_points < 1 or out.eval_episodes < 1:
+        raise ConfigError(f"eval_points={out.eval_points}, eval_episodes={out.eval_episodes}: both must be at least 1")
     return out
 
 
@@ -73,10 +79,24 @@ def cells(cfg: ScalingConfig) -> list[dict]:
             for n in cfg.n_agents for s in cfg.share_params for seed in cfg.seeds]
 
 
+def checkpoint_every(iterations: int, eval_points: int) -> int:
+    """Iterations between the checkpoints a cell evaluates: they fall at every multiple of it
+    and at the last iteration, at most `eval_points` of them (ceil(iterations / every) <=
+    eval_points), and as many as equal spacing allows."""
+    return -(-iterations // eval_points)
+
+
+def eval_seed(cfg: ScalingConfig, seed: int) -> int:
+    """The first evaluation episode's seed of the cells trained with `seed`: each training
+    seed evaluates on `eval_episodes` episodes of its own (no two seeds share one), far
+    from the training seeds."""
+    return 10_000 + seed * cfg.eval_episodes
+
+
 def training_overrides(cfg: ScalingConfig, cell: dict, run_dir: Path) -> list[str]:
     fpb = max(16, min(1000, cfg.frames // 4))  # a few iterations even on tiny budgets
     iterations = -(-cfg.frames // fpb)
-    every = max(1, iterations // max(1, cfg.eval_points))
+    every = checkpoint_every(iterations, cfg.eval_points)
     return [f"algo={cfg.algo}", f"scenario={cfg.scenario}", f"env.n_agents={cell['n_agents']}",
             f"model.share_params={str(cell['share_params']).lower()}", f"seed={cell['seed']}",
             f"collector.total_frames={cfg.frames}", f"collector.frames_per_batch={fpb}",
@@ -127,7 +147,7 @@ def run_cell(spec: dict) -> dict:
         for path in sorted((run_dir / "checkpoints").glob("iter_*.pt")):
             state = common.load_checkpoint(path)
             episodes, _ = common.run_episodes(env, common.eval_policy(state, env), spec["eval_episodes"],
-                                              seed=int(cfg.seed) + 10_000)
+                                              seed=spec["eval_seed"])
             summary = common.summarise(episodes)
             eval_curve.append({"frames": state["counters"]["frames"], **summary["overall"]})
     finally:
@@ -140,7 +160,8 @@ def run_cell(spec: dict) -> dict:
             "us_per_agent_step_train": 1e6 * train_wall / max(frames * n, 1),
             "us_per_agent_step_env": 1e6 / env_sps, "peak_rss_mb": rss, "wall_s": time.perf_counter() - t0,
             "train_wall_s": train_wall, "curve": read_curve(run_dir), "eval_curve": eval_curve,
-            "eval": {"episodes": summary["episodes"], **summary["overall"], "ci95": summary["ci95"]},
+            "eval": {"episodes": summary["episodes"], "seeds": [spec["eval_seed"] + k for k in range(spec["eval_episodes"])],
+                     **summary["overall"], "ci95": summary["ci95"]},
             "torch_threads": torch.get_num_threads(), "numpy": np.__version__}
 
 
@@ -194,8 +215,11 @@ def sweep(cfg: ScalingConfig, log=print) -> dict:
         eta = f", ETA {sum(spent) / len(spent) * remaining / 60:.1f} min" if spent else ""
         log(f"[{k}/{len(todo)}] {cell['name']}: training {cfg.frames} frames of {cfg.algo} on {cfg.scenario}{eta}")
         run_dir = root / "runs" / cell["name"]
+        if run_dir.exists():  # what a failed or interrupted attempt left: the cell starts clean
+            shutil.rmtree(run_dir)
         spec = {**cell, "run_dir": str(run_dir), "out": str(out), "env_steps": cfg.env_steps,
-                "eval_episodes": cfg.eval_episodes, "overrides": training_overrides(cfg, cell, run_dir)}
+                "eval_episodes": cfg.eval_episodes, "eval_seed": eval_seed(cfg, cell["seed"]),
+                "overrides": training_overrides(cfg, cell, run_dir)}
         spec_path = root / "cells" / f"{cell['name']}.spec.json"
         spec_path.write_text(json.dumps(spec, indent=2))
         start = time.perf_counter()
@@ -208,6 +232,7 @@ def sweep(cfg: ScalingConfig, log=print) -> dict:
         spent.append(time.perf_counter() - start)
         if code == 0 and out.is_file():
             ran.append(cell["name"])
+            (root / "cells" / f"{cell['name']}.error.txt").unlink(missing_ok=True)
             r = json.loads(out.read_text())
             log(f"    {r['train_frames']} frames in {r['train_wall_s']:.1f} s ({r['train_frames_per_s']:.0f} frames/s), "
                 f"env {r['env_agent_steps_per_s']:.0f} agent-steps/s, eval success {r['eval']['success']:.2f}")
@@ -247,6 +272,14 @@ def _group(results: list[dict]) -> dict:
             stats[name] = (float(values.mean()), float(values.std(ddof=1)) if len(values) > 1 else 0.0)
         table[key] = {"seeds": len(rows), **stats}
     return table
+
+
+def _points(results: list[dict]) -> str:
+    """How many checkpoints the cells evaluated: "3", or "2 to 3" where cells differ."""
+    counts = sorted({len(r.get("eval_curve", [])) for r in results})
+    if not counts:
+        return "0"
+    return str(counts[0]) if len(counts) == 1 else f"{counts[0]} to {counts[-1]}"
 
 
 def write_report(cfg: ScalingConfig, root: Path) -> Path:
@@ -339,7 +372,7 @@ def write_report(cfg: ScalingConfig, root: Path) -> Path:
              f"{cfg.algo} on `{cfg.scenario}`, {cfg.frames} training frames per cell, seeds {list(cfg.seeds)}; "
              f"{len(results)} of {len(cells(cfg))} cells done. Values: mean ± std over seeds. Final evaluation: "
              f"{cfg.eval_episodes} deterministic episodes of the last checkpoint (`eval_curves.png`: of each "
-             f"of {cfg.eval_points} checkpoints).", "",
+             f"of {_points(results)} checkpoints per cell), on evaluation seeds of each training seed's own.", "",
              "| N | params | seeds | env agent-steps/s | train frames/s | µs/agent-step | peak RSS MB | wall s "
              "| success | collision | off-road | return |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|"]
