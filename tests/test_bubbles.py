@@ -243,26 +243,89 @@ def test_social_vehicles_reaching_their_goal_leave_and_are_counted_apart(make):
     assert stats["driven"] == 0
 
 
-def test_a_sumo_bubble_leaves_the_egos_experience_unchanged(make):
-    """Egos' observations, rewards and infos are those of the same run without the bubble
-    when its agent (sumo-v0) leaves the vehicles to SUMO."""
-    def run(**kw):
-        env = make("loop", n_agents=2, seed=3, **kw)
-        obs, _ = env.reset(seed=3)
-        out = [obs]
-        for _ in range(60):
-            step = env.step({a: 0 for a in env.agents})
-            out.append(step)
-        return out, env.social_stats()
+CENTRE_BUBBLE = {"zone": {"circle": [0.0, 0.0, 40.0]}, "airlock": 15.0, "agent": "sumo-v0", "capacity": 20}
 
-    plain, _ = run()
-    bubbled, stats = run(bubbles=[{**BUBBLE, "agent": "sumo-v0"}])
+
+@pytest.mark.parametrize("scenario, settings, seed, steps", [
+    ("loop", dict(n_agents=2, bubbles=[{**BUBBLE, "agent": "sumo-v0"}]), 3, 60),
+    # egos without safety checks crash into traffic, and vehicles the bubble holds are hit
+    ("intersection", dict(n_agents=4, safety="off", bubbles=[CENTRE_BUBBLE]), 0, 60),
+    ("roundabout", dict(n_agents=4, safety="off", bubbles=[CENTRE_BUBBLE]), 2, 150),
+])
+def test_a_sumo_bubble_is_a_control_run(make, scenario, settings, seed, steps):
+    """With sumo-v0 a bubble changes nothing: every vehicle is where it is in the same run
+    without the bubble, step by step, and the egos' observations, rewards and infos are the
+    same, also where vehicles the bubble holds collide (SUMO keeps them, as it keeps
+    vehicles outside the bubble)."""
+    def run(**kw):
+        env = make(scenario, seed=seed, **kw)
+        obs, _ = env.reset(seed=seed)
+        out, traffic, crashed = [obs], [], set()
+        for _ in range(steps):
+            if not env.agents:
+                break
+            out.append(env.step({a: 0 for a in env.agents}))
+            traffic.append({v: libsumo.vehicle.getPosition(v) for v in libsumo.vehicle.getIDList()})
+            crashed |= {v for v, e in env.social_stats().get("events", {}).items() if "collision" in e}
+        return out, traffic, env.social_stats(), crashed
+
+    plain, plain_traffic, _, _ = run(**{k: v for k, v in settings.items() if k != "bubbles"})
+    bubbled, traffic, stats, crashed = run(**settings)
     assert stats["captured"] >= 1
+    if scenario != "loop":
+        assert stats["collision"] >= 1 and crashed, "no vehicle the bubble held collided: the test proves little"
+    assert len(plain_traffic) == len(traffic)
+    for k, (a, b) in enumerate(zip(plain_traffic, traffic)):
+        assert a == b, f"step {k + 1}: traffic differs; only without the bubble: {sorted(set(a) - set(b))}"
     assert_obs_equal(plain[0]["ego_0"], bubbled[0]["ego_0"])
     for a, b in zip(plain[1:], bubbled[1:]):
         for agent in a[0]:
             assert_obs_equal(a[0][agent], b[0][agent], agent)
         assert a[1:] == b[1:]
+
+
+@pytest.mark.parametrize("scenario, zone", [("loop", {"circle": [*CENTRE, 20.0]}),
+                                            ("intersection", {"circle": [0.0, 0.0, 20.0]})])
+def test_a_slot_refilled_as_its_vehicle_vanishes_starts_without_its_events(make, scenario, zone):
+    """A held vehicle vanishes (removed from SUMO) while another waits in the airlock of a
+    full bubble: in the same update its slot takes the waiting vehicle, which is reported,
+    and observed, without the lost vehicle's events."""
+    @zoo.register("recording-v0", actions="lane", observations=("ego", "events"))
+    class Recording(zoo.ZooAgent):
+        seen = []
+
+        def act(self, obs):
+            Recording.seen.append(np.array(obs["events"]))
+            return np.full(zoo.batch_size(obs), SLOW_DOWN, np.int64)
+
+    airlock = 40.0
+    env = make(scenario, seed=0, density=30.0, episode_steps=1000,
+               bubbles=[{"zone": zone, "airlock": airlock, "agent": "recording-v0", "capacity": 1}])
+    env.reset(seed=0)
+    fleet, centre, radius = env.core.social, zone["circle"][:2], zone["circle"][2]
+
+    def centre_distance(vid):
+        x, y = libsumo.vehicle.getPosition(vid)
+        return float(np.hypot(x - centre[0], y - centre[1]))
+
+    for _ in range(400):
+        env.step({a: 0 for a in env.agents})
+        held = fleet.ids[0]
+        waiting = [v for v in libsumo.vehicle.getIDList() if v != held and not v.startswith("ego_")
+                   and radius + 8.0 < centre_distance(v) < radius + airlock - 8.0]
+        if held is not None and fleet.state[0] == 2 and waiting:
+            break
+    else:
+        pytest.fail("never a driven vehicle with another waiting in the airlock")
+    libsumo.vehicle.remove(held)
+    Recording.seen.clear()
+    env.step({a: 0 for a in env.agents})
+    stats = env.social_stats()
+    assert stats["lost"] == 1 and stats["events"][held] == ["lost"]
+    new = fleet.ids[0]
+    assert new is not None and new != held and stats["vehicles"] == {new: "observed"}
+    assert new not in stats["events"], stats["events"]
+    assert len(Recording.seen) == 1 and not Recording.seen[0].any(), Recording.seen
 
 
 def test_parallel_api_with_bubbles_and_social_agents(make):

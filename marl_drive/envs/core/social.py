@@ -29,7 +29,7 @@ from . import observations as obs_lib
 from . import social_outcomes as outcomes
 from .actions import SUMO_DRIVER_MODES, check_box_actions, check_lane_actions, make_controller
 from .bubbles import Bubbles
-from .events import EVENTS
+from .events import EVENTS, REACHED_GOAL
 from .observations import EgoState, needs_raster
 from .sim import SimulationError, TraCIException, VehicleTable
 from .social_capture import DRIVEN, FREE, OBSERVED, BubbleTransitions
@@ -183,7 +183,7 @@ class SocialFleet(BubbleTransitions):
         if report is not None:
             self._sumo_outcomes(report, rows, ev, gone)
         if len(self.bubbles):
-            self._bubbles(table, rows)
+            self._bubbles(table, rows, ev)
         live = np.flatnonzero((self.state != FREE) & (rows >= 0))
         self._read(table, rows, live, ev)
         self._outcomes(table, live, ev, gone)
@@ -215,13 +215,20 @@ class SocialFleet(BubbleTransitions):
             rows[s] = -1
 
     def _outcomes(self, table: VehicleTable, live: np.ndarray, ev: np.ndarray, gone: dict) -> None:
-        """Driven vehicles that crashed, left the road or reached their goal leave SUMO."""
+        """Driven vehicles that crashed, left the road or reached their goal leave SUMO; those
+        SUMO drives (sumo-v0) are treated as outside a bubble: after a crash SUMO keeps them
+        (`--collision.action warn`), so they only leave their slots."""
         driven = live[self.state[live] == DRIVEN]
         own = driven[~self.sumo_driven[driven]] if self.dynamic else None
         ended = outcomes.own_outcomes(driven, own, self.has_goal, self.ego, table, self.core.raster, ev, self.stats)
         self.last_events = {**gone, **outcomes.events_by_vehicle(self.ids, ev)}
         for s in np.flatnonzero(ended).tolist():
-            self.sim.remove(self.ids[s])
+            if self.sumo_driven[s] and not ev[s, REACHED_GOAL]:
+                self._hand_back(s)  # nothing to restore: SUMO drove it all along
+                if self.owner[s] >= 0:
+                    self.cooldown[self.ids[s]] = int(self.owner[s])
+            else:
+                self.sim.remove(self.ids[s])
             self._free(s)
 
     # -- state, observations, actions ------------------------------------------------

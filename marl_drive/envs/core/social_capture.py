@@ -28,7 +28,9 @@ class BubbleTransitions:
         self.ids[s] = None
         self.saved_route[s] = None
 
-    def _bubbles(self, table: VehicleTable, rows: np.ndarray) -> None:
+    def _bubbles(self, table: VehicleTable, rows: np.ndarray, ev: np.ndarray) -> None:
+        """Bubble entries and exits of this update (`ev`: its (n, len(EVENTS)) event rows,
+        cleared for slots refilled here: a vehicle that left this update had them set)."""
         core = self.core
         inner, outer = self.bubbles.test(table, core.ego, core.alive)
         # vehicles held: drive the ones that entered, hand back the ones that left
@@ -61,8 +63,10 @@ class BubbleTransitions:
             room = np.flatnonzero(self.state[lo:hi] == FREE) + lo
             cand = np.flatnonzero(entering[b] & free_row)[: room.size]
             if cand.size:
-                self._capture(room[: cand.size], cand, table)
-                rows[room[: cand.size]] = cand
+                slots = room[: cand.size]
+                self._capture(slots, cand, table)
+                ev[slots] = False  # the events of the vehicle that left the slot stay with it
+                rows[slots] = cand
                 free_row[cand] = False
 
     def _capture(self, slots: np.ndarray, table_rows: np.ndarray, table: VehicleTable) -> None:
