@@ -64,7 +64,7 @@ def test_a_vehicle_is_observed_driven_and_handed_back_on_its_route(make, action)
     env = make("loop", seed=0, action=action, bubbles=[BUBBLE])
     policy = keep_lane(env)
     obs, _ = env.reset(seed=0)
-    own = (0, 0) if action == "continuous" else SAFETY_MODES["relaxed"]
+    own = (0, 0) if action == "continuous" else SAFETY_MODES["on"]
     trace, route = [], None
     target = None
     for step in range(600):
@@ -203,7 +203,7 @@ def test_social_agents_placed_from_the_start(make, action):
     social = ["social_0", "social_1", "social_2"]
     assert env.social_stats()["vehicles"] == {v: "driven" for v in social}
     start = {v: libsumo.vehicle.getDistance(v) for v in social}
-    own = (0, 0) if action == "continuous" else SAFETY_MODES["relaxed"]
+    own = (0, 0) if action == "continuous" else SAFETY_MODES["on"]
     assert all((libsumo.vehicle.getSpeedMode(v), libsumo.vehicle.getLaneChangeMode(v)) == own for v in social)
     policy = keep_lane(env)
     for _ in range(200):
@@ -282,6 +282,29 @@ def test_a_sumo_bubble_is_a_control_run(make, scenario, settings, seed, steps):
         for agent in a[0]:
             assert_obs_equal(a[0][agent], b[0][agent], agent)
         assert a[1:] == b[1:]
+
+
+def test_captured_vehicles_keep_to_red_lights_and_right_of_way_unless_told_otherwise(make):
+    """At the signalised crossing, vehicles a keep_lane-v0 bubble drives (lane actions) take
+    SUMO's safety checks by default (social_safety="on"), whatever the egos' safety: none
+    crashes; with the egos' relaxed modes they run red lights and crash."""
+    def collisions(**kw):
+        env = make("intersection", seed=0, safety="relaxed", episode_steps=300, bubbles=[
+            {"zone": {"circle": [0.0, 0.0, 40.0]}, "airlock": 15.0, "agent": "keep_lane-v0", "capacity": 20}], **kw)
+        env.reset(seed=0)
+        captured = crashed = 0
+        for _ in range(2):  # two episodes (the ego's ends at its goal)
+            while env.agents:
+                env.step({a: 0 for a in env.agents})
+            stats = env.social_stats()
+            captured, crashed = captured + stats["captured"], crashed + stats["collision"]
+            env.reset()
+        return captured, crashed
+
+    captured, crashed = collisions()
+    assert captured >= 20 and crashed == 0
+    captured, crashed = collisions(social_safety="relaxed")
+    assert captured >= 20 and crashed >= 1
 
 
 @pytest.mark.parametrize("scenario, zone", [("loop", {"circle": [*CENTRE, 20.0]}),
@@ -363,6 +386,7 @@ def test_bad_zoo_names_are_named_before_sumo_starts(settings, message):
     ({"bubbles": [{**BUBBLE, "size": 3}]}, r"bubbles\[0\]: unknown key\(s\) \['size'\]"),
     ({"bubbles": {"zone": {"circle": [0, 0, 1]}}}, "bubbles=.*must be a list"),
     ({"social_agents": [{"agent": "keep_lane-v0", "count": 0}]}, "count=0"),
+    ({"social_safety": "strict"}, r"social_safety='strict' is not known; choose one of \['on', 'relaxed', 'off'\]"),
 ])
 def test_bad_settings_give_clear_errors(settings, message):
     with pytest.raises(ValueError, match=message):

@@ -228,6 +228,28 @@ def test_keep_lane_drives_around_the_loop_without_leaving_the_road(make, action)
         assert infos[a]["route_progress"] - start[a] > 200.0  # about 80 % of the speed limit for 30 s
 
 
+@pytest.mark.parametrize("action", ["continuous", "actuator_dynamic"])
+def test_keep_lane_follows_its_lane_through_every_turn_of_the_built_ins(make, action):
+    """Without traffic, keep_lane-v0 takes every movement of the crossing (right turns, the
+    tightest, included) and the roundabout and merge missions to their goals, on the road."""
+    from marl_drive.scenarios.builtin import ARMS, _exit_of
+
+    runs = [("intersection_unsignalised", {"missions": [{"route": [f"{arm}_in", f"{_exit_of(arm, move)}_out"],
+                                                        "start_lane": 0, "start_pos": 50.0, "goal_pos": 40.0}]})
+            for arm in ARMS for move in ("right", "left", "straight")]
+    runs += [("roundabout", {"n_agents": 4}), ("merge", {"n_agents": 2})]
+    for scenario, settings in runs:
+        env = make(scenario, seed=0, action=action, density=0.0, flow_rate=0.0, **settings)
+        agent = zoo.make("keep_lane-v0", env=env)
+        obs, _ = env.reset(seed=0)
+        ended = {}
+        while env.agents:
+            obs, _, terms, truncs, infos = env.step(dict(zip(sorted(obs), agent.act(batch_of(obs)))))
+            ended.update({a: {e for e, on in infos[a]["events"].items() if on} for a in infos
+                          if terms[a] or truncs[a]})
+        assert ended and all(e == {"reached_goal"} for e in ended.values()), (scenario, settings, ended)
+
+
 # ---------------------------------------------------------------------- policies.py adapter
 
 @pytest.mark.parametrize("action", ACTION_TYPES)

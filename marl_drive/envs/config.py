@@ -70,6 +70,9 @@ class EnvConfig:
     observations: tuple[str, ...] = DEFAULT_OBSERVATIONS
     seed: int | None = None
     safety: str = "relaxed"
+    # the safety level of social vehicles under lane actions (those of bubbles and social
+    # agents): "on", SUMO's checks, obeys traffic lights and right of way as the background does
+    social_safety: str = "on"
     speed_mode: int | None = None  # overrides the safety level's SUMO speed mode
     lane_change_mode: int | None = None  # overrides the safety level's lane-change mode
     lane_change_duration: float = 0.0  # seconds; 0 = instant lane changes
@@ -122,8 +125,10 @@ class EnvConfig:
         if bad or not self.observations:
             raise ValueError(f"observations={list(self.observations)!r}: unknown kind(s) {bad}; "
                              f"choose one or more of {list(OBSERVATION_KINDS)}")
-        if not isinstance(self.safety, str) or self.safety not in SAFETY_MODES:
-            raise ValueError(f"safety={self.safety!r} is not known; choose one of {list(SAFETY_MODES)}")
+        for name in ("safety", "social_safety"):
+            value = getattr(self, name)
+            if not isinstance(value, str) or value not in SAFETY_MODES:
+                raise ValueError(f"{name}={value!r} is not known; choose one of {list(SAFETY_MODES)}")
         for name, mode, high in (("speed_mode", self.speed_mode, MAX_SPEED_MODE),
                                  ("lane_change_mode", self.lane_change_mode, MAX_LANE_CHANGE_MODE)):
             if mode is not None:
@@ -206,6 +211,11 @@ class EnvConfig:
     def n_social(self) -> int:
         """Vehicles placed for social agents at the start of each episode."""
         return sum(s.count for s in self.social_agents)
+
+    @property
+    def social_modes(self) -> tuple[int, int]:
+        """SUMO speed and lane-change modes of the social vehicles a zoo agent drives (lane actions)."""
+        return SAFETY_MODES[self.social_safety]
 
     @property
     def sumo_modes(self) -> tuple[int, int]:

@@ -39,12 +39,16 @@ class RandomAgent(ZooAgent):
 
 @register("keep_lane-v0", actions=ACTION_TYPES, observations=_FOLLOW_OBS,
           description="lane: keep_lane; continuous / actuator_dynamic: pure pursuit on the current "
-                      "lane's waypoints at 80% of the lowest speed limit ahead")
+                      "lane's waypoints at 80% of the lowest speed limit ahead, slower before bends")
 class KeepLaneAgent(ZooAgent):
     lookahead_min = 4.0  # metres; the pursuit point is max(lookahead_min, lookahead_time * speed) ahead
     lookahead_time = 0.8  # seconds
     speed_fraction = 0.8  # of the lowest speed limit ahead
     gain = 0.5  # throttle / brake per m/s of speed error
+    # bends ahead: at most this lateral acceleration in them, reached braking at most this hard
+    # (a pursuit point far ahead cuts a tight turn: slower, it is nearer and the car keeps to the lane)
+    lateral_accel = 2.5  # m/s^2
+    bend_decel = 2.0  # m/s^2
 
     def act(self, obs: Mapping) -> np.ndarray:
         if self.action == "lane":
@@ -67,10 +71,10 @@ class KeepLaneAgent(ZooAgent):
         tx, ty = x[rows, pick], y[rows, pick]
         r2 = np.where(has_target, tx * tx + ty * ty, 1.0)
         steer = np.where(has_target, np.arctan(2.0 * self.interface.wheelbase * ty / r2), 0.0)  # pure pursuit
-        # slow down before slower lanes ahead
+        # slow down before slower lanes ahead, and before bends
         limit = np.minimum(ego[:, _E["speed_limit"]],
                            np.where(ahead, wp[..., _W["speed_limit"]], np.inf).min(axis=1))
-        gap = self.speed_fraction * limit - speed
+        gap = np.minimum(self.speed_fraction * limit, self._bend_speed(wp, waypoints["mask"][:, _CURRENT])) - speed
         out = np.empty((len(ego), 3), np.float32)
         out[:, 0] = np.clip(self.gain * gap, 0.0, 1.0)  # throttle
         out[:, 1] = np.clip(-self.gain * gap, 0.0, 1.0)  # brake
@@ -80,6 +84,20 @@ class KeepLaneAgent(ZooAgent):
         else:  # steering rate towards the pursuit angle within one step
             out[:, 2] = np.clip((steer - ego[:, _E["steering"]]) / i.dt, -i.max_steering_rate, i.max_steering_rate)
         return out
+
+
+    def _bend_speed(self, wp: np.ndarray, mask) -> np.ndarray:
+        """(k,) the highest speed now from which each vehicle can slow (at `bend_decel`) to
+        the speed of every bend among its waypoints (`lateral_accel` over their curvature)."""
+        valid = np.asarray(mask, bool)  # (k, L)
+        x, y, h = wp[..., _W["rel_x"]], wp[..., _W["rel_y"]], wp[..., _W["rel_heading"]]
+        turn = np.abs(np.angle(np.exp(1j * (h[:, 1:] - h[:, :-1]))))  # (k, L-1) heading change per segment
+        step = np.maximum(np.hypot(x[:, 1:] - x[:, :-1], y[:, 1:] - y[:, :-1]), 1e-3)
+        pair = valid[:, 1:] & valid[:, :-1]
+        curvature = np.where(pair, turn / step, 0.0)
+        bend = np.sqrt(self.lateral_accel / np.maximum(curvature, 1e-6))
+        ahead = np.maximum(np.hypot(x[:, :-1], y[:, :-1]) * np.sign(x[:, :-1]), 0.0)  # metres to the bend
+        return np.sqrt(bend ** 2 + 2.0 * self.bend_decel * ahead).min(axis=1, initial=np.inf)
 
 
 @register("sumo-v0", actions=ACTION_TYPES, observations=_FOLLOW_OBS,

@@ -89,7 +89,7 @@ class SocialFleet(BubbleTransitions):
         self.controller = make_controller(self.sim, self.ids, c, core.built, core.dt)
         self.pending = np.zeros((n, 3)) if self.dynamic else np.zeros(n, np.int64)
         self.controller.ids = self.ids  # the controller follows the slots' vehicles
-        self.own_modes = (0, 0) if self.dynamic else c.sumo_modes
+        self.own_modes = (0, 0) if self.dynamic else c.social_modes  # their own safety level, not the egos'
         self.last_events: dict[str, list[str]] = {}
         self.stats = outcomes.zero_stats()
 
