@@ -182,9 +182,60 @@ def test_dqn_replay_buffer_on_ray_and_a_killed_actor_is_replaced(tmp_path, clust
     assert counters.frames == budget and counters.worker_restarts >= 1
     state = common.load_checkpoint(result["run_dir"])
     assert state["counters"]["worker_restarts"] == counters.worker_restarts
-    assert len(state["buffer"]["_storage"]["_storage"]) > 0 or state["buffer"]  # the buffer came back from its actor
+    # the buffer came back from its actor: every delivered frame written to it (the batch the
+    # killed actor was collecting dropped), the newest buffer_size of them kept
+    buffer = state["buffer"]
+    assert buffer["_writer"]["_write_count"] == counters.frames == budget
+    assert buffer["_storage"]["_len"] == min(budget, cfg.algo.buffer_size)
     restarts = (Path(result["run_dir"]) / "csv" / "scalars" / "worker_restarts.csv").read_text().splitlines()
     assert float(restarts[-1].split(",")[1]) >= 1
+
+
+@pytest.fixture
+def own_zoo(tmp_path, monkeypatch):
+    """A zoo folder of the test's own ($MARL_DRIVE_ZOO); registrations made by a test are undone."""
+    from marl_drive import zoo
+    from marl_drive.zoo import registry
+
+    folder = tmp_path / "zoo"
+    monkeypatch.setenv("MARL_DRIVE_ZOO", str(folder))
+    zoo.names()
+    monkeypatch.setattr(registry, "_SPECS", dict(registry._SPECS))
+    return folder
+
+
+def test_frozen_zoo_agents_reach_the_actors(tmp_path, cluster, own_zoo):
+    from marl_drive.zoo.frozen import freeze
+
+    source = train_from_config(fast_config(tmp_path / "source", "ppo", "env.n_agents=2"))
+    freeze(source["run_dir"], "ppo_ray-v0")  # into $MARL_DRIVE_ZOO, which the actors are given
+    cfg = fast_config(tmp_path, "ppo", "env.n_agents=2", *on_ray(cluster),
+                      "env.overrides={social_agents: [{agent: ppo_ray-v0, count: 1}]}")
+    result = train_from_config(cfg)
+    assert result["counters"].frames == 32 and result["counters"].worker_restarts == 0
+    assert result["social_driven_per_step"] >= 1.0  # the actors' envs drove the frozen agent's vehicle
+
+
+def test_an_actor_that_cannot_build_its_env_is_a_configuration_error_at_once(tmp_path, cluster, own_zoo, capfd):
+    import numpy as np
+
+    from marl_drive import zoo
+
+    @zoo.register("learner_only-v0", actions="lane")  # known here, unknown in the actors' processes
+    class LearnerOnly(zoo.ZooAgent):
+        def act(self, obs):
+            return np.zeros(zoo.batch_size(obs), np.int64)
+
+    cfg = fast_config(tmp_path, "ppo", "env.n_agents=2", *on_ray(cluster),
+                      "env.overrides={social_agents: [{agent: learner_only-v0, count: 1}]}")
+    start = time.monotonic()
+    with pytest.raises(ConfigError, match=r"collection worker \(Ray actor\) could not build its env: ValueError: "
+                                          r"social_agents\[0\].agent: unknown zoo agent 'learner_only-v0'"):
+        train_from_config(cfg)
+    assert "worker restart" not in capfd.readouterr().err, "a configuration error was taken for a worker death"
+    assert time.monotonic() - start < 120
+    assert not ray.is_initialized()
+    assert actors_gone()
 
 
 def test_a_run_that_fails_before_collecting_leaves_ray(tmp_path, cluster):

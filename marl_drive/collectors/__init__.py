@@ -43,7 +43,10 @@ def make_collector(cfg: DictConfig, env_factory: Callable, policy, counters, ini
         offset = counters.iterations + RESTART_SEED_STRIDE * generation
         factories = [env_factory(w, seed_offset=offset) for w in range(c.workers)]
         if not collects_in_learner(cfg):  # the factories run in worker processes
-            factories = [functools.partial(seeding_worker, f, int(f.keywords["seed"])) for f in factories]
+            worker = seeding_worker
+            if c.backend == "ray":
+                from .ray import building_worker as worker
+            factories = [functools.partial(worker, f, int(f.keywords["seed"])) for f in factories]
         frames = max(frames, c.frames_per_batch)
         if c.backend == "ray":
             from .ray import ray_collector
@@ -55,8 +58,15 @@ def make_collector(cfg: DictConfig, env_factory: Callable, policy, counters, ini
     def on_restart(reason: str) -> None:
         counters.worker_restarts += 1
 
-    collector = SupervisedCollector(build, total_frames=remaining, random_frames=init_random_frames - counters.frames,
-                                    max_restarts=c.max_worker_restarts, on_restart=on_restart, backend=c.backend)
+    try:
+        collector = SupervisedCollector(build, total_frames=remaining, random_frames=init_random_frames - counters.frames,
+                                        max_restarts=c.max_worker_restarts, on_restart=on_restart, backend=c.backend)
+    except BaseException:
+        if uses_ray:  # no collector to shut down: leave the Ray instance joined above
+            from .ray import disconnect
+
+            disconnect()
+        raise
     if uses_ray:
         from .ray import disconnect
 

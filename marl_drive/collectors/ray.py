@@ -5,6 +5,7 @@ RayReplayBuffer). Ray is an optional dependency: `pip install "marl_drive[ray]"`
 from __future__ import annotations
 
 import functools
+import gc
 import os
 import sys
 
@@ -13,8 +14,9 @@ from omegaconf import DictConfig
 from ..errors import ConfigError
 
 INSTALL = 'pip install "marl_drive[ray]"  (or: pip install "ray>=2.40,<3")'
-# variables the actors need to see what this process sees (scenario cache, SUMO home)
-FORWARDED_ENV = ("MARL_DRIVE_CACHE", "SUMO_HOME")
+# variables the actors need to see what this process sees (scenario cache, SUMO home, the
+# zoo folder of frozen agents); the files they name must be there on every node
+FORWARDED_ENV = ("MARL_DRIVE_CACHE", "MARL_DRIVE_ZOO", "SUMO_HOME")
 
 
 def require_ray(why: str) -> None:
@@ -78,15 +80,31 @@ def ray_collector(cfg: DictConfig, factories: list, policy, *, frames: int, rand
         options["collector_kwargs"]["create_env_kwargs"] = [{"sub_env": i} for i in range(r.envs_per_worker)]
     if check_room:
         wait_for_room(cfg)
-    collector = Collector(factories, policy, backend="ray", num_collectors=c.workers, sync=True,
-                          backend_options=options, frames_per_batch=c.frames_per_batch, total_frames=frames,
-                          init_random_frames=random_frames)
+    problem = None
+    try:
+        collector = Collector(factories, policy, backend="ray", num_collectors=c.workers, sync=True,
+                              backend_options=options, frames_per_batch=c.frames_per_batch, total_frames=frames,
+                              init_random_frames=random_frames)
+    except worker_errors() as exc:  # RayCollector asks its actors about their envs as it starts them
+        problem = start_error(exc)
+        if problem is None:
+            raise
+    if problem is not None:
+        # raised here, not in the `except`: the Ray error's traceback holds the half-built
+        # RayCollector, whose __del__ stops its actors; it must go now, while Ray is joined
+        # (later, its `ray.kill` would start a Ray instance of its own)
+        gc.collect()
+        raise ConfigError(problem)
     try:
         # connects the scheme (RayCollector warns when it iterates before the first update)
         # and sends the learner's weights, those the actors were just built with
         collector.update_policy_weights_()
-    except worker_errors():
-        pass  # an actor is gone already: its first batch raises the same, and the supervisor replaces it
+    except worker_errors() as exc:
+        problem = start_error(exc)
+        if problem is not None:  # an actor could not build its env or policy: the same in every one
+            collector.shutdown()
+            raise ConfigError(problem) from None
+        # an actor is gone already: its first batch raises the same, and the supervisor replaces it
     except BaseException:
         collector.shutdown()
         raise
@@ -257,6 +275,42 @@ def worker_errors() -> tuple[type[BaseException], ...]:
     from ray.exceptions import ActorUnavailableError, RayActorError, WorkerCrashedError
 
     return RayActorError, ActorUnavailableError, WorkerCrashedError
+
+
+class WorkerEnvError(RuntimeError):
+    """A collection actor could not build its env (raised in the actor, by `building_worker`)."""
+
+
+def building_worker(factory, seed: int, sub_env: int = 0):
+    """In a collection actor: `seeding_worker`, with an error building the env marked as such.
+    A failing actor constructor does not reach the learner as Ray's "creation task" error
+    (Ray's error handling meets the half-built TorchRL collector and the worker process exits
+    as if it had crashed); the mark, in the traceback Ray passes on, tells the two apart."""
+    from .local import seeding_worker
+
+    try:
+        return seeding_worker(factory, seed, sub_env)
+    except Exception as exc:
+        raise WorkerEnvError(f"{type(exc).__name__}: {exc}") from exc
+
+
+def start_error(exc: BaseException) -> str | None:
+    """What went wrong, where `exc` (a Ray actor error) says a collection actor could not build
+    its env (an unknown zoo agent, a scenario file missing on that node, bad settings): a
+    configuration error, which a new actor would only repeat. None for an actor that died
+    (its process killed, its node lost)."""
+    from ray.exceptions import RayActorError
+
+    if not isinstance(exc, RayActorError):
+        return None
+    mark = f"{WorkerEnvError.__name__}: "
+    text = str(exc)
+    lines = [x.split(mark, 1)[1].strip() for x in text.splitlines() if mark in x]
+    if not lines:
+        return None
+    return (f"a collection worker (Ray actor) could not build its env: {lines[0]}. Frozen zoo agents and "
+            "scenario files must be on every node, at the path this process uses (docs/cluster.md). "
+            "The actor's error:\n" + text)
 
 
 def replay_buffer(size: int, batch_size: int, num_cpus: float):

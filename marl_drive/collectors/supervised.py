@@ -16,7 +16,10 @@ import sys
 import time
 from typing import Callable
 
+from ..errors import ConfigError
 from .internals import dead_worker_processes, kill_worker_processes, shutdown_now
+
+MAX_FAILURES_IN_A_ROW = 3  # rebuilt collectors that die before delivering a batch, before the run gives up
 
 
 class WorkerFault(RuntimeError):
@@ -59,6 +62,7 @@ class SupervisedCollector:
             except StopIteration:
                 return
             except Exception as exc:  # a worker's death surfaces as RuntimeError, ValueError, OSError ...
+                self._raise_if_misconfigured(exc)
                 self._pending_fault = self._fault() or (f"{type(exc).__name__}: {(str(exc).splitlines() or [''])[0]}"
                                                         if self._is_worker_death(exc) else None)
                 if self._pending_fault is None:
@@ -78,6 +82,7 @@ class SupervisedCollector:
         try:
             self.collector.update_policy_weights_()
         except Exception as exc:
+            self._raise_if_misconfigured(exc)
             self._pending_fault = self._fault() or (f"{type(exc).__name__} while sending weights"
                                                     if self._is_worker_death(exc) else None)
             if self._pending_fault is None:
@@ -104,6 +109,17 @@ class SupervisedCollector:
             return isinstance(exc, self._ray_errors)
         return False  # local: dead worker processes are found by asking them (`_fault`)
 
+    def _raise_if_misconfigured(self, exc: BaseException) -> None:
+        """A worker that raised while it was being built (its env, its policy) is not a worker
+        death: a new one would fail the same way. Its error is the run's, at once."""
+        if self.backend == "ray":
+            from .ray import start_error
+
+            problem = start_error(exc)
+            if problem is not None:
+                self._shutdown_collector(hard=True)
+                raise ConfigError(problem) from None
+
     def _worker_errors(self) -> tuple[type[BaseException], ...]:
         if self.backend == "ray":
             from .ray import worker_errors
@@ -124,9 +140,14 @@ class SupervisedCollector:
     def _restart(self, reason: str, failures_in_a_row: int) -> None:
         self._shutdown_collector(hard=True)
         self.restarts += 1
-        if self.restarts > self.max_restarts or failures_in_a_row > 3:
-            raise WorkerFault(f"collection workers died {self.restarts} times (last: {reason}); "
+        if self.restarts > self.max_restarts:
+            raise WorkerFault(f"collection workers died {self.restarts} times (last: {reason}), more than "
                               f"collector.max_worker_restarts={self.max_restarts}. See the workers' errors above")
+        if failures_in_a_row > MAX_FAILURES_IN_A_ROW:
+            raise WorkerFault(f"collection workers died {failures_in_a_row} times in a row without delivering a "
+                              f"batch (last: {reason}); a run gives up after {MAX_FAILURES_IN_A_ROW} replacements "
+                              f"that die before their first batch, whatever collector.max_worker_restarts="
+                              f"{self.max_restarts}. See the workers' errors above")
         t0 = time.perf_counter()
         self._pending_fault = None
         self.collector = self._new_collector()
