@@ -380,8 +380,34 @@ def test_zoo_add_errors_and_a_frozen_agent_in_marl_drive_run(trained, zoo_folder
 
 
 def test_a_frozen_agent_drives_bubble_vehicles_with_its_own_actions(trained, zoo_folder, make):
-    """Vehicles a bubble takes over get exactly the frozen network's actions on their
-    observations (which the test above ties to the training policy), in one call per step."""
+    """Vehicles a bubble takes over get exactly the training policy's actions on their
+    observations (the checkpoint's deterministic policy, as `marl-drive eval` builds it), in
+    one call per step."""
+    from omegaconf import OmegaConf
+    from tensordict import TensorDict
+    from tensordict.nn import set_interaction_type
+    from torchrl.envs.utils import ExplorationType
+
+    from marl_drive.train import common
+
+    state = common.load_checkpoint(trained("ppo"))
+    spec_env = common.spec_env(OmegaConf.create(state["config"]))  # never reset: no SUMO of its own
+    source = common.eval_policy(state, spec_env)
+    n = spec_env.n_agents
+
+    def source_actions(obs: dict) -> np.ndarray:
+        """The training policy's action for each vehicle's observation, put in every ego slot."""
+        def slots(x, i):
+            return {k: slots(v, i) for k, v in x.items()} if isinstance(x, dict) else \
+                torch.from_numpy(np.repeat(np.asarray(x)[i:i + 1], n, axis=0))
+        out = []
+        for i in range(zoo.batch_size(obs)):
+            td = spec_env.fake_tensordict().exclude("next")
+            td.set(("agents", "observation"), TensorDict(slots(obs, i), batch_size=[n]))
+            with torch.no_grad(), set_interaction_type(ExplorationType.DETERMINISTIC):
+                out.append(int(source(td).get(("agents", "action"))[0]))
+        return np.array(out)
+
     assert zoo_main(["add", trained("ppo"), "ppo_bubble-v0"]) == 0
     bubble = {"zone": {"circle": [100.0, -3.0, 30.0]}, "airlock": 10.0, "agent": "ppo_bubble-v0", "capacity": 6}
     env = make("merge", seed=0, bubbles=[bubble])
@@ -390,7 +416,6 @@ def test_a_frozen_agent_drives_bubble_vehicles_with_its_own_actions(trained, zoo
     calls = []
     act = agent.act
     agent.act = lambda obs: calls.append((obs, act(obs))) or calls[-1][1]
-    reference = zoo.make("ppo_bubble-v0", action="lane")  # a second copy, loaded from the file
     env.reset(seed=0)
     checked = 0
     for _ in range(150):
@@ -402,10 +427,11 @@ def test_a_frozen_agent_drives_bubble_vehicles_with_its_own_actions(trained, zoo
             continue
         obs, out = calls[-1]
         assert set(obs) == {"ego", "neighbors", "waypoints", "events"}
-        np.testing.assert_array_equal(reference.act(obs), out)
+        np.testing.assert_array_equal(source_actions(obs), out)
         # the batch was every vehicle the bubble holds; the driven ones get these actions next
         held = fleet.agent_slots[0][(fleet.state[fleet.agent_slots[0]] != 0) & (fleet.ego.row[fleet.agent_slots[0]] >= 0)]
         assert set(driven) <= set(held) and len(out) == held.size
         np.testing.assert_array_equal(fleet.pending[held], out)
         checked += 1
     assert checked > 10 and env.social_stats()["captured"] >= 1
+    spec_env.close()
