@@ -77,6 +77,25 @@ def test_eval_of_a_baseline_gives_rates_with_confidence_intervals(tmp_path, caps
     assert "policy sumo on merge with 2 egos" in printed and "bootstrap" in printed
 
 
+def test_eval_puts_the_baselines_beside_the_policy_on_the_same_episodes(tmp_path, capsys):
+    """baselines=[...]: each baseline runs the same episodes; the table prints them beside
+    the evaluated policy, and eval.json keeps their rates (equal to evaluating them alone)."""
+    from marl_drive.train.cli import evaluate
+
+    common = ["scenario=loop", "env.n_agents=4", "episodes=2", "video=false", "scenario.params.episode_steps=300",
+              "env.overrides.safety=off"]
+    out = tmp_path / "eval.json"
+    assert evaluate(["policy=sumo", *common, "baselines=[random,keep_lane]", f"out={out}"]) == 0
+    summary = json.loads(out.read_text())
+    assert list(summary["baselines"]) == ["random", "keep_lane"]
+    alone = tmp_path / "random.json"
+    assert evaluate(["policy=random", *common, f"out={alone}"]) == 0
+    assert summary["baselines"]["random"]["overall"] == json.loads(alone.read_text())["overall"]
+    assert summary["baselines"]["random"]["overall"]["collision"] > summary["overall"]["collision"]
+    table = capsys.readouterr().out.split("compared on the same 2 episodes")[1].splitlines()
+    assert [line.split()[0] for line in table[2:5]] == ["sumo", "random", "keep_lane"]
+
+
 def test_on_the_endless_loop_success_is_reaching_the_time_limit_unharmed(tmp_path):
     from marl_drive.train.cli import evaluate
 
@@ -108,6 +127,7 @@ def test_wilson_interval():
     (["policy=sumo", "checkpoint=x.pt"], "one of them"),
     (["checkpoint=x.pt", "scenario=merge"], "brings its own scenario"),
     (["policy=sumo", "seeds=[]"], "non-empty list"),
+    (["policy=sumo", "baselines=[random,keep_lan]"], r"unknown \['keep_lan'\]"),
 ])
 def test_eval_argument_errors(argv, message):
     from marl_drive.train.cli import _eval_config

@@ -154,10 +154,11 @@ class EvalConfig:
     seeds: Optional[list[int]] = None  # several seeds: `episodes` episodes each, pooled
     video: bool = True  # a GIF of the first episode, if the env can render
     out: Optional[str] = None  # default: <run folder>/eval.json, runs/eval-<policy>-<scenario>/eval.json
+    baselines: Optional[list[str]] = None  # also these baselines / zoo agents, same scenario and episodes, in one table
     env_args: tuple = ()  # policies: training-config overrides (scenario=..., env.n_agents=...); not a key
 
 
-_EVAL_KEYS = ("checkpoint", "policy", "episodes", "seed", "seeds", "video", "out")
+_EVAL_KEYS = ("checkpoint", "policy", "episodes", "seed", "seeds", "video", "out", "baselines")
 
 
 def _eval_config(argv) -> EvalConfig:
@@ -184,6 +185,14 @@ def _eval_config(argv) -> EvalConfig:
         raise ConfigError(f"episodes={cfg.episodes}: must be at least 1")
     if cfg.seeds is not None and (len(cfg.seeds) == 0 or cfg.seed is not None):
         raise ConfigError(f"seeds={cfg.seeds}: give a non-empty list, and not together with seed=")
+    if cfg.baselines is not None:
+        from ..policies import POLICIES
+        from ..zoo import names as zoo_names
+
+        known = [*POLICIES, *zoo_names()]
+        unknown = [b for b in cfg.baselines if b not in known and ":" not in b]
+        if unknown:
+            raise ConfigError(f"baselines={list(cfg.baselines)}: unknown {unknown}; choose from {known}")
     args = OmegaConf.to_object(cfg)
     args.env_args = tuple(env_args)
     return args
@@ -210,20 +219,25 @@ def evaluate_checkpoint(args: EvalConfig) -> dict:
         default_seed = int(cfg.seed) + 10_000
     seeds = args.seeds or [args.seed if args.seed is not None else default_seed]
     run_dir.mkdir(parents=True, exist_ok=True)
-    env = common.spec_env(cfg)
-    results, video = [], None
-    try:
-        if state is None:
-            policy = common.baseline_policy(args.policy, env, seed=seeds[0])
-        else:
-            policy = common.eval_policy(state, env)
-        for k, (seed, first) in enumerate(zip(seeds, _episode_seeds(seeds))):
-            got, note = common.run_episodes(env, policy, args.episodes, seed=first,
-                                            video_path=run_dir / "eval_episode.gif" if args.video and k == 0 else None)
-            video = video or note
-            results += [{**r, "seed": int(seed), "episode_seed": first + r["episode"]} for r in got]
-    finally:
-        env.close()
+
+    def episodes(policy_name: str | None, video_path: Path | None) -> tuple[list[dict], str | None]:
+        env = common.spec_env(cfg)
+        results, video = [], None
+        try:
+            if policy_name is not None:
+                policy = common.baseline_policy(policy_name, env, seed=seeds[0])
+            else:
+                policy = common.eval_policy(state, env)
+            for k, (seed, first) in enumerate(zip(seeds, _episode_seeds(seeds))):
+                got, note = common.run_episodes(env, policy, args.episodes, seed=first,
+                                                video_path=video_path if k == 0 else None)
+                video = video or note
+                results += [{**r, "seed": int(seed), "episode_seed": first + r["episode"]} for r in got]
+        finally:
+            env.close()
+        return results, video
+
+    results, video = episodes(args.policy, run_dir / "eval_episode.gif" if args.video else None)
     if state is None:
         head = {"policy": args.policy, "scenario": str(cfg.scenario.name), "n_agents": int(cfg.env.n_agents),
                 "action": str(cfg.env.action)}
@@ -232,6 +246,11 @@ def evaluate_checkpoint(args: EvalConfig) -> dict:
                 "scenario": str(cfg.scenario.name), "n_agents": int(cfg.env.n_agents)}
     summary = {**head, "seeds": [int(s) for s in seeds], **common.summarise(results), "results": results,
                "video": video}
+    if args.baselines:  # the same episodes (seeds) under each baseline, for the comparison table
+        summary["baselines"] = {}
+        for name in args.baselines:
+            stats = common.summarise(episodes(name, None)[0])
+            summary["baselines"][name] = {k: stats[k] for k in ("episodes", "overall", "ci95", "wilson95")}
     out = Path(args.out) if args.out else run_dir / "eval.json"
     out.write_text(json.dumps(summary, indent=2))
     summary["out"] = str(out)
@@ -310,6 +329,27 @@ def evaluate(argv=()) -> int:
     if "social" in summary:
         print("social vehicles (bubbles, social agents; not egos), totals: "
               + ", ".join(f"{k} {v}" for k, v in summary["social"].items()))
+    if "baselines" in summary:
+        print_comparison(summary)
     print(summary["video"] or "no video requested")
     print(f"written: {summary['out']}")
     return 0
+
+
+def print_comparison(summary: dict) -> None:
+    """The evaluated policy beside each baseline on the same episodes: success and collision
+    with their 95 % Wilson intervals over ego-episodes, off-road, mean speed, return."""
+    name = summary.get("policy") or f"{summary['algo']} (trained)"
+    rows = [(name, summary), *summary["baselines"].items()]
+    print(f"\ncompared on the same {summary['episodes']} episodes (95% Wilson intervals over ego-episodes):")
+    print(f"{'policy':<18} {'success':>20} {'collision':>20} {'off_road':>8} {'speed m/s':>9} {'return':>8}")
+
+    def rate(row: dict, key: str) -> str:
+        lo_hi = row["wilson95"].get(key)
+        ci = f" [{lo_hi[0]:.2f}, {lo_hi[1]:.2f}]" if lo_hi else ""
+        return f"{_fmt(row['overall'][key], '.2f')}{ci}"
+
+    for label, row in rows:
+        o = row["overall"]
+        print(f"{label:<18} {rate(row, 'success'):>20} {rate(row, 'collision'):>20} {_fmt(o['off_road'], '>8.2f')} "
+              f"{_fmt(o['mean_speed'], '>9.2f')} {_fmt(o['return'], '>8.2f')}")
