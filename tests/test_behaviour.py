@@ -38,7 +38,7 @@ def test_keep_lane_into_a_stopped_vehicle_collides_with_safety_off(make, straigh
     assert "collision" in out.events and "reached_goal" not in out.events
     final_obs = episode.trace[-1][1]["ego_0"]
     assert final_obs["events"][list(out.info["events"]).index("collision")] == 1
-    assert out.reward < -15.0  # collision weight -20, plus at most a few metres of progress
+    assert -100.0 < out.reward < -90.0  # collision weight -100, plus at most a few metres of progress
     assert env.agents == []
     ids = libsumo.vehicle.getIDList()
     assert "ego_0" not in ids and "blocker" in ids  # the crashed ego was taken out of SUMO

@@ -34,7 +34,9 @@ DEFAULT_DONE_ON = {
     "reached_goal": True,
 }
 
-DEFAULT_REWARD_WEIGHTS = {"progress": 1.0, "collision": -20.0, "off_road": -20.0, "goal": 20.0}
+# a crash costs more than an episode's progress on the built-ins (a few hundred metres), so that
+# what training learns first is not to collide
+DEFAULT_REWARD_WEIGHTS = {"progress": 1.0, "collision": -100.0, "off_road": -100.0, "goal": 20.0}
 
 # largest values of SUMO's bit fields: speed mode bits 0-6, lane-change mode bits 0-11
 MAX_SPEED_MODE = 127
