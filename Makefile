@@ -1,4 +1,4 @@
-# Two commands do all set-up on a fresh machine with Python >= 3.10:
+# Two commands do all set-up on a fresh machine with Python >= 3.11:
 #   make run    create .venv, install marl_drive, train PPO on the built-in default (merge, 4
 #               egos, 100k frames, a few minutes on 2 cores), then evaluate the checkpoint
 #   make test   create .venv, install marl_drive with test extras, run the test suite

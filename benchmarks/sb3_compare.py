@@ -107,9 +107,9 @@ def make_config(args, run_dir: str | None = None):
 
 
 def _is_config(scenario: str) -> bool:
-    from marl_drive.train.config import CONFIG_DIR
+    from marl_drive.train.config import preset_file
 
-    return (CONFIG_DIR / "scenario" / f"{scenario}.yaml").is_file()
+    return preset_file("scenario", scenario) is not None
 
 
 def env_kwargs(cfg) -> dict:

@@ -8,6 +8,10 @@
   marl-drive zoo list                      the social agent zoo
   marl-drive zoo add CHECKPOINT NAME       freeze a trained checkpoint as a zoo agent
   marl-drive study scaling [key=value ...]  the agent-count scaling study (report.md, PNGs; --help)
+  marl-drive --version                     the installed version
+
+train, eval and study take --config-dir DIR (or $MARL_DRIVE_CONFIG_DIR=DIR): presets of your
+own as DIR/GROUP/NAME.yaml (GROUP: algo, scenario, model, logger) beside the built-in ones.
 """
 from __future__ import annotations
 
@@ -116,6 +120,13 @@ def _cmd_demo(args) -> int:
     return 0
 
 
+def version() -> str:
+    """marl_drive's version (pyproject.toml reads it from here, so a wheel's metadata agrees)."""
+    from . import __version__
+
+    return __version__
+
+
 _FORWARDED = {"train": "marl_drive.train.cli:train", "eval": "marl_drive.train.cli:evaluate",
               "zoo": "marl_drive.zoo.cli:main", "study": "marl_drive.study:main"}
 
@@ -125,6 +136,17 @@ def main(argv=None) -> int:
     from .policies import POLICIES
 
     argv = sys.argv[1:] if argv is None else list(argv)
+    if argv and argv[0] == "--version":
+        print(f"marl-drive {version()}")
+        return 0
+    if any(a == "--config-dir" or a.startswith("--config-dir=") for a in argv):
+        from .train.config import ConfigError, take_config_dirs
+
+        try:
+            argv = take_config_dirs(argv)
+        except ConfigError as exc:
+            print(f"marl-drive: error: {exc}", file=sys.stderr)
+            return 2
     if argv and argv[0] in _FORWARDED:  # key=value overrides go to the training entry points
         import importlib
 
@@ -132,6 +154,7 @@ def main(argv=None) -> int:
         return int(getattr(importlib.import_module(module), fn)(argv[1:]) or 0)
     parser = argparse.ArgumentParser(prog="marl-drive", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--version", action="version", version=f"marl-drive {version()}")
     sub = parser.add_subparsers(dest="command", required=True)
     sub.add_parser("scenarios", help="list the built-in scenarios").set_defaults(fn=_cmd_scenarios)
     sub.add_parser("train", help="train an algorithm: marl-drive train algo=ppo scenario=merge ...")

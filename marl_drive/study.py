@@ -36,7 +36,7 @@ class ScalingConfig:
     share_params: list = field(default_factory=lambda: [True, False])  # shared and / or per-ego networks
     seeds: list = field(default_factory=lambda: [0, 1, 2])  # a cell per seed
     algo: str = "ppo"  # dqn, ppo, mappo or sac
-    scenario: str = "merge"  # a scenario preset (configs/scenario)
+    scenario: str = "merge"  # a scenario preset (marl_drive/configs/scenario, or a --config-dir of yours)
     frames: int = 20_000  # training frames (env steps) per cell
     env_steps: int = 300  # env steps of the random-action throughput measurement
     eval_episodes: int = 3  # deterministic episodes per evaluated checkpoint

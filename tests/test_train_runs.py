@@ -10,6 +10,7 @@ import libsumo
 import pytest
 import torch
 
+import marl_drive
 from marl_drive.cli import main as cli_main
 from marl_drive.train import ConfigError, compose, evaluate, train_from_config
 from marl_drive.train.common import find_checkpoint
@@ -23,6 +24,7 @@ def test_run_folder_has_config_provenance_wandb_offline_and_csv(tmp_path, capsys
     assert (run / "config.yaml").read_text().count("n_agents: 2") == 1
     provenance = json.loads((run / "provenance.json").read_text())
     assert provenance["git"]["revision"] and provenance["packages"]["torchrl"].startswith("0.15")
+    assert provenance["marl_drive"]["version"] == marl_drive.__version__
     assert list((run / "wandb").glob("offline-run-*")), "wandb should write an offline run under run_dir"
     assert (run / "csv" / "scalars" / "loss_objective.csv").is_file()
     assert "frames" in capsys.readouterr().err  # the progress bar

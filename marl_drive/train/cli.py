@@ -15,7 +15,7 @@ from typing import Optional
 from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
-from .config import ConfigError, compose, format_value
+from .config import ConfigError, compose, format_value, take_config_dirs
 
 
 def train_from_config(cfg: DictConfig) -> dict:
@@ -45,14 +45,14 @@ TRAIN_EXAMPLES = (
 
 def _preset_note(group: str, name: str) -> str:
     """What a preset file is: its leading comment, or a built-in scenario's description."""
-    from .config import CONFIG_DIR
+    from .config import preset_file
 
     if group == "scenario":
         from .. import scenarios
 
         if name in scenarios.names():
             return scenarios.info(name).description
-    path = CONFIG_DIR / group / f"{name}.yaml"
+    path = preset_file(group, name)
     lines = path.read_text().splitlines()
     note = " ".join(line.lstrip("#").strip() for line in lines[:3] if line.startswith("#"))
     if note:
@@ -82,7 +82,8 @@ def train_help(argv=(), algo: str | None = None) -> str:
            "checked against its schema (marl_drive/train/config.py): an unknown key, a wrong type or a bad value is an",
            "error (exit 2) before any simulation starts. The run folder (run_dir) gets config.yaml, provenance.json,",
            "checkpoints/, csv/ and wandb/ (offline); progress goes to stderr.", "",
-           "config groups (GROUP=PRESET, a file in configs/GROUP/):"]
+           f"Presets of your own: --config-dir DIR (or ${C.CONFIG_DIR_ENV}=DIR) adds DIR/GROUP/NAME.yaml files.", "",
+           "config groups (GROUP=PRESET, a file in marl_drive/configs/GROUP/ or a config folder of yours):"]
     defaults = {}
     for item in OmegaConf.load(C.CONFIG_DIR / "train.yaml").defaults:
         if isinstance(item, DictConfig):
@@ -132,6 +133,7 @@ def train(argv=(), algo: str | None = None) -> int:
     """`marl-drive train key=value ...`; `algo` fixes the algorithm (the per-algorithm scripts)."""
     argv = [str(a) for a in argv]
     try:
+        argv = take_config_dirs(argv)
         if any(a in HELP_FLAGS for a in argv):
             print(train_help([a for a in argv if a not in HELP_FLAGS], algo=algo))
             return 0
@@ -282,6 +284,7 @@ def evaluate(argv=()) -> int:
         print(eval_help())
         return 0
     try:
+        argv = take_config_dirs(argv)
         args = _eval_config(argv)
         summary = evaluate_checkpoint(args)
     except (ConfigError, FileNotFoundError, ValueError) as exc:

@@ -1,9 +1,13 @@
-"""Training configs: Hydra YAML in `configs/`, each group validated by a dataclass schema.
+"""Training configs: Hydra YAML in `marl_drive/configs/`, each group validated by a dataclass schema.
 
-The schemas are registered in Hydra's ConfigStore and every YAML names its schema in its
-defaults list, so an unknown key or a wrong type is an error naming it. `compose(argv)`
-turns `key=value` overrides into a validated config; it is what `marl-drive train`, the
-`python -m marl_drive.train.<algo>` scripts and Python callers all use.
+The presets ship inside the package (package data), so a wheel trains as a clone does.
+Users add presets of their own from config folders searched after ours (`config_dirs=`,
+`marl-drive ... --config-dir DIR`, or `$MARL_DRIVE_CONFIG_DIR`): `scenario=my_highway` then
+picks `DIR/scenario/my_highway.yaml`. The schemas are registered in Hydra's ConfigStore and
+every YAML names its schema in its defaults list, so an unknown key or a wrong type is an
+error naming it. `compose(argv)` turns `key=value` overrides into a validated config; it is
+what `marl-drive train`, the `python -m marl_drive.train.<algo>` scripts and Python callers
+all use.
 """
 from __future__ import annotations
 
@@ -17,6 +21,7 @@ import os
 import textwrap
 import tokenize
 from dataclasses import dataclass, field
+from importlib import resources
 from pathlib import Path
 from typing import Any, Optional
 
@@ -29,9 +34,11 @@ from omegaconf.errors import OmegaConfBaseException
 
 ALGOS = ("dqn", "ppo", "sac")
 BACKENDS = ("local", "ray")
-# the repository's configs/ (an editable install); MARL_DRIVE_CONFIG_DIR points elsewhere
-CONFIG_DIR = Path(os.environ.get("MARL_DRIVE_CONFIG_DIR", Path(__file__).resolve().parents[2] / "configs"))
-
+GROUPS = ("algo", "scenario", "model", "logger")
+# the built-in presets: package data (marl_drive/configs), in a clone and in an installed wheel
+CONFIG_DIR = Path(str(resources.files("marl_drive") / "configs"))
+# the user's config folders, searched after ours (os.pathsep between several)
+CONFIG_DIR_ENV = "MARL_DRIVE_CONFIG_DIR"
 
 
 @dataclass
@@ -195,8 +202,78 @@ def _register() -> None:
 _register()
 
 
-def compose(overrides=(), *, algo: str | None = None) -> DictConfig:
-    """Validated config from `key=value` overrides (Hydra syntax); `algo` fixes the algorithm."""
+def user_config_dirs(config_dirs=()) -> list[Path]:
+    """The user's config folders: `config_dirs`, then those of $MARL_DRIVE_CONFIG_DIR
+    (os.pathsep between several). Each holds presets as GROUP/NAME.yaml (groups: algo,
+    scenario, model, logger) and is searched after the built-in presets; a preset that has
+    the name of a built-in one (or of one in an earlier folder) is an error, not a silent
+    shadow."""
+    given = [(str(d), "config_dirs") for d in config_dirs]
+    given += [(d, f"${CONFIG_DIR_ENV}") for d in os.environ.get(CONFIG_DIR_ENV, "").split(os.pathsep) if d]
+    seen = {group: {name: CONFIG_DIR / group / f"{name}.yaml" for name in _presets(CONFIG_DIR, group)}
+            for group in GROUPS}
+    out: list[Path] = []
+    for raw, source in given:
+        path = Path(raw).expanduser().resolve()
+        if path == CONFIG_DIR.resolve() or path in out:
+            continue
+        if not path.is_dir():
+            raise ConfigError(f"config folder {raw!r} (from {source}) is not a folder; give one that holds presets "
+                              f"as GROUP/NAME.yaml, GROUP one of {list(GROUPS)}")
+        if (path / "train.yaml").exists():
+            raise ConfigError(f"{path / 'train.yaml'}: a config folder adds presets (GROUP/NAME.yaml), it cannot "
+                              "replace the primary config; set top-level keys as key=value overrides instead")
+        if not any((path / group).is_dir() for group in GROUPS):
+            raise ConfigError(f"config folder {path} (from {source}) has none of the group folders "
+                              f"{[g + '/' for g in GROUPS]}; put presets in them, e.g. {path}/scenario/NAME.yaml")
+        for group in GROUPS:
+            for name in _presets(path, group):
+                if name in seen[group]:
+                    raise ConfigError(f"{path / group / (name + '.yaml')} has the name of the preset "
+                                      f"{seen[group][name]} ({group}={name}); rename yours")
+                seen[group][name] = path / group / f"{name}.yaml"
+        out.append(path)
+    return out
+
+
+def preset_file(group: str, name: str, config_dirs=()) -> Path | None:
+    """The YAML file of preset `group=name`: built-in or from a user's config folder."""
+    for folder in (CONFIG_DIR, *user_config_dirs(config_dirs)):
+        path = folder / group / f"{name}.yaml"
+        if path.is_file():
+            return path
+    return None
+
+
+def take_config_dirs(argv) -> list[str]:
+    """Remove `--config-dir DIR` / `--config-dir=DIR` from command-line arguments and put the
+    folders in front of $MARL_DRIVE_CONFIG_DIR, so that this process and the processes it
+    starts (collection workers, study cells) see them; returns the other arguments."""
+    argv, rest, dirs = list(argv), [], []
+    i = 0
+    while i < len(argv):
+        arg = argv[i]
+        if arg == "--config-dir":
+            if i + 1 >= len(argv):
+                raise ConfigError("--config-dir needs a folder: --config-dir DIR (presets as DIR/GROUP/NAME.yaml)")
+            dirs.append(argv[i + 1])
+            i += 2
+            continue
+        if arg.startswith("--config-dir="):
+            dirs.append(arg.split("=", 1)[1])
+        else:
+            rest.append(arg)
+        i += 1
+    if dirs:
+        user_config_dirs(dirs)  # a bad folder is an error now, before anything runs
+        old = [d for d in os.environ.get(CONFIG_DIR_ENV, "").split(os.pathsep) if d]
+        os.environ[CONFIG_DIR_ENV] = os.pathsep.join([str(Path(d).expanduser().resolve()) for d in dirs] + old)
+    return rest
+
+
+def compose(overrides=(), *, algo: str | None = None, config_dirs=()) -> DictConfig:
+    """Validated config from `key=value` overrides (Hydra syntax); `algo` fixes the algorithm;
+    `config_dirs` are folders of your own presets (see `user_config_dirs`)."""
     overrides = [str(o) for o in overrides]
     for o in overrides:
         if "=" not in o:
@@ -204,21 +281,31 @@ def compose(overrides=(), *, algo: str | None = None) -> DictConfig:
     overrides = [_open_dict_override(o) for o in overrides]
     if algo is not None and not any(o.split("=", 1)[0] == "algo" for o in overrides):
         overrides = [f"algo={algo}"] + overrides
+    dirs = user_config_dirs(config_dirs)
     for o in overrides:
         key, value = o.split("=", 1)
-        if key == "algo" and value not in _options("algo"):
-            raise ConfigError(f"unknown algorithm {value!r}; choose one of {sorted(_options('algo'))}")
-        if key == "scenario" and value not in _options("scenario"):
-            raise ConfigError(f"unknown scenario config {value!r}; choose one of {sorted(_options('scenario'))} "
-                              "(for your own network: scenario=custom scenario.name=PATH)")
-    if not CONFIG_DIR.is_dir():
-        raise ConfigError(f"the config folder {CONFIG_DIR} is missing (install marl_drive from its source tree)")
+        if key in ("algo", "scenario") and value not in _options(key, dirs):
+            what = "algorithm" if key == "algo" else "scenario config"
+            hint = " (for your own network: scenario=custom scenario.name=PATH)" if key == "scenario" else ""
+            where = f"; your presets go in a config folder as {key}/NAME.yaml (--config-dir DIR or ${CONFIG_DIR_ENV})"
+            raise ConfigError(f"unknown {what} {value!r}; choose one of {sorted(_options(key, dirs))}{hint}{where}")
+    if not (CONFIG_DIR / "train.yaml").is_file():
+        raise ConfigError(f"the built-in presets {CONFIG_DIR} are missing: this marl_drive install is broken; "
+                          "reinstall it (pip install --force-reinstall marl_drive)")
+    if dirs:
+        overrides.append("hydra.searchpath=[" + ",".join(f'"file://{d.as_posix()}"' for d in dirs) + "]")
     try:
         with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
             cfg = hydra_compose("train", overrides=overrides)
     except (HydraException, OmegaConfBaseException) as exc:
-        detail = f" ({str(exc.__cause__).splitlines()[0]})" if exc.__cause__ else ""
-        raise ConfigError(f"bad training config: {str(exc).splitlines()[0]}{detail}") from None
+        lines = str(exc).splitlines()
+        if exc.__cause__:
+            detail = f" ({str(exc.__cause__).splitlines()[0]})"
+        elif lines[0].endswith(":") and len(lines) > 1:  # "In 'algo/x': ... while composing config:" + the reason
+            detail = f" {lines[1].strip()}"
+        else:
+            detail = ""
+        raise ConfigError(f"bad training config: {lines[0]}{detail}") from None
     _validate(cfg)
     check(cfg)
     if algo is not None and cfg.algo.name != algo:
@@ -253,8 +340,14 @@ def _validate(cfg: DictConfig) -> None:
             raise ConfigError(f"bad training config ({where}): {str(exc).splitlines()[0]}") from None
 
 
-def _options(group: str) -> set[str]:
-    return {p.stem for p in (CONFIG_DIR / group).glob("*.yaml")}
+def _presets(folder: Path, group: str) -> list[str]:
+    return sorted(p.stem for p in (folder / group).glob("*.yaml"))
+
+
+def _options(group: str, dirs=None) -> set[str]:
+    """The presets of `group`: built-in and from the user's config folders."""
+    dirs = user_config_dirs() if dirs is None else dirs
+    return {name for folder in (CONFIG_DIR, *dirs) for name in _presets(folder, group)}
 
 
 def check(cfg: DictConfig) -> None:

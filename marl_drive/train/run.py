@@ -89,7 +89,8 @@ class Run:
 
 
 def start_run(cfg: DictConfig, initial_frames: int = 0) -> Run:
-    """Create the run folder; record the resolved config, git revision and package versions."""
+    """Create the run folder; record the resolved config, marl_drive's version and installation,
+    the git revision (a checkout) and package versions."""
     if cfg.run_dir:
         directory = Path(cfg.run_dir)
     else:
@@ -98,7 +99,7 @@ def start_run(cfg: DictConfig, initial_frames: int = 0) -> Run:
     if cfg.resume:
         tidy_for_resume(directory, initial_frames)
     (directory / "config.yaml").write_text(OmegaConf.to_yaml(cfg, resolve=True))
-    provenance = {"git": git_revision(), "packages": package_versions(), "python": sys.version.split()[0],
+    provenance = {"marl_drive": installation(), "git": git_revision(), "packages": package_versions(), "python": sys.version.split()[0],
                   "platform": platform.platform(), "argv": sys.argv, "started": time.strftime("%Y-%m-%dT%H:%M:%S")}
     (directory / "provenance.json").write_text(json.dumps(provenance, indent=2))
     loggers = []
@@ -159,8 +160,17 @@ def tidy_for_resume(directory: Path, frames: int) -> None:
 
 
 def git_revision() -> dict:
+    """The git revision of the source tree marl_drive runs from, if it runs from a checkout of
+    its own repository (a clone, an editable install); else revision None. A wheel installed
+    into a venv that happens to lie inside some git work tree does not report that tree."""
     src = Path(__file__).resolve().parents[2]
+    if not (src / "pyproject.toml").is_file():
+        return {"revision": None, "dirty": None}
     try:
+        top = subprocess.run(["git", "rev-parse", "--show-toplevel"], cwd=src, capture_output=True, text=True,
+                             timeout=10)
+        if top.returncode != 0 or Path(top.stdout.strip()).resolve() != src:
+            return {"revision": None, "dirty": None}
         rev = subprocess.run(["git", "rev-parse", "HEAD"], cwd=src, capture_output=True, text=True, timeout=10)
         dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=src,
                                capture_output=True, text=True, timeout=10)
@@ -169,6 +179,27 @@ def git_revision() -> dict:
     except (OSError, subprocess.SubprocessError):
         pass
     return {"revision": None, "dirty": None}
+
+
+def installation() -> dict:
+    """Which marl_drive ran: its version and folder, and how it is installed ("wheel",
+    "editable", or "source" when it is imported from a tree pip does not know about)."""
+    from .. import __version__
+
+    package = Path(__file__).resolve().parents[1]
+    kind = "source"
+    try:
+        dist = metadata.distribution("marl_drive")
+    except metadata.PackageNotFoundError:
+        dist = None
+    if dist is not None:
+        direct = json.loads(dist.read_text("direct_url.json") or "{}")  # PEP 610, written by pip
+        if direct.get("dir_info", {}).get("editable"):
+            if Path(direct.get("url", "").removeprefix("file://")).resolve() == package.parent:
+                kind = "editable"
+        elif Path(str(dist.locate_file("marl_drive/__init__.py"))).resolve() == package / "__init__.py":
+            kind = "wheel"
+    return {"version": __version__, "path": str(package), "kind": kind}
 
 
 def package_versions() -> dict:
