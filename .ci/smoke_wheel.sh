@@ -99,4 +99,7 @@ cfg = compose(["algo=sac", "scenario=roundabout"])
 assert steps > 0 and cfg.algo.name == "sac" and cfg.scenario.name == "roundabout"
 print(f"make_env, the zoo agent smoke_ppo-v0 ({steps} steps) and compose work")
 EOF
+step "pyarrow 26 (what ray[rllib] brings) beside libsumo's own libarrow 23: tests/pyarrow_mix.py"
+quiet_pip install --quiet "pyarrow==26.0.1"
+"$bin/python" "$repo/tests/pyarrow_mix.py" | tail -1
 step "ok: every command ran from the installed wheel"

@@ -157,3 +157,17 @@ def test_the_metadata_is_complete(dists):
     assert {top + "LICENSE", top + "README.md", top + "pyproject.toml", top + "marl_drive/configs/train.yaml"} \
         <= set(members)
     assert not [m for m in members if m.startswith((top + "tests", top + "results", top + "runs"))]
+
+
+def test_pyarrow_and_libsumo_in_one_process():
+    """libsumo warns when pyarrow is another release than its own libarrow (ray[rllib] brings
+    pyarrow 26, libsumo 1.28 links libarrow 23). tests/pyarrow_mix.py shows the mix is harmless:
+    both libarrows load side by side, an episode is bit for bit the one without pyarrow, and
+    SUMO's parquet output is read by pyarrow. The wheel smoke in .ci/run installs pyarrow 26 and
+    runs it there; here it runs where pyarrow is installed."""
+    pytest.importorskip("pyarrow")
+    done = subprocess.run([sys.executable, str(REPO / "tests" / "pyarrow_mix.py")], capture_output=True, text=True,
+                          timeout=600)
+    assert done.returncode == 0, done.stdout + done.stderr
+    report = json.loads(done.stdout.strip().splitlines()[-1])
+    assert report["episode_with_pyarrow"] == report["episode_without_pyarrow"]
