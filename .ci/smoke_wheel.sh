@@ -70,7 +70,8 @@ step "eval a checkpoint and a baseline"
 
 step "zoo add / list"
 "$md" zoo add runs/ppo smoke_ppo-v0
-"$md" zoo list | grep -q smoke_ppo-v0
+"$md" zoo list > zoo.txt  # a file: grep -q on a pipe could cut it
+grep -q smoke_ppo-v0 zoo.txt
 
 step "a config folder of one's own, and a study cell that uses it (in its subprocess)"
 mkdir -p my_configs/scenario
