@@ -89,7 +89,8 @@ def main(argv=None) -> int:
             if n not in best or r["ms_per_step"] < best[n]["ms_per_step"]:
                 best[n] = r
     rows = [{"capacity": n, **best[n]} for n in args.driven]
-    print(f"loop, 1 ego, density {args.density:g}/lane-km, {args.action} actions, best of {ROUNDS} x {args.steps} steps")
+    print(f"loop, 1 ego, density {args.density:g}/lane-km, {args.action} actions, "
+          f"best of {ROUNDS} x {args.steps} steps")
     print(f"{'capacity':>8} {'driven':>7} {'vehicles':>8} {'ms/step':>8} {'sumo ms':>8} {'env ms':>7} {'captured':>8}")
     for r in rows:
         print(f"{r['capacity']:>8} {r['mean_driven']:>7.1f} {r['vehicles']:>8} {r['ms_per_step']:>8.2f} "

@@ -85,7 +85,7 @@ def bench_core(env, steps: int, choose) -> tuple[float, float, float]:
     agent_steps, elapsed = 0, 0.0
     sumo_before = core.sim.sumo_seconds
     obs = core.step(choose(None)).obs if core.alive.any() else core.reset().obs
-    for i in range(steps):
+    for _ in range(steps):
         if not core.alive.any():  # episode over: resets are timed separately
             obs = core.reset().obs
         actions = choose(obs)
@@ -112,7 +112,7 @@ def keep_lane_continuous(env):
     def choose(obs):
         if obs is None:
             return idle
-        actions = policy(dict(zip(ids, split_agents(obs))))
+        actions = policy(dict(zip(ids, split_agents(obs), strict=True)))
         return np.stack([actions[a] for a in ids])
     return choose
 
@@ -153,7 +153,7 @@ def bench_raw(core, steps: int) -> tuple[float, float]:
 
     def load_episode(first: bool) -> None:  # same start as an env episode, untimed
         libsumo.start([SUMO_BINARY] + args) if first else libsumo.load(args)
-        for vid, m in zip(core.agent_ids, core.built.missions):
+        for vid, m in zip(core.agent_ids, core.built.missions, strict=True):
             libsumo.route.add(vid + "_r", list(m.route))
             libsumo.vehicle.add(vid, vid + "_r", typeID=EGO_TYPE, depart="now", departLane=str(m.start_lane),
                                 departPos=str(m.start_pos), departSpeed=str(m.start_speed))
@@ -302,7 +302,7 @@ def run_scenes(args, n: int) -> list[dict]:
         best[mode] = min(old, value) if lower else max(old, value)
 
     try:
-        for round_ in range(ROUNDS):
+        for _ in range(ROUNDS):
             for k in ks:  # every K in each round: a slow phase hits all K alike
                 env = envs[k]
                 keep(("raw", k), bench_raw(env.core, args.steps))  # closes the env's simulation
@@ -381,7 +381,7 @@ def check_targets(egos_rows: list[dict], scene_rows: list[dict]) -> list[dict]:
               worst["scene_reset_ms"], bool(worst["scene_reset_ms"] < TARGET_RESET_MS))
         mem = [r for r in group if r["memory_mb_per_scene"] is not None]
         top = max(mem, key=lambda r: r["memory_mb_per_scene"]) if mem else None
-        check(f"memory per extra scene (MB, worst" + (f" K={top['num_envs']}" if top else "") + f"), {n} egos",
+        check("memory per extra scene (MB, worst" + (f" K={top['num_envs']}" if top else "") + f"), {n} egos",
               f"< {TARGET_MB_PER_SCENE}", top["memory_mb_per_scene"] if top else None,
               bool(top["memory_mb_per_scene"] < TARGET_MB_PER_SCENE) if top else None)
     return checks
@@ -400,7 +400,7 @@ def run_egos(args, rng) -> list[dict]:
     for n in args.agents:
         best: dict = {}
 
-        def keep(mode, value):  # the best round of each mode (steps/s first)
+        def keep(mode, value, best=best):  # the best round of each mode (steps/s first)
             best[mode] = max(best.get(mode, value), value)
 
         for round_ in range(ROUNDS):

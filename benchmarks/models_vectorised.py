@@ -54,7 +54,7 @@ class LoopPerAgent(nn.Module):
     def forward(self, *inputs):
         if self.share_params:
             return self.net(*inputs)
-        outs = [net(*(x.select(x.ndim - 1 - d, i) for x, d in zip(inputs, self.event_dims)))
+        outs = [net(*(x.select(x.ndim - 1 - d, i) for x, d in zip(inputs, self.event_dims, strict=True)))
                 for i, net in enumerate(self.nets)]
         return torch.stack(outs, -2)
 

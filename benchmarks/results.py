@@ -176,7 +176,8 @@ def table(args) -> None:
                   "|---|---|---|---|---|---|"]
         data[scenario] = []
         for base in BASELINES:
-            s = evaluate([f"policy={base}", f"scenario={scenario}", "env.n_agents=4"], evals / f"{base}-{scenario}.json")
+            s = evaluate([f"policy={base}", f"scenario={scenario}", "env.n_agents=4"],
+                         evals / f"{base}-{scenario}.json")
             line, d = row(f"`{base}` baseline", s)
             lines.append(line)
             data[scenario].append(d)

@@ -79,7 +79,8 @@ def require_sb3():
         import stable_baselines3
         import supersuit
     except ImportError as exc:
-        raise SystemExit(f"sb3_compare needs Stable-Baselines3 and SuperSuit ({exc}); install them with\n  {INSTALL}")
+        raise SystemExit(f"sb3_compare needs Stable-Baselines3 and SuperSuit ({exc}); "
+                         f"install them with\n  {INSTALL}") from None
     return stable_baselines3, supersuit
 
 
@@ -313,7 +314,7 @@ def train_marl_drive(cfg) -> dict:
     t0, c0 = time.perf_counter(), time.process_time()
     result = train_from_config(cfg)
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
-    rows = list(csv.reader(open(Path(cfg.run_dir) / "csv" / "scalars" / "elapsed_s.csv")))
+    rows = list(csv.reader((Path(cfg.run_dir) / "csv" / "scalars" / "elapsed_s.csv").read_text().splitlines()))
     marks = [(int(r[0]) * n, float(r[1])) for r in rows]  # (agent-steps, s) at the end of each iteration
     frames = int(result["counters"].frames)
     return {"env_steps": frames, "agent_steps": frames * n, "train_wall_s": wall, "train_cpu_s": cpu,
@@ -469,7 +470,8 @@ def parse_args(argv=None):
                         help="as marl-drive eval seeds=[...] (default: one, the training seed + 10000)")
     parser.add_argument("--frames-per-batch", type=int, default=None,
                         help="env steps per PPO iteration (default: collector.frames_per_batch)")
-    parser.add_argument("--minibatch", type=int, default=None, help="env steps per minibatch (default: algo.minibatch_size)")
+    parser.add_argument("--minibatch", type=int, default=None,
+                        help="env steps per minibatch (default: algo.minibatch_size)")
     parser.add_argument("--num-envs", type=int, default=1,
                         help="marl_drive: scenes in its one simulation (env.num_envs); a frame is one step of one "
                              "scene, so the budget in agent-steps stays the same. SB3 + SuperSuit keeps one env: "

@@ -108,7 +108,8 @@ def main() -> None:
     for who in ("learner", "workers_total"):
         r = result[who]
         print(f"{who:14s} first {r['first_mib']:7.1f} MiB  last {r['last_mib']:7.1f} MiB  max {r['max_mib']:7.1f} MiB  "
-              f"slope {r['slope_mib_per_iter_all']:+.4f} MiB/iter (second half {r['slope_mib_per_iter_second_half']:+.4f})")
+              f"slope {r['slope_mib_per_iter_all']:+.4f} MiB/iter "
+              f"(second half {r['slope_mib_per_iter_second_half']:+.4f})")
     print(f"{len(samples)} iterations in {result['wall_s']:.0f} s -> {out}")
 
 

@@ -1,7 +1,7 @@
 """Collection on Ray against local worker processes: frames/s of PPO training on the loop
 with 1 and 2 collection workers, `collector.backend=local` (worker processes;
-the learner collects itself only with collector.isolate=false) and `collector.backend=ray` (one Ray actor per worker, on a local
-Ray instance, or on the cluster given by --address).
+the learner collects itself only with collector.isolate=false) and `collector.backend=ray`
+(one Ray actor per worker, on a local Ray instance, or on the cluster given by --address).
 
 Each figure covers whole training iterations (collection + update) after the first, so
 start-up (worker processes, Ray actors, SUMO) is left out; it is reported apart.

@@ -33,7 +33,10 @@ ALGO_ARGS = {
 
 def steady_fps(run_dir: Path) -> tuple[float, float]:
     """(frames/s, seconds) between the end of the first iteration and the end of the last."""
-    read = lambda name: [(int(r[0]), float(r[1])) for r in csv.reader(open(run_dir / "csv" / "scalars" / f"{name}.csv"))]  # noqa: E731
+    def read(name):
+        rows = csv.reader((run_dir / "csv" / "scalars" / f"{name}.csv").read_text().splitlines())
+        return [(int(r[0]), float(r[1])) for r in rows]
+
     elapsed = read("elapsed_s")
     (f0, t0), (f1, t1) = elapsed[0], elapsed[-1]
     return (f1 - f0) / (t1 - t0), t1 - t0

@@ -4,8 +4,15 @@ from __future__ import annotations
 import gymnasium as _gym
 
 from . import scenarios
-from .envs import (DrivingEnv, DrivingParallelEnv, EnvConfig, DEFAULT_OBSERVATIONS, SimulationError,
-                   StepContext, make_core)
+from .envs import (
+    DEFAULT_OBSERVATIONS,
+    DrivingEnv,
+    DrivingParallelEnv,
+    EnvConfig,
+    SimulationError,
+    StepContext,
+    make_core,
+)
 
 __version__ = "0.1.0"
 

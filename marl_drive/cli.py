@@ -135,7 +135,8 @@ def main(argv=None) -> int:
     sub = parser.add_subparsers(dest="command", required=True)
     sub.add_parser("scenarios", help="list the built-in scenarios").set_defaults(fn=_cmd_scenarios)
     sub.add_parser("train", help="train an algorithm: marl-drive train algo=ppo scenario=merge ...")
-    sub.add_parser("eval", help="evaluate a checkpoint or baseline: marl-drive eval checkpoint=PATH|policy=sumo episodes=N seeds=[0,1]")
+    sub.add_parser("eval", help="evaluate a checkpoint or baseline: "
+                   "marl-drive eval checkpoint=PATH|policy=sumo episodes=N seeds=[0,1]")
     sub.add_parser("zoo", help="the social agent zoo: marl-drive zoo list | add CHECKPOINT NAME")
     sub.add_parser("study", help="the scaling study: marl-drive study scaling n_agents=[1,2,4] frames=20000 ...")
     run = sub.add_parser("run", help="drive episodes with a baseline policy and print per-agent outcomes")

@@ -40,8 +40,8 @@ class ZooPolicy:
         kinds = self.kinds or (next((k for k, v in first.items() if not isinstance(v, dict)), next(iter(first))),)
         actions = self.agent.act(zoo.stack_observations([{k: obs[a][k] for k in kinds} for a in agents]))
         if self.discrete:
-            return dict(zip(agents, actions.tolist()))  # python ints
-        return dict(zip(agents, actions))
+            return dict(zip(agents, actions.tolist(), strict=True))  # python ints
+        return dict(zip(agents, actions, strict=True))
 
 
 def make_policy(name: str, env, seed: int | None = None) -> ZooPolicy:

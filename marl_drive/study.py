@@ -69,7 +69,8 @@ def cell_name(n: int, shared: bool, seed: int) -> str:
 
 
 def cells(cfg: ScalingConfig) -> list[dict]:
-    return [{"n_agents": int(n), "share_params": bool(s), "seed": int(seed), "name": cell_name(int(n), bool(s), int(seed))}
+    return [{"n_agents": int(n), "share_params": bool(s), "seed": int(seed),
+             "name": cell_name(int(n), bool(s), int(seed))}
             for n in cfg.n_agents for s in cfg.share_params for seed in cfg.seeds]
 
 
@@ -209,7 +210,8 @@ def sweep(cfg: ScalingConfig, log=print) -> dict:
         if code == 0 and out.is_file():
             ran.append(cell["name"])
             r = json.loads(out.read_text())
-            log(f"    {r['train_frames']} frames in {r['train_wall_s']:.1f} s ({r['train_frames_per_s']:.0f} frames/s), "
+            log(f"    {r['train_frames']} frames in {r['train_wall_s']:.1f} s "
+                f"({r['train_frames_per_s']:.0f} frames/s), "
                 f"env {r['env_agent_steps_per_s']:.0f} agent-steps/s, eval success {r['eval']['success']:.2f}")
         else:
             failed.append(cell["name"])
@@ -235,7 +237,6 @@ def _group(results: list[dict]) -> dict:
         groups.setdefault((r["n_agents"], r["share_params"]), []).append(r)
     table = {}
     for key, rows in sorted(groups.items()):
-        get = lambda f: [f(r) for r in rows]  # noqa: E731
         stats = {}
         for name, f in [("env_agent_steps_per_s", lambda r: r["env_agent_steps_per_s"]),
                         ("train_frames_per_s", lambda r: r["train_frames_per_s"]),
@@ -243,7 +244,7 @@ def _group(results: list[dict]) -> dict:
                         ("peak_rss_mb", lambda r: r["peak_rss_mb"]), ("wall_s", lambda r: r["wall_s"]),
                         ("success", lambda r: r["eval"]["success"]), ("collision", lambda r: r["eval"]["collision"]),
                         ("off_road", lambda r: r["eval"]["off_road"]), ("return", lambda r: r["eval"]["return"])]:
-            values = np.array(get(f), float)
+            values = np.array([f(r) for r in rows], float)
             stats[name] = (float(values.mean()), float(values.std(ddof=1)) if len(values) > 1 else 0.0)
         table[key] = {"seeds": len(rows), **stats}
     return table
@@ -309,12 +310,12 @@ def write_report(cfg: ScalingConfig, root: Path) -> Path:
             gives its (frames, value) pairs."""
             fig, axes = plt.subplots(1, len(modes), figsize=(5 * len(modes), 3.5), squeeze=False)
             ylim = style.pop("ylim", None)
-            for ax, s in zip(axes[0], modes):
+            for ax, s in zip(axes[0], modes, strict=True):
                 for n in all_n:
                     for k, r in enumerate(x for x in results if x["n_agents"] == n and x["share_params"] == s):
                         pts = points(r)
                         if pts:
-                            ax.plot(*zip(*pts), color=f"C{all_n.index(n)}", alpha=0.8,
+                            ax.plot(*zip(*pts, strict=True), color=f"C{all_n.index(n)}", alpha=0.8,
                                     label=f"N={n}" if k == 0 else None, **style)
                 ax.set_xlabel("frames")
                 ax.set_ylabel(ylabel)

@@ -11,9 +11,9 @@ netconvert / netgenerate (from the eclipse-sumo wheel), into temporary folders.
 from __future__ import annotations
 
 import subprocess
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable
 
 import gymnasium
 import libsumo
@@ -21,8 +21,8 @@ import numpy as np
 import pytest
 
 import marl_drive
-from marl_drive.scenarios.cache import sumo_binary
 from marl_drive.envs.core import EGO_FIELDS, LANE_ACTIONS, NEIGHBOR_FIELDS, WAYPOINT_FIELDS, WAYPOINT_LANES
+from marl_drive.scenarios.cache import sumo_binary
 
 EGO = {name: i for i, name in enumerate(EGO_FIELDS)}  # column of each field in obs["ego"]
 NEIGHBOR = {name: i for i, name in enumerate(NEIGHBOR_FIELDS)}

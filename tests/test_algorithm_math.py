@@ -19,8 +19,7 @@ from torch import nn
 
 import marl_drive
 from marl_drive.losses import dqn_loss, ppo_loss, sac_loss
-from marl_drive.models import (ModelConfig, MultiAgentNet, greedy_q_policy, state_value_critic,
-                               stochastic_actor)
+from marl_drive.models import ModelConfig, MultiAgentNet, greedy_q_policy, state_value_critic, stochastic_actor
 from marl_drive.models.policies import action_spec
 
 GAMMA, LMBDA = 0.9, 0.8
@@ -142,7 +141,7 @@ def set_actor_output(actor, bias_per_ego) -> None:
     lasts = [head.net[-1]] if head.share_params else [net[-1] for net in head.nets]
     assert len(lasts) == len(bias_per_ego)
     with torch.no_grad():
-        for layer, bias in zip(lasts, bias_per_ego):
+        for layer, bias in zip(lasts, bias_per_ego, strict=True):
             layer.weight.zero_()
             layer.bias.copy_(torch.as_tensor(bias, dtype=layer.bias.dtype))
 
@@ -208,8 +207,9 @@ def test_dqn_target_is_hand_computed(double):
                         terminated=DQN_CASES["terminated"], truncated=[[False, False], [False, False]],
                         mask=DQN_CASES["mask"])
     targets, value = dqn_targets(loss, batch)
-    expected = torch.tensor([[hand_dqn_target(r, x, t, double) for r, x, t in zip(*rows)]
-                             for rows in zip(DQN_CASES["reward"], DQN_CASES["next_x"], DQN_CASES["terminated"])])
+    expected = torch.tensor([[hand_dqn_target(r, x, t, double) for r, x, t in zip(*rows, strict=True)]
+                             for rows in zip(DQN_CASES["reward"], DQN_CASES["next_x"], DQN_CASES["terminated"],
+                                             strict=True)])
     # double: [[1 + .9 * 2, .9 * 4], [-1, .5 + .9 * 2]]; plain: [[1 + .9 * 3, .9 * 4], [-1, .5 + .9 * 3]]
     by_hand = [[2.8, 3.6], [-1.0, 2.3]] if double else [[3.7, 3.6], [-1.0, 3.2]]
     torch.testing.assert_close(expected, torch.tensor(by_hand))
@@ -435,8 +435,8 @@ def test_continuous_sac_target_takes_the_minimum_of_the_twin_target_qs():
     zero = sac_targets(sac_with_known_q("continuous", [(0.0, 0.0), (0.0, 0.0)])[2], batch)
     twin = [(0.0, 1.0), (3.0, 0.0)]  # Q'_0 = x', Q'_1 = 3
     live = ~torch.tensor(SAC_TERM)
-    expected = torch.tensor([[GAMMA * hand_twin(x, *twin) if not t else 0.0 for x, t in zip(xs, ts)]
-                             for xs, ts in zip(SAC_X, SAC_TERM)])
+    expected = torch.tensor([[GAMMA * hand_twin(x, *twin) if not t else 0.0 for x, t in zip(xs, ts, strict=True)]
+                             for xs, ts in zip(SAC_X, SAC_TERM, strict=True)])
     torch.testing.assert_close(expected, torch.tensor([[0.45, 2.7], [1.8, 0.0]]))
     for nets in (twin, twin[::-1]):  # which net is the minimum does not matter, nor their order
         got = sac_targets(sac_with_known_q("continuous", nets)[2], batch) - zero
@@ -531,7 +531,7 @@ def test_discrete_sac_alpha_moves_toward_the_target_entropy_over_live_egos(live,
     grad, out, before, after = alpha_step(loss, batch)
     entropies = [entropy_of_logits(PEAKED), entropy_of_logits(UNIFORM)]
     assert entropies[1] == pytest.approx(math.log(4))
-    mean_live = sum(h for h, keep in zip(entropies, live) if keep) / sum(live)
+    mean_live = sum(h for h, keep in zip(entropies, live, strict=True) if keep) / sum(live)
     # d loss_alpha / d log_alpha = mean over live egos of (entropy - target entropy), exactly
     assert grad == pytest.approx(mean_live - target_entropy, rel=1e-4, abs=1e-6)
     assert (after > before) == grows and after != before, (live, before, after)

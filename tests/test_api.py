@@ -18,9 +18,8 @@ from gymnasium.utils.passive_env_checker import env_render_passive_checker
 from pettingzoo.test import parallel_api_test
 
 import marl_drive
-from marl_drive.envs.core import EVENTS, EGO_FIELDS, NEIGHBOR_FIELDS, WAYPOINT_FIELDS, WAYPOINT_LANES
-
 from conftest import BUILTINS, assert_obs_equal, random_policy, run_episode
+from marl_drive.envs.core import EGO_FIELDS, EVENTS, NEIGHBOR_FIELDS, WAYPOINT_FIELDS, WAYPOINT_LANES
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -81,7 +80,7 @@ def test_scenario_names():
 def _check_listing(stdout: str) -> None:
     lines = [line for line in stdout.splitlines() if line.strip()]
     assert len(lines) == len(BUILTINS), stdout
-    for name, line in zip(BUILTINS, lines):
+    for name, line in zip(BUILTINS, lines, strict=True):
         assert line.split()[0] == name, line
         assert marl_drive.scenarios.info(name).description in line, line
 
@@ -194,7 +193,7 @@ def test_pettingzoo_and_gymnasium_views_agree(make, name):
     assert_obs_equal(episode.reset_obs["ego_0"], first, "reset")
     assert len(trace) == len(episode.trace) == episode.steps
     for k, ((_, obs, rewards, terms, truncs, infos), (g_obs, g_rew, g_term, g_trunc, g_info)) in \
-            enumerate(zip(episode.trace, trace)):
+            enumerate(zip(episode.trace, trace, strict=True)):
         assert_obs_equal(obs["ego_0"], g_obs, f"step {k}")
         assert rewards["ego_0"] == g_rew, k
         assert (terms["ego_0"], truncs["ego_0"]) == (g_term, g_trunc), k

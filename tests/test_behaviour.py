@@ -5,15 +5,31 @@ the neighbour and waypoint observations.
 from __future__ import annotations
 
 import math
+from itertools import pairwise
 
 import libsumo
 import numpy as np
 import pytest
 from pettingzoo.test import parallel_api_test
 
-from conftest import (BLOCKER_POS, BUILTINS, CHANGE_LEFT, CHANGE_RIGHT, EGO, KEEP_LANE, NEIGHBOR,
-                      ROAD_LENGTH, SLOW_DOWN, WAYPOINT, WP_LANE, assert_obs_equal,
-                      flat_obs, random_policy, road_mission, run_episode)
+from conftest import (
+    BLOCKER_POS,
+    BUILTINS,
+    CHANGE_LEFT,
+    CHANGE_RIGHT,
+    EGO,
+    KEEP_LANE,
+    NEIGHBOR,
+    ROAD_LENGTH,
+    SLOW_DOWN,
+    WAYPOINT,
+    WP_LANE,
+    assert_obs_equal,
+    flat_obs,
+    random_policy,
+    road_mission,
+    run_episode,
+)
 
 
 def ego(obs, agent="ego_0", field=None):
@@ -89,7 +105,7 @@ def test_change_lane_left_and_right_on_the_loop(make):
     assert env.core.built.missions[0].start_lane == 0
     left = [ego(o, field="lane_index") for o in _drive(env, [KEEP_LANE] * 10 + [CHANGE_LEFT] * 10)]
     assert left[:11] == [0.0] * 11
-    assert max(left) > 0 and all(b >= a for a, b in zip(left, left[1:]))
+    assert max(left) > 0 and all(b >= a for a, b in pairwise(left))
     assert left[-1] == 2.0  # the loop has three lanes; further left is not possible
     right = [ego(o, field="lane_index") for o in _drive(env, [KEEP_LANE] * 10 + [CHANGE_RIGHT] * 10)]
     assert right == [0.0] * 21  # no lane to the right of lane 0
@@ -217,7 +233,7 @@ def test_episode_ends_when_every_ego_is_done_and_done_actions_are_ignored(make):
     ends = sorted(o.step for o in episode.outcomes.values())
     assert len(set(ends)) > 1  # the egos finish at different steps
     assert episode.steps == ends[-1] and env.agents == []
-    for actions, obs, *_ in episode.trace:
+    for actions, *_ in episode.trace:
         assert set(actions) == set(env.possible_agents)  # done agents were sent actions too
     # a new episode with the same seed, without actions for done agents: the same ends
     episode2 = run_episode(env, KEEP_LANE, seed=2)
@@ -257,7 +273,7 @@ def _trajectory(env, seed, steps=80):
 
 def _same(a, b) -> bool:
     return len(a) == len(b) and all(x.keys() == y.keys() and all(np.array_equal(x[k], y[k]) for k in x)
-                                    for x, y in zip(a, b))
+                                    for x, y in zip(a, b, strict=True))
 
 
 @pytest.mark.parametrize("name", BUILTINS)
@@ -278,7 +294,7 @@ def test_default_seed_sequence_is_reproducible(make):
     first = [_trajectory(env, None, steps=20) for _ in range(3)]
     env = make("loop", n_agents=2, seed=4)
     again = [_trajectory(env, None, steps=20) for _ in range(3)]
-    for (o1, r1), (o2, r2) in zip(first, again):
+    for (o1, r1), (o2, r2) in zip(first, again, strict=True):
         assert _same(o1, o2) and r1 == r2
     assert not _same(first[0][0], first[1][0])  # successive episodes differ
 
@@ -294,12 +310,12 @@ def test_different_seeds_give_different_traffic(make, name):
 
     a, b, again = neighbours(0), neighbours(1), neighbours(0)
     # the same seed: the very same neighbour arrays at every step
-    assert len(again) == len(a) and all(np.array_equal(x, y) for x, y in zip(a, again))
+    assert len(again) == len(a) and all(np.array_equal(x, y) for x, y in zip(a, again, strict=True))
     # another seed: other traffic, not a rounding difference: at most steps the whole neighbour
     # array differs by more than 1 (metre, m/s) somewhere (every step does on the built-ins)
     steps = min(len(a), len(b))
     assert steps >= 50, steps
-    differ = [x.shape != y.shape or not np.allclose(x, y, rtol=0.0, atol=1.0) for x, y in zip(a, b)]
+    differ = [x.shape != y.shape or not np.allclose(x, y, rtol=0.0, atol=1.0) for x, y in zip(a, b, strict=False)]
     assert sum(differ) >= 0.8 * steps, f"{sum(differ)} of {steps} steps differ beyond 1.0"
 
 
@@ -338,7 +354,7 @@ def test_reward_term_sees_the_step_context(make):
                reward_weights={"progress": 0.0})
     episode = run_episode(env, lambda a, o, k: SLOW_DOWN if a == "ego_1" else KEEP_LANE, record=True)
     assert len(seen) == 10
-    for actions, active, dt, shape in seen:
+    for actions, active, dt, _ in seen:
         assert actions.tolist() == [KEEP_LANE, SLOW_DOWN] and active.all() and dt == env.core.dt
     for _, _, rewards, *_ in episode.trace:
         assert rewards == {"ego_0": 0.0, "ego_1": -1.0}

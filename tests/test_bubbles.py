@@ -12,13 +12,12 @@ import numpy as np
 import pytest
 from pettingzoo.test import parallel_api_test
 
+from conftest import SLOW_DOWN, assert_obs_equal
 from marl_drive import zoo
 from marl_drive.envs import EnvConfig, make_core
 from marl_drive.envs.config import SAFETY_MODES
 from marl_drive.policies import make_policy
 from marl_drive.zoo import registry
-
-from conftest import SLOW_DOWN, assert_obs_equal
 
 CENTRE, RADIUS, AIRLOCK = (100.0, 0.0), 30.0, 15.0  # on the loop's ring (radius 100 around the origin)
 BUBBLE = {"zone": {"circle": [*CENTRE, RADIUS]}, "airlock": AIRLOCK, "agent": "keep_lane-v0", "capacity": 10}
@@ -67,7 +66,7 @@ def test_a_vehicle_is_observed_driven_and_handed_back_on_its_route(make, action)
     own = (0, 0) if action == "continuous" else SAFETY_MODES["relaxed"]
     trace, route = [], None
     target = None
-    for step in range(600):
+    for _ in range(600):
         obs, *_ = env.step(policy(obs))
         held = env.social_stats()["vehicles"]
         if target is None:
@@ -259,7 +258,7 @@ def test_a_sumo_bubble_leaves_the_egos_experience_unchanged(make):
     bubbled, stats = run(bubbles=[{**BUBBLE, "agent": "sumo-v0"}])
     assert stats["captured"] >= 1
     assert_obs_equal(plain[0]["ego_0"], bubbled[0]["ego_0"])
-    for a, b in zip(plain[1:], bubbled[1:]):
+    for a, b in zip(plain[1:], bubbled[1:], strict=True):
         for agent in a[0]:
             assert_obs_equal(a[0][agent], b[0][agent], agent)
         assert a[1:] == b[1:]
@@ -343,7 +342,6 @@ def ppo_against_social_agents(tmp_path_factory):
     from marl_drive.envs.core import social
     from marl_drive.train import train_from_config
     from marl_drive.train.common import spec_env
-
     from test_train_algorithms import fast_config
 
     cfg = fast_config(tmp_path_factory.mktemp("social"), "ppo", "env.n_agents=2",
@@ -404,7 +402,7 @@ def test_eval_reports_social_vehicles_apart_from_the_egos(tmp_path):
     summary = json.loads(out.read_text())
     assert all(len(r["agents"]) == 2 for r in summary["results"])  # egos only
     per_episode = [r["social"] for r in summary["results"]]
-    for s, r in zip(per_episode, summary["results"]):  # 3 vehicles driven every step (and at reset)
+    for s, r in zip(per_episode, summary["results"], strict=True):  # 3 vehicles driven every step (and at reset)
         assert 3 * r["steps"] <= s["driven_steps"] <= 3 * (r["steps"] + 1)
     assert summary["social"]["driven_steps"] == sum(s["driven_steps"] for s in per_episode)
     assert summary["social"]["max_driven"] == 3 and summary["social"]["collision"] == 0

@@ -21,8 +21,10 @@ from marl_drive.train.config import compose
 def test_the_torchrl_internals_relied_on_are_there():
     """If a TorchRL upgrade changes one of these, supervision of worker processes breaks:
     see marl_drive/collectors/internals.py."""
-    from torchrl.collectors import MultiSyncCollector
-    from torchrl.collectors import _multi_base  # noqa: F401 - where the multi-process loop lives
+    from torchrl.collectors import (
+        MultiSyncCollector,
+        _multi_base,  # noqa: F401 - where the multi-process loop lives
+    )
 
     params = inspect.signature(MultiSyncCollector.shutdown).parameters
     assert {"timeout", "raise_on_error"} <= set(params)

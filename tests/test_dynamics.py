@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 from pettingzoo.test import parallel_api_test
 
-from marl_drive.scenarios import Mission
 from conftest import BUILTINS, EGO
+from marl_drive.scenarios import Mission
 
 DYNAMIC = ("continuous", "actuator_dynamic")
 MAIN = ("main_in", "accel", "main_out")  # the merge's straight main road, along +x
@@ -61,7 +61,7 @@ def test_steering_hard_off_the_road_gives_off_road(make):
                missions=[Mission(MAIN, start_lane=0, start_pos=50.0, goal_pos=300.0, start_speed=10.0),
                          Mission(MAIN, start_lane=1, start_pos=150.0, goal_pos=300.0)])
     env.reset(seed=0)
-    for step in range(40):
+    for step in range(40):  # noqa: B007 - read after the loop: the step the ego left the road
         obs, rewards, terms, truncs, infos = env.step({a: act(throttle=0.3, steer=-1.0 if a == "ego_0" else 0.0)
                                                        for a in env.agents})
         if "ego_0" not in env.agents:

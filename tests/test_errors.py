@@ -8,9 +8,8 @@ import numpy as np
 import pytest
 
 import marl_drive
-from marl_drive.scenarios import ScenarioError
-
 from conftest import BUILTINS, CHANGE_LEFT, KEEP_LANE, SLOW_DOWN, events_of, run_episode
+from marl_drive.scenarios import ScenarioError
 
 
 def assert_words(exc: BaseException, *words: str) -> None:

@@ -5,9 +5,9 @@ import numpy as np
 import pytest
 from pettingzoo.test import parallel_api_test
 
+from conftest import BUILTINS
 from marl_drive.envs.core.raster import BACKGROUND, OTHER_EGO, PALETTE, ROAD, ROUTE, THIS_EGO
 from marl_drive.scenarios import Mission
-from conftest import BUILTINS
 
 IMAGES = ("ego", "occupancy_grid", "drivable_area", "top_down_rgb")
 MAIN = ("main_in", "accel", "main_out")

@@ -6,8 +6,16 @@ import pytest
 import torch
 
 import marl_drive
-from marl_drive.losses import (ComposedLoss, Term, dqn_loss, keep_lane_bc, ppo_loss, sac_loss, target_updater,
-                               terms_from_config)
+from marl_drive.losses import (
+    ComposedLoss,
+    Term,
+    dqn_loss,
+    keep_lane_bc,
+    ppo_loss,
+    sac_loss,
+    target_updater,
+    terms_from_config,
+)
 from marl_drive.models import ModelConfig, greedy_q_policy, q_network, state_value_critic, stochastic_actor
 from marl_drive.models.policies import action_spec
 from marl_drive.train import compose

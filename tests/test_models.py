@@ -7,8 +7,18 @@ import torch
 
 import marl_drive
 from marl_drive.envs import OBSERVATION_KINDS
-from marl_drive.models import (CategoricalSampler, ModelConfig, MultiAgentNet, ObservationEncoder, collection_policy,
-                               greedy_q_policy, observation_inputs, q_network, state_value_critic, stochastic_actor)
+from marl_drive.models import (
+    CategoricalSampler,
+    ModelConfig,
+    MultiAgentNet,
+    ObservationEncoder,
+    collection_policy,
+    greedy_q_policy,
+    observation_inputs,
+    q_network,
+    state_value_critic,
+    stochastic_actor,
+)
 from marl_drive.models.encoders import ImageEncoder
 
 N = 3
@@ -149,7 +159,7 @@ class OldPerAgent(torch.nn.Module):
     def forward(self, *inputs):
         if self.share_params:
             return self.net(*inputs)
-        outs = [net(*(x.select(x.ndim - 1 - d, i) for x, d in zip(inputs, self.event_dims)))
+        outs = [net(*(x.select(x.ndim - 1 - d, i) for x, d in zip(inputs, self.event_dims, strict=True)))
                 for i, net in enumerate(self.nets)]
         return torch.stack(outs, -2)
 
@@ -187,7 +197,8 @@ def reference_outputs(copies, inputs, leaves, centralised):
     its own copy's encoder, then copy i's head (on every ego's features when centralised)."""
     n = len(copies)
     event = [len(leaf.shape) for leaf in leaves]
-    feats = torch.stack([copies[j].encoder.net(*(x.select(x.ndim - 1 - d, j) for x, d in zip(inputs, event)))
+    feats = torch.stack([copies[j].encoder.net(*(x.select(x.ndim - 1 - d, j)
+                                                 for x, d in zip(inputs, event, strict=True)))
                          for j in range(n)], -2)
     outs = []
     for i, net in enumerate(copies):
@@ -230,8 +241,9 @@ def test_vectorised_independent_networks_match_separate_shared_copies(obs, centr
     if not centralised:
         one = MultiAgentNet(leaves, 4, 1, share_params=True, **SMALL)
         one.load_state_dict(net.agent_state_dict(2))  # what a zoo agent of ego_2 holds
-        torch.testing.assert_close(one(*(x[..., 2:3, *([slice(None)] * len(leaf.shape))] for x, leaf in
-                                         zip(inputs, leaves)))[..., 0, :], out[..., 2, :], rtol=1e-5, atol=1e-5)
+        ego_2 = [x[(..., slice(2, 3), *([slice(None)] * len(leaf.shape)))]
+                 for x, leaf in zip(inputs, leaves, strict=True)]
+        torch.testing.assert_close(one(*ego_2)[..., 0, :], out[..., 2, :], rtol=1e-5, atol=1e-5)
 
 
 @pytest.mark.parametrize("where", ["layer", "sequential"])
@@ -257,7 +269,7 @@ def test_grouped_convolution_matches_one_per_agent(where):
         outs.append((out, [p.grad.clone() for p in net.parameters()]))
     (a, grads_a), (b, grads_b) = outs
     torch.testing.assert_close(b, a, rtol=1e-5, atol=1e-5)
-    for ga, gb in zip(grads_a, grads_b):
+    for ga, gb in zip(grads_a, grads_b, strict=True):
         torch.testing.assert_close(gb, ga, rtol=1e-4, atol=1e-5)
 
 
@@ -365,7 +377,7 @@ def test_independent_networks_train_in_the_torchrl_losses(algo, tmp_path):
         assert all(N in p.shape[:2] for p in params)  # (N, ...), or (twins, N, ...) for SAC's Q nets
     optim.step()
     for name in trained:
-        assert all(not torch.equal(a, b) for a, b in zip(before[name], params_of(loss, name)))
+        assert all(not torch.equal(a, b) for a, b in zip(before[name], params_of(loss, name), strict=True))
     if algo != "mappo":
         updater.step()
     networks = {name: getattr(loss, name) for name in trained}  # modules holding the stacked parameters

@@ -22,7 +22,7 @@ def test_a_shipped_checkpoint_repeats_its_recorded_episode(name, tmp_path):
     assert again["frames"] == recorded["frames"] and again["algo"] == recorded["algo"]
     (episode,) = again["results"]
     assert episode["steps"] == first["steps"]
-    for a, b in zip(episode["agents"], first["agents"]):
+    for a, b in zip(episode["agents"], first["agents"], strict=True):
         assert (a["success"], a["collision"], a["off_road"]) == (b["success"], b["collision"], b["off_road"])
         assert a["return"] == pytest.approx(b["return"], rel=1e-5)
 

@@ -9,6 +9,7 @@ import multiprocessing
 import os
 import subprocess
 import xml.etree.ElementTree as ET
+from itertools import pairwise
 from pathlib import Path
 
 import pytest
@@ -46,7 +47,7 @@ def assert_missions_valid(built: scenarios.BuiltScenario, n_agents: int) -> None
     for m in built.missions:
         edges = [net.getEdge(e) for e in m.route]  # raises on an unknown edge
         assert not any(e.getID().startswith(":") for e in edges)
-        for a, b in zip(edges, edges[1:]):
+        for a, b in pairwise(edges):
             assert b in a.getOutgoing(), f"{a.getID()} -> {b.getID()} not connected"
         assert 0 <= m.start_lane < edges[0].getLaneNumber()
         assert edges[0].getLane(m.start_lane).allows("passenger")

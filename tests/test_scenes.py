@@ -10,6 +10,7 @@ import dataclasses
 import gzip
 import re
 import xml.etree.ElementTree as ET
+from itertools import pairwise
 from pathlib import Path
 
 import libsumo
@@ -106,7 +107,8 @@ def same(a, b) -> bool:
         return isinstance(b, float) and abs(a - b) <= TOL
     if isinstance(a, list):
         return isinstance(b, list) and len(a) == len(b) and all(
-            len(p) == len(q) and all(abs(u - v) <= TOL for u, v in zip(p, q)) for p, q in zip(a, b))
+            len(p) == len(q) and all(abs(u - v) <= TOL for u, v in zip(p, q, strict=True))
+            for p, q in zip(a, b, strict=True))
     return a == b
 
 
@@ -204,7 +206,7 @@ def test_builtin_scenes_have_the_source_geometry(name, count):
         assert assert_scene_is_source(built.net_file, s.built.net_file, prefix, k * s.pitch) > 0
     assert len(merged.getEdges(withInternal=True)) == count * len(src.getEdges(withInternal=True))
     boxes = scene_boxes(merged, s.prefixes)
-    for a, b in zip(boxes, boxes[1:]):
+    for a, b in pairwise(boxes):
         assert b[0] - a[2] >= 300.0 - TOL
     for k, box in enumerate(boxes):
         lo, hi = s.x_range(k)
@@ -313,7 +315,7 @@ def test_a_second_replicate_reuses_the_cached_network():
 def test_inline_routes_get_ids(tmp_path):
     built = scenarios.build("loop", 1)
     rou = tmp_path / "inline.rou.xml"
-    rou.write_text(f"""<routes>
+    rou.write_text("""<routes>
         <vType id="car" length="5"/>
         <route id="r" edges="ring_0 ring_1"/>
         <vehicle id="a" type="car" depart="0.1" route="r" departPos="20"/>

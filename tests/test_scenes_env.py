@@ -101,7 +101,7 @@ def test_scenes_never_see_each_other(torchrl_env, scenario):
     core = env.core
     seen = 0
     step = core.reset(seed=1)
-    for t in range(60):
+    for _ in range(60):
         x, scene = _world_neighbours(core, step.obs)
         for k in range(core.num_envs):  # every neighbour lies in the observer's own scene
             lo, hi = core.scenes.x_range(k)

@@ -3,6 +3,8 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
+
 from marl_drive.cli import main as cli_main
 
 TINY = ["n_agents=[1,2]", "share_params=[true]", "seeds=[0]", "frames=32", "env_steps=20", "eval_episodes=1",
@@ -55,3 +57,21 @@ def test_a_failed_cell_is_recorded_and_the_sweep_goes_on(tmp_path, capsys):
     assert {p.name for p in (root / "cells").glob("*.error.txt")} == {"n01-shared-s0.error.txt",
                                                                       "n02-shared-s0.error.txt"}
     assert "Failed cells (rerun to retry): n01-shared-s0, n02-shared-s0" in (root / "report.md").read_text()
+
+
+def test_each_group_of_the_report_table_is_computed_from_its_own_cells():
+    """The per-(N, mode) statistics read the rows of that group, not those of another group."""
+    from marl_drive.study import _group
+
+    def cell(n, shared, seed, value):
+        return {"n_agents": n, "share_params": shared, "seed": seed, "env_agent_steps_per_s": value,
+                "train_frames_per_s": 2 * value, "us_per_agent_step_train": 1.0, "peak_rss_mb": 100.0, "wall_s": 1.0,
+                "eval": {"success": 0.5, "collision": 0.0, "off_road": 0.0, "return": value}}
+
+    table = _group([cell(1, True, 0, 10.0), cell(1, True, 1, 20.0), cell(4, True, 0, 100.0), cell(4, False, 0, 7.0)])
+    assert set(table) == {(1, True), (4, True), (4, False)}
+    assert table[(1, True)]["seeds"] == 2
+    assert table[(1, True)]["env_agent_steps_per_s"] == (15.0, float(np.std([10.0, 20.0], ddof=1)))
+    assert table[(1, True)]["train_frames_per_s"][0] == 30.0
+    assert table[(4, True)]["env_agent_steps_per_s"] == (100.0, 0.0)  # one seed: no spread
+    assert table[(4, False)]["return"] == (7.0, 0.0)

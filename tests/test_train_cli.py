@@ -13,7 +13,6 @@ from marl_drive.study import ScalingConfig
 from marl_drive.train import cli as train_cli
 from marl_drive.train import common, config, train_from_config
 from marl_drive.train.cli import EvalConfig
-
 from test_train_algorithms import fast_config
 
 SECTIONS = [f for f in dataclasses.fields(config.TrainConfig) if dataclasses.is_dataclass(f.default_factory)]

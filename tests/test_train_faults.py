@@ -12,11 +12,10 @@ from pathlib import Path
 
 import pytest
 import torch
-
 from tensordict.nn import TensorDictModule
 
-from marl_drive.train import compose
 from marl_drive.collectors import make_collector
+from marl_drive.train import compose
 from marl_drive.train.common import Counters, batches, find_checkpoint, load_checkpoint, start_run, worker_envs
 
 FPB, BUDGET = 16, 16 * 12

@@ -5,8 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from marl_drive.train import compose, train_from_config
-from marl_drive.train import common
+from marl_drive.train import common, compose, train_from_config
 from marl_drive.train.cli import EvalConfig, evaluate_checkpoint
 
 EPISODES = 4

@@ -17,17 +17,20 @@ import torch
 from tensordict import TensorDict
 
 ray = pytest.importorskip("ray")
-from ray.cluster_utils import Cluster  # noqa: E402
 # TorchRL's own modules define its deprecated WeightUpdaterBase classes, and each definition
 # warns once, when the module is imported: import them here, so that the warnings a run
 # records are the run's own
 import torchrl.collectors.distributed  # noqa: E402, F401
+from ray.cluster_utils import Cluster  # noqa: E402
 
 from marl_drive.collectors import make_collector  # noqa: E402
 from marl_drive.models import stochastic_actor  # noqa: E402
-from marl_drive.train import ConfigError, compose, train_from_config  # noqa: E402
-from marl_drive.train import common  # noqa: E402
-
+from marl_drive.train import (  # noqa: E402
+    ConfigError,
+    common,
+    compose,
+    train_from_config,
+)
 from test_train_algorithms import assert_parameters_moved, fast_config  # noqa: E402
 
 LOG_PROB = ("agents", "action_log_prob")
@@ -106,7 +109,7 @@ def test_weights_reach_the_workers_after_each_update(tmp_path, cluster, backend)
     collector = make_collector(cfg, common.worker_envs(cfg), actor, common.Counters())
     try:
         versions = []
-        for k, batch in enumerate(collector):
+        for batch in collector:
             data = batch.reshape(-1)
             with torch.no_grad():
                 # the log-probs the workers recorded, against the learner's current actor

@@ -13,7 +13,6 @@ import torch
 from marl_drive.cli import main as cli_main
 from marl_drive.train import ConfigError, compose, evaluate, train_from_config
 from marl_drive.train.common import find_checkpoint
-
 from test_train_algorithms import fast_config, network_params
 
 

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import torch
 
+from conftest import EGO
 from marl_drive import zoo
 from marl_drive.cli import main as cli_main
 from marl_drive.envs.config import ACTION_TYPES
@@ -17,8 +18,6 @@ from marl_drive.envs.core import EVENTS
 from marl_drive.policies import make_policy
 from marl_drive.zoo import registry
 from marl_drive.zoo.cli import main as zoo_main
-
-from conftest import EGO
 
 BUILTIN = ("random-v0", "keep_lane-v0", "sumo-v0")
 
@@ -200,7 +199,7 @@ def test_batched_act_on_real_observations(make, action):
             if name != "random-v0":  # deterministic: a batch of one gives that vehicle's action
                 np.testing.assert_array_equal(one[0], out[1])
         acts = agents[("random-v0", "keep_lane-v0", "sumo-v0")[step % 3]].act(batch)
-        obs, *_ = env.step(dict(zip(sorted(obs), acts.tolist() if action == "lane" else acts)))
+        obs, *_ = env.step(dict(zip(sorted(obs), acts.tolist() if action == "lane" else acts, strict=True)))
     assert agents["sumo-v0"].sumo_driven and not agents["keep_lane-v0"].sumo_driven
     if action == "lane":
         np.testing.assert_array_equal(agents["keep_lane-v0"].act(batch_of(obs)), 0)
@@ -219,7 +218,7 @@ def test_keep_lane_drives_around_the_loop_without_leaving_the_road(make, action)
     obs, infos = env.reset(seed=0)
     start = {a: infos[a]["route_progress"] for a in obs}
     for step in range(300):
-        obs, rewards, terms, truncs, infos = env.step(dict(zip(sorted(obs), agent.act(batch_of(obs)))))
+        obs, rewards, terms, truncs, infos = env.step(dict(zip(sorted(obs), agent.act(batch_of(obs)), strict=True)))
         assert sorted(env.agents) == sorted(env.possible_agents), (step, infos)
         for a in obs:
             assert abs(obs[a]["ego"][EGO["lateral_offset"]]) < 1.0, (step, a, obs[a]["ego"])
@@ -243,7 +242,7 @@ def test_make_policy_is_the_zoo_agent_on_the_stacked_batch(make, action):
             got = policy({a: obs[a] for a in live})
             expected = agent.act(zoo.stack_observations([obs[a] for a in live]))
             assert list(got) == live
-            for a, e in zip(live, expected):
+            for a, e in zip(live, expected, strict=True):
                 if action == "lane":
                     assert type(got[a]) is int and got[a] == e
                 else:
@@ -382,7 +381,8 @@ def test_a_frozen_agent_drives_bubble_vehicles_with_its_own_actions(trained, zoo
         assert set(obs) == {"ego", "neighbors", "waypoints", "events"}
         np.testing.assert_array_equal(reference.act(obs), out)
         # the batch was every vehicle the bubble holds; the driven ones get these actions next
-        held = fleet.agent_slots[0][(fleet.state[fleet.agent_slots[0]] != 0) & (fleet.ego.row[fleet.agent_slots[0]] >= 0)]
+        slots = fleet.agent_slots[0]
+        held = slots[(fleet.state[slots] != 0) & (fleet.ego.row[slots] >= 0)]
         assert set(driven) <= set(held) and len(out) == held.size
         np.testing.assert_array_equal(fleet.pending[held], out)
         checked += 1

@@ -5,7 +5,7 @@ killing the run. `make_collector` is the one entry point the training scripts us
 from __future__ import annotations
 
 import functools
-from typing import Callable
+from collections.abc import Callable
 
 from omegaconf import DictConfig
 

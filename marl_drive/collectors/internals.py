@@ -1,7 +1,8 @@
 """Every use of TorchRL collector internals, in one place: TorchRL has no public API to ask a
 multi-process collector whether its worker processes are alive, or to kill them. (A worker's
-death is told from other errors by asking the processes, not by the error's text.) `tests/test_collectors.py` checks each assumption made
-here against the installed TorchRL, so an upgrade that changes them fails loudly there.
+death is told from other errors by asking the processes, not by the error's text.)
+`tests/test_collectors.py` checks each assumption made here against the installed TorchRL,
+so an upgrade that changes them fails loudly there.
 
 - `collector.procs`: the worker processes (multiprocessing.Process) of a MultiSyncCollector;
   a single-process Collector has none.
@@ -10,6 +11,7 @@ here against the installed TorchRL, so an upgrade that changes them fails loudly
   shutdown takes both; the others take neither.
 """
 from __future__ import annotations
+
 
 def worker_processes(collector) -> list:
     """The worker processes of a multi-process TorchRL collector (empty for the others)."""

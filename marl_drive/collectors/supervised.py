@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import sys
 import time
-from typing import Callable
+from collections.abc import Callable
 
 from .internals import dead_worker_processes, kill_worker_processes, shutdown_now
 

@@ -7,7 +7,8 @@ from .gym_env import DrivingEnv
 from .parallel_env import DrivingParallelEnv
 
 __all__ = ["ACTION_TYPES", "DrivingEnv", "DrivingParallelEnv", "EVENTS", "EnvConfig", "LANE_ACTIONS",
-           "DrivingTorchEnv", "make_torchrl_env", "DEFAULT_OBSERVATIONS", "OBSERVATION_KINDS", "SimulationError", "StepContext", "make_core"]
+           "DrivingTorchEnv", "make_torchrl_env", "DEFAULT_OBSERVATIONS", "OBSERVATION_KINDS", "SimulationError",
+           "StepContext", "make_core"]
 
 
 def __getattr__(name):  # the TorchRL view loads torch and torchrl only when asked for

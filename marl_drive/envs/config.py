@@ -4,12 +4,22 @@ from __future__ import annotations
 import dataclasses
 import math
 import numbers
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
-from typing import Any, Callable, Mapping
+from typing import Any
 
 # the env's vocabulary lives in marl_drive.constants (shared with the zoo); re-exported here
-from ..constants import (ACTION_TYPES, DEFAULT_OBSERVATIONS, EVENTS, IMAGE_KINDS, MAX_AGENTS,  # noqa: F401
-                         MAX_STEERING, MAX_STEERING_RATE, OBSERVATION_KINDS, VECTOR_KINDS)
+from ..constants import (  # noqa: F401
+    ACTION_TYPES,
+    DEFAULT_OBSERVATIONS,
+    EVENTS,
+    IMAGE_KINDS,
+    MAX_AGENTS,
+    MAX_STEERING,
+    MAX_STEERING_RATE,
+    OBSERVATION_KINDS,
+    VECTOR_KINDS,
+)
 from .social import Bubble, SocialAgents, check_social, parse_list
 
 MAX_SCENES = 256
@@ -136,7 +146,8 @@ class EnvConfig:
                              f"{{'collision': True}}; events: {list(DEFAULT_DONE_ON)}")
         unknown = set(self.done_on) - set(DEFAULT_DONE_ON)
         if unknown:
-            raise ValueError(f"done_on has unknown event(s) {sorted(unknown, key=repr)}; valid: {list(DEFAULT_DONE_ON)}")
+            raise ValueError(f"done_on has unknown event(s) {sorted(unknown, key=repr)}; "
+                             f"valid: {list(DEFAULT_DONE_ON)}")
         for event, value in self.done_on.items():
             if not isinstance(value, bool):
                 raise ValueError(f"done_on[{event!r}]={value!r}: must be True or False")

@@ -5,8 +5,8 @@ from __future__ import annotations
 
 from .. import scenarios
 from ..constants import OBSERVATION_KINDS
-from .config import DEFAULT_OBSERVATIONS, EnvConfig, split_overrides
 from ..scenarios.scenes import replicate
+from .config import DEFAULT_OBSERVATIONS, EnvConfig, split_overrides
 from .core import DrivingCore
 from .core import observations as obs_lib
 from .core.actions import agent_interface

@@ -45,8 +45,8 @@ class DrivingParallelEnv(ParallelEnv):
         step = self.core.reset(seed)
         self.agents = list(self.possible_agents)
         agents = self.possible_agents
-        obs = dict(zip(agents, split_agents(step.obs)))
-        infos = dict(zip(agents, agent_infos(step, self.core, range(len(agents)))))
+        obs = dict(zip(agents, split_agents(step.obs), strict=True))
+        infos = dict(zip(agents, agent_infos(step, self.core, range(len(agents))), strict=True))
         return obs, infos
 
     def step(self, actions):
@@ -59,11 +59,11 @@ class DrivingParallelEnv(ParallelEnv):
         names = [self.possible_agents[i] for i in slots]
         reward, term, trunc = step.reward.tolist(), step.terminated.tolist(), step.truncated.tolist()
         per_slot = split_agents(step.obs)
-        obs = {a: per_slot[i] for a, i in zip(names, slots)}
-        rewards = {a: reward[i] for a, i in zip(names, slots)}
-        terms = {a: term[i] for a, i in zip(names, slots)}
-        truncs = {a: trunc[i] for a, i in zip(names, slots)}
-        infos = dict(zip(names, agent_infos(step, core, slots)))
+        obs = {a: per_slot[i] for a, i in zip(names, slots, strict=True)}
+        rewards = {a: reward[i] for a, i in zip(names, slots, strict=True)}
+        terms = {a: term[i] for a, i in zip(names, slots, strict=True)}
+        truncs = {a: trunc[i] for a, i in zip(names, slots, strict=True)}
+        infos = dict(zip(names, agent_infos(step, core, slots), strict=True))
         self.agents = [a for i, a in enumerate(self.possible_agents) if step.alive[i]]
         return obs, rewards, terms, truncs, infos
 

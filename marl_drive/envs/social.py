@@ -15,8 +15,9 @@ drives it; leaving the zone, SUMO drives it again, on its own route. See docs/bu
 from __future__ import annotations
 
 import numbers
+from collections.abc import Mapping
 from dataclasses import dataclass, fields
-from typing import Any, Mapping
+from typing import Any
 
 from ..constants import MAX_SOCIAL
 
@@ -49,7 +50,7 @@ class Zone:
     follow: str | None = None  # an ego id ("ego_0") the circle moves with
 
     @classmethod
-    def parse(cls, value, where: str = "zone") -> "Zone":
+    def parse(cls, value, where: str = "zone") -> Zone:
         if isinstance(value, Zone):
             return value
         if not isinstance(value, Mapping):
@@ -80,7 +81,7 @@ class Zone:
             if isinstance(p, (str, bytes)) or not hasattr(p, "__len__") or len(p) != 2:
                 raise ValueError(f"{where}.polygon[{i}]={p!r}: must be [x, y]")
             vertices.append(tuple(_number(v, f"{where}.polygon[{i}]") for v in p))
-        area = 0.5 * sum(a[0] * b[1] - b[0] * a[1] for a, b in zip(vertices, vertices[1:] + vertices[:1]))
+        area = 0.5 * sum(a[0] * b[1] - b[0] * a[1] for a, b in zip(vertices, vertices[1:] + vertices[:1], strict=True))
         if abs(area) < 1e-6:
             raise ValueError(f"{where}.polygon={poly!r}: has no area (collinear or repeated vertices)")
         return cls("polygon", (0.0, 0.0), 0.0, tuple(vertices), None)

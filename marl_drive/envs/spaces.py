@@ -10,7 +10,7 @@ def split_agents(obs: dict) -> list[dict]:
     """Per-slot observations from the core's (n_agents, ...) arrays: views, not copies."""
     parts = [split_agents(v) if type(v) is dict else list(v) for v in obs.values()]
     keys = tuple(obs)
-    return [dict(zip(keys, values)) for values in zip(*parts)]
+    return [dict(zip(keys, values, strict=True)) for values in zip(*parts, strict=True)]
 
 
 _NO_EVENTS = dict.fromkeys(EVENTS, False)
@@ -22,7 +22,7 @@ def agent_infos(step, core, slots) -> list[dict]:
     happened = events.any(axis=1).tolist()
     progress = core.ego.progress.tolist()
     to_goal = core.ego.distance_to_goal.tolist()
-    return [{"events": dict(zip(EVENTS, events[i].tolist())) if happened[i] else _NO_EVENTS.copy(),
+    return [{"events": dict(zip(EVENTS, events[i].tolist(), strict=True)) if happened[i] else _NO_EVENTS.copy(),
              "route_progress": progress[i], "distance_to_goal": to_goal[i]} for i in slots]
 
 

@@ -153,8 +153,9 @@ class DrivingTorchEnv(EnvBase):
         waiting = core.pending | core.waiting  # slots whose new ego SUMO has not inserted yet
         if waiting.any():  # carry nothing of the ego before (finished egos keep their last values)
             fields = [np.where(waiting, 0.0, v) for v in fields[:3]] + [fields[3]]
-        info.update({k: torch.from_numpy(np.array(v, np.float32).reshape(g)) for k, v in  # copies: the core updates in place
-                     zip(INFO_FIELDS, fields)})
+        # copies: the core updates in place
+        info.update({k: torch.from_numpy(np.array(v, np.float32).reshape(g))
+                     for k, v in zip(INFO_FIELDS, fields, strict=True)})
         agents = {
             "observation": arrays_to_tensors(step.obs, core.observation_space, keep, g),
             "mask": torch.from_numpy(step.alive.reshape(g)),
@@ -174,8 +175,8 @@ class DrivingTorchEnv(EnvBase):
             keys = ("driven_steps",) + OUTCOMES
             values = [stats[k] - (last[k] if last else 0) for k in keys] if active is not None else [0] * len(keys)
             self._social_last = {k: stats[k] for k in keys}
-            root["social"] = fast_tensordict({f: torch.full((*B, 1), float(v)) for f, v in zip(SOCIAL_FIELDS, values)},
-                                             B)
+            root["social"] = fast_tensordict({f: torch.full((*B, 1), float(v))
+                                              for f, v in zip(SOCIAL_FIELDS, values, strict=True)}, B)
         out = fast_tensordict(root, B)
         self._last = out
         return out

@@ -6,7 +6,6 @@ import numpy as np
 
 from .rollouts import SOCIAL_COUNTS
 
-
 METRICS = ("success", "collision", "off_road", "mean_speed", "route_progress", "route_completion", "return")
 CI_METHOD = "percentile bootstrap over episodes (episode = mean over its egos), 95 %, 2000 resamples"
 

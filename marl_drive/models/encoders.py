@@ -81,7 +81,7 @@ class ObservationEncoder(nn.Module):
         if self.vector is not None:
             flat = [_flatten(inputs[i], len(self.leaves[i].shape)).float() for i in self.vector_idx]
             parts.append(self.vector(symlog(torch.cat(flat, -1))))
-        parts += [enc(inputs[i]) for enc, i in zip(self.images, self.image_idx)]
+        parts += [enc(inputs[i]) for enc, i in zip(self.images, self.image_idx, strict=True)]
         return torch.cat(parts, -1) if len(parts) > 1 else parts[0]
 
 

@@ -21,8 +21,8 @@ from __future__ import annotations
 
 import copy
 import re
+from collections.abc import Callable, Sequence
 from functools import reduce
-from typing import Callable, Sequence
 
 import torch
 import torch.nn.functional as F
@@ -81,7 +81,7 @@ class PerAgent(nn.Module):
         # the tensors are read now: TorchRL's loss modules swap their own in
         params = {name: _get(self.stack, name) for name in self._param_names}
         buffers = {name: _get(self.stack, name) for name in self._buffer_names}
-        in_dims = tuple(x.ndim - 1 - d for x, d in zip(inputs, self.event_dims))
+        in_dims = tuple(x.ndim - 1 - d for x, d in zip(inputs, self.event_dims, strict=True))
         out = torch.vmap(self._one_agent, in_dims=(0, 0, *in_dims), out_dims=0)(params, buffers, *inputs)
         return out.movedim(0, -2)
 
@@ -188,14 +188,15 @@ class _StackedConv2d(nn.Conv2d):
             y = F.conv2d(x.reshape(-1, n * c, h, w), self.weight.flatten(0, 1), bias, self.stride, self.padding,
                          self.dilation, n * self.groups)
             return y.reshape(*lead, -1, *y.shape[-2:])
-        ys = [self.agent_forward(xi, *p) for xi, p in zip(x.reshape(-1, n, c, h, w).unbind(1), self.per_agent())]
+        ys = [self.agent_forward(xi, *p)
+              for xi, p in zip(x.reshape(-1, n, c, h, w).unbind(1), self.per_agent(), strict=True)]
         y = torch.stack(ys, 1)  # (b, n, out, H', W')
         return y.reshape(*lead, *y.shape[2:])
 
     def per_agent(self) -> list[tuple]:
         """(weight, bias) of each agent, unbound once (one backward node, not n)."""
         biases = [None] * self.weight.shape[0] if self.bias is None else self.bias.unbind(0)
-        return list(zip(self.weight.unbind(0), biases))
+        return list(zip(self.weight.unbind(0), biases, strict=True))
 
     def agent_forward(self, x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
         return F.conv2d(x, weight, bias, self.stride, self.padding, self.dilation, self.groups)

@@ -19,9 +19,9 @@ from typing import Any
 
 from ..constants import MAX_AGENTS, MAX_SOCIAL
 from .builtin import BUILTINS
+from .cache import read_net
 from .custom import CUSTOM_DEFAULTS, build_custom, resolve_path
 from .errors import ScenarioError
-from .cache import read_net
 from .params import resolve
 from .placement import check_missions, to_missions
 from .spec import EGO_TYPE, BuiltScenario, Mission, ScenarioInfo

@@ -1,7 +1,8 @@
 """Tiny helpers to write SUMO XML deterministically (same inputs -> same bytes)."""
 from __future__ import annotations
 
-from typing import Any, Iterable, Mapping
+from collections.abc import Iterable, Mapping
+from typing import Any
 from xml.sax.saxutils import quoteattr
 
 

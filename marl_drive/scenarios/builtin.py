@@ -7,7 +7,8 @@ where a road is (`south_in` leads from the south arm into the junction).
 from __future__ import annotations
 
 import math
-from typing import Any, Mapping, Sequence
+from collections.abc import Mapping, Sequence
+from typing import Any
 
 from ._xml import document, element, shape
 from .cache import build_net, read_net
@@ -128,7 +129,7 @@ def _crossing(name: str, p: dict, n_agents: int, junction_type: str) -> BuiltSce
     nodes = [_node("centre", 0.0, 0.0, junction_type)]
     nodes += [_node(arm, dx * length, dy * length) for arm, (dx, dy) in ARMS.items()]
     edges = []
-    for arm, (dx, dy) in ARMS.items():
+    for arm, (dx, _) in ARMS.items():
         road = (p["lanes"], p["speed_limit"])
         rank = 2 if dx == 0 else 1  # north-south is the main road when unsignalised
         edges.append(_edge(f"{arm}_in", arm, "centre", *road, priority=rank))

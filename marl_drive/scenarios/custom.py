@@ -13,8 +13,8 @@ placed before the egos are (see the timing rule in `traffic.py`).
 from __future__ import annotations
 
 import xml.etree.ElementTree as ET
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 import sumolib

@@ -9,7 +9,8 @@ from __future__ import annotations
 import copy
 import math
 import numbers
-from typing import Any, Mapping
+from collections.abc import Mapping
+from typing import Any
 
 from .errors import ScenarioError
 from .spec import EGO_TYPE

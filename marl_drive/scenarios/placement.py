@@ -8,7 +8,9 @@ from __future__ import annotations
 
 import dataclasses
 import numbers
-from typing import Any, Iterable, Mapping, Sequence
+from collections.abc import Iterable, Mapping, Sequence
+from itertools import pairwise
+from typing import Any
 
 import sumolib
 
@@ -41,7 +43,7 @@ def _edge(net: sumolib.net.Net, edge_id: str, where: str) -> sumolib.net.edge.Ed
 def check_route(net: sumolib.net.Net, route: Sequence[str], vclass: str, where: str) -> None:
     """Raise unless every edge exists and each leads to the next for `vclass`."""
     edges = [_edge(net, e, where) for e in route]
-    for a, b in zip(edges, edges[1:]):
+    for a, b in pairwise(edges):
         if b not in a.getAllowedOutgoing(vclass):
             nxt = sorted(e.getID() for e in a.getAllowedOutgoing(vclass))
             raise ScenarioError(f"{where}: edge {a.getID()!r} is not connected to {b.getID()!r} "

@@ -38,10 +38,10 @@ import shutil
 import subprocess
 import tempfile
 import xml.etree.ElementTree as ET
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from decimal import Decimal, InvalidOperation
 from pathlib import Path
-from typing import Iterable, Sequence
 
 from .cache import cache_dir, publish, sumo_binary, sumo_version, write_cached
 from .errors import ScenarioError
@@ -476,7 +476,7 @@ def _rewrite(paths: Sequence[Path], prefixes: Sequence[str], pitch: int, rules: 
     roots = [_parse(p) for p in paths]
     taken = _defined_ids(roots)
     files, initial = [], [[] for _ in prefixes]
-    for path, root in zip(paths, roots):
+    for path, root in zip(paths, roots, strict=True):
         scenes = [_Scene(p, Decimal(k * pitch), rules, path, path.parent)
                   for k, p in enumerate(prefixes)]
         moved = _hoist_inline_routes(root, taken, path)
@@ -543,7 +543,7 @@ def replicate(built: BuiltScenario, count: int, gap: float = 300.0) -> Scenes:
     if additional:
         adds, more = _rewrite_files(additional, prefixes, pitch, ADDITIONAL_RULES, folder,
                                     ".add.xml", ADDITIONAL_ONCE, force=True)
-        initial = [a + b for a, b in zip(initial, more)]
+        initial = [a + b for a, b in zip(initial, more, strict=True)]
         sumo_args = (*sumo_args[:arg_at], ",".join(map(str, adds)), *sumo_args[arg_at + 1:])
 
     def shifted(missions) -> tuple:

@@ -7,9 +7,10 @@ thing the simulation core reads.
 """
 from __future__ import annotations
 
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Mapping
+from typing import Any
 
 EGO_TYPE = "marl_ego"
 """SUMO vType id of ego vehicles; every built scenario's route files define it."""

@@ -10,9 +10,10 @@ departs at `step_length` or later and `random_free` placement sees the egos.
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Any
 
 from ._xml import document, element
 from .cache import write_cached

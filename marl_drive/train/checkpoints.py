@@ -40,8 +40,8 @@ def batches(collector, run: Run, counters: Counters, state):
     last checkpoint are saved first: the failure comes between iterations, so `state()` is
     whole, and `resume=<run>` goes on from there. Other errors (NaN actions from diverged
     weights, for instance) save nothing: the last periodic checkpoint stays `latest`."""
-    from ..envs import SimulationError
     from ..collectors import WorkerFault
+    from ..envs import SimulationError
 
     if run.saved_iteration is None:
         run.saved_iteration = counters.iterations  # fresh: nothing to save; resumed: its checkpoint

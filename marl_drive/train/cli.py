@@ -10,7 +10,6 @@ import json
 import sys
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Optional
 
 from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
@@ -67,8 +66,8 @@ def train_help(argv=(), algo: str | None = None) -> str:
     train/config.py), examples."""
     import dataclasses
 
-    from . import config as C
     from ..envs.config import EnvConfig as CoreEnvConfig
+    from . import config as C
 
     chosen = algo or next((a.split("=", 1)[1] for a in argv if a.split("=", 1)[0] == "algo"), None)
     cfg = compose(argv, algo=algo)
@@ -147,13 +146,13 @@ def train(argv=(), algo: str | None = None) -> int:
 @dataclass
 class EvalConfig:
     """`marl-drive eval` arguments (key=value)."""
-    checkpoint: Optional[str] = None  # a checkpoint file or a run folder (its latest checkpoint)
-    policy: Optional[str] = None  # or a baseline (random, keep_lane, sumo) or zoo agent name
+    checkpoint: str | None = None  # a checkpoint file or a run folder (its latest checkpoint)
+    policy: str | None = None  # or a baseline (random, keep_lane, sumo) or zoo agent name
     episodes: int = 5  # per seed
-    seed: Optional[int] = None  # default: the training seed + 10000 (checkpoints), 0 (policies)
-    seeds: Optional[list[int]] = None  # several seeds: `episodes` episodes each, pooled
+    seed: int | None = None  # default: the training seed + 10000 (checkpoints), 0 (policies)
+    seeds: list[int] | None = None  # several seeds: `episodes` episodes each, pooled
     video: bool = True  # a GIF of the first episode, if the env can render
-    out: Optional[str] = None  # default: <run folder>/eval.json, runs/eval-<policy>-<scenario>/eval.json
+    out: str | None = None  # default: <run folder>/eval.json, runs/eval-<policy>-<scenario>/eval.json
     env_args: tuple = ()  # policies: training-config overrides (scenario=..., env.n_agents=...); not a key
 
 
@@ -171,7 +170,8 @@ def _eval_config(argv) -> EvalConfig:
         else:
             env_args.append(arg)
     try:
-        cfg = OmegaConf.merge(OmegaConf.structured(EvalConfig), OmegaConf.from_dotlist([f"{k}={v}" for k, v in items.items()]))
+        cfg = OmegaConf.merge(OmegaConf.structured(EvalConfig),
+                              OmegaConf.from_dotlist([f"{k}={v}" for k, v in items.items()]))
     except OmegaConfBaseException as exc:
         raise ConfigError(f"bad eval arguments: {str(exc).splitlines()[0]}") from None
     if (cfg.checkpoint is None) == (cfg.policy is None):
@@ -201,7 +201,8 @@ def evaluate_checkpoint(args: EvalConfig) -> dict:
     if args.policy is not None:
         cfg = compose(args.env_args)
         state = None
-        run_dir = Path(args.out).parent if args.out else Path("runs") / f"eval-{args.policy}-{Path(str(cfg.scenario.name)).stem}"
+        scenario = Path(str(cfg.scenario.name)).stem
+        run_dir = Path(args.out).parent if args.out else Path("runs") / f"eval-{args.policy}-{scenario}"
         default_seed = 0
     else:
         state = common.load_checkpoint(args.checkpoint)  # missing -> FileNotFoundError before any SUMO
@@ -217,7 +218,7 @@ def evaluate_checkpoint(args: EvalConfig) -> dict:
             policy = common.baseline_policy(args.policy, env, seed=seeds[0])
         else:
             policy = common.eval_policy(state, env)
-        for k, (seed, first) in enumerate(zip(seeds, _episode_seeds(seeds))):
+        for k, (seed, first) in enumerate(zip(seeds, _episode_seeds(seeds), strict=True)):
             got, note = common.run_episodes(env, policy, args.episodes, seed=first,
                                             video_path=run_dir / "eval_episode.gif" if args.video and k == 0 else None)
             video = video or note
@@ -267,8 +268,9 @@ def eval_help() -> str:
         "keys (EvalConfig in marl_drive/train/cli.py):",
         *schema_help(EvalConfig, skip={"env_args"}),
         "",
-        "A checkpoint brings its own scenario and env. With policy=NAME every other key=value is a training-config",
-        "override choosing them (scenario=merge env.n_agents=4 env.action=continuous ...; see marl-drive train --help).",
+        "A checkpoint brings its own scenario and env. With policy=NAME every other key=value is a training-",
+        "config override choosing them (scenario=merge env.n_agents=4 env.action=continuous ...; see",
+        "marl-drive train --help).",
         f"policies: {', '.join(POLICIES)}, or a zoo agent name (marl-drive zoo list)",
         "",
         "examples:",

@@ -12,11 +12,28 @@ from omegaconf import DictConfig, OmegaConf
 
 from ..collectors import replay_buffer
 from ..envs.torchrl_env import GROUP, make_torchrl_env
-from ..eval import (CI_METHOD, METRICS, SOCIAL_COUNTS, baseline_policy, eval_policy, run_episodes,
-                    summarise, wilson_interval)
+from ..eval import (
+    CI_METHOD,
+    METRICS,
+    SOCIAL_COUNTS,
+    baseline_policy,
+    eval_policy,
+    run_episodes,
+    summarise,
+    wilson_interval,
+)
 from ..models import ModelConfig
-from .checkpoints import (batches, check_resume_matches, end_iteration, find_checkpoint, load_checkpoint,
-                          load_module_state, restore, save_checkpoint, start_or_resume)
+from .checkpoints import (
+    batches,
+    check_resume_matches,
+    end_iteration,
+    find_checkpoint,
+    load_checkpoint,
+    load_module_state,
+    restore,
+    save_checkpoint,
+    start_or_resume,
+)
 from .config import ConfigError
 from .metrics import count_batch, episode_metrics, episodes_ended
 from .run import PACKAGES, Counters, Run, git_revision, package_versions, start_run

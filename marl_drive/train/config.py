@@ -7,8 +7,6 @@ turns `key=value` overrides into a validated config; it is what `marl-drive trai
 """
 from __future__ import annotations
 
-from ..errors import ConfigError  # noqa: F401 - re-exported: train.config.ConfigError
-
 import ast
 import dataclasses
 import inspect
@@ -18,7 +16,7 @@ import textwrap
 import tokenize
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Optional
+from typing import Any
 
 from hydra import compose as hydra_compose
 from hydra import initialize_config_dir
@@ -26,6 +24,8 @@ from hydra.core.config_store import ConfigStore
 from hydra.errors import HydraException
 from omegaconf import DictConfig, ListConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
+
+from ..errors import ConfigError  # noqa: F401 - re-exported: train.config.ConfigError
 
 ALGOS = ("dqn", "ppo", "sac")
 BACKENDS = ("local", "ray")
@@ -79,13 +79,13 @@ class CollectorConfig:
 @dataclass
 class RayConfig:
     """Collection on Ray (`collector.backend=ray`): one actor per `collector.workers`."""
-    address: Optional[str] = None  # null: start a local Ray instance; HOST:PORT: join that cluster
-    num_cpus: Optional[int] = None  # CPUs of the local instance (null: all); ignored with an address
+    address: str | None = None  # null: start a local Ray instance; HOST:PORT: join that cluster
+    num_cpus: int | None = None  # CPUs of the local instance (null: all); ignored with an address
     num_cpus_per_worker: float = 1.0  # CPUs each collection actor reserves
     num_gpus_per_worker: float = 0.0  # GPUs each collection actor reserves
     envs_per_worker: int = 1  # > 1: each actor steps that many env processes (one SUMO each)
     log_to_driver: bool = False  # print the actors' stdout/stderr in this process
-    start_timeout_s: Optional[float] = 120.0  # cluster too small for the actors that long: an error (null: wait)
+    start_timeout_s: float | None = 120.0  # cluster too small for the actors that long: an error (null: wait)
 
 
 @dataclass
@@ -177,8 +177,8 @@ class TrainConfig:
     ray: RayConfig = field(default_factory=RayConfig)
     buffer: BufferConfig = field(default_factory=BufferConfig)
     seed: int = 0  # seeds torch, the envs (worker k: seed + 1000 k) and evaluation
-    run_dir: Optional[str] = None  # default: runs/<algo>-<scenario>-<time>
-    resume: Optional[str] = None  # a checkpoint file (or a run dir: its latest checkpoint)
+    run_dir: str | None = None  # default: runs/<algo>-<scenario>-<time>
+    resume: str | None = None  # a checkpoint file (or a run dir: its latest checkpoint)
     checkpoint_every: int = 10  # iterations; the last iteration is always saved
     keep_checkpoints: int = 3  # the newest checkpoints kept in <run_dir>/checkpoints
     device: str = "cpu"  # torch device of the networks and the env's tensors

@@ -10,10 +10,10 @@ import sys
 
 from omegaconf import DictConfig
 
+from ..collectors import make_collector
 from ..losses import ComposedLoss, dqn_loss, target_updater, terms_from_config
 from ..models import epsilon_greedy, greedy_q_policy, q_network
 from ..models.policies import action_spec
-from ..collectors import make_collector
 from . import common
 from .updates import Optimisers, replay_updates
 

@@ -10,9 +10,9 @@ import sys
 import torch
 from omegaconf import DictConfig
 
+from ..collectors import make_collector
 from ..losses import ComposedLoss, ppo_loss, terms_from_config
 from ..models import collection_policy, state_value_critic, stochastic_actor
-from ..collectors import make_collector
 from . import common
 from .updates import Optimisers
 

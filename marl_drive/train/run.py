@@ -93,7 +93,8 @@ def start_run(cfg: DictConfig, initial_frames: int = 0) -> Run:
     if cfg.run_dir:
         directory = Path(cfg.run_dir)
     else:
-        directory = Path("runs") / f"{cfg.algo.name}-{Path(str(cfg.scenario.name)).stem}-{time.strftime('%Y%m%d-%H%M%S')}"
+        scenario = Path(str(cfg.scenario.name)).stem
+        directory = Path("runs") / f"{cfg.algo.name}-{scenario}-{time.strftime('%Y%m%d-%H%M%S')}"
     directory.mkdir(parents=True, exist_ok=True)
     if cfg.resume:
         tidy_for_resume(directory, initial_frames)

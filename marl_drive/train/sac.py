@@ -9,10 +9,10 @@ import sys
 
 from omegaconf import DictConfig
 
+from ..collectors import make_collector
 from ..losses import ComposedLoss, LossNetwork, sac_loss, target_updater, terms_from_config
 from ..models import collection_policy, q_network, stochastic_actor
 from ..models.policies import action_spec
-from ..collectors import make_collector
 from . import common
 from .updates import Optimisers, replay_updates
 

@@ -7,7 +7,7 @@ temperature's single parameter is never clipped together with a network.
 """
 from __future__ import annotations
 
-from typing import Iterable, Mapping
+from collections.abc import Iterable, Mapping
 
 import torch
 from torch import nn
@@ -46,7 +46,7 @@ class Optimisers:
 
     @classmethod
     def for_loss(cls, loss: nn.Module, prefixes: Mapping[str, str | Iterable[str]], lr: float,
-                 max_grad_norm: float) -> "Optimisers":
+                 max_grad_norm: float) -> Optimisers:
         """One optimiser per part of `loss` (see `parts`)."""
         return cls(parts(loss, prefixes), lr, max_grad_norm, order=list(loss.parameters()))
 
@@ -102,7 +102,7 @@ def _check_layout(name: str, saved: dict, params: list[nn.Parameter]) -> None:
     if len(ids) != len(params):
         raise ValueError(f"the checkpoint's {name!r} optimiser holds {len(ids)} parameters, this run's "
                          f"{len(params)}: {LAYOUT_HINT}")
-    for i, p in zip(ids, params):
+    for i, p in zip(ids, params, strict=True):
         moment = saved["state"].get(i, {}).get("exp_avg")
         if moment is not None and moment.shape != p.shape:
             raise ValueError(f"the checkpoint's {name!r} optimiser has a parameter of shape {tuple(moment.shape)} "

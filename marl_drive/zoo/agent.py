@@ -15,8 +15,8 @@ Attributes: `name` ("keep_lane-v0"), `action` (the action type it emits here), `
 """
 from __future__ import annotations
 
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, fields, replace
-from typing import Mapping, Sequence
 
 import numpy as np
 

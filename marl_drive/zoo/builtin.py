@@ -2,7 +2,7 @@
 pass over the batch of vehicles."""
 from __future__ import annotations
 
-from typing import Mapping
+from collections.abc import Mapping
 
 import numpy as np
 

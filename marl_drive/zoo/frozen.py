@@ -15,15 +15,15 @@ Q values for lane actions, the TanhNormal's deterministic sample for continuous 
 from __future__ import annotations
 
 import os
+from collections.abc import Mapping
 from functools import lru_cache
 from pathlib import Path
-from typing import Mapping
 
 import numpy as np
 
-from .agent import EnvInterface, ZooAgent, batch_size
 from ..constants import OBSERVATION_KINDS
 from . import registry
+from .agent import EnvInterface, ZooAgent, batch_size
 from .registry import AgentSpec, check_name, zoo_dir
 
 FORMAT = "marl_drive.zoo.frozen/1"
@@ -75,7 +75,8 @@ def freeze(checkpoint, name: str, *, agent: str | None = None, description: str 
         env.close()
     nets = [m for m in policy.modules() if isinstance(m, MultiAgentNet)]
     if len(nets) != 1:
-        raise ValueError(f"{state['path']}: expected one policy network in the {state['algo']} policy, found {len(nets)}")
+        raise ValueError(f"{state['path']}: expected one policy network in the {state['algo']} policy, "
+                         f"found {len(nets)}")
     net = nets[0]
     if net.centralised:
         raise ValueError(f"{state['path']}: a centralised policy reads every ego's observation; a zoo agent "
@@ -97,7 +98,7 @@ def freeze(checkpoint, name: str, *, agent: str | None = None, description: str 
                                        f"{state['counters']['frames']} frames ({Path(state['path']).name})"),
         "action": cfg["env"]["action"],
         "inputs": [{"key": list(k[2:]), "shape": list(leaf.shape), "dtype": str(leaf.dtype).removeprefix("torch."),
-                    "high": float(leaf.high)} for k, leaf in zip(keys, leaves)],
+                    "high": float(leaf.high)} for k, leaf in zip(keys, leaves, strict=True)],
         "policy": kind,
         "n_out": int(net.head.net[-1].out_features if net.head.share_params else net.head.nets[0][-1].out_features),
         "model": {"hidden": int(model["hidden"]), "depth": int(model["depth"]),

@@ -19,10 +19,10 @@ import importlib
 import os
 import re
 import warnings
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from importlib import metadata
 from pathlib import Path
-from typing import Callable, Mapping, Sequence
 
 from ..constants import ACTION_TYPES, OBSERVATION_KINDS
 from .agent import EnvInterface, interface_of, make_interface

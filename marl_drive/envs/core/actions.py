@@ -20,6 +20,7 @@ from ...constants import CONTINUOUS_FIELDS, DYNAMIC_ACTIONS, KEEP_LANE, LANE_ACT
 from ...scenarios.params import DEFAULT_EGO_TYPE
 from .kernels import bicycle_step, lane_commands
 from .sim import TraCIException
+
 DEFAULT_MAX_SPEED = 55.55  # m/s, SUMO's default maxSpeed of a passenger car (not in DEFAULT_EGO_TYPE)
 SUMO_DRIVER_MODES = (31, 1621)  # vehicles SUMO drives: speed mode every safety check; lane changes SUMO's default
 
@@ -111,12 +112,12 @@ class LaneController:
         failed = np.zeros(len(self.ids), bool)
         slots, targets, changers, directions = lane_commands(actions, active, speed, speed_limit,
                                                              self.delta, self.commanded)
-        for i, target in zip(slots.tolist(), targets.tolist()):
+        for i, target in zip(slots.tolist(), targets.tolist(), strict=True):
             try:
                 self.sim.set_speed(self.ids[i], target)
             except TraCIException:
                 failed[i] = True
-        for i, direction in zip(changers.tolist(), directions.tolist()):
+        for i, direction in zip(changers.tolist(), directions.tolist(), strict=True):
             try:
                 self.sim.change_lane(self.ids[i], direction, self.duration)
             except TraCIException:

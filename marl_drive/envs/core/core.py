@@ -7,26 +7,34 @@
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Mapping
 from dataclasses import dataclass
 from itertools import repeat
-from typing import TYPE_CHECKING, Mapping
+from typing import TYPE_CHECKING
 
 import numpy as np
 
+from ...scenarios.scenes import Scenes, replicate
 from ...scenarios.spec import EGO_TYPE, BuiltScenario
 from . import kernels
 from . import observations as obs_lib
-from .actions import (DYNAMIC_ACTIONS, SUMO_DRIVER_MODES, action_space, agent_interface, check_box_actions,
-                      check_lane_actions, make_controller)
+from .actions import (
+    DYNAMIC_ACTIONS,
+    SUMO_DRIVER_MODES,
+    action_space,
+    agent_interface,
+    check_box_actions,
+    check_lane_actions,
+    make_controller,
+)
 from .events import EVENTS, OFF_ROAD, TRUNCATING, terminating_mask
 from .observations import EgoState, needs_raster
+from .raster import MapRaster, render_scene
 from .rewards import Reward, StepContext
 from .roadmap import RoadMap
-from .raster import MapRaster, render_scene
 from .sim import Sim, SimulationError, StepReport, TraCIException, VehicleTable
 from .social import SocialFleet
 from .tracking import collisions_and_off_road, project_fronts, update_state
-from ...scenarios.scenes import Scenes, replicate
 
 if TYPE_CHECKING:
     from ..config import EnvConfig
@@ -99,7 +107,7 @@ class DrivingCore:
         longest = max(len(m.route) for m in built.missions)
         self._offsets = np.zeros((rows, longest + 1))
         self._edge_len = np.zeros((rows, longest))
-        for a, (off, elen) in enumerate(zip(self.paths.offsets, self.paths.edge_length)):
+        for a, (off, elen) in enumerate(zip(self.paths.offsets, self.paths.edge_length, strict=True)):
             self._offsets[a, : len(off)] = off
             self._offsets[a, len(off):] = off[-1]
             self._edge_len[a, : len(elen)] = elen
@@ -466,8 +474,8 @@ class DrivingCore:
         if self.num_envs > 1:  # this scene's vehicles, moved onto the raster of scene 0
             prefix = self.scenes.prefixes[scene]
             keep = np.fromiter((v.startswith(prefix) for v in table.ids), bool, len(table.ids))
-            ids = tuple(v for v, k in zip(table.ids, keep) if k)
-            table = VehicleTable(ids, dict(zip(ids, range(len(ids)))), table.z[keep] - scene * self.scenes.pitch,
+            ids = tuple(v for v, k in zip(table.ids, keep, strict=True) if k)
+            table = VehicleTable(ids, {v: i for i, v in enumerate(ids)}, table.z[keep] - scene * self.scenes.pitch,
                                  table.u[keep], table.heading[keep], table.speed[keep], table.length[keep],
                                  table.width[keep])
         N = self.n_agents

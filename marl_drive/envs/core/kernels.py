@@ -175,10 +175,10 @@ def settle(active, present, collided, arrived, lost, time_up, scene, terminating
            progress_weight, path_length, path_of, speed, dt, progress, prev_progress, distance_to_goal,
            events, delta, reward, terminated, truncated, alive):
     """The end of a step in one pass over the slots: the events SUMO reported (collided,
-    arrived: the metres driven in the step, at the last speed, up to the route's end; lost: gone without either, or `lost` set; the
-    scene's time limit), the built-in reward (event weights + progress_weight * metres
-    gained, into `delta`), terminated / truncated (never both) and `alive` cleared for the
-    egos that finished. Slots not `active` get no events, reward or dones. Returns how
+    arrived: the metres driven in the step, at the last speed, up to the route's end; lost:
+    gone without either, or `lost` set; the scene's time limit), the built-in reward (event
+    weights + progress_weight * metres gained, into `delta`), terminated / truncated (never
+    both) and `alive` cleared for the egos that finished. Slots not `active` get no events, reward or dones. Returns how
     many egos finished."""
     n_events = events.shape[1]
     finished = 0
@@ -240,7 +240,7 @@ def lane_commands(actions, active, speed, speed_limit, slow_down_delta, commande
             speed_slots[ns] = a
             targets[ns] = target
             ns += 1
-        if act == CHANGE_LEFT or act == CHANGE_RIGHT:
+        if act == CHANGE_LEFT or act == CHANGE_RIGHT:  # noqa: SIM109 - numba kernel: two scalar compares, no tuple
             change_slots[nc] = a
             directions[nc] = 1 if act == CHANGE_LEFT else -1
             nc += 1

@@ -43,7 +43,7 @@ class EgoState:
     tracks: np.ndarray  # (n, 3) int: route tracks left of, at and right of the ego, -1 none
 
     @classmethod
-    def zeros(cls, n: int) -> "EgoState":
+    def zeros(cls, n: int) -> EgoState:
         z = lambda: np.zeros(n)  # noqa: E731
         return cls(np.zeros(n, complex), np.ones(n, complex), z(), z(), z(), z(), np.zeros(n, np.int64),
                    z(), z(), z(), z(), np.full(n, -1, np.int64), z(),

@@ -6,8 +6,8 @@ Built-in terms: `progress` (route metres gained this step), `collision`, `off_ro
 """
 from __future__ import annotations
 
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
-from typing import Callable, Mapping
 
 import numpy as np
 

@@ -10,14 +10,13 @@ from __future__ import annotations
 import functools
 import inspect
 import weakref
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from itertools import chain, repeat
 from time import perf_counter
-from typing import Iterable, Sequence
-
-import numpy as np
 
 import libsumo
+import numpy as np
 from libsumo import _libsumo
 
 from ...scenarios.cache import sumo_binary
@@ -96,7 +95,7 @@ class StepReport:
     arrived: set
     teleported: set
 
-    def update(self, other: "StepReport") -> None:
+    def update(self, other: StepReport) -> None:
         self.collided |= other.collided
         self.arrived |= other.arrived
         self.teleported |= other.teleported
@@ -209,7 +208,7 @@ class Sim:
             self._lw = np.array([sizes[i] for i in ids], dtype=float).reshape(n, 2)
             self._vt = np.fromiter(map(vtypes.__getitem__, ids), np.int64, n)
             self._half_len = 0.5 * self._lw[:, 0]
-            self._rows = dict(zip(ids, range(n)))
+            self._rows = dict(zip(ids, range(n), strict=True))
             self._last_ids = ids
         lw = self._lw
         # SUMO reports the front bumper and a compass angle; the box centre is half a length behind

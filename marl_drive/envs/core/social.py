@@ -18,8 +18,9 @@ agents are handed in (`make_core` makes them): the core never imports the zoo.
 """
 from __future__ import annotations
 
-from itertools import repeat
-from typing import TYPE_CHECKING, Mapping
+from collections.abc import Mapping
+from itertools import pairwise, repeat
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -52,7 +53,7 @@ class SocialFleet(BubbleTransitions):
     """The social vehicles of one `DrivingCore` (see the module docstring); `agents` maps each
     zoo name of the config's bubbles and social agents to its agent."""
 
-    def __init__(self, core: "DrivingCore", agents: Mapping[str, object]):
+    def __init__(self, core: DrivingCore, agents: Mapping[str, object]):
         c = self.config = core.config
         self.core, self.sim = core, core.sim
         self.dynamic = core.dynamic
@@ -61,7 +62,7 @@ class SocialFleet(BubbleTransitions):
         sizes = [b.capacity for b in c.bubbles] + [g.count for g in c.social_agents]
         starts = np.concatenate(([0], np.cumsum(sizes))).astype(np.int64)
         self.n = n = int(starts[-1])
-        self.block = [(int(a), int(b)) for a, b in zip(starts[:-1], starts[1:])]
+        self.block = [(int(a), int(b)) for a, b in pairwise(starts)]
         nb = len(c.bubbles)
         self.owner = np.full(n, -1, np.int64)  # bubble of each slot; -1: placed vehicles
         for b in range(nb):
@@ -102,7 +103,7 @@ class SocialFleet(BubbleTransitions):
                              f"social_agents (it has {sorted(agents)}); marl_drive.envs.make_core makes them")
         self.agents = [agents[name] for name in names]
         self.agent_of = np.zeros(self.n, np.int64)
-        for (a, b), name in zip(self.block, block_names):
+        for (a, b), name in zip(self.block, block_names, strict=True):
             self.agent_of[a:b] = names.index(name)
         self.agent_slots = [np.flatnonzero(self.agent_of == k) for k in range(len(names))]
         self.sumo_driven = np.array([bool(a.sumo_driven) for a in self.agents])[self.agent_of] \
@@ -131,7 +132,7 @@ class SocialFleet(BubbleTransitions):
         self.routes.forget_captured(MAX_CAPTURED_ROUTES)  # no captured vehicle uses a row now
         for k, agent in enumerate(self.agents):
             agent.reset(None if seed is None else (int(seed) + 7919 * (k + 1)) % (2**31 - 1))
-        for s, (vid, m) in zip(self.placed_slots.tolist(), self.placed):
+        for s, (vid, m) in zip(self.placed_slots.tolist(), self.placed, strict=True):
             modes = SUMO_DRIVER_MODES if self.sumo_driven[s] else self.own_modes
             try:
                 self.sim.add_vehicle(vid, m.route, type_id=EGO_TYPE, lane=m.start_lane, pos=m.start_pos,
@@ -143,7 +144,7 @@ class SocialFleet(BubbleTransitions):
     def start(self, table: VehicleTable) -> None:
         """After the reset's insertion: the placed vehicles take their slots."""
         paths = self.library
-        for (vid, m), s, row in zip(self.placed, self.placed_slots.tolist(), self.routes.placed_rows):
+        for (vid, m), s, row in zip(self.placed, self.placed_slots.tolist(), self.routes.placed_rows, strict=True):
             self.ids[s] = vid
             self.state[s] = DRIVEN
             self.path_of[s] = row
@@ -207,7 +208,7 @@ class SocialFleet(BubbleTransitions):
             return
         left, teleported = outcomes.sumo_outcomes(self.ids, slots, rows, self.state == DRIVEN, report,
                                                   self.dynamic, ev, self.stats)
-        for s, jumped in zip(left.tolist(), teleported.tolist()):
+        for s, jumped in zip(left.tolist(), teleported.tolist(), strict=True):
             gone[self.ids[s]] = outcomes.event_names(ev[s])
             if jumped and self.state[s] == DRIVEN and rows[s] >= 0:
                 self._hand_back(s, force=True)  # SUMO teleports it: its own again

@@ -70,7 +70,7 @@ class BubbleTransitions:
         ids = [table.ids[r] for r in table_rows.tolist()]
         routes = [self.routes.of(v) for v in ids]
         path_rows = self.library.rows(routes)
-        for s, vid, route, prow in zip(slots.tolist(), ids, routes, path_rows):
+        for s, vid, route, prow in zip(slots.tolist(), ids, routes, path_rows, strict=True):
             self.ids[s] = vid
             self.state[s] = OBSERVED
             self.path_of[s] = prow
