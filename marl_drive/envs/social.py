@@ -27,9 +27,10 @@ ZONE_SHAPES = ("circle", "polygon")
 def _number(value, where: str, positive: bool = False, allow_zero: bool = True) -> float:
     if not isinstance(value, numbers.Real) or isinstance(value, bool) or value != value:
         raise ValueError(f"{where}={value!r}: must be a number")
-    if positive and not (value > 0 or (allow_zero and value == 0)):
+    number = float(value)
+    if positive and not (number > 0 or (allow_zero and number == 0)):
         raise ValueError(f"{where}={value!r}: must be {'>= 0' if allow_zero else '> 0'}")
-    return float(value)
+    return number
 
 
 def _count(value, where: str, low: int = 1) -> int:
@@ -76,11 +77,11 @@ class Zone:
         poly = value["polygon"]
         if isinstance(poly, (str, bytes)) or not hasattr(poly, "__len__") or len(poly) < 3:
             raise ValueError(f"{where}.polygon={poly!r}: must be a list of at least 3 [x, y] vertices")
-        vertices = []
+        vertices: list[tuple[float, float]] = []
         for i, p in enumerate(poly):
             if isinstance(p, (str, bytes)) or not hasattr(p, "__len__") or len(p) != 2:
                 raise ValueError(f"{where}.polygon[{i}]={p!r}: must be [x, y]")
-            vertices.append(tuple(_number(v, f"{where}.polygon[{i}]") for v in p))
+            vertices.append((_number(p[0], f"{where}.polygon[{i}]"), _number(p[1], f"{where}.polygon[{i}]")))
         area = 0.5 * sum(a[0] * b[1] - b[0] * a[1] for a, b in zip(vertices, vertices[1:] + vertices[:1], strict=True))
         if abs(area) < 1e-6:
             raise ValueError(f"{where}.polygon={poly!r}: has no area (collinear or repeated vertices)")

@@ -149,7 +149,7 @@ class DrivingTorchEnv(EnvBase):
         done = term | trunc
         e = core.ego
         info = {"events": torch.from_numpy(step.events.reshape(*g, -1).astype(bool, copy=True))}
-        fields = (e.progress, e.distance_to_goal, e.speed, self._return)
+        fields = [e.progress, e.distance_to_goal, e.speed, self._return]
         waiting = core.pending | core.waiting  # slots whose new ego SUMO has not inserted yet
         if waiting.any():  # carry nothing of the ego before (finished egos keep their last values)
             fields = [np.where(waiting, 0.0, v) for v in fields[:3]] + [fields[3]]

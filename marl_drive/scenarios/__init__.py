@@ -55,7 +55,7 @@ def scenario_params(scenario: str | Path) -> dict[str, Any]:
     if _is_path(scenario):
         resolve_path(scenario)
         return copy.deepcopy(CUSTOM_DEFAULTS)
-    return copy.deepcopy(dict(info(scenario).defaults))
+    return copy.deepcopy(dict(info(str(scenario)).defaults))
 
 
 def build(scenario: str | Path, n_agents: int, *, seed: int | None = None, n_social: int = 0,

@@ -101,7 +101,7 @@ def _random_missions(net, drivable: Sequence, n_agents: int, params: dict,
     missions = []
     for i in range(n_agents):
         for _ in range(TRIES_PER_ROUTE if starts else 0):
-            start, end = starts[rng.integers(len(starts))], drivable[rng.integers(len(drivable))]
+            start, end = starts[int(rng.integers(len(starts)))], drivable[int(rng.integers(len(drivable)))]
             route = _route(net, start, end, vclass, params["min_route_length"])
             if route is None:
                 continue
@@ -131,7 +131,7 @@ def _background_routes(net, drivable: Sequence, params: dict) -> tuple[dict, dic
     for _ in range(wanted * 20):
         if len(found) == wanted:
             break
-        start, end = drivable[rng.integers(len(drivable))], drivable[rng.integers(len(drivable))]
+        start, end = drivable[int(rng.integers(len(drivable)))], drivable[int(rng.integers(len(drivable)))]
         route = _route(net, start, end, "passenger", params["min_route_length"])
         if route is not None and route not in found:
             found.append(route)
@@ -154,7 +154,8 @@ def build_custom(path: Path, params: dict, n_agents: int, seed: int | None) -> B
     """Build a scenario on a user's `.net.xml` or `.sumocfg` (see the module docstring)."""
     check_range(str(path), params, "min_route_length", 0.0)
     check_range(str(path), params, "background_routes", 1, 10000)
-    route_files, additional = [], []
+    route_files: list[Path] = []
+    additional: list[Path] = []
     net_file = path
     if path.name.endswith(".sumocfg"):
         net_file, route_files, additional = _read_sumocfg(path)

@@ -264,15 +264,15 @@ def _x_extent(root: ET.Element) -> tuple[float, float]:
     """Smallest and largest x of the network: its convBoundary and every shape in it."""
     xs = []
     loc = root.find("location")
-    if loc is not None and loc.get("convBoundary"):
-        b = [float(v) for v in loc.get("convBoundary").split(",")]
+    if loc is not None and (boundary := loc.get("convBoundary")):
+        b = [float(v) for v in boundary.split(",")]
         xs += [b[0], b[2]]
     for el in root.iter():
         for name in ("shape", "outlineShape"):
-            if el.get(name):
-                xs += [float(p.split(",")[0]) for p in el.get(name).split()]
-        if el.tag == "junction" and el.get("x"):
-            xs.append(float(el.get("x")))
+            if shape := el.get(name):
+                xs += [float(p.split(",")[0]) for p in shape.split()]
+        if el.tag == "junction" and (x := el.get("x")):
+            xs.append(float(x))
     if not xs:
         raise ScenarioError("the network has no geometry (no location, lanes or junctions)")
     return min(xs), max(xs)
@@ -286,8 +286,8 @@ def _merged_net(root: ET.Element, count: int, pitch: int, source: Path) -> str:
     for el in root:
         if el.tag == "location":
             loc = ET.Element("location", dict(el.attrib))
-            if el.get("convBoundary"):
-                b = el.get("convBoundary").split(",")
+            if boundary := el.get("convBoundary"):
+                b = boundary.split(",")
                 b[2] = format(Decimal(b[2]) + Decimal((count - 1) * pitch), "f")
                 loc.set("convBoundary", ",".join(b))
             children.append(loc)
@@ -297,7 +297,7 @@ def _merged_net(root: ET.Element, count: int, pitch: int, source: Path) -> str:
             children.extend(s.element(el) for s in scenes)
     # SUMO wants the elements grouped by kind (edges, then tlLogics, junctions, ...): sort
     # stably by the position of each kind's first appearance in the source
-    first = {}
+    first: dict[str, int] = {}
     for el in root:
         first.setdefault(el.tag, len(first))
     children.sort(key=lambda el: first[el.tag])
@@ -318,7 +318,7 @@ def _net_facts(path: str, mtime_ns: int, size: int) -> tuple[float, float, tuple
     """(xmin, xmax, traffic-light ids) of a network file."""
     root = _parse(Path(path))
     xmin, xmax = _x_extent(root)
-    tls = tuple(dict.fromkeys(el.get("id") for el in root.findall("tlLogic")))
+    tls = tuple(dict.fromkeys(el.get("id", "") for el in root.findall("tlLogic")))
     return xmin, xmax, tls
 
 
@@ -367,6 +367,8 @@ def _build_net(source: Path, name: str, count: int, gap: float) -> tuple[Path, d
 # ------------------------------------------------------------------ route and additional files
 
 def _is_time(value: str | None) -> bool:
+    if value is None:
+        return False
     try:
         float(value)
         return True
@@ -414,7 +416,7 @@ def _demand(root: ET.Element, scenes: Sequence[_Scene], once: set,
             shared = copy.deepcopy(el)
             for node in shared.iter():
                 for name in ONCE_PATHS & set(node.attrib):
-                    node.set(name, _absolute(node.get(name), source.parent))
+                    node.set(name, _absolute(node.attrib[name], source.parent))
             out.append(shared)
             continue
         if el.tag in ("person", "personFlow", "container", "containerFlow"):
@@ -475,7 +477,8 @@ def _rewrite(paths: Sequence[Path], prefixes: Sequence[str], pitch: int, rules: 
              ) -> tuple[list[Path], list[list[dict]]]:
     roots = [_parse(p) for p in paths]
     taken = _defined_ids(roots)
-    files, initial = [], [[] for _ in prefixes]
+    files: list[Path] = []
+    initial: list[list[dict]] = [[] for _ in prefixes]
     for path, root in zip(paths, roots, strict=True):
         scenes = [_Scene(p, Decimal(k * pitch), rules, path, path.parent)
                   for k, p in enumerate(prefixes)]
@@ -540,7 +543,7 @@ def replicate(built: BuiltScenario, count: int, gap: float = 300.0) -> Scenes:
     routes, initial = _rewrite_files(built.route_files, prefixes, pitch, ROUTE_RULES, folder,
                                      ".rou.xml", DEMAND_ONCE, force=True)
     sumo_args = tuple(built.sumo_args)
-    if additional:
+    if additional and arg_at is not None:
         adds, more = _rewrite_files(additional, prefixes, pitch, ADDITIONAL_RULES, folder,
                                     ".add.xml", ADDITIONAL_ONCE, force=True)
         initial = [a + b for a, b in zip(initial, more, strict=True)]

@@ -5,6 +5,7 @@ from __future__ import annotations
 from collections.abc import Mapping
 
 import numpy as np
+from gymnasium import spaces as gs
 
 from ..constants import ACTION_TYPES, EGO_FIELDS, KEEP_LANE, WAYPOINT_FIELDS, WAYPOINT_LANES, action_space
 from .agent import EnvInterface, ZooAgent, batch_size
@@ -31,8 +32,9 @@ class RandomAgent(ZooAgent):
 
     def act(self, obs: Mapping) -> np.ndarray:
         k = batch_size(obs)
-        if self.action == "lane":
+        if isinstance(self.space, gs.Discrete):  # lane actions
             return self.rng.integers(self.space.n, size=k)
+        assert isinstance(self.space, gs.Box)
         low, high = self.space.low.astype(np.float64), self.space.high.astype(np.float64)
         return self.rng.uniform(low, high, size=(k, len(low))).astype(np.float32)
 

@@ -18,6 +18,7 @@ import os
 from collections.abc import Mapping
 from functools import lru_cache
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -100,7 +101,8 @@ def freeze(checkpoint, name: str, *, agent: str | None = None, description: str 
         "inputs": [{"key": list(k[2:]), "shape": list(leaf.shape), "dtype": str(leaf.dtype).removeprefix("torch."),
                     "high": float(leaf.high)} for k, leaf in zip(keys, leaves, strict=True)],
         "policy": kind,
-        "n_out": int(net.head.net[-1].out_features if net.head.share_params else net.head.nets[0][-1].out_features),
+        # nn.Module's __getattr__ types submodules as Tensor | Module; both are Sequentials
+        "n_out": int((net.head.net if net.head.share_params else net.head.nets[0])[-1].out_features),  # type: ignore[index]
         "model": {"hidden": int(model["hidden"]), "depth": int(model["depth"]),
                   "cnn_channels": int(model["cnn_channels"])},
         "action_low": low, "action_high": high,
@@ -214,7 +216,7 @@ class FrozenAgent(ZooAgent):
         if space is None:
             return
         for key, shape, _ in self.inputs:
-            sub = space
+            sub: Any = space
             for part in key:
                 sub = sub.spaces.get(part) if hasattr(sub, "spaces") else None
                 if sub is None:
@@ -230,7 +232,7 @@ class FrozenAgent(ZooAgent):
         k = batch_size(obs)
         tensors = []
         for key, shape, dtype in self.inputs:
-            value = obs
+            value: Any = obs
             try:
                 for part in key:
                     value = value[part]

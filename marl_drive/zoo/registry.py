@@ -227,7 +227,8 @@ def make(name: str, *, action: str | None = None, env=None, **interface):
         raise ValueError(f"zoo agent {spec.name!r}: its factory {_qualname(spec.factory)} returned {agent!r}, "
                          "which has no act(obs) method")
     # the registration is the truth about what the agent is; missing optional parts get defaults
-    attributes = {"name": spec.name, "action": action, "actions": spec.actions, "observations": needed}
+    attributes: dict[str, object] = {"name": spec.name, "action": action, "actions": spec.actions,
+                                     "observations": needed}
     if getattr(agent, "sumo_driven", None) is None:
         attributes["sumo_driven"] = False
     if not callable(getattr(agent, "reset", None)):

@@ -45,11 +45,13 @@ def agent_interface(config, built, observations, observation_space) -> dict:
             "observations": tuple(observations), "observation_space": observation_space}
 
 
-def check_box_actions(actions, active: np.ndarray, agent_names, space: gs.Box) -> np.ndarray:
+def check_box_actions(actions, active: np.ndarray, agent_names, space: gs.Space) -> np.ndarray:
     """Validate (n, 3) continuous actions of the active egos; returns them as float64.
 
     Raises ValueError naming the agent, the value and the space.
     """
+    if not isinstance(space, gs.Box):
+        raise TypeError(f"continuous actions are checked against a Box space, got {space}")
     a = np.asarray(actions)
     if a.shape != active.shape + space.shape or a.dtype.kind not in "iuf":
         raise ValueError(f"expected an array of shape {active.shape + space.shape} (one {space} action "
@@ -80,8 +82,8 @@ def check_lane_actions(actions: np.ndarray, active: np.ndarray, agent_names) -> 
     elif a.dtype.kind == "f":
         ok = np.isfinite(a) & (a == np.round(a))
     else:
-        bad = int(np.flatnonzero(active)[0]) if active.any() else 0
-        raise ValueError(f"action {a[bad]!r} for agent {agent_names[bad]!r} is not in Discrete(4) "
+        first = int(np.flatnonzero(active)[0]) if active.any() else 0
+        raise ValueError(f"action {a[first]!r} for agent {agent_names[first]!r} is not in Discrete(4) "
                          f"(one of {LANE_ACTIONS} as 0..3)")
     ok &= (a >= 0) & (a < len(LANE_ACTIONS))
     bad = np.flatnonzero(active & ~ok)

@@ -33,7 +33,7 @@ from .raster import MapRaster, render_scene
 from .rewards import Reward, StepContext
 from .roadmap import RoadMap
 from .sim import Sim, SimulationError, StepReport, TraCIException, VehicleTable
-from .social import SocialFleet
+from .social import SocialAgent, SocialFleet
 from .tracking import collisions_and_off_road, project_fronts, update_state
 
 if TYPE_CHECKING:
@@ -80,7 +80,7 @@ class DrivingCore:
     """
 
     def __init__(self, built: BuiltScenario, config: EnvConfig, scenes: Scenes | None = None,
-                 social_agents: Mapping[str, object] | None = None):
+                 social_agents: Mapping[str, SocialAgent] | None = None):
         if len(built.missions) != config.n_agents:
             raise ValueError(f"scenario {built.name!r} gave {len(built.missions)} missions "
                              f"for {config.n_agents} agents")
@@ -132,7 +132,7 @@ class DrivingCore:
             self.raster = self._make_raster()
         self.controller = make_controller(self.sim, self.agent_ids, config, built, self.dt)
         # vehicles zoo agents drive: taken over in bubbles, or placed by the scenario
-        self.social = SocialFleet(self, social_agents) if has_social else None
+        self.social = SocialFleet(self, social_agents) if has_social and social_agents is not None else None
         self._seeds = np.random.default_rng(config.seed)
         self._first_seed = config.seed
         self._spawn_rng = np.random.default_rng(config.seed)

@@ -6,6 +6,8 @@ truncation, like the time limit.
 """
 from __future__ import annotations
 
+from collections.abc import Mapping
+
 import numpy as np
 
 from ...constants import EVENTS
@@ -16,7 +18,7 @@ TRUNCATING = np.zeros(len(EVENTS), bool)
 TRUNCATING[[MAX_STEPS, LOST]] = True
 
 
-def terminating_mask(done_on: dict) -> np.ndarray:
+def terminating_mask(done_on: Mapping[str, bool]) -> np.ndarray:
     """(len(EVENTS),) bool: the events that terminate an ego under the `done_on` criteria."""
     return np.array([bool(done_on.get(name, False)) for name in EVENTS])
 

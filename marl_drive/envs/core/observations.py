@@ -148,7 +148,8 @@ def observe(kinds, config, ego: EgoState, live: np.ndarray, table, events: np.nd
     """Every observation in `kinds` for the slots of `ego` (the egos, or the vehicles social
     agents drive): `config` gives the sizes (an EnvConfig), `paths` the route paths with
     `path_of` the row of each slot's route (default: row a for slot a)."""
-    c, out = config, {}
+    c = config
+    out: dict[str, np.ndarray | dict[str, np.ndarray]] = {}
     for kind in kinds:
         if kind == "ego":
             out["ego"] = ego_features(ego)

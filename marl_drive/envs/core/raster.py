@@ -79,7 +79,7 @@ class MapRaster:
             scale = min(1.0, max_size / max(img.size))
             if scale < 1.0:
                 img = img.resize((max(int(img.width * scale), 1), max(int(img.height * scale), 1)),
-                                 Image.BILINEAR)
+                                 Image.Resampling.BILINEAR)
             self._scene = cached = (max_size, img, scale)
         return cached[1].copy(), cached[2]
 

@@ -52,7 +52,9 @@ class RoadMap:
         self.net = sumolib.net.readNet(str(net_file), withInternal=True)
         # every lane (internal ones included) gets a row; `lane_row[lane_id]` finds it
         self.lane_row: dict[str, int] = {}
-        speed, internal, edge_row = [], [], []
+        speed: list[float] = []
+        internal: list[bool] = []
+        edge_row: list[int] = []
         self.edge_row: dict[str, int] = {}
         for edge in self.net.getEdges(withInternal=True):
             e = self.edge_row.setdefault(edge.getID(), len(self.edge_row))
@@ -135,7 +137,7 @@ class RoadMap:
         """Tracks along a route: lists of (edge index, lane, connection to the next edge)."""
         track_of = np.full((len(edges), self.max_lanes), -1, np.int64)
         tracks: list[list] = []
-        heads: dict[int, object] = {}  # track -> its lane on the current edge
+        heads: dict[int, sumolib.net.lane.Lane] = {}  # track -> its lane on the current edge
         for i, edge in enumerate(edges):
             for lane in edge.getLanes():  # lanes no track reached start their own
                 if track_of[i, lane.getIndex()] < 0:

@@ -10,7 +10,7 @@ from __future__ import annotations
 import functools
 import inspect
 import weakref
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from itertools import chain, repeat
 from time import perf_counter
@@ -27,7 +27,7 @@ SUMO_BINARY = sumo_binary("sumo")
 TraCIException = libsumo.TraCIException  # a problem with one vehicle or command
 FatalTraCIError = libsumo.FatalTraCIError  # the simulation itself is gone
 
-_owner = lambda: None  # noqa: E731 - weak reference to the Sim holding this process's simulation
+_owner: Callable[[], Sim | None] = lambda: None  # noqa: E731 - weak reference to the Sim holding this process's simulation
 
 
 class SimulationError(RuntimeError):

@@ -18,9 +18,9 @@ agents are handed in (`make_core` makes them): the core never imports the zoo.
 """
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from itertools import pairwise, repeat
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 
@@ -45,6 +45,18 @@ SOCIAL_PREFIX = "social_"  # ids of the vehicles placed for social agents
 MAX_CAPTURED_ROUTES = 256  # distinct routes of captured vehicles kept across episodes
 
 
+class SocialAgent(Protocol):
+    """What the fleet uses of an agent driving social vehicles (`marl_drive.zoo.ZooAgent` has it)."""
+
+    name: str
+    sumo_driven: bool  # True: the agent leaves driving to SUMO (its actions are not applied)
+    observations: Sequence[str]  # the observation kinds its act() reads
+
+    def reset(self, seed: int | None = None) -> None: ...
+
+    def act(self, obs: Mapping) -> np.ndarray: ...
+
+
 def _take(obs: dict, idx: np.ndarray) -> dict:
     return {k: _take(v, idx) if isinstance(v, dict) else v[idx] for k, v in obs.items()}
 
@@ -53,7 +65,7 @@ class SocialFleet(BubbleTransitions):
     """The social vehicles of one `DrivingCore` (see the module docstring); `agents` maps each
     zoo name of the config's bubbles and social agents to its agent."""
 
-    def __init__(self, core: DrivingCore, agents: Mapping[str, object]):
+    def __init__(self, core: DrivingCore, agents: Mapping[str, SocialAgent]):
         c = self.config = core.config
         self.core, self.sim = core, core.sim
         self.dynamic = core.dynamic
@@ -94,7 +106,7 @@ class SocialFleet(BubbleTransitions):
         self.last_events: dict[str, list[str]] = {}
         self.stats = outcomes.zero_stats()
 
-    def _set_agents(self, agents: Mapping[str, object], block_names: list[str]) -> None:
+    def _set_agents(self, agents: Mapping[str, SocialAgent], block_names: list[str]) -> None:
         """One zoo agent per distinct name (in order of appearance), for all its blocks."""
         names = list(dict.fromkeys(block_names))
         missing = [name for name in names if name not in agents]

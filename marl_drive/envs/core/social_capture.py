@@ -13,15 +13,52 @@ arrays (ids, state, owner, block, path_of, saved_*, cooldown) and its `bubbles`,
 """
 from __future__ import annotations
 
+from typing import TYPE_CHECKING, Any
+
 import numpy as np
 
 from .sim import TraCIException, VehicleTable
+
+if TYPE_CHECKING:
+    from .bubbles import Bubbles
+    from .core import DrivingCore
+    from .observations import EgoState
+    from .sim import Sim
+    from .social_routes import FleetRoutes
 
 FREE, OBSERVED, DRIVEN = 0, 1, 2  # slot states: empty, in an airlock (SUMO drives), driven by a zoo agent
 
 
 class BubbleTransitions:
     """Capture, take over, hand back and free the fleet's slots (see the module docstring)."""
+
+    if TYPE_CHECKING:  # what SocialFleet.__init__ sets up
+        core: DrivingCore
+        sim: Sim
+        bubbles: Bubbles
+        routes: FleetRoutes
+        controller: Any  # LaneController or DynamicsController of the slots
+        dynamic: bool
+        own_modes: tuple[int, int]
+        block: list[tuple[int, int]]  # (first, end) slot of each bubble, then of each agent group
+        ids: list  # (n,) the vehicle id in each slot, None where free
+        state: np.ndarray  # (n,) FREE / OBSERVED / DRIVEN
+        owner: np.ndarray  # (n,) bubble of each slot; -1: placed vehicles
+        sumo_driven: np.ndarray  # (n,) bool: the slot's agent leaves driving to SUMO
+        ego: EgoState
+        path_of: np.ndarray
+        has_goal: np.ndarray
+        goal_progress: np.ndarray
+        saved_route: list[Any]
+        saved_modes: np.ndarray  # (n, 2) speed and lane-change modes to restore
+        _sync: np.ndarray
+        cooldown: dict[str, int]
+        stats: dict[str, int]
+
+        @property
+        def library(self) -> Any: ...
+
+        def _fresh_slot(self, s: int, table: VehicleTable) -> None: ...
 
     def _free(self, s: int) -> None:
         self.state[s] = FREE
@@ -49,12 +86,12 @@ class BubbleTransitions:
         free_row = np.ones(len(table.ids), bool)
         free_row[core.ego.row[core.alive & (core.ego.row >= 0)]] = False
         free_row[rows[(self.state != FREE) & (rows >= 0)]] = False
-        for vid, b in list(self.cooldown.items()):
-            r = table.row.get(vid)
-            if r is None or not outer[b, r]:
+        for vid, bubble in list(self.cooldown.items()):
+            row = table.row.get(vid)
+            if row is None or not outer[bubble, row]:
                 del self.cooldown[vid]
             else:
-                free_row[r] = False
+                free_row[row] = False
         entering = outer & ~inner & free_row & self.bubbles.takes(table, self.sim.vtype_code)
         for b in np.flatnonzero(entering.any(axis=1)).tolist():
             lo, hi = self.block[b]
