@@ -2,11 +2,12 @@
 #   make run    create .venv, install marl_drive, train PPO on the built-in default (merge, 4
 #               egos, 100k frames, a few minutes on 2 cores), then evaluate the checkpoint
 #   make test   create .venv, install marl_drive with test extras, run the test suite
+#   make lint   the checks CI runs before the tests: ruff lint, ruff format check, mypy
 PYTHON ?= python3
 VENV ?= .venv
 PY := $(VENV)/bin/python
 
-.PHONY: setup run test bench
+.PHONY: setup run test lint bench
 
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -24,6 +25,11 @@ run: setup
 
 test: setup
 	$(PY) -m pytest -q
+
+lint: setup
+	$(VENV)/bin/ruff check .
+	$(VENV)/bin/ruff format --check .
+	$(VENV)/bin/mypy
 
 bench: setup
 	$(PY) benchmarks/env_throughput.py

@@ -258,12 +258,13 @@ def eval_help() -> str:
 
     return "\n".join([
         "usage: marl-drive eval checkpoint=PATH [key=value ...]",
-        "       marl-drive eval policy=NAME [key=value ...] [training overrides: scenario=... env.n_agents=... ...]",
+        "       marl-drive eval policy=NAME [key=value ...]",
+        "                       [training overrides: scenario=... env.n_agents=... ...]",
         "",
-        "Evaluate a trained checkpoint, or a baseline policy or zoo agent, on deterministic episodes: per ego and",
-        "overall success, collision and off-road rates, mean speed, route progress and completion, return, with 95%",
-        "bootstrap confidence intervals over episodes. Writes eval.json (and a GIF of the first episode); exit 2 on",
-        "bad arguments, before any simulation starts.",
+        "Evaluate a trained checkpoint, or a baseline policy or zoo agent, on deterministic episodes: per ego",
+        "and overall success, collision and off-road rates, mean speed, route progress and completion, return,",
+        "with 95% bootstrap confidence intervals over episodes. Writes eval.json (and a GIF of the first",
+        "episode); exit 2 on bad arguments, before any simulation starts.",
         "",
         "keys (EvalConfig in marl_drive/train/cli.py):",
         *schema_help(EvalConfig, skip={"env_args"}),
