@@ -15,15 +15,16 @@ Q values for lane actions, the TanhNormal's deterministic sample for continuous 
 from __future__ import annotations
 
 import os
+from collections.abc import Mapping
 from functools import lru_cache
 from pathlib import Path
-from typing import Mapping
+from typing import Any
 
 import numpy as np
 
-from .agent import EnvInterface, ZooAgent, batch_size
 from ..constants import OBSERVATION_KINDS
 from . import registry
+from .agent import EnvInterface, ZooAgent, batch_size
 from .registry import AgentSpec, check_name, zoo_dir
 
 FORMAT = "marl_drive.zoo.frozen/1"
@@ -75,7 +76,8 @@ def freeze(checkpoint, name: str, *, agent: str | None = None, description: str 
         env.close()
     nets = [m for m in policy.modules() if isinstance(m, MultiAgentNet)]
     if len(nets) != 1:
-        raise ValueError(f"{state['path']}: expected one policy network in the {state['algo']} policy, found {len(nets)}")
+        raise ValueError(f"{state['path']}: expected one policy network in the {state['algo']} policy, "
+                         f"found {len(nets)}")
     net = nets[0]
     if net.centralised:
         raise ValueError(f"{state['path']}: a centralised policy reads every ego's observation; a zoo agent "
@@ -97,9 +99,10 @@ def freeze(checkpoint, name: str, *, agent: str | None = None, description: str 
                                        f"{state['counters']['frames']} frames ({Path(state['path']).name})"),
         "action": cfg["env"]["action"],
         "inputs": [{"key": list(k[2:]), "shape": list(leaf.shape), "dtype": str(leaf.dtype).removeprefix("torch."),
-                    "high": float(leaf.high)} for k, leaf in zip(keys, leaves)],
+                    "high": float(leaf.high)} for k, leaf in zip(keys, leaves, strict=True)],
         "policy": kind,
-        "n_out": int(net.head.net[-1].out_features if net.head.share_params else net.head.nets[0][-1].out_features),
+        # nn.Module's __getattr__ types submodules as Tensor | Module; both are Sequentials
+        "n_out": int((net.head.net if net.head.share_params else net.head.nets[0])[-1].out_features),  # type: ignore[index]
         "model": {"hidden": int(model["hidden"]), "depth": int(model["depth"]),
                   "cnn_channels": int(model["cnn_channels"])},
         "action_low": low, "action_high": high,
@@ -213,7 +216,7 @@ class FrozenAgent(ZooAgent):
         if space is None:
             return
         for key, shape, _ in self.inputs:
-            sub = space
+            sub: Any = space
             for part in key:
                 sub = sub.spaces.get(part) if hasattr(sub, "spaces") else None
                 if sub is None:
@@ -229,7 +232,7 @@ class FrozenAgent(ZooAgent):
         k = batch_size(obs)
         tensors = []
         for key, shape, dtype in self.inputs:
-            value = obs
+            value: Any = obs
             try:
                 for part in key:
                     value = value[part]

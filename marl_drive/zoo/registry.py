@@ -19,10 +19,10 @@ import importlib
 import os
 import re
 import warnings
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from importlib import metadata
 from pathlib import Path
-from typing import Callable, Mapping, Sequence
 
 from ..constants import ACTION_TYPES, OBSERVATION_KINDS
 from .agent import EnvInterface, interface_of, make_interface
@@ -227,7 +227,8 @@ def make(name: str, *, action: str | None = None, env=None, **interface):
         raise ValueError(f"zoo agent {spec.name!r}: its factory {_qualname(spec.factory)} returned {agent!r}, "
                          "which has no act(obs) method")
     # the registration is the truth about what the agent is; missing optional parts get defaults
-    attributes = {"name": spec.name, "action": action, "actions": spec.actions, "observations": needed}
+    attributes: dict[str, object] = {"name": spec.name, "action": action, "actions": spec.actions,
+                                     "observations": needed}
     if getattr(agent, "sumo_driven", None) is None:
         attributes["sumo_driven"] = False
     if not callable(getattr(agent, "reset", None)):

@@ -20,6 +20,7 @@ from ...constants import CONTINUOUS_FIELDS, DYNAMIC_ACTIONS, KEEP_LANE, LANE_ACT
 from ...scenarios.params import DEFAULT_EGO_TYPE
 from .kernels import bicycle_step, lane_commands
 from .sim import TraCIException
+
 DEFAULT_MAX_SPEED = 55.55  # m/s, SUMO's default maxSpeed of a passenger car (not in DEFAULT_EGO_TYPE)
 SUMO_DRIVER_MODES = (31, 1621)  # vehicles SUMO drives: speed mode every safety check; lane changes SUMO's default
 
@@ -44,11 +45,13 @@ def agent_interface(config, built, observations, observation_space) -> dict:
             "observations": tuple(observations), "observation_space": observation_space}
 
 
-def check_box_actions(actions, active: np.ndarray, agent_names, space: gs.Box) -> np.ndarray:
+def check_box_actions(actions, active: np.ndarray, agent_names, space: gs.Space) -> np.ndarray:
     """Validate (n, 3) continuous actions of the active egos; returns them as float64.
 
     Raises ValueError naming the agent, the value and the space.
     """
+    if not isinstance(space, gs.Box):
+        raise TypeError(f"continuous actions are checked against a Box space, got {space}")
     a = np.asarray(actions)
     if a.shape != active.shape + space.shape or a.dtype.kind not in "iuf":
         raise ValueError(f"expected an array of shape {active.shape + space.shape} (one {space} action "
@@ -79,8 +82,8 @@ def check_lane_actions(actions: np.ndarray, active: np.ndarray, agent_names) -> 
     elif a.dtype.kind == "f":
         ok = np.isfinite(a) & (a == np.round(a))
     else:
-        bad = int(np.flatnonzero(active)[0]) if active.any() else 0
-        raise ValueError(f"action {a[bad]!r} for agent {agent_names[bad]!r} is not in Discrete(4) "
+        first = int(np.flatnonzero(active)[0]) if active.any() else 0
+        raise ValueError(f"action {a[first]!r} for agent {agent_names[first]!r} is not in Discrete(4) "
                          f"(one of {LANE_ACTIONS} as 0..3)")
     ok &= (a >= 0) & (a < len(LANE_ACTIONS))
     bad = np.flatnonzero(active & ~ok)
@@ -111,12 +114,12 @@ class LaneController:
         failed = np.zeros(len(self.ids), bool)
         slots, targets, changers, directions = lane_commands(actions, active, speed, speed_limit,
                                                              self.delta, self.commanded)
-        for i, target in zip(slots.tolist(), targets.tolist()):
+        for i, target in zip(slots.tolist(), targets.tolist(), strict=True):
             try:
                 self.sim.set_speed(self.ids[i], target)
             except TraCIException:
                 failed[i] = True
-        for i, direction in zip(changers.tolist(), directions.tolist()):
+        for i, direction in zip(changers.tolist(), directions.tolist(), strict=True):
             try:
                 self.sim.change_lane(self.ids[i], direction, self.duration)
             except TraCIException:
