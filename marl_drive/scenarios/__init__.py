@@ -19,9 +19,9 @@ from typing import Any
 
 from ..constants import MAX_AGENTS, MAX_SOCIAL
 from .builtin import BUILTINS
+from .cache import read_net
 from .custom import CUSTOM_DEFAULTS, build_custom, resolve_path
 from .errors import ScenarioError
-from .cache import read_net
 from .params import resolve
 from .placement import check_missions, to_missions
 from .spec import EGO_TYPE, BuiltScenario, Mission, ScenarioInfo
@@ -55,7 +55,7 @@ def scenario_params(scenario: str | Path) -> dict[str, Any]:
     if _is_path(scenario):
         resolve_path(scenario)
         return copy.deepcopy(CUSTOM_DEFAULTS)
-    return copy.deepcopy(dict(info(scenario).defaults))
+    return copy.deepcopy(dict(info(str(scenario)).defaults))
 
 
 def build(scenario: str | Path, n_agents: int, *, seed: int | None = None, n_social: int = 0,

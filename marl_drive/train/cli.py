@@ -10,12 +10,11 @@ import json
 import sys
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Optional
 
 from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
-from .config import ConfigError, compose, format_value
+from .config import ConfigError, compose, format_value, take_config_dirs
 
 
 def train_from_config(cfg: DictConfig) -> dict:
@@ -45,14 +44,14 @@ TRAIN_EXAMPLES = (
 
 def _preset_note(group: str, name: str) -> str:
     """What a preset file is: its leading comment, or a built-in scenario's description."""
-    from .config import CONFIG_DIR
+    from .config import preset_file
 
     if group == "scenario":
         from .. import scenarios
 
         if name in scenarios.names():
             return scenarios.info(name).description
-    path = CONFIG_DIR / group / f"{name}.yaml"
+    path = preset_file(group, name)
     lines = path.read_text().splitlines()
     note = " ".join(line.lstrip("#").strip() for line in lines[:3] if line.startswith("#"))
     if note:
@@ -67,8 +66,8 @@ def train_help(argv=(), algo: str | None = None) -> str:
     train/config.py), examples."""
     import dataclasses
 
-    from . import config as C
     from ..envs.config import EnvConfig as CoreEnvConfig
+    from . import config as C
 
     chosen = algo or next((a.split("=", 1)[1] for a in argv if a.split("=", 1)[0] == "algo"), None)
     cfg = compose(argv, algo=algo)
@@ -82,7 +81,8 @@ def train_help(argv=(), algo: str | None = None) -> str:
            "checked against its schema (marl_drive/train/config.py): an unknown key, a wrong type or a bad value is an",
            "error (exit 2) before any simulation starts. The run folder (run_dir) gets config.yaml, provenance.json,",
            "checkpoints/, csv/ and wandb/ (offline); progress goes to stderr.", "",
-           "config groups (GROUP=PRESET, a file in configs/GROUP/):"]
+           f"Presets of your own: --config-dir DIR (or ${C.CONFIG_DIR_ENV}=DIR) adds DIR/GROUP/NAME.yaml files.", "",
+           "config groups (GROUP=PRESET, a file in marl_drive/configs/GROUP/ or a config folder of yours):"]
     defaults = {}
     for item in OmegaConf.load(C.CONFIG_DIR / "train.yaml").defaults:
         if isinstance(item, DictConfig):
@@ -132,6 +132,7 @@ def train(argv=(), algo: str | None = None) -> int:
     """`marl-drive train key=value ...`; `algo` fixes the algorithm (the per-algorithm scripts)."""
     argv = [str(a) for a in argv]
     try:
+        argv = take_config_dirs(argv)
         if any(a in HELP_FLAGS for a in argv):
             print(train_help([a for a in argv if a not in HELP_FLAGS], algo=algo))
             return 0
@@ -147,14 +148,14 @@ def train(argv=(), algo: str | None = None) -> int:
 @dataclass
 class EvalConfig:
     """`marl-drive eval` arguments (key=value)."""
-    checkpoint: Optional[str] = None  # a checkpoint file or a run folder (its latest checkpoint)
-    policy: Optional[str] = None  # or a baseline (random, keep_lane, sumo) or zoo agent name
+    checkpoint: str | None = None  # a checkpoint file or a run folder (its latest checkpoint)
+    policy: str | None = None  # or a baseline (random, keep_lane, sumo) or zoo agent name
     episodes: int = 5  # per seed
-    seed: Optional[int] = None  # default: the training seed + 10000 (checkpoints), 0 (policies)
-    seeds: Optional[list[int]] = None  # several seeds: `episodes` episodes each, pooled
+    seed: int | None = None  # default: the training seed + 10000 (checkpoints), 0 (policies)
+    seeds: list[int] | None = None  # several seeds: `episodes` episodes each, pooled
     video: bool = True  # a GIF of the first episode, if the env can render
-    out: Optional[str] = None  # default: <run folder>/eval.json, runs/eval-<policy>-<scenario>/eval.json
-    baselines: Optional[list[str]] = None  # also these baselines / zoo agents, same scenario and episodes, in one table
+    out: str | None = None  # default: <run folder>/eval.json, runs/eval-<policy>-<scenario>/eval.json
+    baselines: list[str] | None = None  # also these baselines / zoo agents, same scenario and episodes, in one table
     env_args: tuple = ()  # policies: training-config overrides (scenario=..., env.n_agents=...); not a key
 
 
@@ -172,7 +173,8 @@ def _eval_config(argv) -> EvalConfig:
         else:
             env_args.append(arg)
     try:
-        cfg = OmegaConf.merge(OmegaConf.structured(EvalConfig), OmegaConf.from_dotlist([f"{k}={v}" for k, v in items.items()]))
+        cfg = OmegaConf.merge(OmegaConf.structured(EvalConfig),
+                              OmegaConf.from_dotlist([f"{k}={v}" for k, v in items.items()]))
     except OmegaConfBaseException as exc:
         raise ConfigError(f"bad eval arguments: {str(exc).splitlines()[0]}") from None
     if (cfg.checkpoint is None) == (cfg.policy is None):
@@ -210,7 +212,8 @@ def evaluate_checkpoint(args: EvalConfig) -> dict:
     if args.policy is not None:
         cfg = compose(args.env_args)
         state = None
-        run_dir = Path(args.out).parent if args.out else Path("runs") / f"eval-{args.policy}-{Path(str(cfg.scenario.name)).stem}"
+        scenario = Path(str(cfg.scenario.name)).stem
+        run_dir = Path(args.out).parent if args.out else Path("runs") / f"eval-{args.policy}-{scenario}"
         default_seed = 0
     else:
         state = common.load_checkpoint(args.checkpoint)  # missing -> FileNotFoundError before any SUMO
@@ -228,7 +231,7 @@ def evaluate_checkpoint(args: EvalConfig) -> dict:
                 policy = common.baseline_policy(policy_name, env, seed=seeds[0])
             else:
                 policy = common.eval_policy(state, env)
-            for k, (seed, first) in enumerate(zip(seeds, _episode_seeds(seeds))):
+            for k, (seed, first) in enumerate(zip(seeds, _episode_seeds(seeds), strict=True)):
                 got, note = common.run_episodes(env, policy, args.episodes, seed=first,
                                                 video_path=video_path if k == 0 else None)
                 video = video or note
@@ -276,18 +279,20 @@ def eval_help() -> str:
 
     return "\n".join([
         "usage: marl-drive eval checkpoint=PATH [key=value ...]",
-        "       marl-drive eval policy=NAME [key=value ...] [training overrides: scenario=... env.n_agents=... ...]",
+        "       marl-drive eval policy=NAME [key=value ...]",
+        "                       [training overrides: scenario=... env.n_agents=... ...]",
         "",
-        "Evaluate a trained checkpoint, or a baseline policy or zoo agent, on deterministic episodes: per ego and",
-        "overall success, collision and off-road rates, mean speed, route progress and completion, return, with 95%",
-        "bootstrap confidence intervals over episodes. Writes eval.json (and a GIF of the first episode); exit 2 on",
-        "bad arguments, before any simulation starts.",
+        "Evaluate a trained checkpoint, or a baseline policy or zoo agent, on deterministic episodes: per ego",
+        "and overall success, collision and off-road rates, mean speed, route progress and completion, return,",
+        "with 95% bootstrap confidence intervals over episodes. Writes eval.json (and a GIF of the first",
+        "episode); exit 2 on bad arguments, before any simulation starts.",
         "",
         "keys (EvalConfig in marl_drive/train/cli.py):",
         *schema_help(EvalConfig, skip={"env_args"}),
         "",
-        "A checkpoint brings its own scenario and env. With policy=NAME every other key=value is a training-config",
-        "override choosing them (scenario=merge env.n_agents=4 env.action=continuous ...; see marl-drive train --help).",
+        "A checkpoint brings its own scenario and env. With policy=NAME every other key=value is a training-",
+        "config override choosing them (scenario=merge env.n_agents=4 env.action=continuous ...; see",
+        "marl-drive train --help).",
         f"policies: {', '.join(POLICIES)}, or a zoo agent name (marl-drive zoo list)",
         "",
         "examples:",
@@ -301,6 +306,7 @@ def evaluate(argv=()) -> int:
         print(eval_help())
         return 0
     try:
+        argv = take_config_dirs(argv)
         args = _eval_config(argv)
         summary = evaluate_checkpoint(args)
     except (ConfigError, FileNotFoundError, ValueError) as exc:

@@ -43,7 +43,7 @@ class EgoState:
     tracks: np.ndarray  # (n, 3) int: route tracks left of, at and right of the ego, -1 none
 
     @classmethod
-    def zeros(cls, n: int) -> "EgoState":
+    def zeros(cls, n: int) -> EgoState:
         z = lambda: np.zeros(n)  # noqa: E731
         return cls(np.zeros(n, complex), np.ones(n, complex), z(), z(), z(), z(), np.zeros(n, np.int64),
                    z(), z(), z(), z(), np.full(n, -1, np.int64), z(),
@@ -148,7 +148,8 @@ def observe(kinds, config, ego: EgoState, live: np.ndarray, table, events: np.nd
     """Every observation in `kinds` for the slots of `ego` (the egos, or the vehicles social
     agents drive): `config` gives the sizes (an EnvConfig), `paths` the route paths with
     `path_of` the row of each slot's route (default: row a for slot a)."""
-    c, out = config, {}
+    c = config
+    out: dict[str, np.ndarray | dict[str, np.ndarray]] = {}
     for kind in kinds:
         if kind == "ego":
             out["ego"] = ego_features(ego)
