@@ -1,6 +1,7 @@
 # Two commands do all set-up on a fresh machine with Python >= 3.11:
 #   make run    create .venv, install marl_drive, train PPO on the built-in default (merge, 4
-#               egos, 100k frames, a few minutes on 2 cores), then evaluate the checkpoint
+#               egos, 8 scenes, 200k frames, a few minutes on 2 cores), then evaluate the
+#               checkpoint beside the random, keep_lane and sumo baselines on the same episodes
 #   make test   create .venv, install marl_drive with test extras, run the test suite
 #   make lint   the checks CI runs before the tests: ruff lint, ruff format check, mypy
 PYTHON ?= python3
@@ -20,8 +21,9 @@ $(VENV)/.installed: pyproject.toml
 setup: $(VENV)/.installed
 
 run: setup
-	$(VENV)/bin/marl-drive train algo=ppo scenario=merge env.n_agents=4 run_dir=runs/default
-	$(VENV)/bin/marl-drive eval checkpoint=runs/default episodes=5
+	$(VENV)/bin/marl-drive train algo=ppo scenario=merge env.n_agents=4 env.num_envs=8 \
+		collector.total_frames=200000 run_dir=runs/default
+	$(VENV)/bin/marl-drive eval checkpoint=runs/default episodes=15 'baselines=[random,keep_lane,sumo]'
 
 test: setup
 	$(PY) -m pytest -q
