@@ -2,6 +2,8 @@
 
   marl-drive scenarios                     list the built-in scenarios
   marl-drive run [SCENARIO] [--agents N]   drive episodes with a baseline policy or zoo agent, print outcomes
+                                           (--record DIR: write each episode; --view: watch it live)
+  marl-drive view DIR_OR_FILE [--port P]   replay recorded episodes in the browser (a local web page)
   marl-drive demo [SCENARIO] [--out demo.gif]  drive one episode and write a GIF
   marl-drive train algo=ppo [key=value ...]  train (Hydra overrides; `marl-drive train --help`: every key)
   marl-drive eval checkpoint=PATH [episodes=N]  evaluate a checkpoint or a baseline (eval --help)
@@ -70,7 +72,7 @@ def _make(args, **extra):
 def _cmd_run(args) -> int:
     from .policies import make_policy
 
-    env = _make(args)
+    env = _make(args, record=args.record)
     results = []
     try:
         policy = make_policy(args.policy, env, seed=args.seed)
@@ -83,6 +85,32 @@ def _cmd_run(args) -> int:
     if args.json:
         with open(args.json, "w") as f:
             json.dump(results, f, indent=2)
+    if args.record:
+        print(f"recorded {len(env.core.recorder.written)} episode(s) in {args.record}; "
+              f"replay them with: marl-drive view {args.record}")
+    return 0
+
+
+def _cmd_view(args) -> int:
+    from .replay.server import make_server
+
+    try:
+        server = make_server(args.path, host=args.host, port=args.port)
+    except OSError as exc:
+        if isinstance(exc, FileNotFoundError):
+            raise
+        raise ValueError(f"cannot listen on {args.host}:{args.port}: {exc.strerror or exc}; pick another --port "
+                         "(0: any free one)") from None
+    print(f"marl-drive view: serving {args.path} at {server.url} (Ctrl-C to stop)", flush=True)
+    if args.host not in ("127.0.0.1", "localhost", "::1"):
+        print(f"marl-drive view: listening on {args.host}: anyone who can reach this machine can view the "
+              "recordings", file=sys.stderr)
+    try:
+        server.serve_forever()
+    except KeyboardInterrupt:
+        pass
+    finally:
+        server.server_close()
     return 0
 
 
@@ -149,10 +177,16 @@ def main(argv=None) -> int:
         p.add_argument("--seed", type=int, default=0)
     run.add_argument("--episodes", type=int, default=1)
     run.add_argument("--json", help="also write the outcomes to this JSON file")
+    run.add_argument("--record", metavar="DIR", help="write every episode into DIR (replay: marl-drive view DIR)")
     run.set_defaults(fn=_cmd_run)
     demo.add_argument("--out", default="demo.gif", help="output file, .gif or .mp4")
     demo.add_argument("--frame-every", type=int, default=2, help="keep every k-th step as a frame")
     demo.set_defaults(fn=_cmd_demo)
+    view = sub.add_parser("view", help="replay recorded episodes in the browser: marl-drive view DIR_OR_FILE")
+    view.add_argument("path", help="a recording (.npz) or a folder of them (record=DIR, run --record DIR)")
+    view.add_argument("--port", type=int, default=8765, help="port (0: any free one)")
+    view.add_argument("--host", default="127.0.0.1", help="address to bind; the default serves this machine only")
+    view.set_defaults(fn=_cmd_view)
     args = parser.parse_args(argv)
     try:
         return args.fn(args)

@@ -319,6 +319,13 @@ class Sim:
         for tls in tls_ids:
             libsumo.trafficlight.setPhase(tls, 0)
 
+    @_fatal_while("reading traffic lights")
+    def light_states(self, tls_ids: Sequence[str]) -> str:
+        """The signal states of `tls_ids` as one string, each light's links in order
+        ("GGrr..." as SUMO's red-yellow-green state: r, y, g, G, s, u, o, O)."""
+        get = _libsumo.trafficlight_getRedYellowGreenState
+        return "".join(map(get, tls_ids))
+
     @_fatal_while("adding {entry[id]}")
     def add_background(self, entry: dict) -> None:
         """Insert a background vehicle now: `entry` has id, route (a loaded route id), type,

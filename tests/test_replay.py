@@ -1,0 +1,257 @@
+"""Recorded episodes (marl_drive.replay): what is written is what the env saw, read back
+exactly; bad files are clear errors; the viewer server serves the recordings and its own
+files and nothing else. Real SUMO throughout; the browser tests are in test_viewer_browser.py."""
+from __future__ import annotations
+
+import http.client
+import json
+import subprocess
+import sys
+
+import libsumo
+import numpy as np
+import pytest
+
+import marl_drive
+from marl_drive import replay
+from marl_drive.envs.core import DrivingCore, EVENTS
+from marl_drive.replay import schema
+from marl_drive.replay.server import bundle, make_server, start
+
+from conftest import KEEP_LANE, road_mission
+
+
+def _centre(vid: str) -> tuple[float, float]:
+    """A vehicle's box centre from libsumo itself: half a length behind its front bumper."""
+    x, y = libsumo.vehicle.getPosition(vid)
+    a = np.radians(90.0 - libsumo.vehicle.getAngle(vid))
+    half = 0.5 * libsumo.vehicle.getLength(vid)
+    return x - half * np.cos(a), y - half * np.sin(a)
+
+
+def test_a_recording_holds_what_the_env_saw_each_step(make, straight_road, tmp_path):
+    """Two egos on a two-lane road, a vehicle stopped on lane 0: ego 0 crashes into it, ego 1
+    reaches its goal. Every frame's vehicles, kinds, slots, rewards and events equal what
+    libsumo and the env reported at that step, and the outcomes are in the metadata."""
+    env = make(straight_road(2).blocked, n_agents=2, missions=[road_mission(lane=0), road_mission(lane=1)],
+               safety="off", episode_steps=300, seed=0, record=tmp_path / "rec")
+    obs, _ = env.reset(seed=0)
+    seen = []  # per step: {id: (x, y)} from libsumo, rewards, events of the live egos
+
+    def snapshot(rewards=None, infos=None):
+        ids = libsumo.vehicle.getIDList()
+        seen.append(({v: _centre(v) for v in ids}, rewards or {}, infos or {}))
+
+    snapshot()
+    finished = {}
+    while env.agents:
+        live = list(env.agents)
+        # the crashed or arrived ego leaves SUMO in the step itself: read it before it goes
+        obs, rewards, terms, truncs, infos = env.step({a: KEEP_LANE for a in live})
+        snapshot(rewards, infos)
+        for a in live:
+            if terms[a] or truncs[a]:
+                finished[a] = (len(seen) - 1, {e for e, on in infos[a]["events"].items() if on})
+    env.close()
+    written = env.core.recorder.written
+    assert [p.name for p in written] == ["episode_00000.npz"]
+    rec = replay.load(written[0])
+    assert rec.frames == len(seen)
+    for t, (positions, rewards, infos) in enumerate(seen):
+        v = rec.vehicles(t)
+        by_id = dict(zip(v["ids"].tolist(), range(v["x"].size)))
+        assert set(positions) <= set(by_id)  # plus the egos SUMO dropped at their last step
+        for vid, (x, y) in positions.items():
+            r = by_id[vid]
+            assert abs(v["x"][r] - x) < 1e-3 and abs(v["y"][r] - y) < 1e-3, (t, vid)
+            ego = vid.startswith("ego_")
+            assert v["kind"][r] == (schema.EGO if ego else schema.BACKGROUND)
+            assert v["slot"][r] == (int(vid[4:]) if ego else -1)
+        for a, reward in rewards.items():
+            i = int(a[4:])
+            assert rec["ego_reward"][t, i] == pytest.approx(reward, abs=1e-5)
+            got = {EVENTS[e] for e in np.flatnonzero(rec["ego_events"][t, i])}
+            assert got == {e for e, on in infos[a]["events"].items() if on}, (t, a)
+            assert rec["ego_action"][t, i, 0] == KEEP_LANE
+    assert np.isnan(rec["ego_action"][0]).all()  # frame 0 is the reset: no action yet
+    blocker = rec.vehicles(0)
+    assert "blocker" in blocker["ids"].tolist()
+    meta = rec.meta
+    outcome = {e["id"]: e["outcome"] for e in meta["egos"]}
+    assert outcome == {"ego_0": "collision", "ego_1": "reached_goal"}
+    assert "collision" in finished["ego_0"][1] and "reached_goal" in finished["ego_1"][1]
+    assert [e["finished_step"] for e in meta["egos"]] == [finished["ego_0"][0], finished["ego_1"][0]]
+    assert meta["outcome"] == {"collision": 1, "reached_goal": 1} and meta["ended"] == "done"
+    assert meta["steps"] == rec.frames - 1 and meta["n_agents"] == 2
+    # the map: the road's two lanes (400 m), and the mission routes along them
+    assert rec["map_lane_width"].size >= 2
+    lanes = rec["map_lane_xy"]
+    assert lanes[:, 0].max() - lanes[:, 0].min() == pytest.approx(400.0, abs=1.0)
+    assert rec["route_offsets"].size == 3
+    xy = rec.ego_xy(0)
+    assert np.isnan(xy[-1]).all() or xy[-1, 0] < 150.0  # ego 0 never passes the blocker at 150 m
+
+
+def test_traffic_lights_are_recorded_with_their_states(make, tmp_path):
+    env = make("intersection", n_agents=1, episode_steps=40, seed=1, record=tmp_path)
+    env.reset(seed=1)
+    states = [libsumo.trafficlight.getRedYellowGreenState("centre")]
+    while env.agents:
+        env.step({a: KEEP_LANE for a in env.agents})
+        states.append(libsumo.trafficlight.getRedYellowGreenState("centre"))
+    env.close()
+    rec = replay.load(env.core.recorder.written[0])
+    got = ["".join(map(chr, row)) for row in rec["tl_state"]]
+    assert got == states
+    n_links = len(states[0])
+    assert sorted(rec["map_tl_link"].tolist()) == list(range(n_links))
+    assert rec.meta["tls"] == ["centre"]
+    # each signal stands at the end of an incoming lane, near the junction (at the origin)
+    assert np.hypot(*rec["map_tl_xy"].T).max() < 40.0
+    assert rec["map_junction_offsets"].size >= 2
+
+
+def test_scenes_are_recorded_one_file_per_scene_episode(torchrl_env, tmp_path):
+    """Batched TorchRL with 2 scenes and partial resets: each scene's episodes are files of
+    their own, in the scene's own coordinates and ids."""
+    env = torchrl_env("merge", n_agents=2, num_envs=2, seed=0, episode_steps=15, record=tmp_path)
+    td = env.rollout(40, break_when_any_done=False)
+    env.close()
+    ends = td.get(("next", "done")).squeeze(-1).sum(-1).tolist()  # episode ends per scene (batch, time)
+    recs = [replay.load(p) for p in env.core.recorder.written]
+    done = [r for r in recs if r.meta["ended"] == "done"]
+    assert sorted(r.meta["scene"] for r in done) == sorted([0] * ends[0] + [1] * ends[1]) and min(ends) >= 2
+    assert all(sum(r.meta["outcome"].values()) == 2 and schema.UNFINISHED not in r.meta["outcome"] for r in done)
+    assert all(r.meta["ended"] == "close" for r in recs if r not in done)
+    x0, _, x1, _ = recs[0]["map_bounds"]
+    for r in recs:
+        assert r["veh_x"].min() >= x0 - 5 and r["veh_x"].max() <= x1 + 5, r.meta["scene"]  # box centres
+        assert not any(v.startswith("s1_") or v.startswith("s0_") for v in r["vehicle_ids"].tolist())
+        assert (r["veh_kind"] == schema.EGO).sum() > 0
+
+
+def test_an_env_without_record_is_untouched(make, tmp_path):
+    env = make("loop", n_agents=1, seed=0)
+    assert type(env.core).step is DrivingCore.step and "step" not in vars(env.core)
+    assert getattr(env.core, "recorder", None) is None
+    (tmp_path / "file").write_text("x")
+    with pytest.raises(ValueError, match=r"is a file; give a folder"):
+        make("loop", n_agents=1, seed=0, record=tmp_path / "file")
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory):
+    """A folder with two short recorded loop episodes (made in a subprocess: one SUMO each)."""
+    folder = tmp_path_factory.mktemp("recorded")
+    out = subprocess.run([sys.executable, "-m", "marl_drive.cli", "run", "loop", "--agents", "2", "--episodes", "2",
+                          "--policy", "keep_lane", "--record", str(folder)], capture_output=True, text=True,
+                         timeout=300)
+    assert out.returncode == 0, out.stderr
+    assert f"recorded 2 episode(s) in {folder}; replay them with: marl-drive view {folder}" in out.stdout
+    return folder
+
+
+def test_bad_files_are_clear_errors(recorded, tmp_path):
+    good = (recorded / "episode_00000.npz").read_bytes()
+    cases = {"half.npz": good[: len(good) // 2], "noise.npz": bytes(range(256)) * 40, "empty.npz": b""}
+    for name, data in cases.items():
+        (tmp_path / name).write_bytes(data)
+    for name in ("half.npz", "noise.npz"):
+        with pytest.raises(replay.ReplayError, match=r"not a readable marl_drive recording \(truncated or corrupt"):
+            replay.load(tmp_path / name)
+    with pytest.raises(replay.ReplayError, match="the file is empty"):
+        replay.load(tmp_path / "empty.npz")
+    np.savez(tmp_path / "other.npz", x=np.zeros(3))
+    with pytest.raises(replay.ReplayError, match="without a 'meta' entry is not a marl_drive recording"):
+        replay.load(tmp_path / "other.npz")
+    with np.load(recorded / "episode_00000.npz") as data:
+        arrays = dict(data)
+    meta = json.loads(str(arrays["meta"]))
+    np.savez(tmp_path / "newer.npz", **{**arrays, "meta": np.array(json.dumps({**meta, "version": 99}))})
+    with pytest.raises(replay.ReplayError, match="format version 99; this marl_drive reads version 1"):
+        replay.load(tmp_path / "newer.npz")
+    np.savez(tmp_path / "cut.npz", **{**arrays, "veh_x": arrays["veh_x"][:-5]})
+    with pytest.raises(replay.ReplayError, match="inconsistent recording: veh_offsets do not index"):
+        replay.load(tmp_path / "cut.npz")
+    with pytest.raises(replay.ReplayError, match="no such recording file"):
+        replay.load(tmp_path / "missing.npz")
+
+
+def _get(server, path: str):
+    host, port = server.server_address[:2]
+    conn = http.client.HTTPConnection(host, port, timeout=30)
+    conn.request("GET", path)
+    res = conn.getresponse()
+    body = res.read()
+    conn.close()
+    return res.status, res.getheader("Content-Type"), body
+
+
+def _parse_bundle(body: bytes) -> tuple[dict, dict]:
+    assert body[:4] == b"MDRP"
+    length = int(np.frombuffer(body[4:8], "<u4")[0])
+    header = json.loads(body[8:8 + length])
+    base = 8 + length
+    assert base % 8 == 0
+    arrays = {}
+    for name, f in header["fields"].items():
+        dtype = np.dtype(f["dtype"]).newbyteorder("<")
+        count = int(np.prod(f["shape"]))
+        arrays[name] = np.frombuffer(body, dtype, count, base + f["offset"]).reshape(f["shape"])
+    return header, arrays
+
+
+def test_the_viewer_server_serves_recordings_and_its_files_only(recorded, tmp_path):
+    folder = tmp_path / "view"
+    folder.mkdir()
+    for name in ("episode_00000.npz", "episode_00001.npz"):
+        (folder / name).write_bytes((recorded / name).read_bytes())
+    (folder / "broken.npz").write_bytes((recorded / "episode_00000.npz").read_bytes()[:5000])
+    (folder / "notes.txt").write_text("not served")
+    (tmp_path / "secret.npz").write_bytes((recorded / "episode_00000.npz").read_bytes())
+    server = make_server(folder, port=0)
+    start(server)
+    try:
+        assert server.server_address[0] == "127.0.0.1"
+        status, kind, body = _get(server, "/")
+        assert status == 200 and kind.startswith("text/html") and b"viewer.js" in body
+        assert _get(server, "/static/viewer.js")[0] == 200
+        status, _, body = _get(server, "/api/episodes")
+        listing = {e["name"]: e for e in json.loads(body)["episodes"]}
+        assert sorted(listing) == ["broken.npz", "episode_00000.npz", "episode_00001.npz"]
+        assert "truncated or corrupt" in listing["broken.npz"]["error"]
+        assert listing["episode_00000.npz"]["outcome"] == {"reached_max_steps": 2} or \
+            sum(listing["episode_00000.npz"]["outcome"].values()) == 2
+        status, kind, body = _get(server, "/api/episode/episode_00001.npz")
+        assert status == 200 and kind == "application/octet-stream"
+        header, arrays = _parse_bundle(body)
+        rec = replay.load(folder / "episode_00001.npz")
+        assert header["meta"] == rec.meta and header["vehicle_ids"] == rec["vehicle_ids"].tolist()
+        for name, a in arrays.items():
+            np.testing.assert_array_equal(a, rec[name].astype(a.dtype), err_msg=name)
+        status, _, body = _get(server, "/api/episode/broken.npz")
+        assert status == 422 and "truncated or corrupt" in json.loads(body)["error"]
+        for path in ("/../secret.npz", "/api/episode/../secret.npz", "/api/episode/..%2Fsecret.npz",
+                     "/api/episode/%2Fetc%2Fpasswd", "/api/episode/notes.txt", "/static/../server.py",
+                     "/static/..%2Fserver.py", "/etc/passwd", "//etc/passwd", "/api/episode/",
+                     "/static/index.html/../../reader.py", "/api/live"):
+            assert _get(server, path)[0] == 404, path
+        host, port = server.server_address[:2]
+        conn = http.client.HTTPConnection(host, port, timeout=30)
+        conn.request("POST", "/api/episodes", body=b"x")
+        assert conn.getresponse().status == 501  # read-only: no other method
+        conn.close()
+    finally:
+        server.shutdown()
+        server.server_close()
+    assert bundle(folder / "episode_00000.npz")[:4] == b"MDRP"
+
+
+def test_view_command_errors(tmp_path):
+    out = subprocess.run([sys.executable, "-m", "marl_drive.cli", "view", str(tmp_path / "nothing")],
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 2 and "no such recording file or folder" in out.stderr
+    (tmp_path / "a.txt").write_text("x")
+    out = subprocess.run([sys.executable, "-m", "marl_drive.cli", "view", str(tmp_path / "a.txt")],
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 2 and "not a recording (.npz)" in out.stderr
