@@ -255,3 +255,21 @@ def test_view_command_errors(tmp_path):
     out = subprocess.run([sys.executable, "-m", "marl_drive.cli", "view", str(tmp_path / "a.txt")],
                          capture_output=True, text=True, timeout=120)
     assert out.returncode == 2 and "not a recording (.npz)" in out.stderr
+
+
+def test_eval_records_each_episode_with_the_outcomes_it_reports(tmp_path):
+    from marl_drive.train.cli import evaluate
+
+    out = tmp_path / "eval" / "eval.json"
+    assert evaluate(["policy=sumo", "scenario=merge", "env.n_agents=2", "episodes=2", "video=false", "record=true",
+                     "env.overrides.safety=on", f"out={out}"]) == 0
+    summary = json.loads(out.read_text())
+    folder = tmp_path / "eval" / "recordings"
+    assert summary["recordings"] == str(folder)
+    recs = [replay.load(p) for p in sorted(folder.glob("*.npz"))]
+    assert len(recs) == 2 and [r.meta["seed"] for r in recs] == [r["episode_seed"] for r in summary["results"]]
+    for rec, result in zip(recs, summary["results"]):
+        assert rec.meta["steps"] == result["steps"]
+        for ego, agent in zip(rec.meta["egos"], result["agents"]):
+            assert (ego["outcome"] == "reached_goal") == agent["success"]
+            assert ego["return"] == pytest.approx(agent["return"], abs=1e-3)

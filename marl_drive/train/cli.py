@@ -153,11 +153,12 @@ class EvalConfig:
     seed: Optional[int] = None  # default: the training seed + 10000 (checkpoints), 0 (policies)
     seeds: Optional[list[int]] = None  # several seeds: `episodes` episodes each, pooled
     video: bool = True  # a GIF of the first episode, if the env can render
+    record: bool = False  # write every episode to <run folder>/recordings (replay: marl-drive view FOLDER)
     out: Optional[str] = None  # default: <run folder>/eval.json, runs/eval-<policy>-<scenario>/eval.json
     env_args: tuple = ()  # policies: training-config overrides (scenario=..., env.n_agents=...); not a key
 
 
-_EVAL_KEYS = ("checkpoint", "policy", "episodes", "seed", "seeds", "video", "out")
+_EVAL_KEYS = ("checkpoint", "policy", "episodes", "seed", "seeds", "video", "record", "out")
 
 
 def _eval_config(argv) -> EvalConfig:
@@ -211,6 +212,10 @@ def evaluate_checkpoint(args: EvalConfig) -> dict:
     seeds = args.seeds or [args.seed if args.seed is not None else default_seed]
     run_dir.mkdir(parents=True, exist_ok=True)
     env = common.spec_env(cfg)
+    if args.record:
+        from ..replay import record
+
+        record(env.core, run_dir / "recordings")
     results, video = [], None
     try:
         if state is None:
@@ -232,6 +237,8 @@ def evaluate_checkpoint(args: EvalConfig) -> dict:
                 "scenario": str(cfg.scenario.name), "n_agents": int(cfg.env.n_agents)}
     summary = {**head, "seeds": [int(s) for s in seeds], **common.summarise(results), "results": results,
                "video": video}
+    if args.record:
+        summary["recordings"] = str(run_dir / "recordings")
     out = Path(args.out) if args.out else run_dir / "eval.json"
     out.write_text(json.dumps(summary, indent=2))
     summary["out"] = str(out)
@@ -247,6 +254,8 @@ EVAL_EXAMPLES = (
     "marl-drive eval checkpoint=runs/ppo-merge-20250101-120000/checkpoints/iter_000010.pt seeds=[0,1,2] video=false",
     "marl-drive eval policy=sumo scenario=merge env.n_agents=4 episodes=10 seeds=[0,1,2]",
     "marl-drive eval policy=keep_lane scenario=roundabout env.n_agents=2 out=results/keep_lane.json",
+    "marl-drive eval checkpoint=runs/ppo-merge-20250101-120000 record=true   (then: marl-drive view "
+    "runs/ppo-merge-20250101-120000/recordings)",
 )
 
 
@@ -311,5 +320,7 @@ def evaluate(argv=()) -> int:
         print("social vehicles (bubbles, social agents; not egos), totals: "
               + ", ".join(f"{k} {v}" for k, v in summary["social"].items()))
     print(summary["video"] or "no video requested")
+    if "recordings" in summary:
+        print(f"recorded episodes: {summary['recordings']} (replay: marl-drive view {summary['recordings']})")
     print(f"written: {summary['out']}")
     return 0
