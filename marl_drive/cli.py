@@ -2,7 +2,7 @@
 
   marl-drive scenarios                     list the built-in scenarios
   marl-drive run [SCENARIO] [--agents N]   drive episodes with a baseline policy or zoo agent, print outcomes
-                                           (--record DIR: write each episode; --view: watch it live)
+                                           (--record DIR: write each episode; --view: watch them live)
   marl-drive view DIR_OR_FILE [--port P]   replay recorded episodes in the browser (a local web page)
   marl-drive demo [SCENARIO] [--out demo.gif]  drive one episode and write a GIF
   marl-drive train algo=ppo [key=value ...]  train (Hydra overrides; `marl-drive train --help`: every key)
@@ -31,8 +31,9 @@ def _cmd_scenarios(args) -> int:
     return 0
 
 
-def _episode(env, policy, seed, frames=None, frame_every: int = 1) -> tuple[int, float, dict]:
-    """Drive one episode; returns (steps, seconds, per-agent outcome)."""
+def _episode(env, policy, seed, frames=None, frame_every: int = 1, pace: float = 0.0) -> tuple[int, float, dict]:
+    """Drive one episode, at most one step per `pace` seconds of wall time (0: as fast as it
+    goes); returns (steps, seconds, per-agent outcome)."""
     from .envs.core import EVENTS
 
     obs, infos = env.reset(seed=seed)
@@ -44,6 +45,8 @@ def _episode(env, policy, seed, frames=None, frame_every: int = 1) -> tuple[int,
             frames.append(env.render())
         obs, rewards, terms, truncs, infos = env.step(policy(obs))
         steps += 1
+        if pace:
+            time.sleep(max(0.0, t0 + steps * pace - time.perf_counter()))
         for a, r in rewards.items():
             returns[a] += r
             if terms[a] or truncs[a]:
@@ -72,12 +75,18 @@ def _make(args, **extra):
 def _cmd_run(args) -> int:
     from .policies import make_policy
 
-    env = _make(args, record=args.record)
-    results = []
+    if args.speed <= 0:
+        raise ValueError(f"--speed {args.speed:g}: give a positive factor (1: real time)")
+    env = _make(args, record=args.record, view=f"{args.host}:{args.port}" if args.view else None)
+    results, pace = [], 0.0
+    if args.view:
+        pace = env.core.dt / args.speed
+        print(f"live view at {env.core.live.url} (the episodes run at {args.speed:g}x real time)", flush=True)
     try:
         policy = make_policy(args.policy, env, seed=args.seed)
         for episode in range(args.episodes):
-            steps, elapsed, outcome = _episode(env, policy, None if args.seed is None else args.seed + episode)
+            steps, elapsed, outcome = _episode(env, policy, None if args.seed is None else args.seed + episode,
+                                               pace=pace)
             _print_outcome(episode, steps, elapsed, outcome)
             results.append({"episode": episode, "steps": steps, "agents": outcome})
     finally:
@@ -178,14 +187,18 @@ def main(argv=None) -> int:
     run.add_argument("--episodes", type=int, default=1)
     run.add_argument("--json", help="also write the outcomes to this JSON file")
     run.add_argument("--record", metavar="DIR", help="write every episode into DIR (replay: marl-drive view DIR)")
+    run.add_argument("--view", action="store_true", help="watch the episodes live in the browser (at --speed x "
+                     "real time)")
+    run.add_argument("--speed", type=float, default=1.0, help="with --view: simulated seconds per wall second")
     run.set_defaults(fn=_cmd_run)
     demo.add_argument("--out", default="demo.gif", help="output file, .gif or .mp4")
     demo.add_argument("--frame-every", type=int, default=2, help="keep every k-th step as a frame")
     demo.set_defaults(fn=_cmd_demo)
     view = sub.add_parser("view", help="replay recorded episodes in the browser: marl-drive view DIR_OR_FILE")
     view.add_argument("path", help="a recording (.npz) or a folder of them (record=DIR, run --record DIR)")
-    view.add_argument("--port", type=int, default=8765, help="port (0: any free one)")
-    view.add_argument("--host", default="127.0.0.1", help="address to bind; the default serves this machine only")
+    for p in (run, view):
+        p.add_argument("--port", type=int, default=8765, help="viewer port (0: any free one)")
+        p.add_argument("--host", default="127.0.0.1", help="viewer address; the default serves this machine only")
     view.set_defaults(fn=_cmd_view)
     args = parser.parse_args(argv)
     try:

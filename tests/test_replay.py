@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import http.client
 import json
+import re
 import subprocess
 import sys
 
@@ -273,3 +274,15 @@ def test_eval_records_each_episode_with_the_outcomes_it_reports(tmp_path):
         for ego, agent in zip(rec.meta["egos"], result["agents"]):
             assert (ego["outcome"] == "reached_goal") == agent["success"]
             assert ego["return"] == pytest.approx(agent["return"], abs=1e-3)
+
+
+def test_run_with_a_live_view_paces_the_episode_and_serves_it():
+    out = subprocess.run([sys.executable, "-m", "marl_drive.cli", "run", "merge", "--agents", "1", "--policy", "keep_lane",
+                          "--view", "--port", "0", "--speed", "40"], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    assert "live view at http://127.0.0.1:" in out.stdout and "(the episodes run at 40x real time)" in out.stdout
+    steps, seconds = (float(v) for v in re.search(r"episode 0: (\d+) steps in ([\d.]+) s", out.stdout).groups())
+    assert seconds >= 0.9 * steps * 0.1 / 40  # paced: dt = 0.1 s per step, 40x real time
+    bad = subprocess.run([sys.executable, "-m", "marl_drive.cli", "run", "--view", "--speed", "0"],
+                         capture_output=True, text=True, timeout=120)
+    assert bad.returncode == 2 and "--speed 0: give a positive factor" in bad.stderr

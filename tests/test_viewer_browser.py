@@ -10,6 +10,9 @@ from __future__ import annotations
 import io
 import os
 import shutil
+import time
+
+import libsumo
 
 import numpy as np
 import pytest
@@ -46,24 +49,34 @@ def folder(straight_road, tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def page(folder):
+def browser():
     if CHROMIUM is None:
         if os.environ.get("CI"):
             pytest.fail("Chromium is missing: .ci/run installs it (apt-get install chromium chromium-driver)")
         pytest.skip("no Chromium on this machine (apt-get install chromium)")
     sync_api = pytest.importorskip("playwright.sync_api")
-    server = make_server(folder, port=0)
-    start(server)
     with sync_api.sync_playwright() as pw:
         browser = pw.chromium.launch(executable_path=CHROMIUM, args=FLAGS)  # a fresh temporary profile
-        page = browser.new_page(viewport={"width": 1100, "height": 760})
-        errors = []
-        page.on("pageerror", lambda exc: errors.append(str(exc)))
-        page.goto(server.url)
-        page.wait_for_function("window.viewer && window.viewer.name === 'episode_00000.npz' && viewer.drawn === 0")
-        page.errors = errors
-        yield page
+        yield browser
         browser.close()
+
+
+def _open(browser, url: str):
+    page = browser.new_page(viewport={"width": 1100, "height": 760})
+    page.errors = []
+    page.on("pageerror", lambda exc: page.errors.append(str(exc)))
+    page.goto(url)
+    return page
+
+
+@pytest.fixture(scope="module")
+def page(browser, folder):
+    server = make_server(folder, port=0)
+    start(server)
+    page = _open(browser, server.url)
+    page.wait_for_function("window.viewer && window.viewer.name === 'episode_00000.npz' && viewer.drawn === 0")
+    yield page
+    page.close()
     server.shutdown()
     server.server_close()
 
@@ -179,3 +192,44 @@ def test_the_episode_list_shows_outcomes_and_errors(page):
     page.click('#episodes li[data-name="episode_00000.npz"]')
     page.wait_for_function("viewer.name === 'episode_00000.npz' && document.getElementById('error').hidden")
     assert not page.errors
+
+
+def test_the_live_view_shows_a_running_env_moving(browser):
+    """An env with view=0 streams to the page: the page's frames carry the positions the env
+    had at those times, ego 0 is drawn where it is and moves; scrubbing back works live."""
+    env = marl_drive.make_env("merge", n_agents=2, seed=0, view=0)
+    try:
+        page = _open(browser, env.core.live.url)
+        page.wait_for_function("document.getElementById('live-box').hidden === false")  # no episode yet
+        env.reset(seed=0)
+        page.wait_for_function("viewer.episode && viewer.episode.live && viewer.episode.frames >= 1")
+        truth = {}  # SUMO time -> ego 0's box centre, as the env has it
+        for _ in range(40):
+            env.step({a: KEEP_LANE for a in env.agents})
+            truth[round(libsumo.simulation.getTime(), 3)] = complex(env.core.ego.z[0])
+            time.sleep(0.04)  # about the pace of `marl-drive run --view`, so frames are not thinned out
+        page.wait_for_function("viewer.episode.frames >= 15")
+        frames = page.evaluate("""() => { const ep = viewer.episode, out = [];
+            for (let t = 0; t < ep.frames; t++) { const v = ep.vehicles(t);
+              for (let r = 0; r < v.n; r++) if (v.kind[r] === 1 && v.slot[r] === 0) out.push([ep.time(t), v.x[r], v.y[r], v.heading[r]]); }
+            return out; }""")
+        matched = [(t, x, y) for t, x, y, _ in frames if round(t, 3) in truth]
+        assert len(matched) >= 10
+        for t, x, y in matched:
+            z = truth[round(t, 3)]
+            assert abs(x - z.real) < 0.02 and abs(y - z.imag) < 0.02, t
+        assert matched[-1][1] - matched[0][1] > 5.0  # it drives on (merge runs along +x)
+        page.select_option("#follow", "0")
+        last = page.evaluate("viewer.episode.frames - 1")
+        page.evaluate(f"viewer.setFrame({last})")
+        t, x, y, heading = frames[-1]
+        image = _canvas(page)
+        px, py = _screen(page, x - 1.5 * np.cos(heading), y - 1.5 * np.sin(heading))  # behind the centre
+        assert _close(tuple(image[int(round(py)), int(round(px))]), EGO_RGB)
+        _frame(page, 0)  # scrubbing back through what arrived
+        assert page.evaluate("viewer.frame") == 0
+    finally:
+        env.close()
+    page.wait_for_function("document.getElementById('live-status').textContent === 'the env has closed'")
+    assert not page.errors
+    page.close()

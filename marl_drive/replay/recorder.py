@@ -1,15 +1,12 @@
 """Recording episodes of a `DrivingCore` to files, one per episode and scene (schema.py).
 
-`record(core, folder)` hooks a `Recorder` onto one core instance: its `reset`,
-`reset_scenes`, `step` and `close` are wrapped on that instance, and its simulation's
-`read_table` keeps the table the core reads anyway, so a frame costs no extra SUMO reading
-of vehicles (only one traffic-light state call per light). A core without a recorder is
-untouched and pays nothing.
+`record(core, folder)` puts a `Recorder` on one core instance (a `tap.CoreTap`: its
+episode methods are wrapped on that instance, and it takes the arrays the core has read
+anyway). A core without a recorder is untouched and pays nothing.
 
 Per step the recorder keeps the vehicle table's arrays as they are (positions, headings,
-sizes, speeds), tags each row with its kind and ego slot (a lookup over the egos' ids and
-the social fleet's few held vehicles), and keeps the step's per-ego arrays (one slice per
-scene with several); an episode is finished when its scene's episode is over
+sizes, speeds), tagged with kinds and ego slots, and the step's per-ego arrays (one slice
+per scene with several); an episode is finished when its scene's episode is over
 (`core.scene_over`), or at the next reset or close (then unfinished egos say so), and one
 writer thread beside the env stacks it and writes its file, so the step does not wait for
 compression. `close()` (or `flush()`) waits for the writes; `written` lists the files.
@@ -21,16 +18,15 @@ import os
 import time
 import zipfile
 from concurrent.futures import ThreadPoolExecutor
-from itertools import repeat
 from pathlib import Path
-from time import perf_counter, thread_time
+from time import thread_time
 
 import numpy as np
 
 from ..constants import EVENTS
 from ..envs.core.events import TRUNCATING
 from . import schema
-from .mapdata import map_arrays, route_arrays
+from .tap import CoreTap
 
 
 class _Episode:
@@ -44,7 +40,7 @@ class _Episode:
         self.ego: list[tuple] = []  # per frame: the EGO_FIELDS
 
 
-class Recorder:
+class Recorder(CoreTap):
     """Writes the episodes of `core` into `folder` (see the module docstring); `written`
     lists the files so far. Use `record(core, folder)` to make one."""
 
@@ -54,169 +50,36 @@ class Recorder:
             raise ValueError(f"record={str(folder)!r} is a file; give a folder to write the episodes into "
                              "(it is created if missing)")
         folder.mkdir(parents=True, exist_ok=True)
-        self.core, self.folder = core, folder
+        self.folder = folder
         self.written: list[Path] = []
         self._open: dict[int, _Episode] = {}
-        self._table = None
-        self._gid: dict[str, int] = {}  # vehicle id -> index into _names (across episodes)
-        self._names: list[str] = []
-        self._scene_cache: dict[str, int] = {}
-        self._static = None  # per scene: map and route fields, made at the first reset
-        self._last_ids = None
         self._number = 0
-        self.seconds = 0.0  # wall time of the recorder's own work in the env's calls (for benchmarks)
         self.write_seconds = 0.0  # CPU time of the writer thread
         # finished episodes are written by one thread beside the env (compression releases the GIL)
         self._writer = ThreadPoolExecutor(max_workers=1, thread_name_prefix="marl_drive-recorder")
         self._pending: list = []
-        self._wrapped = {name: getattr(core, name) for name in ("reset", "reset_scenes", "step", "close")}
-        self._read_table = core.sim.read_table
-        core.reset, core.reset_scenes, core.step, core.close = self.reset, self.reset_scenes, self.step, self.close
-        core.sim.read_table = self._keep_table
+        super().__init__(core)
         core.recorder = self
 
-    # -- the wrapped core methods ------------------------------------------------------
-    def _keep_table(self):
-        self._table = table = self._read_table()
-        return table
-
-    def reset(self, seed=None):
-        start = perf_counter()
-        self._finish(list(self._open), "reset")
-        self._table = None
-        inner = perf_counter()
-        out = self._wrapped["reset"](seed)
-        resumed = perf_counter()
-        if self._static is None:
-            self._static = self._make_static()
-        for k in range(self.core.num_envs):
+    def _started(self, scenes) -> None:
+        for k in scenes:
             self._open[k] = _Episode(k, self.core.episode_seed, self.core.n_agents)
-        self._frame(out, None)
-        self.seconds += perf_counter() - resumed + inner - start
-        return out
 
-    def reset_scenes(self, scenes):
-        self._table = None
-        out = self._wrapped["reset_scenes"](scenes)
-        start = perf_counter()
-        scenes = np.asarray(scenes)
-        scenes = np.flatnonzero(scenes) if scenes.dtype == bool else scenes.astype(np.int64).ravel()
-        self._finish([k for k in scenes.tolist() if k in self._open], "reset")
-        for k in scenes.tolist():
-            self._open[k] = _Episode(k, self.core.episode_seed, self.core.n_agents)
-        self._frame(out, None, only=scenes.tolist())
-        self.seconds += perf_counter() - start
-        return out
-
-    def step(self, actions):
-        self._table = None
-        out = self._wrapped["step"](actions)
-        start = perf_counter()
-        self._frame(out, actions)
-        over = [k for k in self._open if self.core.scene_over[k]]
-        if over:
-            self._finish(over, "done")
-        self.seconds += perf_counter() - start
-        return out
-
-    def close(self):
-        try:
-            self._finish(list(self._open), "close")
-            self.flush()
-        finally:
-            self._wrapped["close"]()
-
-    # -- frames --------------------------------------------------------------------------
-    def _make_static(self) -> list[dict]:
-        """Map and route fields of each scene (scene k in its own coordinates: scene 0's)."""
-        core = self.core
-        net = core.map.net
-        if core.num_envs > 1:  # the source network: every scene is a shifted copy of it
-            import sumolib
-
-            net = sumolib.net.readNet(str(core.source.net_file), withInternal=True)
-        own_ids = [t.getID() for t in net.getTrafficLights()]
-        self._tls = [[core.scenes.prefixes[k] + t for t in own_ids] for k in range(core.num_envs)]
-        lengths = [len(s) for s in map(core.sim.light_states, ([t] for t in self._tls[0]))]
-        starts = np.concatenate(([0], np.cumsum(lengths))).astype(int)
-        self._tl_width = int(starts[-1])
-        self._all_tls = [t for tls in self._tls for t in tls]
-        self._no_action = np.full((core.n, 1), np.nan, np.float32)
-        base = map_arrays(net, dict(zip(own_ids, starts[:-1].tolist())))
-        N, pitch = core.n_agents, core.scenes.pitch
-        routes = [[list(m.route) for m in core.source.missions]] * core.num_envs
-        return [{**base, **route_arrays(core.paths, np.arange(k * N, (k + 1) * N), k * pitch if k else 0.0),
-                 "_tls": own_ids, "_routes": routes[k]} for k in range(core.num_envs)]
-
-    def _vehicle_columns(self, table):
-        """(kind, ego slot, id index) of every table row: worked out again only when the
-        vehicle ids change (vehicles came or went), apart from the social fleet's kinds."""
-        core = self.core
-        if table.ids != self._last_ids:
-            n_rows = len(table.ids)
-            gid, names = self._gid, self._names
-            for vid in table.ids:
-                if vid not in gid:
-                    gid[vid] = len(names)
-                    names.append(vid)
-            kind = np.zeros(n_rows, np.int8)
-            slot = np.full(n_rows, -1, np.int16)
-            rows = np.fromiter(map(table.row.get, core.agent_ids, repeat(-1)), np.int64, core.n)
-            there = rows >= 0
-            kind[rows[there]] = schema.EGO
-            slot[rows[there]] = np.flatnonzero(there) % core.n_agents
-            self._columns = (kind, slot, np.fromiter(map(gid.__getitem__, table.ids), np.int32, n_rows))
-            if core.num_envs > 1:
-                cache = self._scene_cache
-                for vid in table.ids:
-                    if vid not in cache:
-                        head, sep, _ = vid.partition("_")
-                        cache[vid] = int(head[1:]) if sep and head[:1] == "s" and head[1:].isdigit() else -1
-                scene = np.fromiter(map(cache.__getitem__, table.ids), np.int64, n_rows)
-                self._order = np.argsort(scene, kind="stable")
-                self._bounds = np.searchsorted(scene[self._order], np.arange(core.num_envs + 1))
-            self._last_ids = table.ids
-        kind, slot, ids = self._columns
-        if core.social is not None:
-            held = core.social.vehicles()
-            if held:
-                kind = kind.copy()
-                for vid, state in held.items():
-                    r = table.row.get(vid)
-                    if r is not None and kind[r] != schema.EGO:
-                        kind[r] = schema.SOCIAL if state == "driven" else schema.BUBBLE
-        return kind, slot, ids
-
-    def _frame(self, out, actions, only=None) -> None:
-        core = self.core
-        table = self._table if self._table is not None else self._read_table()
-        kind, slot, ids = self._vehicle_columns(table)
-        K, N = core.num_envs, core.n_agents
-        z = table.z
-        cols = (z.real, z.imag, table.heading, table.length, table.width, table.speed, kind, slot, ids)
-        if K > 1:
-            cols = tuple(c[self._order] for c in cols)
-        states = core.sim.light_states(self._all_tls) if self._tl_width else ""
-        lights = np.frombuffer(states.encode("ascii"), np.uint8).reshape(K, self._tl_width)
-        acts = self._no_action if actions is None else np.array(actions, np.float32).reshape(core.n, -1)
-        # the step's arrays are its own; the ego state and missions change in place: copies
-        e = core.ego
-        ego = (acts, out.reward, out.events, out.active, out.alive, out.terminated, out.truncated,
-               e.progress.astype(np.float32), e.speed.astype(np.float32), core.path_of.copy())
-        now = core.sim.time()
-        for k in (self._open if only is None else only):
+    def _frame(self, out, actions, scenes) -> None:
+        now, cols, lights, ego = self._columns(out, actions)
+        for k in scenes:
             ep = self._open[k]
+            veh, mine = self._scene_part(k, cols, ego)
             ep.time.append(now)
             ep.tl.append(lights[k])
-            if K == 1:
-                ep.veh.append(cols)
-                ep.ego.append(ego)
-                continue
-            a, b = self._bounds[k], self._bounds[k + 1]
-            veh = tuple(c[a:b] for c in cols)
-            ep.veh.append((veh[0] - k * core.scenes.pitch,) + veh[1:])
-            lo = k * N
-            ep.ego.append(tuple(v[lo:lo + N] for v in ego[:-1]) + (ego[-1][lo:lo + N] - lo,))
+            ep.veh.append(veh)
+            ep.ego.append(mine)
+
+    def _ended(self, scenes, how: str) -> None:
+        self._finish(scenes, how)
+
+    def _closing(self) -> None:
+        self.flush()
 
     # -- files ---------------------------------------------------------------------------
     def _finish(self, scenes, ended: str) -> None:

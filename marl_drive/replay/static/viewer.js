@@ -367,6 +367,11 @@ function startLive() {
     if (newEvents && ep.frames % 10 === 0) { timeline(); newEvents = false; }
     draw();
   });
+  source.addEventListener("closed", () => {
+    source.close(); source = null;
+    $("live-status").textContent = "the env has closed";
+    if (viewer.episode && viewer.episode.live) { timeline(); draw(); }
+  });
   source.onerror = () => { $("live-status").textContent = "disconnected"; };
 }
 viewer.startLive = startLive;
