@@ -4,7 +4,7 @@
   marl-drive run [SCENARIO] [--agents N]   drive episodes with a baseline policy or zoo agent, print outcomes
                                            (--record DIR: write each episode; --view: watch them live)
   marl-drive view DIR_OR_FILE [--port P]   replay recorded episodes in the browser (a local web page)
-  marl-drive demo [SCENARIO] [--out demo.gif]  drive one episode and write a GIF
+  marl-drive demo [SCENARIO] [--out demo.gif]  drive one episode and write a GIF (camera on the egos)
   marl-drive train algo=ppo [key=value ...]  train (Hydra overrides; `marl-drive train --help`: every key)
   marl-drive eval checkpoint=PATH [episodes=N]  evaluate a checkpoint or a baseline (eval --help)
   marl-drive zoo list                      the social agent zoo
@@ -18,7 +18,6 @@ import json
 import sys
 import time
 
-import numpy as np
 
 
 def _cmd_scenarios(args) -> int:
@@ -124,33 +123,33 @@ def _cmd_view(args) -> int:
 
 
 def _cmd_demo(args) -> int:
-    from PIL import Image
-
     from .policies import make_policy
+    from .replay import video
+    from .replay.recorder import Capture
 
     if not args.out.lower().endswith((".gif", ".mp4")):
         raise ValueError(f"--out {args.out!r}: give a .gif or .mp4 file name")
-    env = _make(args, render_mode="rgb_array")
-    frames: list = []
+    size = _size(args.size)
+    env = _make(args)
+    capture = Capture(env.core, limit=1)
     try:
         policy = make_policy(args.policy, env, seed=args.seed)
-        steps, elapsed, outcome = _episode(env, policy, args.seed, frames, args.frame_every)
-        fps = max(1, round(1.0 / (env.core.dt * args.frame_every)))
+        steps, elapsed, outcome = _episode(env, policy, args.seed)
     finally:
         env.close()
     _print_outcome(0, steps, elapsed, outcome)
-    if args.out.lower().endswith(".gif"):
-        images = [Image.fromarray(f) for f in frames]
-        images[0].save(args.out, save_all=True, append_images=images[1:], duration=int(1000 / fps), loop=0)
-    else:
-        try:
-            import imageio.v3 as iio
-        except ImportError as exc:
-            raise ValueError("writing .mp4 needs imageio with ffmpeg (pip install 'imageio[ffmpeg]'); "
-                             "or write a .gif") from exc
-        iio.imwrite(args.out, np.stack(frames), fps=fps)
-    print(f"wrote {args.out} ({len(frames)} frames)")
+    rec = capture.recordings[0]
+    frames = video.render(rec, size=size, every=args.frame_every)
+    video.write(frames, args.out, fps=max(1.0, 1.0 / (rec.meta["dt"] * args.frame_every)))
+    print(f"wrote {args.out} ({len(frames)} frames, {size[0]}x{size[1]}, the camera following the egos)")
     return 0
+
+
+def _size(text: str) -> tuple[int, int]:
+    w, sep, h = text.lower().partition("x")
+    if not (sep and w.isdigit() and h.isdigit() and int(w) >= 64 and int(h) >= 64):
+        raise ValueError(f"--size {text!r}: give WIDTHxHEIGHT in pixels, each at least 64 (e.g. 640x360)")
+    return int(w), int(h)
 
 
 _FORWARDED = {"train": "marl_drive.train.cli:train", "eval": "marl_drive.train.cli:evaluate",
@@ -193,6 +192,7 @@ def main(argv=None) -> int:
     run.set_defaults(fn=_cmd_run)
     demo.add_argument("--out", default="demo.gif", help="output file, .gif or .mp4")
     demo.add_argument("--frame-every", type=int, default=2, help="keep every k-th step as a frame")
+    demo.add_argument("--size", default="640x360", help="video size WIDTHxHEIGHT in pixels")
     demo.set_defaults(fn=_cmd_demo)
     view = sub.add_parser("view", help="replay recorded episodes in the browser: marl-drive view DIR_OR_FILE")
     view.add_argument("path", help="a recording (.npz) or a folder of them (record=DIR, run --record DIR)")

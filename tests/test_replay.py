@@ -262,9 +262,10 @@ def test_eval_records_each_episode_with_the_outcomes_it_reports(tmp_path):
     from marl_drive.train.cli import evaluate
 
     out = tmp_path / "eval" / "eval.json"
-    assert evaluate(["policy=sumo", "scenario=merge", "env.n_agents=2", "episodes=2", "video=false", "record=true",
+    assert evaluate(["policy=sumo", "scenario=merge", "env.n_agents=2", "episodes=2", "record=true",
                      "env.overrides.safety=on", f"out={out}"]) == 0
     summary = json.loads(out.read_text())
+    _check_video(out.parent / "eval_episode.gif", (640, 360))
     folder = tmp_path / "eval" / "recordings"
     assert summary["recordings"] == str(folder)
     recs = [replay.load(p) for p in sorted(folder.glob("*.npz"))]
@@ -286,3 +287,29 @@ def test_run_with_a_live_view_paces_the_episode_and_serves_it():
     bad = subprocess.run([sys.executable, "-m", "marl_drive.cli", "run", "--view", "--speed", "0"],
                          capture_output=True, text=True, timeout=120)
     assert bad.returncode == 2 and "--speed 0: give a positive factor" in bad.stderr
+
+
+def _check_video(path, size) -> None:
+    """A GIF of `size` whose frames show the egos (the camera follows them) at a readable
+    scale: each frame has a patch of ego red at least a few pixels wide."""
+    from PIL import Image, ImageSequence
+
+    with Image.open(path) as gif:
+        assert gif.size == size
+        frames = [np.asarray(f.convert("RGB")).astype(int) for f in ImageSequence.Iterator(gif)]
+    assert len(frames) > 10
+    for f in frames[:-1]:  # the last may come after the egos left
+        red = (abs(f[..., 0] - 230) < 20) & (abs(f[..., 1] - 40) < 20) & (abs(f[..., 2] - 40) < 20)
+        assert red.sum() >= 40  # a 5 m x 1.8 m ego at >= 4 px/m covers 20 x 7 pixels
+
+
+def test_demo_writes_a_video_that_follows_the_egos(tmp_path):
+    out = subprocess.run([sys.executable, "-m", "marl_drive.cli", "demo", "merge", "--agents", "2", "--size", "480x270",
+                          "--frame-every", "4", "--out", str(tmp_path / "demo.gif")], capture_output=True, text=True,
+                         timeout=300)
+    assert out.returncode == 0, out.stderr
+    assert "480x270, the camera following the egos" in out.stdout
+    _check_video(tmp_path / "demo.gif", (480, 270))
+    bad = subprocess.run([sys.executable, "-m", "marl_drive.cli", "demo", "--size", "big"], capture_output=True,
+                         text=True, timeout=120)
+    assert bad.returncode == 2 and "--size 'big': give WIDTHxHEIGHT" in bad.stderr

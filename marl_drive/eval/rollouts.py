@@ -1,5 +1,6 @@
 """Evaluation rollouts: a checkpoint's deterministic policy or a baseline, driven through
-the TorchRL view, per episode and ego outcomes; an optional GIF of the first episode."""
+the TorchRL view, per episode and ego outcomes; an optional GIF of the first episode, drawn
+from its recording with a camera that follows the egos (`marl_drive.replay.video`)."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -63,19 +64,21 @@ def baseline_policy(name: str, env, seed: int | None = None):
 
 
 def run_episodes(env, policy, episodes: int, *, seed: int, video_path: Path | None = None,
-                 video_every: int = 2, video_size: int = 400) -> tuple[list[dict], str | None]:
+                 video_every: int = 2, video_size: tuple[int, int] = (640, 360)) -> tuple[list[dict], str | None]:
     """Drive `episodes` episodes deterministically (episode k with seed `seed + k`); per
     episode and ego: return, outcome flags, mean speed while live, final route progress and
     route completion (progress / route length to the goal, goal missions only). Optionally
-    a GIF of the first. Success is reaching the goal; on an endless mission (the loop) it is
-    reaching the time limit with no collision, no leaving the road and not being lost."""
+    a GIF (or .mp4) of the first, every `video_every`-th step, `video_size` pixels. Success is
+    reaching the goal; on an endless mission (the loop) it is reaching the time limit with no
+    collision, no leaving the road and not being lost."""
     from tensordict.nn import set_interaction_type
     from torchrl.envs.utils import ExplorationType, step_mdp
 
-    results, frames, video_note = [], [], None
-    can_render = video_path is not None and callable(getattr(env.core, "render", None))
-    if video_path is not None and not can_render:
-        video_note = "no video: this environment cannot render"
+    results, video_note, capture = [], None, None
+    if video_path is not None:
+        from ..replay.recorder import Capture
+
+        capture = Capture(env.core, limit=1)  # the first episode, kept in memory
     ev = {name: EVENTS.index(name) for name in ("reached_goal", "collision", "off_road", "lost", "reached_max_steps")}
     goal, has_goal = env.core.goal_progress.tolist(), env.core.has_goal.tolist()
     with torch.no_grad(), set_interaction_type(ExplorationType.DETERMINISTIC):
@@ -86,11 +89,6 @@ def run_episodes(env, policy, episodes: int, *, seed: int, video_path: Path | No
             flags = torch.zeros(n, len(ev), dtype=torch.bool)
             speed_sum, live_steps, steps = torch.zeros(n), torch.zeros(n), 0
             while True:
-                if episode == 0 and can_render and steps % video_every == 0:
-                    try:
-                        frames.append(env.core.render(max_size=video_size))
-                    except Exception as exc:  # a render failure must not lose the evaluation
-                        can_render, video_note = False, f"no video: rendering failed ({exc})"
                 live = td.get(MASK).clone()
                 td = env.step(policy(td))
                 nxt = td.get("next")
@@ -111,12 +109,24 @@ def run_episodes(env, policy, episodes: int, *, seed: int, video_path: Path | No
                  "route_progress": float(info.get("route_progress")[i]),
                  "route_completion": (min(1.0, float(info.get("route_progress")[i]) / goal[i])
                                       if has_goal[i] else None)} for i in range(n)]})
-    if frames:
-        import imageio.v2 as imageio
-
-        imageio.mimsave(video_path, frames, duration=0.1 * video_every, loop=0)
-        video_note = f"video of episode 0: {video_path}"
+    if capture is not None:
+        video_note = write_video(capture, video_path, video_every, video_size)
     return results, video_note
+
+
+def write_video(capture, path: Path, every: int, size: tuple[int, int]) -> str:
+    """The first captured episode as a video at `path`; returns a note on what was written."""
+    from ..replay import video
+
+    if not capture.recordings:
+        return "no video: the first episode did not finish"
+    rec = capture.recordings[0]
+    try:
+        frames = video.render(rec, size=tuple(size), every=every)
+        video.write(frames, path, fps=max(1.0, 1.0 / (rec.meta["dt"] * every)))
+    except Exception as exc:  # noqa: BLE001 - a video failure must not lose the evaluation
+        return f"no video: rendering failed ({exc})"
+    return f"video of episode 0: {path}"
 
 
 SOCIAL_COUNTS = ("captured", "released", "driven_steps", "max_driven", "collision", "off_road", "reached_goal", "lost")

@@ -40,7 +40,115 @@ class _Episode:
         self.ego: list[tuple] = []  # per frame: the EGO_FIELDS
 
 
-class Recorder(CoreTap):
+class EpisodeTap(CoreTap):
+    """A tap that collects each scene episode's frames and assembles them into the arrays of
+    the recording format when the episode ends (`_assemble`); subclasses keep them."""
+
+    def __init__(self, core):
+        self._open: dict[int, _Episode] = {}
+        super().__init__(core)
+
+    def _started(self, scenes) -> None:
+        for k in scenes:
+            self._open[k] = _Episode(k, self.core.episode_seed, self.core.n_agents)
+
+    def _frame(self, out, actions, scenes) -> None:
+        if not self._open:
+            return
+        now, cols, lights, ego = self._columns(out, actions)
+        for k in scenes:
+            ep = self._open.get(k)
+            if ep is None:
+                continue
+            veh, mine = self._scene_part(k, cols, ego)
+            ep.time.append(now)
+            ep.tl.append(lights[k])
+            ep.veh.append(veh)
+            ep.ego.append(mine)
+
+    # -- the recording format ----------------------------------------------------------------
+    def _assemble(self, ep: _Episode, ended: str) -> dict:
+        core, static = self.core, self._static[ep.scene]
+        T, N = len(ep.time), ep.n_agents
+        counts = np.array([len(v[0]) for v in ep.veh])
+        cols = [np.concatenate([v[i] for v in ep.veh]) for i in range(9)]
+        used, local_id = np.unique(cols[8], return_inverse=True)
+        width = max(e[0].shape[-1] for e in ep.ego[1:])
+        action = np.full((T, N, width), np.nan, np.float32)
+        for t, e in enumerate(ep.ego[1:], 1):
+            action[t] = e[0]
+        ego = [np.stack([e[i] for e in ep.ego]) for i in range(1, len(schema.EGO_FIELDS))]
+        arrays = {
+            "veh_offsets": np.concatenate(([0], np.cumsum(counts))).astype(np.int32),
+            "time": np.asarray(ep.time, np.float32),
+            "tl_state": np.stack(ep.tl) if ep.tl else np.zeros((T, 0), np.uint8),
+            "vehicle_ids": np.array([self._names[g] for g in used.tolist()], dtype=str),
+            **{name: c.astype(np.float32) for name, c in zip(schema.VEHICLE_FIELDS[:6], cols[:6])},
+            "veh_kind": cols[6].astype(np.int8), "veh_slot": cols[7].astype(np.int16),
+            "veh_id": local_id.astype(np.int32),
+            "ego_action": action,
+            **{name: a.astype(np.float32) if a.dtype.kind == "f" else
+               (a.astype(np.int16) if a.dtype.kind == "i" else a.astype(bool))
+               for name, a in zip(schema.EGO_FIELDS[1:], ego)},
+            **{k: v for k, v in static.items() if not k.startswith("_")},
+        }
+        if self.core.scenes.prefixes[ep.scene]:  # vehicle ids in the scene's own names
+            p = len(self.core.scenes.prefixes[ep.scene])
+            arrays["vehicle_ids"] = np.array([v[p:] if v.startswith(self.core.scenes.prefixes[ep.scene]) else v
+                                              for v in arrays["vehicle_ids"].tolist()], dtype=str)
+        arrays["meta"] = np.array(json.dumps(self._meta(ep, arrays, ended, static)))
+        return arrays
+
+    def _meta(self, ep: _Episode, arrays: dict, ended: str, static: dict) -> dict:
+        core = self.core
+        events, done = arrays["ego_events"], arrays["ego_terminated"] | arrays["ego_truncated"]
+        finishes = []
+        for t, i in zip(*np.nonzero(done)):
+            counted = core.terminating if arrays["ego_terminated"][t, i] else TRUNCATING
+            names = [EVENTS[e] for e in np.flatnonzero(events[t, i] & counted)]
+            finishes.append({"slot": int(i), "step": int(t), "outcome": names[0] if names else "done"})
+        egos = []
+        for i in range(ep.n_agents):
+            mine = [f for f in finishes if f["slot"] == i]
+            egos.append({"slot": i, "id": f"ego_{i}", "outcome": mine[-1]["outcome"] if mine else schema.UNFINISHED,
+                         "finished_step": mine[-1]["step"] if mine else None,
+                         "return": round(float(arrays["ego_reward"][:, i].sum()), 4),
+                         "route_progress": round(float(arrays["ego_progress"][-1, i]), 2)})
+        outcome: dict = {}
+        for e in egos:
+            outcome[e["outcome"]] = outcome.get(e["outcome"], 0) + 1
+        return {"format": schema.FORMAT, "version": schema.VERSION, "scenario": core.source.name,
+                "scene": ep.scene, "num_envs": core.num_envs, "n_agents": ep.n_agents, "seed": ep.seed,
+                "dt": core.dt, "action": core.config.action, "events": list(EVENTS), "kinds": list(schema.KINDS),
+                "frames": len(ep.time), "steps": len(ep.time) - 1, "ended": ended, "egos": egos,
+                "finishes": finishes, "outcome": outcome, "tls": static["_tls"], "routes": static["_routes"],
+                "created": time.strftime("%Y-%m-%dT%H:%M:%S")}
+
+
+class Capture(EpisodeTap):
+    """Keeps the first `limit` episodes of scene 0 in memory as `Recording`s (`recordings`):
+    what an evaluation video is drawn from. Later episodes cost only the tap's wrapper."""
+
+    def __init__(self, core, limit: int = 1):
+        self.limit, self.recordings = limit, []
+        super().__init__(core)
+
+    def _started(self, scenes) -> None:
+        if 0 in scenes and len(self.recordings) + len(self._open) < self.limit:
+            super()._started([0])
+
+    def _ended(self, scenes, how: str) -> None:
+        from .reader import Recording
+
+        for k in scenes:
+            ep = self._open.pop(k, None)
+            if ep is not None and len(ep.time) > 1:
+                arrays = self._assemble(ep, how)
+                meta = json.loads(str(arrays.pop("meta")))
+                self.recordings.append(Recording(Path(f"<episode {len(self.recordings)}>"), meta, arrays))
+
+
+class Recorder(EpisodeTap):
     """Writes the episodes of `core` into `folder` (see the module docstring); `written`
     lists the files so far. Use `record(core, folder)` to make one."""
 
@@ -52,7 +160,6 @@ class Recorder(CoreTap):
         folder.mkdir(parents=True, exist_ok=True)
         self.folder = folder
         self.written: list[Path] = []
-        self._open: dict[int, _Episode] = {}
         self._number = 0
         self.write_seconds = 0.0  # CPU time of the writer thread
         # finished episodes are written by one thread beside the env (compression releases the GIL)
@@ -60,20 +167,6 @@ class Recorder(CoreTap):
         self._pending: list = []
         super().__init__(core)
         core.recorder = self
-
-    def _started(self, scenes) -> None:
-        for k in scenes:
-            self._open[k] = _Episode(k, self.core.episode_seed, self.core.n_agents)
-
-    def _frame(self, out, actions, scenes) -> None:
-        now, cols, lights, ego = self._columns(out, actions)
-        for k in scenes:
-            ep = self._open[k]
-            veh, mine = self._scene_part(k, cols, ego)
-            ep.time.append(now)
-            ep.tl.append(lights[k])
-            ep.veh.append(veh)
-            ep.ego.append(mine)
 
     def _ended(self, scenes, how: str) -> None:
         self._finish(scenes, how)
@@ -104,69 +197,11 @@ class Recorder(CoreTap):
     def _write(self, ep: _Episode, ended: str) -> Path:
         start = thread_time()
         try:
-            return self._write_episode(ep, ended)
+            path = self._save(self._assemble(ep, ended))
+            self.written.append(path)
+            return path
         finally:
             self.write_seconds += thread_time() - start
-
-    def _write_episode(self, ep: _Episode, ended: str) -> Path:
-        core, static = self.core, self._static[ep.scene]
-        T, N = len(ep.time), ep.n_agents
-        counts = np.array([len(v[0]) for v in ep.veh])
-        cols = [np.concatenate([v[i] for v in ep.veh]) for i in range(9)]
-        used, local_id = np.unique(cols[8], return_inverse=True)
-        width = max(e[0].shape[-1] for e in ep.ego[1:])
-        action = np.full((T, N, width), np.nan, np.float32)
-        for t, e in enumerate(ep.ego[1:], 1):
-            action[t] = e[0]
-        ego = [np.stack([e[i] for e in ep.ego]) for i in range(1, len(schema.EGO_FIELDS))]
-        arrays = {
-            "veh_offsets": np.concatenate(([0], np.cumsum(counts))).astype(np.int32),
-            "time": np.asarray(ep.time, np.float32),
-            "tl_state": np.stack(ep.tl) if ep.tl else np.zeros((T, 0), np.uint8),
-            "vehicle_ids": np.array([self._names[g] for g in used.tolist()], dtype=str),
-            **{name: c.astype(np.float32) for name, c in zip(schema.VEHICLE_FIELDS[:6], cols[:6])},
-            "veh_kind": cols[6].astype(np.int8), "veh_slot": cols[7].astype(np.int16),
-            "veh_id": local_id.astype(np.int32),
-            "ego_action": action,
-            **{name: a.astype(np.float32) if a.dtype.kind == "f" else
-               (a.astype(np.int16) if a.dtype.kind == "i" else a.astype(bool))
-               for name, a in zip(schema.EGO_FIELDS[1:], ego)},
-            **{k: v for k, v in static.items() if not k.startswith("_")},
-        }
-        if self.core.scenes.prefixes[ep.scene]:  # vehicle ids in the scene's own names
-            p = len(self.core.scenes.prefixes[ep.scene])
-            arrays["vehicle_ids"] = np.array([v[p:] if v.startswith(self.core.scenes.prefixes[ep.scene]) else v
-                                              for v in arrays["vehicle_ids"].tolist()], dtype=str)
-        meta = self._meta(ep, arrays, ended, static)
-        arrays["meta"] = np.array(json.dumps(meta))
-        path = self._save(arrays)
-        self.written.append(path)
-        return path
-
-    def _meta(self, ep: _Episode, arrays: dict, ended: str, static: dict) -> dict:
-        core = self.core
-        events, done = arrays["ego_events"], arrays["ego_terminated"] | arrays["ego_truncated"]
-        finishes = []
-        for t, i in zip(*np.nonzero(done)):
-            counted = core.terminating if arrays["ego_terminated"][t, i] else TRUNCATING
-            names = [EVENTS[e] for e in np.flatnonzero(events[t, i] & counted)]
-            finishes.append({"slot": int(i), "step": int(t), "outcome": names[0] if names else "done"})
-        egos = []
-        for i in range(ep.n_agents):
-            mine = [f for f in finishes if f["slot"] == i]
-            egos.append({"slot": i, "id": f"ego_{i}", "outcome": mine[-1]["outcome"] if mine else schema.UNFINISHED,
-                         "finished_step": mine[-1]["step"] if mine else None,
-                         "return": round(float(arrays["ego_reward"][:, i].sum()), 4),
-                         "route_progress": round(float(arrays["ego_progress"][-1, i]), 2)})
-        outcome: dict = {}
-        for e in egos:
-            outcome[e["outcome"]] = outcome.get(e["outcome"], 0) + 1
-        return {"format": schema.FORMAT, "version": schema.VERSION, "scenario": core.source.name,
-                "scene": ep.scene, "num_envs": core.num_envs, "n_agents": ep.n_agents, "seed": ep.seed,
-                "dt": core.dt, "action": core.config.action, "events": list(EVENTS), "kinds": list(schema.KINDS),
-                "frames": len(ep.time), "steps": len(ep.time) - 1, "ended": ended, "egos": egos,
-                "finishes": finishes, "outcome": outcome, "tls": static["_tls"], "routes": static["_routes"],
-                "created": time.strftime("%Y-%m-%dT%H:%M:%S")}
 
     def _save(self, arrays: dict) -> Path:
         """Write an .npz (deflate level 1: most of the size gain for a fraction of the time)
