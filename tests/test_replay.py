@@ -8,6 +8,7 @@ import json
 import re
 import subprocess
 import sys
+from pathlib import Path
 
 import libsumo
 import numpy as np
@@ -313,3 +314,27 @@ def test_demo_writes_a_video_that_follows_the_egos(tmp_path):
     bad = subprocess.run([sys.executable, "-m", "marl_drive.cli", "demo", "--size", "big"], capture_output=True,
                          text=True, timeout=120)
     assert bad.returncode == 2 and "--size 'big': give WIDTHxHEIGHT" in bad.stderr
+
+
+def test_training_evaluates_in_its_own_process_and_logs_rates_and_a_video(tmp_path):
+    """eval.every=1 on two PPO iterations: the first iteration's checkpoint is evaluated in a
+    process of its own, beside training; its rates reach the CSV and wandb loggers at the
+    checkpoint's frames, its first episode a GIF (also logged to wandb) and recordings."""
+    from marl_drive.train import train_from_config
+
+    from test_train_algorithms import fast_config
+
+    cfg = fast_config(tmp_path, "ppo", "env.n_agents=2", "logger=default", "logger.progress_bar=false",
+                      "eval.every=1", "eval.episodes=1", "eval.record=true", "scenario.params.episode_steps=60")
+    run = Path(train_from_config(cfg)["run_dir"])
+    first = run / "eval" / "iter_000001"
+    summary = json.loads((first / "eval.json").read_text())
+    assert summary["iteration"] == 1 and summary["frames"] == 16 and summary["episodes"] == 1
+    assert not (first / "checkpoint.pt").exists()  # its own link to the checkpoint, removed once loaded
+    _check_video(first / "episode.gif", (640, 360))
+    rec = replay.load(next((first / "recordings").glob("*.npz")))
+    assert rec.meta["steps"] == summary["results"][0]["steps"]
+    rows = (run / "csv" / "scalars" / "eval" / "success.csv").read_text().splitlines()
+    assert rows[0].split(",") == ["16", str(float(summary["overall"]["success"]))]
+    videos = list((run / "wandb").glob("offline-run-*/files/media/videos/eval/*.gif"))
+    assert videos, "the evaluation video should be logged to the offline wandb run"

@@ -153,10 +153,19 @@ def start_or_resume(cfg: DictConfig, lr: float, **modules) -> Counters:
 
 def end_iteration(run: Run, cfg: DictConfig, counters: Counters, state) -> bool:
     """Checkpoint every `checkpoint_every` iterations and at the end (`state()` gives what to
-    save); True once the frame budget is spent."""
+    save), start an evaluation every `eval.every` iterations (in its own process); True once
+    the frame budget is spent."""
     done = counters.frames >= cfg.collector.total_frames
-    if counters.iterations % cfg.checkpoint_every == 0 or done:
-        save_checkpoint(run, state(), counters)
+    evaluate = cfg.eval.every > 0 and counters.iterations % cfg.eval.every == 0
+    if counters.iterations % cfg.checkpoint_every == 0 or done or evaluate:
+        path = save_checkpoint(run, state(), counters)
+    if cfg.eval.every > 0:
+        from ..eval.periodic import periodic_eval
+
+        evaluator = periodic_eval(run, cfg)
+        if evaluate:
+            evaluator.start(path, counters)
+        evaluator.poll(wait=done)  # logs a finished evaluation; at the end waits for the last one
     return done
 
 

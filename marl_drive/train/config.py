@@ -103,6 +103,15 @@ class LoggerConfig:
 
 
 @dataclass
+class TrainEvalConfig:
+    """Evaluation during training, in a separate process beside it (marl_drive/eval/periodic.py)."""
+    every: int = 0  # iterations between evaluations of the current checkpoint; 0: none
+    episodes: int = 2  # deterministic episodes per evaluation
+    video: bool = True  # a GIF of the first episode: <run_dir>/eval/iter_N/episode.gif and wandb eval/video
+    record: bool = False  # also record every evaluated episode (<run_dir>/eval/iter_N/recordings)
+
+
+@dataclass
 class LossConfig:
     """The algorithm's loss: reweighted terms and terms of your own (marl_drive.losses)."""
     weights: dict[str, float] = field(default_factory=dict)  # factors of the algorithm's terms: {loss_entropy: 2.0}
@@ -174,6 +183,7 @@ class TrainConfig:
     loss: LossConfig = field(default_factory=LossConfig)
     ray: RayConfig = field(default_factory=RayConfig)
     buffer: BufferConfig = field(default_factory=BufferConfig)
+    eval: TrainEvalConfig = field(default_factory=TrainEvalConfig)
     seed: int = 0  # seeds torch, the envs (worker k: seed + 1000 k) and evaluation
     run_dir: Optional[str] = None  # default: runs/<algo>-<scenario>-<time>
     resume: Optional[str] = None  # a checkpoint file (or a run dir: its latest checkpoint)
@@ -281,6 +291,9 @@ def check(cfg: DictConfig) -> None:
         raise ConfigError("buffer.backend=ray: PPO keeps no replay buffer; use it with algo=dqn or algo=sac")
     if c.max_worker_restarts < 0:
         raise ConfigError(f"collector.max_worker_restarts={c.max_worker_restarts}: must be 0 or more")
+    if cfg.eval.every < 0 or cfg.eval.episodes < 1:
+        raise ConfigError(f"eval.every={cfg.eval.every}, eval.episodes={cfg.eval.episodes}: every must be 0 (no "
+                          "evaluation) or more, episodes at least 1")
     r = cfg.ray
     if r.envs_per_worker < 1:
         raise ConfigError(f"ray.envs_per_worker={r.envs_per_worker}: must be at least 1")
