@@ -338,3 +338,30 @@ def test_training_evaluates_in_its_own_process_and_logs_rates_and_a_video(tmp_pa
     assert rows[0].split(",") == ["16", str(float(summary["overall"]["success"]))]
     videos = list((run / "wandb").glob("offline-run-*/files/media/videos/eval/*.gif"))
     assert videos, "the evaluation video should be logged to the offline wandb run"
+
+
+def test_bubble_and_social_vehicles_are_recorded_with_their_kind(make, tmp_path):
+    """Each frame's kinds are what the social fleet held at that step: in a bubble's airlock
+    (observed), driven by its zoo agent, or placed social agents (driven from the start)."""
+    from marl_drive.policies import make_policy
+
+    bubble = {"zone": {"circle": [100.0, 0.0, 30.0]}, "airlock": 15.0, "agent": "keep_lane-v0", "capacity": 10}
+    env = make("loop", seed=0, bubbles=[bubble], social_agents=[{"agent": "keep_lane-v0", "count": 1}],
+               episode_steps=250, record=tmp_path)
+    policy = make_policy("keep_lane", env)
+    obs, _ = env.reset(seed=0)
+    held = [env.social_stats()["vehicles"]]
+    while env.agents:
+        obs, *_ = env.step(policy(obs))
+        held.append(env.social_stats()["vehicles"])
+    env.close()
+    rec = replay.load(env.core.recorder.written[0])
+    kinds = {"driven": schema.SOCIAL, "observed": schema.BUBBLE}
+    seen = set()
+    for t, now in enumerate(held):
+        v = rec.vehicles(t)
+        for vid, kind in zip(v["ids"].tolist(), v["kind"].tolist()):
+            expected = schema.EGO if vid.startswith("ego_") else kinds.get(now.get(vid), schema.BACKGROUND)
+            assert kind == expected, (t, vid, now.get(vid))
+            seen.add(kind)
+    assert seen == {schema.BACKGROUND, schema.EGO, schema.SOCIAL, schema.BUBBLE}
