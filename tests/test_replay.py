@@ -14,7 +14,6 @@ import libsumo
 import numpy as np
 import pytest
 
-import marl_drive
 from marl_drive import replay
 from marl_drive.envs.core import DrivingCore, EVENTS
 from marl_drive.replay import schema
@@ -316,6 +315,7 @@ def test_demo_writes_a_video_that_follows_the_egos(tmp_path):
     assert bad.returncode == 2 and "--size 'big': give WIDTHxHEIGHT" in bad.stderr
 
 
+@pytest.mark.slow
 def test_training_evaluates_in_its_own_process_and_logs_rates_and_a_video(tmp_path):
     """eval.every=1 on two PPO iterations: the first iteration's checkpoint is evaluated in a
     process of its own, beside training; its rates reach the CSV and wandb loggers at the
@@ -365,3 +365,18 @@ def test_bubble_and_social_vehicles_are_recorded_with_their_kind(make, tmp_path)
             assert kind == expected, (t, vid, now.get(vid))
             seen.add(kind)
     assert seen == {schema.BACKGROUND, schema.EGO, schema.SOCIAL, schema.BUBBLE}
+
+
+def test_a_failed_write_is_raised_by_the_env_not_lost(make, tmp_path):
+    import shutil
+
+    folder = tmp_path / "rec"
+    env = make("loop", n_agents=1, seed=0, episode_steps=20, record=folder)
+    env.reset(seed=0)
+    shutil.rmtree(folder)  # the folder goes away under the recorder
+    while env.agents:
+        env.step({a: KEEP_LANE for a in env.agents})
+    with pytest.raises(OSError, match=r"recording: writing an episode into .*rec failed"):
+        env.close()
+    env.close()  # closing again is harmless
+    assert not libsumo.simulation.isLoaded()

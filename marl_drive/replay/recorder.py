@@ -68,7 +68,7 @@ class EpisodeTap(CoreTap):
 
     # -- the recording format ----------------------------------------------------------------
     def _assemble(self, ep: _Episode, ended: str) -> dict:
-        core, static = self.core, self._static[ep.scene]
+        static = self._static[ep.scene]
         T, N = len(ep.time), ep.n_agents
         counts = np.array([len(v[0]) for v in ep.veh])
         cols = [np.concatenate([v[i] for v in ep.veh]) for i in range(9)]
@@ -162,8 +162,7 @@ class Recorder(EpisodeTap):
         self.written: list[Path] = []
         self._number = 0
         self.write_seconds = 0.0  # CPU time of the writer thread
-        # finished episodes are written by one thread beside the env (compression releases the GIL)
-        self._writer = ThreadPoolExecutor(max_workers=1, thread_name_prefix="marl_drive-recorder")
+        self._writer = None  # one thread beside the env writes the files (compression releases the GIL)
         self._pending: list = []
         super().__init__(core)
         core.recorder = self
@@ -173,6 +172,9 @@ class Recorder(EpisodeTap):
 
     def _closing(self) -> None:
         self.flush()
+        if self._writer is not None:
+            self._writer.shutdown()
+            self._writer = None
 
     # -- files ---------------------------------------------------------------------------
     def _finish(self, scenes, ended: str) -> None:
@@ -180,6 +182,8 @@ class Recorder(EpisodeTap):
         for k in scenes:
             ep = self._open.pop(k)
             if len(ep.time) > 1:  # a reset with no step after it records nothing
+                if self._writer is None:
+                    self._writer = ThreadPoolExecutor(max_workers=1, thread_name_prefix="marl_drive-recorder")
                 self._pending.append(self._writer.submit(self._write, ep, ended))
 
     def flush(self) -> list[Path]:
@@ -200,6 +204,8 @@ class Recorder(EpisodeTap):
             path = self._save(self._assemble(ep, ended))
             self.written.append(path)
             return path
+        except OSError as exc:
+            raise OSError(f"recording: writing an episode into {self.folder} failed: {exc}") from exc
         finally:
             self.write_seconds += thread_time() - start
 
