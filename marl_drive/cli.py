@@ -2,7 +2,9 @@
 
   marl-drive scenarios                     list the built-in scenarios
   marl-drive run [SCENARIO] [--agents N]   drive episodes with a baseline policy or zoo agent, print outcomes
-  marl-drive demo [SCENARIO] [--out demo.gif]  drive one episode and write a GIF
+                                           (--record DIR: write each episode; --view: watch them live)
+  marl-drive view DIR_OR_FILE [--port P]   replay recorded episodes in the browser (a local web page)
+  marl-drive demo [SCENARIO] [--out demo.gif]  drive one episode and write a GIF (camera on the egos)
   marl-drive train algo=ppo [key=value ...]  train (Hydra overrides; `marl-drive train --help`: every key)
   marl-drive eval checkpoint=PATH [episodes=N]  evaluate a checkpoint or a baseline (eval --help)
   marl-drive zoo list                      the social agent zoo
@@ -20,7 +22,6 @@ import json
 import sys
 import time
 
-import numpy as np
 
 
 def _cmd_scenarios(args) -> int:
@@ -33,8 +34,9 @@ def _cmd_scenarios(args) -> int:
     return 0
 
 
-def _episode(env, policy, seed, frames=None, frame_every: int = 1) -> tuple[int, float, dict]:
-    """Drive one episode; returns (steps, seconds, per-agent outcome)."""
+def _episode(env, policy, seed, frames=None, frame_every: int = 1, pace: float = 0.0) -> tuple[int, float, dict]:
+    """Drive one episode, at most one step per `pace` seconds of wall time (0: as fast as it
+    goes); returns (steps, seconds, per-agent outcome)."""
     from .envs.core import EVENTS
 
     obs, infos = env.reset(seed=seed)
@@ -46,6 +48,8 @@ def _episode(env, policy, seed, frames=None, frame_every: int = 1) -> tuple[int,
             frames.append(env.render())
         obs, rewards, terms, truncs, infos = env.step(policy(obs))
         steps += 1
+        if pace:
+            time.sleep(max(0.0, t0 + steps * pace - time.perf_counter()))
         for a, r in rewards.items():
             returns[a] += r
             if terms[a] or truncs[a]:
@@ -74,12 +78,18 @@ def _make(args, **extra):
 def _cmd_run(args) -> int:
     from .policies import make_policy
 
-    env = _make(args)
-    results = []
+    if args.speed <= 0:
+        raise ValueError(f"--speed {args.speed:g}: give a positive factor (1: real time)")
+    env = _make(args, record=args.record, view=f"{args.host}:{args.port}" if args.view else None)
+    results, pace = [], 0.0
+    if args.view:
+        pace = env.core.dt / args.speed
+        print(f"live view at {env.core.live.url} (the episodes run at {args.speed:g}x real time)", flush=True)
     try:
         policy = make_policy(args.policy, env, seed=args.seed)
         for episode in range(args.episodes):
-            steps, elapsed, outcome = _episode(env, policy, None if args.seed is None else args.seed + episode)
+            steps, elapsed, outcome = _episode(env, policy, None if args.seed is None else args.seed + episode,
+                                               pace=pace)
             _print_outcome(episode, steps, elapsed, outcome)
             results.append({"episode": episode, "steps": steps, "agents": outcome})
     finally:
@@ -87,36 +97,55 @@ def _cmd_run(args) -> int:
     if args.json:
         with open(args.json, "w") as f:
             json.dump(results, f, indent=2)
+    if args.record:
+        print(f"recorded {len(env.core.recorder.written)} episode(s) in {args.record}; "
+              f"replay them with: marl-drive view {args.record}")
+    return 0
+
+
+def _cmd_view(args) -> int:
+    from .replay.server import make_server
+
+    try:
+        server = make_server(args.path, host=args.host, port=args.port)
+    except OSError as exc:
+        if isinstance(exc, FileNotFoundError):
+            raise
+        raise ValueError(f"cannot listen on {args.host}:{args.port}: {exc.strerror or exc}; pick another --port "
+                         "(0: any free one)") from None
+    print(f"marl-drive view: serving {args.path} at {server.url} (Ctrl-C to stop)", flush=True)
+    if args.host not in ("127.0.0.1", "localhost", "::1"):
+        print(f"marl-drive view: listening on {args.host}: anyone who can reach this machine can view the "
+              "recordings", file=sys.stderr)
+    try:
+        server.serve_forever()
+    except KeyboardInterrupt:
+        pass
+    finally:
+        server.server_close()
     return 0
 
 
 def _cmd_demo(args) -> int:
-    from PIL import Image
-
     from .policies import make_policy
+    from .replay import video
+    from .replay.recorder import Capture
 
     if not args.out.lower().endswith((".gif", ".mp4")):
         raise ValueError(f"--out {args.out!r}: give a .gif or .mp4 file name")
-    env = _make(args, render_mode="rgb_array")
-    frames: list = []
+    size = _size(args.size)
+    env = _make(args)
+    capture = Capture(env.core, limit=1)
     try:
         policy = make_policy(args.policy, env, seed=args.seed)
-        steps, elapsed, outcome = _episode(env, policy, args.seed, frames, args.frame_every)
-        fps = max(1, round(1.0 / (env.core.dt * args.frame_every)))
+        steps, elapsed, outcome = _episode(env, policy, args.seed)
     finally:
         env.close()
     _print_outcome(0, steps, elapsed, outcome)
-    if args.out.lower().endswith(".gif"):
-        images = [Image.fromarray(f) for f in frames]
-        images[0].save(args.out, save_all=True, append_images=images[1:], duration=int(1000 / fps), loop=0)
-    else:
-        try:
-            import imageio.v3 as iio
-        except ImportError as exc:
-            raise ValueError("writing .mp4 needs imageio with ffmpeg (pip install 'imageio[ffmpeg]'); "
-                             "or write a .gif") from exc
-        iio.imwrite(args.out, np.stack(frames), fps=fps)
-    print(f"wrote {args.out} ({len(frames)} frames)")
+    rec = capture.recordings[0]
+    frames = video.render(rec, size=size, every=args.frame_every)
+    video.write(frames, args.out, fps=max(1.0, 1.0 / (rec.meta["dt"] * args.frame_every)))
+    print(f"wrote {args.out} ({len(frames)} frames, {size[0]}x{size[1]}, the camera following the egos)")
     return 0
 
 
@@ -125,6 +154,11 @@ def version() -> str:
     from . import __version__
 
     return __version__
+def _size(text: str) -> tuple[int, int]:
+    w, sep, h = text.lower().partition("x")
+    if not (sep and w.isdigit() and h.isdigit() and int(w) >= 64 and int(h) >= 64):
+        raise ValueError(f"--size {text!r}: give WIDTHxHEIGHT in pixels, each at least 64 (e.g. 640x360)")
+    return int(w), int(h)
 
 
 _FORWARDED = {"train": "marl_drive.train.cli:train", "eval": "marl_drive.train.cli:evaluate",
@@ -173,10 +207,21 @@ def main(argv=None) -> int:
         p.add_argument("--seed", type=int, default=0)
     run.add_argument("--episodes", type=int, default=1)
     run.add_argument("--json", help="also write the outcomes to this JSON file")
+    run.add_argument("--record", metavar="DIR", help="write every episode into DIR (replay: marl-drive view DIR)")
+    run.add_argument("--view", action="store_true", help="watch the episodes live in the browser (at --speed x "
+                     "real time)")
+    run.add_argument("--speed", type=float, default=1.0, help="with --view: simulated seconds per wall second")
     run.set_defaults(fn=_cmd_run)
     demo.add_argument("--out", default="demo.gif", help="output file, .gif or .mp4")
     demo.add_argument("--frame-every", type=int, default=2, help="keep every k-th step as a frame")
+    demo.add_argument("--size", default="640x360", help="video size WIDTHxHEIGHT in pixels")
     demo.set_defaults(fn=_cmd_demo)
+    view = sub.add_parser("view", help="replay recorded episodes in the browser: marl-drive view DIR_OR_FILE")
+    view.add_argument("path", help="a recording (.npz) or a folder of them (record=DIR, run --record DIR)")
+    for p in (run, view):
+        p.add_argument("--port", type=int, default=8765, help="viewer port (0: any free one)")
+        p.add_argument("--host", default="127.0.0.1", help="viewer address; the default serves this machine only")
+    view.set_defaults(fn=_cmd_view)
     args = parser.parse_args(argv)
     try:
         return args.fn(args)

@@ -154,12 +154,13 @@ class EvalConfig:
     seed: int | None = None  # default: the training seed + 10000 (checkpoints), 0 (policies)
     seeds: list[int] | None = None  # several seeds: `episodes` episodes each, pooled
     video: bool = True  # a GIF of the first episode, if the env can render
+    record: bool = False  # write every episode to <run folder>/recordings (replay: marl-drive view FOLDER)
     out: str | None = None  # default: <run folder>/eval.json, runs/eval-<policy>-<scenario>/eval.json
     baselines: list[str] | None = None  # also these baselines / zoo agents, same scenario and episodes, in one table
     env_args: tuple = ()  # policies: training-config overrides (scenario=..., env.n_agents=...); not a key
 
 
-_EVAL_KEYS = ("checkpoint", "policy", "episodes", "seed", "seeds", "video", "out", "baselines")
+_EVAL_KEYS = ("checkpoint", "policy", "episodes", "seed", "seeds", "video", "record", "out", "baselines")
 
 
 def _eval_config(argv) -> EvalConfig:
@@ -223,8 +224,13 @@ def evaluate_checkpoint(args: EvalConfig) -> dict:
     seeds = args.seeds or [args.seed if args.seed is not None else default_seed]
     run_dir.mkdir(parents=True, exist_ok=True)
 
-    def episodes(policy_name: str | None, video_path: Path | None) -> tuple[list[dict], str | None]:
+    def episodes(policy_name: str | None, video_path: Path | None,
+                 record: bool = False) -> tuple[list[dict], str | None]:
         env = common.spec_env(cfg)
+        if record:
+            from ..replay import record as start_recording
+
+            start_recording(env.core, run_dir / "recordings")
         results, video = [], None
         try:
             if policy_name is not None:
@@ -240,7 +246,7 @@ def evaluate_checkpoint(args: EvalConfig) -> dict:
             env.close()
         return results, video
 
-    results, video = episodes(args.policy, run_dir / "eval_episode.gif" if args.video else None)
+    results, video = episodes(args.policy, run_dir / "eval_episode.gif" if args.video else None, record=args.record)
     if state is None:
         head = {"policy": args.policy, "scenario": str(cfg.scenario.name), "n_agents": int(cfg.env.n_agents),
                 "action": str(cfg.env.action)}
@@ -254,6 +260,8 @@ def evaluate_checkpoint(args: EvalConfig) -> dict:
         for name in args.baselines:
             stats = common.summarise(episodes(name, None)[0])
             summary["baselines"][name] = {k: stats[k] for k in ("episodes", "overall", "ci95", "wilson95")}
+    if args.record:
+        summary["recordings"] = str(run_dir / "recordings")
     out = Path(args.out) if args.out else run_dir / "eval.json"
     out.write_text(json.dumps(summary, indent=2))
     summary["out"] = str(out)
@@ -269,6 +277,8 @@ EVAL_EXAMPLES = (
     "marl-drive eval checkpoint=runs/ppo-merge-20250101-120000/checkpoints/iter_000010.pt seeds=[0,1,2] video=false",
     "marl-drive eval policy=sumo scenario=merge env.n_agents=4 episodes=10 seeds=[0,1,2]",
     "marl-drive eval policy=keep_lane scenario=roundabout env.n_agents=2 out=results/keep_lane.json",
+    "marl-drive eval checkpoint=runs/ppo-merge-20250101-120000 record=true   (then: marl-drive view "
+    "runs/ppo-merge-20250101-120000/recordings)",
 )
 
 
@@ -338,6 +348,8 @@ def evaluate(argv=()) -> int:
     if "baselines" in summary:
         print_comparison(summary)
     print(summary["video"] or "no video requested")
+    if "recordings" in summary:
+        print(f"recorded episodes: {summary['recordings']} (replay: marl-drive view {summary['recordings']})")
     print(f"written: {summary['out']}")
     return 0
 
