@@ -42,9 +42,7 @@ class ScalingConfig:
     frames: int = 20_000  # training frames (env steps) per cell
     env_steps: int = 300  # env steps of the random-action throughput measurement
     eval_episodes: int = 3  # deterministic episodes per evaluated checkpoint
-    # checkpoints evaluated per cell at most, evenly spread over the training iterations (the
-    # last included); fewer when the iterations do not split into that many equal parts
-    eval_points: int = 3
+    eval_points: int = 3  # checkpoints evaluated per cell at most, evenly spread (the last included)
     root: str = "study"  # where study folders go
     train_args: list = field(default_factory=list)  # more training overrides, e.g. ["model=small"]
     timeout_s: float = 0.0  # per cell; 0 = none
