@@ -1,0 +1,23 @@
+"""The README's interoperability examples run as written (each block marked
+`<!-- example: NAME -->` is executed in a fresh namespace)."""
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import pytest
+
+README = Path(__file__).resolve().parents[1] / "README.md"
+
+
+def example(name: str) -> str:
+    found = re.search(rf"<!-- example: {name} -->\s*```python\n(.*?)```", README.read_text(), re.S)
+    assert found, f"README.md has no example block {name!r}"
+    return found.group(1)
+
+
+def test_sb3_example_runs():
+    pytest.importorskip("stable_baselines3")
+    namespace: dict = {}
+    exec(compile(example("sb3"), "README.md:sb3", "exec"), namespace)
+    assert namespace["rewards"].shape == (8,) and namespace["model"].num_timesteps >= 1024
