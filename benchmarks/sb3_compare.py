@@ -1,21 +1,29 @@
-"""marl_drive's PPO against what a PettingZoo user would otherwise pick: Stable-Baselines3 PPO
-on the same PettingZoo env through SuperSuit's parameter-sharing vectorisation. Both train in
-this run, on this machine, with the same budget, network and hyper-parameters, and both are
-evaluated by the same code (`marl_drive.train.common.run_episodes` / `summarise`, the
+"""marl_drive's PPO against Stable-Baselines3 PPO on the same env, two ways: on
+`marl_drive.interop.sb3_vec_env` (SB3's VecEnv on the core's arrays, the scenes included) and
+through SuperSuit's parameter-sharing vectorisation of the PettingZoo env (what a PettingZoo
+user would otherwise pick). All three train in this run, on this machine, with the same
+budget, network and hyper-parameters, and all are evaluated by the same code (`marl_drive.train.common.run_episodes` / `summarise`, the
 evaluation of `marl-drive eval`).
 
   python benchmarks/sb3_compare.py [--scenario merge] [--agents 4] [--frames 20000] [--seed 0]
       [--episodes 10] [--eval-seeds S ...] [--frames-per-batch N] [--minibatch N] [--num-envs K]
       [--env KEY=VALUE ...] [--out FILE]
 
-Needs Stable-Baselines3 and SuperSuit, best in a venv of their own:
+Needs Stable-Baselines3 and SuperSuit (`pip install -e ".[compare]"`), best in a venv of their own:
   python -m venv /tmp/sb3venv && /tmp/sb3venv/bin/pip install torch==2.13.0
   /tmp/sb3venv/bin/pip install -e . "stable-baselines3==2.9.2" "supersuit==3.11.0"
 
-The two setups
+The three setups
 - marl_drive: `marl_drive.train.ppo` (what `marl-drive train algo=ppo` runs) on the TorchRL
   view, shared parameters, one collector worker, CSV logging only.
-- SB3: `marl_drive.make_env(scenario, n_agents=N, action="lane")` (the PettingZoo ParallelEnv,
+- sb3: `marl_drive.interop.sb3_vec_env(...)` with the config's scenes (`--num-envs`) and
+  respawn setting: one VecEnv index per ego slot, flattened observations (the same
+  `gymnasium.spaces.flatten` layout), per-index episode ends with `terminal_observation` and
+  `TimeLimit.truncated`; `PPO(seed=...)` seeds it. An ego's episode starts with one not-live
+  step (SUMO inserts it during the next step); without respawn a finished ego's index waits
+  in that state until its scene restarts. SB3 learns from those steps (no masks); marl_drive
+  masks them.
+- sb3_supersuit: `marl_drive.make_env(scenario, n_agents=N, action="lane")` (the PettingZoo ParallelEnv,
   default vector observations) -> `FlatObs` (this file: the Dict observation flattened with
   `gymnasium.spaces.flatten` into one Box of 292 values, and picklable, which SuperSuit's
   vectorisation needs) -> black death (finished egos keep their slot with a zero observation
@@ -27,7 +35,7 @@ The two setups
   ego is terminated AND truncated at once, which a marl_drive ego never is, so the wrapped
   env is stepped past its end and raises (fixed upstream in SuperSuit PR #265, not released).
 
-What a frame is: marl_drive counts env steps (each holds n_agents agent-steps); SB3 counts
+What a frame is: marl_drive counts env steps (a step of one scene: n_agents agent-steps); SB3 counts
 vec-env steps of one slot, i.e. agent-steps. `--frames` is the budget in env steps: marl_drive
 gets `collector.total_frames=frames`, SB3 `total_timesteps=frames * agents`, so both see the
 same agent-steps (finished egos' slots count in both: masked in marl_drive, black death in
@@ -70,7 +78,7 @@ INSTALL = ('pip install "stable-baselines3==2.9.2" "supersuit==3.11.0"  (best in
            'see the header of benchmarks/sb3_compare.py)')
 VERSIONS = ("marl_drive", "torch", "torchrl", "tensordict", "stable_baselines3", "supersuit", "pettingzoo",
             "gymnasium", "numpy", "libsumo")
-SETUPS = ("marl_drive", "sb3")
+SETUPS = ("marl_drive", "sb3", "sb3_supersuit")
 
 
 def require_sb3():
@@ -96,8 +104,8 @@ def make_config(args, run_dir: str | None = None):
             "checkpoint_every=1000000"]
     if args.frames_per_batch:
         over.append(f"collector.frames_per_batch={args.frames_per_batch}")
-    if args.num_envs > 1:  # marl_drive only: libsumo runs one simulation per process, so SuperSuit's
-        over.append(f"env.num_envs={args.num_envs}")  # vectorisation in one process holds one env
+    if args.num_envs > 1:  # marl_drive and sb3_vec_env; libsumo runs one simulation per process, so
+        over.append(f"env.num_envs={args.num_envs}")  # SuperSuit's vectorisation in one process holds one env
     if args.minibatch:
         over.append(f"algo.minibatch_size={args.minibatch}")
     over += [f"env.overrides.{kv}" for kv in args.env or ()]
@@ -121,12 +129,13 @@ def env_kwargs(cfg) -> dict:
                 **OmegaConf.to_container(cfg.scenario.params), **OmegaConf.to_container(cfg.env.overrides))
 
 
-def sb3_hyperparameters(cfg) -> dict:
-    """SB3 PPO arguments equal to marl_drive's PPOConfig / model config (see the header)."""
+def sb3_hyperparameters(cfg, scenes: int = 1) -> dict:
+    """SB3 PPO arguments equal to marl_drive's PPOConfig / model config (see the header); with
+    `scenes` in the SB3 vec env, each rollout holds frames_per_batch / scenes steps of every index."""
     import torch
 
     a, n, m = cfg.algo, int(cfg.env.n_agents), cfg.model
-    return dict(n_steps=int(cfg.collector.frames_per_batch), batch_size=int(a.minibatch_size) * n,
+    return dict(n_steps=int(cfg.collector.frames_per_batch) // scenes, batch_size=int(a.minibatch_size) * n,
                 n_epochs=int(a.epochs), learning_rate=float(a.lr), gamma=float(a.gamma), gae_lambda=float(a.lmbda),
                 clip_range=float(a.clip_epsilon), ent_coef=float(a.entropy_coeff),
                 # marl_drive: smooth-L1 value loss x critic_coeff, = 0.5 * MSE for errors below 1
@@ -232,22 +241,31 @@ def symlog_extractor():
 
 
 def make_sb3_vec_env(cfg):
+    """The SuperSuit route: (vec env, the unused original PettingZoo env)."""
     _, ss = require_sb3()
     env = black_death(make_flat_env(env_kwargs(cfg)))
     vec = ss.pettingzoo_env_to_vec_env_v1(env)
     return ss.concat_vec_envs_v1(vec, 1, num_cpus=0, base_class="stable_baselines3"), env
 
 
-def train_sb3(cfg, out_dir: Path) -> dict:
-    """Train SB3 PPO on the config's env; returns counts, timings and the saved model path."""
+def make_native_vec_env(cfg):
+    """`marl_drive.interop.sb3_vec_env` with the config's scenes and respawn setting."""
+    from marl_drive.interop import sb3_vec_env
+
+    kwargs = env_kwargs(cfg)
+    kwargs.setdefault("respawn", False)  # marl_drive's default, so that both see the same episodes
+    return sb3_vec_env(**kwargs, num_envs=int(cfg.env.num_envs))
+
+
+def train_sb3(cfg, out_dir: Path, route: str = "sb3") -> dict:
+    """Train SB3 PPO on the config's env, on sb3_vec_env (`route="sb3"`) or through SuperSuit
+    (`"sb3_supersuit"`); returns counts, timings and the saved model path."""
     import torch
 
     sb3, _ = require_sb3()
     from stable_baselines3.common.callbacks import BaseCallback
     from stable_baselines3.common.utils import set_random_seed
 
-    # PPO(seed=...) would call venv.seed(), which SuperSuit's ConcatVecEnv lacks: seed torch,
-    # numpy and random here; the env is seeded by make_env(seed=...)
     set_random_seed(int(cfg.seed))
     torch.set_num_threads(int(cfg.torch_threads))
     n = int(cfg.env.n_agents)
@@ -261,10 +279,16 @@ def train_sb3(cfg, out_dir: Path) -> dict:
             return True
 
     t0, c0 = time.perf_counter(), time.process_time()
-    venv, original = make_sb3_vec_env(cfg)
-    original.close()  # the unused original (never reset: no SUMO); the vec env holds a copy
+    if route == "sb3":
+        venv, scenes, seed = make_native_vec_env(cfg), int(cfg.env.num_envs), int(cfg.seed)
+    else:
+        venv, original = make_sb3_vec_env(cfg)
+        original.close()  # the unused original (never reset: no SUMO); the vec env holds a copy
+        # PPO(seed=...) would call venv.seed(), which SuperSuit's ConcatVecEnv lacks: seeded above
+        # (torch, numpy, random); the env is seeded by make_env(seed=...)
+        scenes, seed = 1, None
     try:
-        model = sb3.PPO("MlpPolicy", venv, device="cpu", verbose=0, **sb3_hyperparameters(cfg))
+        model = sb3.PPO("MlpPolicy", venv, device="cpu", verbose=0, seed=seed, **sb3_hyperparameters(cfg, scenes))
         model.learn(total_timesteps=int(cfg.collector.total_frames) * n, callback=Marks())
         marks.append((model.num_timesteps, time.perf_counter()))
     finally:
@@ -354,7 +378,7 @@ def evaluate(cfg, make_policy, args) -> dict:
 
 # -- one setup, start to end ----------------------------------------------------------------
 def run_setup(setup: str, args, work: Path) -> dict:
-    """Train `setup` ("marl_drive" or "sb3") and evaluate it; one row of the table."""
+    """Train `setup` (one of SETUPS) and evaluate it; one row of the table."""
     from marl_drive.train import common
 
     cfg = make_config(args, run_dir=str(work / f"{setup}-run"))
@@ -362,11 +386,11 @@ def run_setup(setup: str, args, work: Path) -> dict:
         row = train_marl_drive(cfg)
         state = common.load_checkpoint(row["run_dir"])
         summary = evaluate(cfg, lambda env: common.eval_policy(state, env), args)
-    elif setup == "sb3":
+    elif setup in ("sb3", "sb3_supersuit"):
         sb3, _ = require_sb3()
         out = Path(cfg.run_dir)
         out.mkdir(parents=True, exist_ok=True)
-        row = train_sb3(cfg, out)
+        row = train_sb3(cfg, out, setup)
         model = sb3.PPO.load(row["model"], device="cpu")
         summary = evaluate(cfg, lambda env: sb3_policy(model, env), args)
     else:
@@ -386,7 +410,7 @@ def run_setup(setup: str, args, work: Path) -> dict:
 
 
 def compare(args, *, isolate: bool = True) -> dict:
-    """Both setups, one after the other; each in a subprocess of its own unless isolate=False
+    """Every setup, one after the other; each in a subprocess of its own unless isolate=False
     (then in this process, one after the other: libsumo allows one simulation at a time)."""
     require_sb3()
     cfg = make_config(args)  # validates everything before anything trains
@@ -403,7 +427,7 @@ def compare(args, *, isolate: bool = True) -> dict:
                 rows.append(json.loads(out.read_text()))
             else:
                 rows.append(run_setup(setup, args, work))
-    hp = sb3_hyperparameters(cfg)
+    hp = sb3_hyperparameters(cfg, int(cfg.env.num_envs))
     hp["policy_kwargs"] = {**hp["policy_kwargs"], "activation_fn": "Tanh", "features_extractor_class": "symlog"}
     return {"scenario": args.scenario, "n_agents": args.agents, "seed": args.seed, "env_overrides": args.env or [],
             "num_envs": args.num_envs,
@@ -412,7 +436,7 @@ def compare(args, *, isolate: bool = True) -> dict:
             "marl_drive_config": {"algo": dict(cfg.algo), "model": dict(cfg.model),
                                   "frames_per_batch": int(cfg.collector.frames_per_batch),
                                   "torch_threads": int(cfg.torch_threads)},
-            "sb3_ppo_kwargs": hp, "versions": _versions(), "machine": platform.machine(), "cpus": os.cpu_count(),
+            "sb3_ppo_kwargs": hp, "sb3_supersuit_n_steps": int(cfg.collector.frames_per_batch), "versions": _versions(), "machine": platform.machine(), "cpus": os.cpu_count(),
             "python": platform.python_version(), "results": rows}
 
 
@@ -447,11 +471,11 @@ def table(report: dict) -> str:
     lines = [f"{report['scenario']}, {report['n_agents']} egos, seed {report['seed']}: budget "
              f"{report['budget']['env_steps']} env steps = {report['budget']['agent_steps']} agent-steps; "
              f"evaluation {report['results'][0]['eval_episodes']} episodes (deterministic)",
-             f"{'setup':>10} {'env steps':>9} {'agent steps':>11} {'train s':>7} {'cpu s':>6} {'env st/s':>8} "
+             f"{'setup':>13} {'env steps':>9} {'agent steps':>11} {'train s':>7} {'cpu s':>6} {'env st/s':>8} "
              f"{'agent st/s':>10} {'steady ag/s':>11} {'ag st/cpu s':>11} {'success':>7} {'collision':>9} "
              f"{'off_road':>8} {'return':>7}"]
     for r in report["results"]:
-        lines.append(f"{r['setup']:>10} {r['env_steps']:>9} {r['agent_steps']:>11} {r['train_wall_s']:>7.1f} "
+        lines.append(f"{r['setup']:>13} {r['env_steps']:>9} {r['agent_steps']:>11} {r['train_wall_s']:>7.1f} "
                      f"{r['train_cpu_s']:>6.1f} {r['env_steps_per_s']:>8.0f} {r['agent_steps_per_s']:>10.0f} "
                      f"{fmt(r['steady_agent_steps_per_s'], '11.0f'):>11} {r['agent_steps_per_cpu_s']:>11.0f} "
                      f"{r['success']:>7.2f} {r['collision']:>9.2f} {r['off_road']:>8.2f} {r['return']:>7.1f}")
@@ -471,9 +495,9 @@ def parse_args(argv=None):
                         help="env steps per PPO iteration (default: collector.frames_per_batch)")
     parser.add_argument("--minibatch", type=int, default=None, help="env steps per minibatch (default: algo.minibatch_size)")
     parser.add_argument("--num-envs", type=int, default=1,
-                        help="marl_drive: scenes in its one simulation (env.num_envs); a frame is one step of one "
-                             "scene, so the budget in agent-steps stays the same. SB3 + SuperSuit keeps one env: "
-                             "libsumo allows one simulation per process")
+                        help="marl_drive and sb3 (sb3_vec_env): scenes in the one simulation (env.num_envs); a frame "
+                             "is one step of one scene, so the budget in agent-steps stays the same. SB3 + SuperSuit "
+                             "keeps one env: libsumo allows one simulation per process")
     parser.add_argument("--env", action="append", metavar="KEY=VALUE",
                         help="an environment setting or scenario parameter for both (env.overrides), e.g. "
                              "--env safety=off --env episode_steps=300; repeatable")
