@@ -21,3 +21,11 @@ def test_sb3_example_runs():
     namespace: dict = {}
     exec(compile(example("sb3"), "README.md:sb3", "exec"), namespace)
     assert namespace["rewards"].shape == (8,) and namespace["model"].num_timesteps >= 1024
+
+
+def test_pettingzoo_example_runs():
+    pytest.importorskip("mpe2")
+    namespace: dict = {}
+    exec(compile(example("pettingzoo"), "README.md:pettingzoo", "exec"), namespace)
+    td = namespace["td"]
+    assert td["agents", "observation", "obs"].shape == (25, 3, 18) and td["next", "done"][-1].all()

@@ -38,12 +38,18 @@ def setup_torch(cfg: DictConfig) -> None:
 def env_factory(cfg: DictConfig, worker: int = 0, seed_offset: int = 0, scenes: bool = True):
     """A picklable factory of the TorchRL env for worker `worker` (its own seed): batched
     over env.num_envs scenes when that is above 1 (`scenes=False`: one scene, for specs)."""
+    seed = int(cfg.seed) + 1000 * worker + seed_offset
+    if cfg.env.get("factory"):  # a user's PettingZoo env (marl_drive.envs.from_pettingzoo)
+        from ..envs.pettingzoo_env import make_factory_env
+
+        return functools.partial(make_factory_env, str(cfg.env.factory), seed=seed, device=cfg.device,
+                                 kwargs=OmegaConf.to_container(cfg.env.factory_kwargs))
     overrides = {**OmegaConf.to_container(cfg.scenario.params), **OmegaConf.to_container(cfg.env.overrides)}
     if scenes and cfg.env.get("num_envs", 1) > 1:
         overrides["num_envs"] = int(cfg.env.num_envs)
     return functools.partial(make_torchrl_env, cfg.scenario.name, n_agents=cfg.env.n_agents,
                              action=cfg.env.action, observations=tuple(cfg.env.observations),
-                             seed=int(cfg.seed) + 1000 * worker + seed_offset, device=cfg.device, **overrides)
+                             seed=seed, device=cfg.device, **overrides)
 
 
 def spec_env(cfg: DictConfig):
@@ -53,7 +59,7 @@ def spec_env(cfg: DictConfig):
         if cfg.env.get("num_envs", 1) > 1:  # every setting checked with the scenes (their networks are built here)
             env_factory(cfg)().close()
         return env_factory(cfg, scenes=False)()
-    except ValueError as exc:
+    except (ValueError, TypeError) as exc:
         raise ConfigError(f"bad environment settings: {exc}") from None
 
 

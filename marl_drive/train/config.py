@@ -51,6 +51,8 @@ class EnvConfig:
         #                                     top_down_rgb
         default_factory=lambda: ["ego", "neighbors", "waypoints", "events"])
     overrides: dict[str, Any] = field(default_factory=dict)  # marl_drive.envs.EnvConfig settings, e.g. {safety: "off"}
+    factory: Optional[str] = None  # "pkg.mod:make_env": train on any PettingZoo ParallelEnv it returns, not a scenario
+    factory_kwargs: dict[str, Any] = field(default_factory=dict)  # keyword arguments of env.factory
 
 
 @dataclass
@@ -229,7 +231,7 @@ def compose(overrides=(), *, algo: str | None = None) -> DictConfig:
 
 # dicts whose keys are the user's (scenario parameters, env settings, loss term weights):
 # `scenario.params={density: 20}` or `scenario.params.density=20` may add keys to them
-_OPEN_DICTS = ("scenario.params", "env.overrides", "loss.weights")
+_OPEN_DICTS = ("scenario.params", "env.overrides", "env.factory_kwargs", "loss.weights")
 
 
 def _open_dict_override(o: str) -> str:
@@ -297,12 +299,28 @@ def check(cfg: DictConfig) -> None:
         from ..collectors.ray import require_ray
 
         require_ray(f"collector.backend={c.backend}, buffer.backend={cfg.buffer.backend}")
-    if a.name == "dqn" and cfg.env.action != "lane":
+    check_factory(cfg)
+    if a.name == "dqn" and cfg.env.action != "lane" and not cfg.env.get("factory"):
         raise ConfigError(f"DQN needs discrete lane actions, but env.action={cfg.env.action!r}; "
                           "use env.action=lane, or algo=ppo / algo=sac for continuous actions")
     if cfg.checkpoint_every < 1:
         raise ConfigError(f"checkpoint_every={cfg.checkpoint_every}: must be at least 1")
     check_loss(cfg)
+
+
+def check_factory(cfg: DictConfig) -> None:
+    """`env.factory` (a user's PettingZoo env) excludes what only marl_drive's scenarios have."""
+    factory = cfg.env.get("factory")
+    if not factory:
+        if cfg.env.get("factory_kwargs"):
+            raise ConfigError("env.factory_kwargs is set but env.factory is not: give env.factory=pkg.mod:make_env")
+        return
+    if cfg.env.num_envs != 1:
+        raise ConfigError(f"env.num_envs={cfg.env.num_envs} with env.factory={factory}: scenes are for marl_drive's "
+                          "own scenarios; run more copies of your env with collector.workers=k")
+    if cfg.env.overrides or cfg.scenario.params:
+        raise ConfigError(f"env.overrides / scenario.params with env.factory={factory}: they set marl_drive's own env; "
+                          "pass your env's arguments as env.factory_kwargs.<name>=value")
 
 
 def loss_terms(algo: DictConfig | Any) -> list[str]:

@@ -9,12 +9,14 @@ from __future__ import annotations
 import sys
 
 from omegaconf import DictConfig
+from torchrl.data import Categorical
 
 from ..losses import ComposedLoss, dqn_loss, target_updater, terms_from_config
 from ..models import epsilon_greedy, greedy_q_policy, q_network
 from ..models.policies import action_spec
 from ..collectors import make_collector
 from . import common
+from .config import ConfigError
 from .updates import Optimisers, replay_updates
 
 
@@ -30,6 +32,9 @@ def main(cfg: DictConfig) -> dict:
                              annealing_frames=a.eps_anneal_frames)
     spec = action_spec(env)
     env.close()
+    if not isinstance(spec, Categorical):
+        raise ConfigError(f"DQN needs discrete actions, but the env's actions are {type(spec).__name__}; "
+                                 "use algo=ppo or algo=sac")
 
     # 2. loss: double DQN (TD(0)); finished egos masked; hard target updates
     base = dqn_loss(greedy, spec, gamma=a.gamma, double_dqn=a.double_dqn)

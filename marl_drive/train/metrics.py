@@ -35,9 +35,9 @@ def episode_metrics(batch: TensorDictBase) -> dict:
     if ended.any():
         out["episode_return"] = float(nxt.get((GROUP, "info", "episode_return"))[ended].mean())
         out["episodes"] = episodes_ended(batch)
-    events = nxt.get((GROUP, "info", "events"))  # (..., n, E): True on the step it happened
+    events = nxt.get((GROUP, "info", "events"), None)  # (..., n, E): True on the step it happened
     finished = nxt.get((GROUP, "done")).squeeze(-1) & live  # egos that finished at this step
-    if finished.any():
+    if events is not None and finished.any():  # (a user's PettingZoo env has no driving events)
         for name in ("reached_goal", "collision", "off_road"):
             out[f"rate_{name}"] = float(events[..., EVENTS.index(name)][finished].float().mean())
     social = nxt.get("social", None)  # vehicles zoo agents drive, apart from the egos

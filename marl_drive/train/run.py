@@ -49,7 +49,7 @@ class Run:
             from tqdm import tqdm
 
             self.bar = tqdm(total=total_frames, initial=initial_frames, unit="frames", dynamic_ncols=True,
-                            desc=f"{cfg.algo.name} {cfg.scenario.name}")
+                            desc=f"{cfg.algo.name} {env_name(cfg)}")
 
     def log(self, metrics: dict, counters: Counters) -> None:
         fps = (counters.frames - self.frames0) / max(time.perf_counter() - self.t0, 1e-9)
@@ -75,7 +75,7 @@ class Run:
         if self.last_line is not None and not last and now - self.last_line < PROGRESS_EVERY_S:
             return
         self.last_line = now
-        print(f"{self.cfg.algo.name} {self.cfg.scenario.name}: {counters.frames}/{self.total_frames} frames "
+        print(f"{self.cfg.algo.name} {env_name(self.cfg)}: {counters.frames}/{self.total_frames} frames "
               f"({100 * counters.frames / max(self.total_frames, 1):.0f}%), iteration {counters.iterations}, "
               f"{fps:.0f} fps, return {'-' if ret is None else f'{ret:.2f}'}, episodes {counters.episodes}, "
               f"updates {counters.updates}, {now - self.t0:.0f} s", file=sys.stderr, flush=True)
@@ -88,12 +88,18 @@ class Run:
                 logger.experiment.finish()
 
 
+def env_name(cfg: DictConfig) -> str:
+    """The scenario's name, or for a user's env (env.factory) its module and function."""
+    factory = cfg.env.get("factory")
+    return str(factory).replace(":", ".") if factory else Path(str(cfg.scenario.name)).stem
+
+
 def start_run(cfg: DictConfig, initial_frames: int = 0) -> Run:
     """Create the run folder; record the resolved config, git revision and package versions."""
     if cfg.run_dir:
         directory = Path(cfg.run_dir)
     else:
-        directory = Path("runs") / f"{cfg.algo.name}-{Path(str(cfg.scenario.name)).stem}-{time.strftime('%Y%m%d-%H%M%S')}"
+        directory = Path("runs") / f"{cfg.algo.name}-{env_name(cfg)}-{time.strftime('%Y%m%d-%H%M%S')}"
     directory.mkdir(parents=True, exist_ok=True)
     if cfg.resume:
         tidy_for_resume(directory, initial_frames)
