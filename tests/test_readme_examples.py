@@ -29,3 +29,16 @@ def test_pettingzoo_example_runs():
     exec(compile(example("pettingzoo"), "README.md:pettingzoo", "exec"), namespace)
     td = namespace["td"]
     assert td["agents", "observation", "obs"].shape == (25, 3, 18) and td["next", "done"][-1].all()
+
+
+@pytest.mark.slow
+def test_rllib_example_runs():
+    pytest.importorskip("ray.rllib")
+    import ray
+
+    if ray.is_initialized():
+        pytest.skip("the example starts its own Ray instance")
+    namespace: dict = {}
+    exec(compile(example("rllib"), "README.md:rllib", "exec"), namespace)
+    result = namespace["result"]
+    assert result["env_runners"]["num_env_steps_sampled"] >= 400 and not ray.is_initialized()
