@@ -60,11 +60,14 @@ def test_agents_with_different_spaces_are_a_clear_error():
             from_pettingzoo(two_kinds_of_agents)
     finally:
         sys.path.remove(str(HERE))
-    with pytest.raises(ConfigError, match="bad environment settings: .*observation_space"):
-        cfg = compose(["algo=ppo", "env.factory=mpe2.simple_adversary_v3:parallel_env", "env.n_agents=3"])
-        from marl_drive.train import common
+    from marl_drive.train import common
 
-        common.spec_env(cfg)
+    with pytest.raises(ConfigError, match="bad environment settings: .*observation_space"):
+        common.spec_env(compose(["algo=ppo", "env.factory=mpe2.simple_adversary_v3:parallel_env", "env.n_agents=3"]))
+    with pytest.raises(ConfigError, match="env.n_agents=1, but env.factory=.* makes an env of 3 agents"):
+        common.spec_env(compose(["algo=ppo", *SPREAD[:2]]))
+    with pytest.raises(ConfigError, match="DQN needs discrete actions, but the env's actions are Bounded"):
+        train_from_config(compose(["algo=dqn", *SPREAD, "env.factory_kwargs.continuous_actions=true"]))
     with pytest.raises(ConfigError, match="env.num_envs=2 with env.factory"):
         compose(["algo=ppo", *SPREAD, "env.num_envs=2"])
     with pytest.raises(TypeError, match="not a pettingzoo.ParallelEnv"):

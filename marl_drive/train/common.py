@@ -58,9 +58,14 @@ def spec_env(cfg: DictConfig):
     try:
         if cfg.env.get("num_envs", 1) > 1:  # every setting checked with the scenes (their networks are built here)
             env_factory(cfg)().close()
-        return env_factory(cfg, scenes=False)()
+        env = env_factory(cfg, scenes=False)()
     except (ValueError, TypeError) as exc:
         raise ConfigError(f"bad environment settings: {exc}") from None
+    if env.n_agents != cfg.env.n_agents:  # a user's env.factory env brings its own agents
+        env.close()
+        raise ConfigError(f"env.n_agents={cfg.env.n_agents}, but env.factory={cfg.env.factory} makes an env of "
+                          f"{env.n_agents} agents: set env.n_agents={env.n_agents}")
+    return env
 
 
 def model_config(cfg: DictConfig, centralised_critic: bool = False) -> ModelConfig:

@@ -26,15 +26,16 @@ def main(cfg: DictConfig) -> dict:
 
     # 1. environment specs (no SUMO yet) -> Q(o, .) per ego, its greedy policy, epsilon-greedy
     env = common.spec_env(cfg)
+    if not isinstance(action_spec(env), Categorical):  # (a user's env.factory env may have any actions)
+        env.close()
+        raise ConfigError(f"DQN needs discrete actions, but the env's actions are {type(action_spec(env)).__name__}; "
+                          "use algo=ppo or algo=sac")
     qnet = q_network(env, common.model_config(cfg))
     greedy = greedy_q_policy(env, qnet)
     explore = epsilon_greedy(env, greedy, eps_init=a.eps_init, eps_end=a.eps_end,
                              annealing_frames=a.eps_anneal_frames)
     spec = action_spec(env)
     env.close()
-    if not isinstance(spec, Categorical):
-        raise ConfigError(f"DQN needs discrete actions, but the env's actions are {type(spec).__name__}; "
-                                 "use algo=ppo or algo=sac")
 
     # 2. loss: double DQN (TD(0)); finished egos masked; hard target updates
     base = dqn_loss(greedy, spec, gamma=a.gamma, double_dqn=a.double_dqn)
