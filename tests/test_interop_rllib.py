@@ -73,6 +73,9 @@ def local_ray():
     if started:  # a fresh local instance, never a cluster some other process started
         ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False,
                  logging_level="warning")
+    from marl_drive.interop.rllib import register
+
+    register()  # Tune keeps env names in the cluster: an instance started after an earlier one needs them again
     yield ray
     if started:
         ray.shutdown()

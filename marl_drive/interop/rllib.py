@@ -7,7 +7,7 @@ entries); `__all__` ends the episode when every ego has finished. Observations a
 all egos at once, flattened to one float32 Box per ego (`gymnasium.spaces.flatten` of the
 Dict observation, what RLlib's default models take) or, with `flatten=False`, a one-level
 Dict. `rllib_env(config)` is the env creator RLlib calls with its `env_config`; the name
-`"marl_drive"` is registered with Ray Tune on import, so `PPOConfig().environment("marl_drive",
+`"marl_drive"` is registered with Ray Tune on import (and by `register()`), so `PPOConfig().environment("marl_drive",
 env_config={...})` works. Map agents to a shared policy or one per ego with
 `policy_mapping_fn` (see the README).
 """
@@ -93,10 +93,13 @@ def rllib_env(config: Mapping | None = None) -> DrivingMultiAgentEnv:
     return DrivingMultiAgentEnv(core, flatten=flatten)
 
 
-def _register() -> None:
+def register() -> None:
+    """Register `rllib_env` with Ray Tune as "marl_drive". Importing this module does it;
+    call it again after starting another Ray instance in the same process (Tune keeps the
+    names in the running cluster, so a new one does not know them)."""
     from ray.tune.registry import register_env
 
     register_env(ENV_NAME, rllib_env)
 
 
-_register()
+register()
