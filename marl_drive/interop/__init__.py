@@ -6,9 +6,9 @@ from __future__ import annotations
 
 __all__ = ["DrivingVecEnv", "sb3_vec_env", "DrivingMultiAgentEnv", "rllib_env"]
 
+# public name -> (module here, also the name of its pyproject extra; the package it needs)
 _WHERE = {"DrivingVecEnv": ("sb3", "stable-baselines3"), "sb3_vec_env": ("sb3", "stable-baselines3"),
           "DrivingMultiAgentEnv": ("rllib", "ray[rllib]"), "rllib_env": ("rllib", "ray[rllib]")}
-_EXTRA = {"sb3": "sb3", "rllib": "rllib"}
 
 
 def __getattr__(name):
@@ -22,6 +22,6 @@ def __getattr__(name):
     except ModuleNotFoundError as exc:
         if exc.name and exc.name.split(".")[0] in ("stable_baselines3", "ray"):
             raise ImportError(f"marl_drive.interop.{name} needs {package} ({exc}); install it with "
-                              f"pip install 'marl_drive[{_EXTRA[module]}]' (or pip install '{package}')") from None
+                              f"pip install 'marl_drive[{module}]' (or pip install '{package}')") from None
         raise
     return getattr(mod, name)

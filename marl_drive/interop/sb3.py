@@ -7,7 +7,7 @@ as one environment (parameter sharing). Per index, as SB3 expects:
   holds its final observation and `infos[i]["TimeLimit.truncated"]` says the episode was cut
   by the time limit (or the ego was lost by SUMO) rather than ended by an event, so SB3
   bootstraps from it; `infos[i]["episode"]` = {"r", "l", "t"} (return, live steps, seconds)
-  feeds SB3's `ep_rew_mean`.
+  feeds SB3's `ep_rew_mean`; `infos[i]["events"]` is the ego's last events (bool, EVENTS order).
 - The index then starts its next episode on its own; the returned observation is that
   episode's first. SUMO inserts a new ego during the next simulation step, so an episode's
   first observation is all zeros (`infos[i]["live"]` False): the ego is about to enter the
