@@ -9,12 +9,14 @@ from __future__ import annotations
 import sys
 
 from omegaconf import DictConfig
+from torchrl.data import Categorical
 
 from ..collectors import make_collector
 from ..losses import ComposedLoss, dqn_loss, target_updater, terms_from_config
 from ..models import epsilon_greedy, greedy_q_policy, q_network
 from ..models.policies import action_spec
 from . import common
+from .config import ConfigError
 from .updates import Optimisers, replay_updates
 
 
@@ -24,6 +26,10 @@ def main(cfg: DictConfig) -> dict:
 
     # 1. environment specs (no SUMO yet) -> Q(o, .) per ego, its greedy policy, epsilon-greedy
     env = common.spec_env(cfg)
+    if not isinstance(action_spec(env), Categorical):  # (a user's env.factory env may have any actions)
+        env.close()
+        raise ConfigError(f"DQN needs discrete actions, but the env's actions are {type(action_spec(env)).__name__}; "
+                          "use algo=ppo or algo=sac")
     qnet = q_network(env, common.model_config(cfg))
     greedy = greedy_q_policy(env, qnet)
     explore = epsilon_greedy(env, greedy, eps_init=a.eps_init, eps_end=a.eps_end,
