@@ -15,6 +15,7 @@ SMARTS' figure for comparison: 50 zoo agents ~416 ms per step on a 2-core machin
 
   python benchmarks/bubbles.py [--driven 0 10 50] [--steps 500] [--action lane] [--out FILE]
 """
+
 from __future__ import annotations
 
 import argparse
@@ -36,10 +37,12 @@ ZONE = [[-40.0, -130.0], [130.0, -130.0], [130.0, 130.0], [-40.0, 130.0]]  # x >
 
 
 def make(driven: int, action: str, density: float):
-    bubbles = [{"zone": {"polygon": ZONE}, "airlock": 10.0, "agent": "keep_lane-v0",
-                "capacity": driven}] if driven else []
-    return marl_drive.make_env("loop", seed=0, action=action, density=density, safety="on",
-                               episode_steps=100000, bubbles=bubbles)
+    bubbles = (
+        [{"zone": {"polygon": ZONE}, "airlock": 10.0, "agent": "keep_lane-v0", "capacity": driven}] if driven else []
+    )
+    return marl_drive.make_env(
+        "loop", seed=0, action=action, density=density, safety="on", episode_steps=100000, bubbles=bubbles
+    )
 
 
 def bench(env, steps: int, warmup: int) -> dict:
@@ -57,16 +60,24 @@ def bench(env, steps: int, warmup: int) -> dict:
         step = core.step(array)
         elapsed += time.perf_counter() - t
         sumo += core.sim.sumo_seconds - before
-        obs = {"ego_0": {k: (v[0] if not isinstance(v, dict) else {kk: vv[0] for kk, vv in v.items()})
-                         for k, v in step.obs.items()}}
+        obs = {
+            "ego_0": {
+                k: (v[0] if not isinstance(v, dict) else {kk: vv[0] for kk, vv in v.items()})
+                for k, v in step.obs.items()
+            }
+        }
         driven += core.social_stats().get("driven", 0) if core.social else 0
         if not core.alive.any():
             raise RuntimeError("the ego finished during the benchmark; raise episode_steps")
     n_vehicles = len(core.sim.read_table().ids)
-    return {"ms_per_step": elapsed / steps * 1e3, "sumo_ms_per_step": sumo / steps * 1e3,
-            "env_ms_per_step": (elapsed - sumo) / steps * 1e3, "mean_driven": driven / steps,
-            "vehicles": n_vehicles, "stats": {k: v for k, v in core.social_stats().items()
-                                                if k not in ("vehicles", "events")}}
+    return {
+        "ms_per_step": elapsed / steps * 1e3,
+        "sumo_ms_per_step": sumo / steps * 1e3,
+        "env_ms_per_step": (elapsed - sumo) / steps * 1e3,
+        "mean_driven": driven / steps,
+        "vehicles": n_vehicles,
+        "stats": {k: v for k, v in core.social_stats().items() if k not in ("vehicles", "events")},
+    }
 
 
 def main(argv=None) -> int:
@@ -89,18 +100,33 @@ def main(argv=None) -> int:
             if n not in best or r["ms_per_step"] < best[n]["ms_per_step"]:
                 best[n] = r
     rows = [{"capacity": n, **best[n]} for n in args.driven]
-    print(f"loop, 1 ego, density {args.density:g}/lane-km, {args.action} actions, "
-          f"best of {ROUNDS} x {args.steps} steps")
+    print(
+        f"loop, 1 ego, density {args.density:g}/lane-km, {args.action} actions, best of {ROUNDS} x {args.steps} steps"
+    )
     print(f"{'capacity':>8} {'driven':>7} {'vehicles':>8} {'ms/step':>8} {'sumo ms':>8} {'env ms':>7} {'captured':>8}")
     for r in rows:
-        print(f"{r['capacity']:>8} {r['mean_driven']:>7.1f} {r['vehicles']:>8} {r['ms_per_step']:>8.2f} "
-              f"{r['sumo_ms_per_step']:>8.2f} {r['env_ms_per_step']:>7.2f} {r['stats'].get('captured', 0):>8}")
+        print(
+            f"{r['capacity']:>8} {r['mean_driven']:>7.1f} {r['vehicles']:>8} {r['ms_per_step']:>8.2f} "
+            f"{r['sumo_ms_per_step']:>8.2f} {r['env_ms_per_step']:>7.2f} {r['stats'].get('captured', 0):>8}"
+        )
     os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
     with open(args.out, "w") as f:
-        json.dump({"scenario": "loop", "action": args.action, "density": args.density, "steps": args.steps,
-                   "rounds": ROUNDS, "machine": platform.machine(), "cpus": os.cpu_count(),
-                   "python": platform.python_version(), "smarts_ms_per_step_50_zoo": 416,
-                   "results": rows}, f, indent=2)
+        json.dump(
+            {
+                "scenario": "loop",
+                "action": args.action,
+                "density": args.density,
+                "steps": args.steps,
+                "rounds": ROUNDS,
+                "machine": platform.machine(),
+                "cpus": os.cpu_count(),
+                "python": platform.python_version(),
+                "smarts_ms_per_step_50_zoo": 416,
+                "results": rows,
+            },
+            f,
+            indent=2,
+        )
     print(f"wrote {args.out}")
     return 0
 

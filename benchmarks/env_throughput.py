@@ -39,6 +39,7 @@ scenes under "scenes", the checks under "targets") instead of env_throughput.jso
   python benchmarks/env_throughput.py [--agents 1 4 16] [--steps 2000] [--out FILE]
   python benchmarks/env_throughput.py --num-envs 1 4 8 16 [--agents 4] [--scenes-only]
 """
+
 from __future__ import annotations
 
 import argparse
@@ -114,6 +115,7 @@ def keep_lane_continuous(env):
             return idle
         actions = policy(dict(zip(ids, split_agents(obs), strict=True)))
         return np.stack([actions[a] for a in ids])
+
     return choose
 
 
@@ -155,8 +157,15 @@ def bench_raw(core, steps: int) -> tuple[float, float]:
         libsumo.start([SUMO_BINARY] + args) if first else libsumo.load(args)
         for vid, m in zip(core.agent_ids, core.built.missions, strict=True):
             libsumo.route.add(vid + "_r", list(m.route))
-            libsumo.vehicle.add(vid, vid + "_r", typeID=EGO_TYPE, depart="now", departLane=str(m.start_lane),
-                                departPos=str(m.start_pos), departSpeed=str(m.start_speed))
+            libsumo.vehicle.add(
+                vid,
+                vid + "_r",
+                typeID=EGO_TYPE,
+                depart="now",
+                departLane=str(m.start_lane),
+                departPos=str(m.start_pos),
+                departSpeed=str(m.start_speed),
+            )
         for _ in range(200):
             libsumo.simulationStep()
 
@@ -227,8 +236,14 @@ def bench_torchrl(env, steps: int) -> tuple[float, float, float, float, float, i
         restarted += int(out[("next", "done")].sum())
     sumo = core.sim.sumo_seconds - sumo_before
     per_scene = 1e6 / (steps * K)
-    return steps / elapsed, agent_steps / elapsed, steps * K / elapsed, sumo * per_scene, \
-        (elapsed - sumo) * per_scene, restarted
+    return (
+        steps / elapsed,
+        agent_steps / elapsed,
+        steps * K / elapsed,
+        sumo * per_scene,
+        (elapsed - sumo) * per_scene,
+        restarted,
+    )
 
 
 def bench_scene_reset(env, n: int = 30, between: int = 5) -> tuple[float, int]:
@@ -283,8 +298,18 @@ def memory_probe(args, n: int, k: int) -> None:
 
 
 def measure_memory(args, n: int, k: int) -> dict:
-    cmd = [sys.executable, os.path.abspath(__file__), "--memory-probe", str(k), "--agents", str(n),
-           "--scenario", args.scenario, "--safety", args.safety]
+    cmd = [
+        sys.executable,
+        os.path.abspath(__file__),
+        "--memory-probe",
+        str(k),
+        "--agents",
+        str(n),
+        "--scenario",
+        args.scenario,
+        "--safety",
+        args.safety,
+    ]
     res = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
     if res.returncode != 0:
         raise RuntimeError(f"memory probe for K={k} failed ({res.returncode}):\n{res.stderr[-2000:]}")
@@ -315,29 +340,33 @@ def run_scenes(args, n: int) -> list[dict]:
     memory = {k: measure_memory(args, n, k) for k in ks}  # after the builds above: cached networks
     rows = []
     for k in ks:
-        (raw, vehicles), (trl, trl_agents, trl_scenes, sumo_us, env_us, restarted) = best[("raw", k)], \
-            best[("torchrl", k)]
+        (raw, vehicles), (trl, trl_agents, trl_scenes, sumo_us, env_us, restarted) = (
+            best[("raw", k)],
+            best[("torchrl", k)],
+        )
         reset_s, join_steps = best[("reset", k)]
-        rows.append({
-            "agents": n,
-            "num_envs": k,
-            "slots": k * n,
-            "vehicles": round(vehicles, 1),
-            "torchrl_steps_per_s": trl,
-            "torchrl_agent_steps_per_s": trl_agents,
-            "torchrl_scene_steps_per_s": trl_scenes,
-            "sumo_us_per_scene": sumo_us,
-            "env_us_per_scene": env_us,
-            "scenes_restarted": restarted,
-            "raw_steps_per_s": raw,
-            "raw_us_per_scene": 1e6 / (raw * k),
-            "torchrl_cost_vs_raw": raw / trl,
-            "scene_reset_ms": reset_s * 1e3,
-            "scene_reset_join_steps": join_steps,
-            "rss_mb": memory[k]["rss_mb"],
-            "memory_mb_per_scene": None,
-            "speedup_vs_k1": None,
-        })
+        rows.append(
+            {
+                "agents": n,
+                "num_envs": k,
+                "slots": k * n,
+                "vehicles": round(vehicles, 1),
+                "torchrl_steps_per_s": trl,
+                "torchrl_agent_steps_per_s": trl_agents,
+                "torchrl_scene_steps_per_s": trl_scenes,
+                "sumo_us_per_scene": sumo_us,
+                "env_us_per_scene": env_us,
+                "scenes_restarted": restarted,
+                "raw_steps_per_s": raw,
+                "raw_us_per_scene": 1e6 / (raw * k),
+                "torchrl_cost_vs_raw": raw / trl,
+                "scene_reset_ms": reset_s * 1e3,
+                "scene_reset_join_steps": join_steps,
+                "rss_mb": memory[k]["rss_mb"],
+                "memory_mb_per_scene": None,
+                "speedup_vs_k1": None,
+            }
+        )
     base = rows[0]  # K=1
     for r in rows:
         r["speedup_vs_k1"] = r["torchrl_agent_steps_per_s"] / base["torchrl_agent_steps_per_s"]
@@ -347,16 +376,20 @@ def run_scenes(args, n: int) -> list[dict]:
 
 
 def print_scenes(rows: list[dict]) -> None:
-    print(f"{'egos':>4} {'K':>3} {'vehicles':>8} {'trl/s':>6} {'trl agent-st/s':>14} {'scene-st/s':>10} "
-          f"{'speedup':>7} {'sumo us/sc':>10} {'env us/sc':>9} {'raw/s':>6} {'raw us/sc':>9} {'trl/raw':>7} "
-          f"{'reset ms':>8} {'rss MB':>7} {'MB/scene':>8} {'restarts':>8}")
+    print(
+        f"{'egos':>4} {'K':>3} {'vehicles':>8} {'trl/s':>6} {'trl agent-st/s':>14} {'scene-st/s':>10} "
+        f"{'speedup':>7} {'sumo us/sc':>10} {'env us/sc':>9} {'raw/s':>6} {'raw us/sc':>9} {'trl/raw':>7} "
+        f"{'reset ms':>8} {'rss MB':>7} {'MB/scene':>8} {'restarts':>8}"
+    )
     for r in rows:
         mb = "-" if r["memory_mb_per_scene"] is None else f"{r['memory_mb_per_scene']:.1f}"
-        print(f"{r['agents']:>4} {r['num_envs']:>3} {r['vehicles']:>8.1f} {r['torchrl_steps_per_s']:>6.0f} "
-              f"{r['torchrl_agent_steps_per_s']:>14.0f} {r['torchrl_scene_steps_per_s']:>10.0f} "
-              f"{r['speedup_vs_k1']:>7.2f} {r['sumo_us_per_scene']:>10.0f} {r['env_us_per_scene']:>9.0f} "
-              f"{r['raw_steps_per_s']:>6.0f} {r['raw_us_per_scene']:>9.0f} {r['torchrl_cost_vs_raw']:>7.2f} "
-              f"{r['scene_reset_ms']:>8.2f} {r['rss_mb']:>7.0f} {mb:>8} {r['scenes_restarted']:>8}")
+        print(
+            f"{r['agents']:>4} {r['num_envs']:>3} {r['vehicles']:>8.1f} {r['torchrl_steps_per_s']:>6.0f} "
+            f"{r['torchrl_agent_steps_per_s']:>14.0f} {r['torchrl_scene_steps_per_s']:>10.0f} "
+            f"{r['speedup_vs_k1']:>7.2f} {r['sumo_us_per_scene']:>10.0f} {r['env_us_per_scene']:>9.0f} "
+            f"{r['raw_steps_per_s']:>6.0f} {r['raw_us_per_scene']:>9.0f} {r['torchrl_cost_vs_raw']:>7.2f} "
+            f"{r['scene_reset_ms']:>8.2f} {r['rss_mb']:>7.0f} {mb:>8} {r['scenes_restarted']:>8}"
+        )
 
 
 def check_targets(egos_rows: list[dict], scene_rows: list[dict]) -> list[dict]:
@@ -367,23 +400,36 @@ def check_targets(egos_rows: list[dict], scene_rows: list[dict]) -> list[dict]:
         checks.append({"target": name, "wanted": wanted, "value": value, "passed": ok})
 
     pz = [r for r in egos_rows if r["agents"] == TARGET_PZ_AGENTS]
-    check(f"PettingZoo view at {TARGET_PZ_AGENTS} egos vs raw (raw/pz)", f"<= {TARGET_PZ_COST}",
-          pz[0]["pettingzoo_cost_vs_raw"] if pz else None,
-          bool(pz[0]["pettingzoo_cost_vs_raw"] <= TARGET_PZ_COST) if pz else None)
+    check(
+        f"PettingZoo view at {TARGET_PZ_AGENTS} egos vs raw (raw/pz)",
+        f"<= {TARGET_PZ_COST}",
+        pz[0]["pettingzoo_cost_vs_raw"] if pz else None,
+        bool(pz[0]["pettingzoo_cost_vs_raw"] <= TARGET_PZ_COST) if pz else None,
+    )
     for n in sorted({r["agents"] for r in scene_rows}):
         group = [r for r in scene_rows if r["agents"] == n]
         at = [r for r in group if r["num_envs"] == TARGET_SPEEDUP_K]
-        check(f"TorchRL agent-steps/s at K={TARGET_SPEEDUP_K} vs K=1, {n} egos", f">= {TARGET_SPEEDUP}x",
-              at[0]["speedup_vs_k1"] if at else None,
-              bool(at[0]["speedup_vs_k1"] >= TARGET_SPEEDUP) if at else None)
+        check(
+            f"TorchRL agent-steps/s at K={TARGET_SPEEDUP_K} vs K=1, {n} egos",
+            f">= {TARGET_SPEEDUP}x",
+            at[0]["speedup_vs_k1"] if at else None,
+            bool(at[0]["speedup_vs_k1"] >= TARGET_SPEEDUP) if at else None,
+        )
         worst = max(group, key=lambda r: r["scene_reset_ms"])
-        check(f"one scene reset (ms, worst K={worst['num_envs']}), {n} egos", f"< {TARGET_RESET_MS}",
-              worst["scene_reset_ms"], bool(worst["scene_reset_ms"] < TARGET_RESET_MS))
+        check(
+            f"one scene reset (ms, worst K={worst['num_envs']}), {n} egos",
+            f"< {TARGET_RESET_MS}",
+            worst["scene_reset_ms"],
+            bool(worst["scene_reset_ms"] < TARGET_RESET_MS),
+        )
         mem = [r for r in group if r["memory_mb_per_scene"] is not None]
         top = max(mem, key=lambda r: r["memory_mb_per_scene"]) if mem else None
-        check("memory per extra scene (MB, worst" + (f" K={top['num_envs']}" if top else "") + f"), {n} egos",
-              f"< {TARGET_MB_PER_SCENE}", top["memory_mb_per_scene"] if top else None,
-              bool(top["memory_mb_per_scene"] < TARGET_MB_PER_SCENE) if top else None)
+        check(
+            "memory per extra scene (MB, worst" + (f" K={top['num_envs']}" if top else "") + f"), {n} egos",
+            f"< {TARGET_MB_PER_SCENE}",
+            top["memory_mb_per_scene"] if top else None,
+            bool(top["memory_mb_per_scene"] < TARGET_MB_PER_SCENE) if top else None,
+        )
     return checks
 
 
@@ -414,8 +460,9 @@ def run_egos(args, rng) -> list[dict]:
             env = marl_drive.make_env(args.scenario, n_agents=n, seed=0, safety=args.safety, action="continuous")
             keep("cont", bench_core(env, args.steps, keep_lane_continuous(env)))
             env.close()
-            env = marl_drive.make_env(args.scenario, n_agents=n, seed=0, safety=args.safety,
-                                      observations=VECTOR_KINDS + IMAGE_KINDS)
+            env = marl_drive.make_env(
+                args.scenario, n_agents=n, seed=0, safety=args.safety, observations=VECTOR_KINDS + IMAGE_KINDS
+            )
             keep("img", bench_core(env, args.steps, random_lane(n, rng)))
             env.close()
         (raw, vehicles), (core, core_agents, core_over) = best["raw"], best["core"]
@@ -444,31 +491,49 @@ def run_egos(args, rng) -> list[dict]:
 
 
 def print_egos(rows: list[dict]) -> None:
-    print(f"{'egos':>4} {'vehicles':>8} {'raw/s':>7} {'core/s':>7} {'core agent-st/s':>15} {'pz/s':>7} "
-          f"{'pz agent-st/s':>13} {'core/raw':>8} {'pz/raw':>6} {'cont/s':>7} {'cont cost':>9} "
-          f"{'img/s':>6} {'img ms/agent':>12} {'overhead us':>11} {'reset ms':>8}")
+    print(
+        f"{'egos':>4} {'vehicles':>8} {'raw/s':>7} {'core/s':>7} {'core agent-st/s':>15} {'pz/s':>7} "
+        f"{'pz agent-st/s':>13} {'core/raw':>8} {'pz/raw':>6} {'cont/s':>7} {'cont cost':>9} "
+        f"{'img/s':>6} {'img ms/agent':>12} {'overhead us':>11} {'reset ms':>8}"
+    )
     for r in rows:
-        print(f"{r['agents']:>4} {r['vehicles']:>8.1f} {r['raw_steps_per_s']:>7.0f} {r['core_steps_per_s']:>7.0f} "
-              f"{r['core_agent_steps_per_s']:>15.0f} {r['pettingzoo_steps_per_s']:>7.0f} "
-              f"{r['pettingzoo_agent_steps_per_s']:>13.0f} {r['core_cost_vs_raw']:>8.2f} "
-              f"{r['pettingzoo_cost_vs_raw']:>6.2f} {r['continuous_steps_per_s']:>7.0f} "
-              f"{r['continuous_cost_vs_lane']:>9.2f} {r['images_steps_per_s']:>6.0f} "
-              f"{r['image_ms_per_agent_step']:>12.3f} {r['core_overhead_us']:>11.0f} {r['reset_ms']:>8.1f}")
+        print(
+            f"{r['agents']:>4} {r['vehicles']:>8.1f} {r['raw_steps_per_s']:>7.0f} {r['core_steps_per_s']:>7.0f} "
+            f"{r['core_agent_steps_per_s']:>15.0f} {r['pettingzoo_steps_per_s']:>7.0f} "
+            f"{r['pettingzoo_agent_steps_per_s']:>13.0f} {r['core_cost_vs_raw']:>8.2f} "
+            f"{r['pettingzoo_cost_vs_raw']:>6.2f} {r['continuous_steps_per_s']:>7.0f} "
+            f"{r['continuous_cost_vs_lane']:>9.2f} {r['images_steps_per_s']:>6.0f} "
+            f"{r['image_ms_per_agent_step']:>12.3f} {r['core_overhead_us']:>11.0f} {r['reset_ms']:>8.1f}"
+        )
 
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--scenario", default="loop")
-    p.add_argument("--agents", type=int, nargs="+", default=None,
-                   help="ego counts (per scene with --num-envs); default 1 4 16, with --num-envs 4")
+    p.add_argument(
+        "--agents",
+        type=int,
+        nargs="+",
+        default=None,
+        help="ego counts (per scene with --num-envs); default 1 4 16, with --num-envs 4",
+    )
     p.add_argument("--steps", type=int, default=2000)
     p.add_argument("--safety", default="on", help="ego safety level (on keeps episodes running)")
-    p.add_argument("--num-envs", type=int, nargs="+", default=None, metavar="K",
-                   help="also run the scenes section: K scenes in one simulation (K=1 is always added)")
+    p.add_argument(
+        "--num-envs",
+        type=int,
+        nargs="+",
+        default=None,
+        metavar="K",
+        help="also run the scenes section: K scenes in one simulation (K=1 is always added)",
+    )
     p.add_argument("--scenes-only", action="store_true", help="with --num-envs: skip the egos section")
     p.add_argument("--memory-probe", type=int, default=None, metavar="K", help=argparse.SUPPRESS)
-    p.add_argument("--out", default=None, help="JSON file (default results/env_throughput.json, "
-                                                "with --num-envs results/env_scenes.json)")
+    p.add_argument(
+        "--out",
+        default=None,
+        help="JSON file (default results/env_throughput.json, with --num-envs results/env_scenes.json)",
+    )
     args = p.parse_args(argv)
     scenes = args.num_envs is not None
     if args.agents is None:
@@ -481,15 +546,24 @@ def main(argv=None) -> int:
     if args.scenes_only and not scenes:
         p.error("--scenes-only needs --num-envs")
     if args.out is None:
-        args.out = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results",
-                                "env_scenes.json" if scenes else "env_throughput.json")
+        args.out = os.path.join(
+            os.path.dirname(os.path.abspath(__file__)),
+            "results",
+            "env_scenes.json" if scenes else "env_throughput.json",
+        )
     rng = np.random.default_rng(0)
     rows = [] if args.scenes_only else run_egos(args, rng)
     scene_rows = [row for n in args.agents for row in run_scenes(args, n)] if scenes else []
     if rows:
         print_egos(rows)
-    out = {"scenario": args.scenario, "steps": args.steps, "machine": platform.machine(),
-           "cpus": os.cpu_count(), "python": platform.python_version(), "results": rows}
+    out = {
+        "scenario": args.scenario,
+        "steps": args.steps,
+        "machine": platform.machine(),
+        "cpus": os.cpu_count(),
+        "python": platform.python_version(),
+        "results": rows,
+    }
     if scenes:
         if rows:
             print()

@@ -24,6 +24,7 @@ left out: the timers start after the first batch.
 Each (algorithm, scenes) cell trains in a subprocess of its own (libsumo holds one simulation
 per process). Writes benchmarks/results/frame_breakdown.json.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -163,9 +164,18 @@ def cell(algo: str, num_envs: int, agents: int, scenario: str, frames: int, fpb:
     timers, state = Timers(), {"frames": 0, "start": None, "sumo0": 0.0}
     instrument(timers, state)
     run_dir = tempfile.mkdtemp(prefix=f"breakdown-{algo}-")
-    over = [f"scenario={scenario}", f"env.n_agents={agents}", f"env.num_envs={num_envs}",
-            f"collector.total_frames={frames}", f"collector.frames_per_batch={fpb}", "collector.isolate=false",
-            "logger=csv", f"run_dir={run_dir}", *ALGO_ARGS[algo], *extra]
+    over = [
+        f"scenario={scenario}",
+        f"env.n_agents={agents}",
+        f"env.num_envs={num_envs}",
+        f"collector.total_frames={frames}",
+        f"collector.frames_per_batch={fpb}",
+        "collector.isolate=false",
+        "logger=csv",
+        f"run_dir={run_dir}",
+        *ALGO_ARGS[algo],
+        *extra,
+    ]
     cfg = compose(over, algo=algo)
     train_from_config(cfg)
     wall = time.perf_counter() - state["start"]
@@ -185,10 +195,18 @@ def cell(algo: str, num_envs: int, agents: int, scenario: str, frames: int, fpb:
     }
     parts["other"] = wall - sum(parts.values())
     n = state["frames"]
-    return {"algo": algo, "num_envs": num_envs, "agents": agents, "scenario": scenario, "frames": n,
-            "wall_s": wall, "frames_per_s": n / wall, "agent_frames_per_s": n * agents / wall,
-            "us_per_frame": {k: 1e6 * v / n for k, v in parts.items()},
-            "share": {k: v / wall for k, v in parts.items()}}
+    return {
+        "algo": algo,
+        "num_envs": num_envs,
+        "agents": agents,
+        "scenario": scenario,
+        "frames": n,
+        "wall_s": wall,
+        "frames_per_s": n / wall,
+        "agent_frames_per_s": n * agents / wall,
+        "us_per_frame": {k: 1e6 * v / n for k, v in parts.items()},
+        "share": {k: v / wall for k, v in parts.items()},
+    }
 
 
 def main() -> int:
@@ -213,9 +231,22 @@ def main() -> int:
     rows = []
     for algo in args.algos:
         for k in args.num_envs:
-            cmd = [sys.executable, __file__, "--cell", f"{algo}:{k}", "--agents", str(args.agents),
-                   "--scenario", args.scenario, "--frames", str(args.frames),
-                   "--frames-per-batch", str(args.frames_per_batch), "--set", *args.set]
+            cmd = [
+                sys.executable,
+                __file__,
+                "--cell",
+                f"{algo}:{k}",
+                "--agents",
+                str(args.agents),
+                "--scenario",
+                args.scenario,
+                "--frames",
+                str(args.frames),
+                "--frames-per-batch",
+                str(args.frames_per_batch),
+                "--set",
+                *args.set,
+            ]
             out = subprocess.run(cmd, capture_output=True, text=True)
             line = [x for x in out.stdout.splitlines() if x.startswith("CELL ")]
             if out.returncode or not line:
@@ -234,10 +265,20 @@ def main() -> int:
     print(f"{'agent-fr/s':<12}" + "".join(f"{r['agent_frames_per_s']:12,.0f}" for r in rows))
 
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps({"machine": {"platform": platform.platform(), "cpus": os.cpu_count(),
-                                                "python": platform.python_version()},
-                                    "args": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()},
-                                    "rows": rows}, indent=2))
+    args.out.write_text(
+        json.dumps(
+            {
+                "machine": {
+                    "platform": platform.platform(),
+                    "cpus": os.cpu_count(),
+                    "python": platform.python_version(),
+                },
+                "args": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()},
+                "rows": rows,
+            },
+            indent=2,
+        )
+    )
     print(f"\nwrote {args.out}")
     return 0
 

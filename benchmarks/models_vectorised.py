@@ -21,6 +21,7 @@ load on the machine counts as little as it can; run it on an otherwise idle mach
   python benchmarks/models_vectorised.py [--agents 16] [--batch 256] [--image-batch 32]
       [--rollout-batch 4] [--obs vector image] [--threads 1] [--repeats 20] [--out FILE]
 """
+
 from __future__ import annotations
 
 import argparse
@@ -54,8 +55,10 @@ class LoopPerAgent(nn.Module):
     def forward(self, *inputs):
         if self.share_params:
             return self.net(*inputs)
-        outs = [net(*(x.select(x.ndim - 1 - d, i) for x, d in zip(inputs, self.event_dims, strict=True)))
-                for i, net in enumerate(self.nets)]
+        outs = [
+            net(*(x.select(x.ndim - 1 - d, i) for x, d in zip(inputs, self.event_dims, strict=True)))
+            for i, net in enumerate(self.nets)
+        ]
         return torch.stack(outs, -2)
 
 
@@ -81,6 +84,7 @@ def loop_per_agent():
 
 def build(leaves, n_agents, variant, centralised, hidden, depth, n_out=4):
     from marl_drive.models import MultiAgentNet
+
     kwargs = dict(share_params=variant == "shared", centralised=centralised, hidden=hidden, depth=depth)
     if variant == "vmap":
         kwargs["method"] = "vmap"
@@ -119,14 +123,17 @@ def time_interleaved(fns: dict, rounds: int, warmup: int = 3) -> dict:
     return {name: min(ts) for name, ts in times.items()}
 
 
-VARIANTS = {"vector": ("shared", "loop", "vectorised", "vmap"),
-            "image": ("shared", "loop", "vectorised", "grouped", "vmap")}
+VARIANTS = {
+    "vector": ("shared", "loop", "vectorised", "vmap"),
+    "image": ("shared", "loop", "vectorised", "grouped", "vmap"),
+}
 
 
 def train_step(net, xs):
     def step():
         net.zero_grad(set_to_none=True)
         net(*xs).square().mean().backward()
+
     return step
 
 
@@ -134,6 +141,7 @@ def rollout(net, xs):
     def step():
         with torch.no_grad():
             net(*xs)
+
     return step
 
 
@@ -160,13 +168,16 @@ def main() -> None:
     n = args.agents
     obs_sets = {k: v for k, v in {"vector": None, "image": OBSERVATION_KINDS}.items() if k in args.obs}
     rows = []
-    header = (f"{'obs':>6} {'net':>13} {'variant':>10} {'batch':>5} {'fwd+bwd us/agent-step':>22} {'x shared':>8} "
-              f"{'fwd us/agent-step (rollout)':>27} {'x shared':>8}")
+    header = (
+        f"{'obs':>6} {'net':>13} {'variant':>10} {'batch':>5} {'fwd+bwd us/agent-step':>22} {'x shared':>8} "
+        f"{'fwd us/agent-step (rollout)':>27} {'x shared':>8}"
+    )
     print(f"N={n} egos, {args.threads} thread(s), hidden={args.hidden}, depth={args.depth}, torch {torch.__version__}")
     print(header)
     for obs_name, kinds in obs_sets.items():
-        env = marl_drive.make_torchrl_env("merge", n_agents=n, action="lane", seed=0,
-                                          **({} if kinds is None else {"observations": kinds}))
+        env = marl_drive.make_torchrl_env(
+            "merge", n_agents=n, action="lane", seed=0, **({} if kinds is None else {"observations": kinds})
+        )
         _, leaves = observation_inputs(env)
         env.close()
         batch = args.batch if kinds is None else args.image_batch
@@ -178,21 +189,38 @@ def main() -> None:
             roll = time_interleaved({v: rollout(net, small) for v, net in nets.items()}, 5 * args.repeats)
             for variant, net in nets.items():
                 t_train, t_roll = train[variant] / (batch * n), roll[variant] / (args.rollout_batch * n)
-                row = {"obs": obs_name, "net": "centralised" if centralised else "decentralised", "variant": variant,
-                       "n_agents": n, "batch": batch, "rollout_batch": args.rollout_batch,
-                       "params": sum(p.numel() for p in net.parameters()),
-                       "train_us_per_agent_step": 1e6 * t_train,
-                       "train_vs_shared": train[variant] / train["shared"],
-                       "rollout_us_per_agent_step": 1e6 * t_roll,
-                       "rollout_vs_shared": roll[variant] / roll["shared"]}
+                row = {
+                    "obs": obs_name,
+                    "net": "centralised" if centralised else "decentralised",
+                    "variant": variant,
+                    "n_agents": n,
+                    "batch": batch,
+                    "rollout_batch": args.rollout_batch,
+                    "params": sum(p.numel() for p in net.parameters()),
+                    "train_us_per_agent_step": 1e6 * t_train,
+                    "train_vs_shared": train[variant] / train["shared"],
+                    "rollout_us_per_agent_step": 1e6 * t_roll,
+                    "rollout_vs_shared": roll[variant] / roll["shared"],
+                }
                 rows.append(row)
-                print(f"{obs_name:>6} {row['net']:>13} {variant:>10} {batch:>5} "
-                      f"{row['train_us_per_agent_step']:>22.2f} "
-                      f"{row['train_vs_shared']:>8.2f} {row['rollout_us_per_agent_step']:>27.2f} "
-                      f"{row['rollout_vs_shared']:>8.2f}", flush=True)
-    out = {"benchmark": "models_vectorised", "torch": torch.__version__, "threads": args.threads,
-           "platform": platform.platform(), "processor": platform.processor(), "cpu_count": os.cpu_count(),
-           "hidden": args.hidden, "depth": args.depth, "rows": rows}
+                print(
+                    f"{obs_name:>6} {row['net']:>13} {variant:>10} {batch:>5} "
+                    f"{row['train_us_per_agent_step']:>22.2f} "
+                    f"{row['train_vs_shared']:>8.2f} {row['rollout_us_per_agent_step']:>27.2f} "
+                    f"{row['rollout_vs_shared']:>8.2f}",
+                    flush=True,
+                )
+    out = {
+        "benchmark": "models_vectorised",
+        "torch": torch.__version__,
+        "threads": args.threads,
+        "platform": platform.platform(),
+        "processor": platform.processor(),
+        "cpu_count": os.cpu_count(),
+        "hidden": args.hidden,
+        "depth": args.depth,
+        "rows": rows,
+    }
     os.makedirs(os.path.dirname(args.out), exist_ok=True)
     with open(args.out, "w") as f:
         json.dump(out, f, indent=2)

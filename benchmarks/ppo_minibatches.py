@@ -13,6 +13,7 @@ for `--rounds` rounds; each figure is the median.
 
 Writes benchmarks/results/ppo_minibatches.json.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -52,16 +53,31 @@ def main() -> int:
     from marl_drive.train.config import compose
     from marl_drive.train.updates import Optimisers
 
-    cfg = compose([f"scenario={args.scenario}", f"env.n_agents={args.agents}", f"env.num_envs={args.num_envs}",
-                   f"algo.minibatch_size={args.minibatch}", f"algo.epochs={args.epochs}"], algo="ppo")
+    cfg = compose(
+        [
+            f"scenario={args.scenario}",
+            f"env.n_agents={args.agents}",
+            f"env.num_envs={args.num_envs}",
+            f"algo.minibatch_size={args.minibatch}",
+            f"algo.epochs={args.epochs}",
+        ],
+        algo="ppo",
+    )
     common.setup_torch(cfg)
     a = cfg.algo
     spec = common.spec_env(cfg)
     model = common.model_config(cfg, centralised_critic=a.centralised_critic)
     actor, critic = stochastic_actor(spec, model), state_value_critic(spec, model)
     spec.close()
-    base = ppo_loss(actor, critic, gamma=a.gamma, lmbda=a.lmbda, clip_epsilon=a.clip_epsilon,
-                    entropy_coeff=a.entropy_coeff, critic_coeff=a.critic_coeff)
+    base = ppo_loss(
+        actor,
+        critic,
+        gamma=a.gamma,
+        lmbda=a.lmbda,
+        clip_epsilon=a.clip_epsilon,
+        entropy_coeff=a.entropy_coeff,
+        critic_coeff=a.critic_coeff,
+    )
     loss = ComposedLoss(base)
     optim = Optimisers.for_loss(loss, {}, lr=a.lr, max_grad_norm=a.max_grad_norm)
 
@@ -72,8 +88,7 @@ def main() -> int:
     finally:
         env.close()
     with torch.no_grad():
-        base.value_estimator(batch, params=base.critic_network_params,
-                             target_params=base.target_critic_network_params)
+        base.value_estimator(batch, params=base.critic_network_params, target_params=base.target_critic_network_params)
     data = batch.reshape(-1).exclude("next")  # what the training script's minibatches index
     mb = args.minibatch
 
@@ -85,8 +100,9 @@ def main() -> int:
                     optim.step(loss.total(loss(x)))
 
     def replay_buffer(update: bool) -> None:  # TorchRL's PPO examples
-        buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(data.numel()), sampler=SamplerWithoutReplacement(),
-                                        batch_size=mb)
+        buffer = TensorDictReplayBuffer(
+            storage=LazyTensorStorage(data.numel()), sampler=SamplerWithoutReplacement(), batch_size=mb
+        )
         buffer.extend(data)
         for _ in range(args.epochs):
             for x in buffer:
@@ -109,20 +125,37 @@ def main() -> int:
                 times[name, update, "wall"].append(time.perf_counter() - t)
 
     rows = []
-    print(f"{data.numel()} frames x {args.agents} egos, minibatches of {mb} frames, {args.epochs} epochs; "
-          f"medians of {args.rounds} rounds, ms per batch")
+    print(
+        f"{data.numel()} frames x {args.agents} egos, minibatches of {mb} frames, {args.epochs} epochs; "
+        f"medians of {args.rounds} rounds, ms per batch"
+    )
     print(f"{'way':<15}{'draw cpu':>10}{'draw wall':>11}{'update cpu':>12}{'update wall':>13}")
     for name in ways:
-        med = {f"{'update' if u else 'draw'}_{k}_ms": 1e3 * statistics.median(times[name, u, k])
-               for u in (False, True) for k in ("cpu", "wall")}
+        med = {
+            f"{'update' if u else 'draw'}_{k}_ms": 1e3 * statistics.median(times[name, u, k])
+            for u in (False, True)
+            for k in ("cpu", "wall")
+        }
         rows.append({"way": name, **med})
-        print(f"{name:<15}{med['draw_cpu_ms']:10.1f}{med['draw_wall_ms']:11.1f}{med['update_cpu_ms']:12.1f}"
-              f"{med['update_wall_ms']:13.1f}")
+        print(
+            f"{name:<15}{med['draw_cpu_ms']:10.1f}{med['draw_wall_ms']:11.1f}{med['update_cpu_ms']:12.1f}"
+            f"{med['update_wall_ms']:13.1f}"
+        )
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps({"machine": {"platform": platform.platform(), "cpus": os.cpu_count(),
-                                                "python": platform.python_version()},
-                                    "args": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()},
-                                    "rows": rows}, indent=2))
+    args.out.write_text(
+        json.dumps(
+            {
+                "machine": {
+                    "platform": platform.platform(),
+                    "cpus": os.cpu_count(),
+                    "python": platform.python_version(),
+                },
+                "args": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()},
+                "rows": rows,
+            },
+            indent=2,
+        )
+    )
     print(f"wrote {args.out}")
     return 0
 

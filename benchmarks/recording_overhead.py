@@ -16,6 +16,7 @@ simulation with one scene. Two figures of cost:
 
   python benchmarks/recording_overhead.py [--steps 1500] [--out benchmarks/results/recording_overhead.json]
 """
+
 from __future__ import annotations
 
 import argparse
@@ -63,9 +64,14 @@ def run(scenario: str, n_agents: int, scenes: int, steps: int, folder: str | Non
     if recorder is not None:
         files = recorder.written
         own = recorder.seconds
-        out.update(own_us=1e6 * own / steps, env_us=1e6 * (elapsed - own) / steps, overhead=own / (elapsed - own),
-                   writer_us=1e6 * recorder.write_seconds / steps, files=len(files),
-                   bytes_per_step=sum(os.path.getsize(f) for f in files) / steps)
+        out.update(
+            own_us=1e6 * own / steps,
+            env_us=1e6 * (elapsed - own) / steps,
+            overhead=own / (elapsed - own),
+            writer_us=1e6 * recorder.write_seconds / steps,
+            files=len(files),
+            bytes_per_step=sum(os.path.getsize(f) for f in files) / steps,
+        )
     return out
 
 
@@ -87,24 +93,50 @@ def main(argv=None) -> int:
                         best[key] = got
     rows = []
     print(f"the recorder's cost per core step, random lane actions, best of {ROUNDS} x {args.steps} steps")
-    print(f"{'scenario':<13} {'egos':>4} {'scenes':>6} {'step us':>8} {'own us':>7} {'overhead':>8} {'writer us':>9} "
-          f"{'plain us':>9} {'recorded us':>11} {'files':>5} {'kB/step':>7}")
+    print(
+        f"{'scenario':<13} {'egos':>4} {'scenes':>6} {'step us':>8} {'own us':>7} {'overhead':>8} {'writer us':>9} "
+        f"{'plain us':>9} {'recorded us':>11} {'files':>5} {'kB/step':>7}"
+    )
     for case in CASES:
         plain, rec = best[(case, "plain")], best[(case, "recorded")]
-        rows.append({"scenario": case[0], "n_agents": case[1], "num_envs": case[2], "step_us": rec["env_us"],
-                     "own_us": rec["own_us"], "overhead": rec["overhead"], "writer_us": rec["writer_us"],
-                     "plain_us_per_step": plain["us_per_step"], "recorded_us_per_step": rec["us_per_step"],
-                     "files": rec["files"], "bytes_per_step": rec["bytes_per_step"]})
-        print(f"{case[0]:<13} {case[1]:>4} {case[2]:>6} {rec['env_us']:>8.0f} {rec['own_us']:>7.1f} "
-              f"{100 * rec['overhead']:>7.1f}% {rec['writer_us']:>9.1f} {plain['us_per_step']:>9.0f} "
-              f"{rec['us_per_step']:>11.0f} {rec['files']:>5} {rec['bytes_per_step'] / 1e3:>7.2f}")
+        rows.append(
+            {
+                "scenario": case[0],
+                "n_agents": case[1],
+                "num_envs": case[2],
+                "step_us": rec["env_us"],
+                "own_us": rec["own_us"],
+                "overhead": rec["overhead"],
+                "writer_us": rec["writer_us"],
+                "plain_us_per_step": plain["us_per_step"],
+                "recorded_us_per_step": rec["us_per_step"],
+                "files": rec["files"],
+                "bytes_per_step": rec["bytes_per_step"],
+            }
+        )
+        print(
+            f"{case[0]:<13} {case[1]:>4} {case[2]:>6} {rec['env_us']:>8.0f} {rec['own_us']:>7.1f} "
+            f"{100 * rec['overhead']:>7.1f}% {rec['writer_us']:>9.1f} {plain['us_per_step']:>9.0f} "
+            f"{rec['us_per_step']:>11.0f} {rec['files']:>5} {rec['bytes_per_step'] / 1e3:>7.2f}"
+        )
     ok = all(r["overhead"] <= TARGET for r in rows)
     print(f"{'PASS' if ok else 'FAIL'}: the recorder's own work is at most {100 * TARGET:.0f} % of the step time")
     os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
     with open(args.out, "w") as f:
-        json.dump({"steps": args.steps, "rounds": ROUNDS, "machine": platform.machine(), "cpus": os.cpu_count(),
-                   "python": platform.python_version(), "target_overhead": TARGET, "pass": ok, "results": rows},
-                  f, indent=2)
+        json.dump(
+            {
+                "steps": args.steps,
+                "rounds": ROUNDS,
+                "machine": platform.machine(),
+                "cpus": os.cpu_count(),
+                "python": platform.python_version(),
+                "target_overhead": TARGET,
+                "pass": ok,
+                "results": rows,
+            },
+            f,
+            indent=2,
+        )
     print(f"wrote {args.out}")
     return 0
 

@@ -17,6 +17,7 @@ penalty (-100 instead of -20), one collection worker per run so that two runs sh
 two runs sharing the machine. Each run's budget is in FRAMES (40k where not named);
 `--frames` gives every run it trains another one.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -39,8 +40,13 @@ BASELINES = ("sumo", "keep_lane", "random")
 FRAMES = {"ppo-merge": 150_000, "ppo-loop": 100_000, "ppo-intersection": 300_000, "sac-intersection": 200_000}
 DEFAULT_FRAMES = 40_000
 EVAL = ["episodes=5", "seeds=[0,1,2]", "video=false"]
-RECIPE = ["env.n_agents=4", "model.share_params=true", "seed=0", "logger.progress_bar=false",
-          "++env.overrides.reward_weights={progress:1.0,collision:-100.0,off_road:-100.0,goal:20.0}"]
+RECIPE = [
+    "env.n_agents=4",
+    "model.share_params=true",
+    "seed=0",
+    "logger.progress_bar=false",
+    "++env.overrides.reward_weights={progress:1.0,collision:-100.0,off_road:-100.0,goal:20.0}",
+]
 
 
 def names(selection) -> list[str]:
@@ -57,8 +63,14 @@ def marl_drive(*args) -> list[str]:
 
 def train_command(name: str, frames: int) -> list[str]:
     algo, scenario = name.split("-", 1)
-    return marl_drive("train", f"algo={algo}", f"scenario={scenario}", f"collector.total_frames={frames}",
-                      f"run_dir={(RUNS_DIR / name).relative_to(ROOT)}", *RECIPE)
+    return marl_drive(
+        "train",
+        f"algo={algo}",
+        f"scenario={scenario}",
+        f"collector.total_frames={frames}",
+        f"run_dir={(RUNS_DIR / name).relative_to(ROOT)}",
+        *RECIPE,
+    )
 
 
 def logged(run: Path, key: str, frames: int | None = None) -> float | None:
@@ -108,8 +120,13 @@ def train_one(name: str, frames: int) -> dict:
     if rc != 0:
         raise SystemExit(f"{name}: training failed (exit {rc}); see {run / 'train.log'}")
     done_frames = int(logged(run, "frames") or 0)
-    info = {"run": name, "frames": done_frames, "wall_s": training_seconds(run, done_frames),
-            "process_s": time.perf_counter() - t0, "command": " ".join(cmd[2:])}
+    info = {
+        "run": name,
+        "frames": done_frames,
+        "wall_s": training_seconds(run, done_frames),
+        "process_s": time.perf_counter() - t0,
+        "command": " ".join(cmd[2:]),
+    }
     done.write_text(json.dumps(info, indent=2))
     print(f"{name}: {info['frames']} frames in {info['wall_s']:.0f} s", flush=True)
     return info
@@ -139,8 +156,12 @@ def ship(args) -> None:
         frames = int(state["counters"]["frames"])
         slim = {k: state[k] for k in ("networks", "config", "algo", "counters", "format")}
         slim["config"]["run_dir"] = slim["config"]["resume"] = None  # this machine's paths
-        slim["train"] = {"run": name, "frames": frames, "wall_s": training_seconds(run, frames),
-                         "command": " ".join(train_command(name, frames)[2:])}
+        slim["train"] = {
+            "run": name,
+            "frames": frames,
+            "wall_s": training_seconds(run, frames),
+            "command": " ".join(train_command(name, frames)[2:]),
+        }
         torch.save(slim, folder / f"{name}.pt")
         print(f"{name}: {folder / f'{name}.pt'} ({(folder / f'{name}.pt').stat().st_size / 1e3:.0f} kB)")
 
@@ -149,8 +170,7 @@ def evaluate(args: list[str], out: Path, newer_than: Path | None = None) -> dict
     """`marl-drive eval` into `out`; an existing `out` newer than `newer_than` is reused."""
     if out.is_file() and (newer_than is None or out.stat().st_mtime > newer_than.stat().st_mtime):
         return json.loads(out.read_text())
-    subprocess.run(marl_drive("eval", *args, *EVAL, f"out={out}"), check=True, cwd=ROOT,
-                   stdout=subprocess.DEVNULL)
+    subprocess.run(marl_drive("eval", *args, *EVAL, f"out={out}"), check=True, cwd=ROOT, stdout=subprocess.DEVNULL)
     return json.loads(out.read_text())
 
 
@@ -170,14 +190,17 @@ def table(args) -> None:
     evals.mkdir(parents=True, exist_ok=True)
     lines, data = [], {}
     for scenario in SCENARIOS:
-        lines += [f"**{scenario}** (4 egos; success and collision rate with 95 % bootstrap intervals over "
-                  "15 episodes)", "",
-                  "| policy | frames | wall time | success | collision | mean speed m/s |",
-                  "|---|---|---|---|---|---|"]
+        lines += [
+            f"**{scenario}** (4 egos; success and collision rate with 95 % bootstrap intervals over 15 episodes)",
+            "",
+            "| policy | frames | wall time | success | collision | mean speed m/s |",
+            "|---|---|---|---|---|---|",
+        ]
         data[scenario] = []
         for base in BASELINES:
-            s = evaluate([f"policy={base}", f"scenario={scenario}", "env.n_agents=4"],
-                         evals / f"{base}-{scenario}.json")
+            s = evaluate(
+                [f"policy={base}", f"scenario={scenario}", "env.n_agents=4"], evals / f"{base}-{scenario}.json"
+            )
             line, d = row(f"`{base}` baseline", s)
             lines.append(line)
             data[scenario].append(d)
@@ -209,8 +232,9 @@ def main(argv=None) -> None:
         p = sub.add_parser(name)
         p.add_argument("runs", nargs="*", help="e.g. ppo-merge; default: every run")
         p.set_defaults(fn=fn)
-    sub.choices["train"].add_argument("--frames", type=int, default=None,
-                                      help="budget of every run trained (default: the table's, see FRAMES)")
+    sub.choices["train"].add_argument(
+        "--frames", type=int, default=None, help="budget of every run trained (default: the table's, see FRAMES)"
+    )
     sub.choices["train"].add_argument("--parallel", type=int, default=2)
     args = parser.parse_args(argv)
     os.environ.setdefault("PYTHONUNBUFFERED", "1")

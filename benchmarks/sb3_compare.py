@@ -2,8 +2,8 @@
 `marl_drive.interop.sb3_vec_env` (SB3's VecEnv on the core's arrays, the scenes included) and
 through SuperSuit's parameter-sharing vectorisation of the PettingZoo env (what a PettingZoo
 user would otherwise pick). All three train in this run, on this machine, with the same
-budget, network and hyper-parameters, and all are evaluated by the same code (`marl_drive.train.common.run_episodes` / `summarise`, the
-evaluation of `marl-drive eval`).
+budget, network and hyper-parameters, and all are evaluated by the same code
+(`marl_drive.train.common.run_episodes` / `summarise`, the evaluation of `marl-drive eval`).
 
   python benchmarks/sb3_compare.py [--scenario merge] [--agents 4] [--frames 20000] [--seed 0]
       [--episodes 10] [--eval-seeds S ...] [--frames-per-batch N] [--minibatch N] [--num-envs K]
@@ -56,6 +56,7 @@ time: on a machine shared with other jobs the two setups, trained one after the 
 see different loads; CPU time is the fairer cost). Each setup trains and evaluates in a subprocess of its own
 (libsumo holds one simulation per process). Writes benchmarks/results/sb3_compare.json.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -74,10 +75,22 @@ sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
 HERE = Path(__file__).resolve().parent
 DEFAULT_OUT = HERE / "results" / "sb3_compare.json"
-INSTALL = ('pip install "stable-baselines3==2.9.2" "supersuit==3.11.0"  (best in a venv of its own; '
-           'see the header of benchmarks/sb3_compare.py)')
-VERSIONS = ("marl_drive", "torch", "torchrl", "tensordict", "stable_baselines3", "supersuit", "pettingzoo",
-            "gymnasium", "numpy", "libsumo")
+INSTALL = (
+    'pip install "stable-baselines3==2.9.2" "supersuit==3.11.0"  (best in a venv of its own; '
+    "see the header of benchmarks/sb3_compare.py)"
+)
+VERSIONS = (
+    "marl_drive",
+    "torch",
+    "torchrl",
+    "tensordict",
+    "stable_baselines3",
+    "supersuit",
+    "pettingzoo",
+    "gymnasium",
+    "numpy",
+    "libsumo",
+)
 SETUPS = ("marl_drive", "sb3", "sb3_supersuit")
 
 
@@ -87,8 +100,9 @@ def require_sb3():
         import stable_baselines3
         import supersuit
     except ImportError as exc:
-        raise SystemExit(f"sb3_compare needs Stable-Baselines3 and SuperSuit ({exc}); "
-                         f"install them with\n  {INSTALL}") from None
+        raise SystemExit(
+            f"sb3_compare needs Stable-Baselines3 and SuperSuit ({exc}); install them with\n  {INSTALL}"
+        ) from None
     return stable_baselines3, supersuit
 
 
@@ -97,12 +111,24 @@ def make_config(args, run_dir: str | None = None):
     """marl_drive's training config for this comparison; SB3 reads its settings from it too."""
     from marl_drive.train import compose
 
-    scenario = [f"scenario={args.scenario}"] if _is_config(args.scenario) else [
-        "scenario=custom", f"scenario.name={args.scenario}"]  # a .net.xml / .sumocfg path
-    over = ["algo=ppo", *scenario, f"env.n_agents={args.agents}", "env.action=lane", "model.share_params=true",
-            f"collector.total_frames={args.frames}", "collector.workers=1", f"seed={args.seed}", "logger=csv",
-            "collector.isolate=false",  # one process, like SB3's, so that CPU time covers collection
-            "checkpoint_every=1000000"]
+    scenario = (
+        [f"scenario={args.scenario}"]
+        if _is_config(args.scenario)
+        else ["scenario=custom", f"scenario.name={args.scenario}"]
+    )  # a .net.xml / .sumocfg path
+    over = [
+        "algo=ppo",
+        *scenario,
+        f"env.n_agents={args.agents}",
+        "env.action=lane",
+        "model.share_params=true",
+        f"collector.total_frames={args.frames}",
+        "collector.workers=1",
+        f"seed={args.seed}",
+        "logger=csv",
+        "collector.isolate=false",  # one process, like SB3's, so that CPU time covers collection
+        "checkpoint_every=1000000",
+    ]
     if args.frames_per_batch:
         over.append(f"collector.frames_per_batch={args.frames_per_batch}")
     if args.num_envs > 1:  # marl_drive and sb3_vec_env; libsumo runs one simulation per process, so
@@ -125,9 +151,15 @@ def env_kwargs(cfg) -> dict:
     """make_env arguments of the config (scenario parameters and env settings included)."""
     from omegaconf import OmegaConf
 
-    return dict(scenario=str(cfg.scenario.name), n_agents=int(cfg.env.n_agents), action=str(cfg.env.action),
-                observations=tuple(cfg.env.observations), seed=int(cfg.seed),
-                **OmegaConf.to_container(cfg.scenario.params), **OmegaConf.to_container(cfg.env.overrides))
+    return dict(
+        scenario=str(cfg.scenario.name),
+        n_agents=int(cfg.env.n_agents),
+        action=str(cfg.env.action),
+        observations=tuple(cfg.env.observations),
+        seed=int(cfg.seed),
+        **OmegaConf.to_container(cfg.scenario.params),
+        **OmegaConf.to_container(cfg.env.overrides),
+    )
 
 
 def sb3_hyperparameters(cfg, scenes: int = 1) -> dict:
@@ -136,15 +168,27 @@ def sb3_hyperparameters(cfg, scenes: int = 1) -> dict:
     import torch
 
     a, n, m = cfg.algo, int(cfg.env.n_agents), cfg.model
-    return dict(n_steps=int(cfg.collector.frames_per_batch) // scenes, batch_size=int(a.minibatch_size) * n,
-                n_epochs=int(a.epochs), learning_rate=float(a.lr), gamma=float(a.gamma), gae_lambda=float(a.lmbda),
-                clip_range=float(a.clip_epsilon), ent_coef=float(a.entropy_coeff),
-                # marl_drive: smooth-L1 value loss x critic_coeff, = 0.5 * MSE for errors below 1
-                vf_coef=0.5 * float(a.critic_coeff),
-                max_grad_norm=float(a.max_grad_norm), normalize_advantage=bool(a.normalize_advantage),
-                policy_kwargs=dict(net_arch=dict(pi=[int(m.hidden)] * int(m.depth), vf=[int(m.hidden)] * int(m.depth)),
-                                   activation_fn=torch.nn.Tanh, ortho_init=False,
-                                   features_extractor_class=symlog_extractor(), optimizer_kwargs=dict(eps=1e-8)))
+    return dict(
+        n_steps=int(cfg.collector.frames_per_batch) // scenes,
+        batch_size=int(a.minibatch_size) * n,
+        n_epochs=int(a.epochs),
+        learning_rate=float(a.lr),
+        gamma=float(a.gamma),
+        gae_lambda=float(a.lmbda),
+        clip_range=float(a.clip_epsilon),
+        ent_coef=float(a.entropy_coeff),
+        # marl_drive: smooth-L1 value loss x critic_coeff, = 0.5 * MSE for errors below 1
+        vf_coef=0.5 * float(a.critic_coeff),
+        max_grad_norm=float(a.max_grad_norm),
+        normalize_advantage=bool(a.normalize_advantage),
+        policy_kwargs=dict(
+            net_arch=dict(pi=[int(m.hidden)] * int(m.depth), vf=[int(m.hidden)] * int(m.depth)),
+            activation_fn=torch.nn.Tanh,
+            ortho_init=False,
+            features_extractor_class=symlog_extractor(),
+            optimizer_kwargs=dict(eps=1e-8),
+        ),
+    )
 
 
 # -- SB3 + SuperSuit ----------------------------------------------------------------------
@@ -220,8 +264,13 @@ def black_death(env):
             agents = list(self.agents)
             if done:
                 self.agents.clear()
-            return ({**zeros, **obss}, {**{a: 0.0 for a in dead}, **rews}, dones, dict(dones),
-                    {**{a: {} for a in agents if a not in obss}, **infos})
+            return (
+                {**zeros, **obss},
+                {**{a: 0.0 for a in dead}, **rews},
+                dones,
+                dict(dones),
+                {**{a: {} for a in agents if a not in obss}, **infos},
+            )
 
     return BlackDeath(env)
 
@@ -298,8 +347,14 @@ def train_sb3(cfg, out_dir: Path, route: str = "sb3") -> dict:
     path = out_dir / "sb3_ppo.zip"
     model.save(path)
     steady = _steady(marks[1:])
-    return {"agent_steps": int(model.num_timesteps), "env_steps": int(model.num_timesteps) // n, "train_wall_s": wall,
-            "train_cpu_s": cpu, "steady_agent_steps_per_s": steady, "model": str(path)}
+    return {
+        "agent_steps": int(model.num_timesteps),
+        "env_steps": int(model.num_timesteps) // n,
+        "train_wall_s": wall,
+        "train_cpu_s": cpu,
+        "steady_agent_steps_per_s": steady,
+        "model": str(path),
+    }
 
 
 def sb3_policy(model, env):
@@ -341,8 +396,14 @@ def train_marl_drive(cfg) -> dict:
     rows = list(csv.reader((Path(cfg.run_dir) / "csv" / "scalars" / "elapsed_s.csv").read_text().splitlines()))
     marks = [(int(r[0]) * n, float(r[1])) for r in rows]  # (agent-steps, s) at the end of each iteration
     frames = int(result["counters"].frames)
-    return {"env_steps": frames, "agent_steps": frames * n, "train_wall_s": wall, "train_cpu_s": cpu,
-            "steady_agent_steps_per_s": _steady(marks), "run_dir": str(cfg.run_dir)}
+    return {
+        "env_steps": frames,
+        "agent_steps": frames * n,
+        "train_wall_s": wall,
+        "train_cpu_s": cpu,
+        "steady_agent_steps_per_s": _steady(marks),
+        "run_dir": str(cfg.run_dir),
+    }
 
 
 def _steady(marks: list[tuple[int, float]]) -> float | None:
@@ -400,14 +461,24 @@ def run_setup(setup: str, args, work: Path) -> dict:
     wall = row["train_wall_s"]
     steady = row["steady_agent_steps_per_s"]
     overall = summary["overall"]
-    return {"setup": setup, **row,
-            "env_steps_per_s": row["env_steps"] / wall, "agent_steps_per_s": row["agent_steps"] / wall,
-            "agent_steps_per_cpu_s": row["agent_steps"] / row["train_cpu_s"],
-            "steady_env_steps_per_s": steady / n if steady else None, "steady_agent_steps_per_s": steady,
-            "success": overall["success"], "collision": overall["collision"], "off_road": overall["off_road"],
-            "return": overall["return"], "route_completion": overall["route_completion"],
-            "ci95": summary["ci95"], "wilson95": summary["wilson95"], "eval_episodes": summary["episodes"],
-            "episode_seeds": summary["episode_seeds"]}
+    return {
+        "setup": setup,
+        **row,
+        "env_steps_per_s": row["env_steps"] / wall,
+        "agent_steps_per_s": row["agent_steps"] / wall,
+        "agent_steps_per_cpu_s": row["agent_steps"] / row["train_cpu_s"],
+        "steady_env_steps_per_s": steady / n if steady else None,
+        "steady_agent_steps_per_s": steady,
+        "success": overall["success"],
+        "collision": overall["collision"],
+        "off_road": overall["off_road"],
+        "return": overall["return"],
+        "route_completion": overall["route_completion"],
+        "ci95": summary["ci95"],
+        "wilson95": summary["wilson95"],
+        "eval_episodes": summary["episodes"],
+        "episode_seeds": summary["episode_seeds"],
+    }
 
 
 def compare(args, *, isolate: bool = True) -> dict:
@@ -422,28 +493,60 @@ def compare(args, *, isolate: bool = True) -> dict:
             print(f"training {setup} ...", file=sys.stderr, flush=True)
             if isolate:
                 out = work / f"{setup}.json"
-                cmd = [sys.executable, str(Path(__file__).resolve()), *_argv(args), "--setup", setup,
-                       "--setup-out", str(out), "--work", str(work)]
+                cmd = [
+                    sys.executable,
+                    str(Path(__file__).resolve()),
+                    *_argv(args),
+                    "--setup",
+                    setup,
+                    "--setup-out",
+                    str(out),
+                    "--work",
+                    str(work),
+                ]
                 subprocess.run(cmd, check=True)
                 rows.append(json.loads(out.read_text()))
             else:
                 rows.append(run_setup(setup, args, work))
     hp = sb3_hyperparameters(cfg, int(cfg.env.num_envs))
     hp["policy_kwargs"] = {**hp["policy_kwargs"], "activation_fn": "Tanh", "features_extractor_class": "symlog"}
-    return {"scenario": args.scenario, "n_agents": args.agents, "seed": args.seed, "env_overrides": args.env or [],
-            "num_envs": args.num_envs,
-            "budget": {"env_steps": args.frames, "agent_steps": args.frames * args.agents},
-            "eval": {"episodes_per_seed": args.episodes, "first_episode_seeds": episode_seeds(args)},
-            "marl_drive_config": {"algo": dict(cfg.algo), "model": dict(cfg.model),
-                                  "frames_per_batch": int(cfg.collector.frames_per_batch),
-                                  "torch_threads": int(cfg.torch_threads)},
-            "sb3_ppo_kwargs": hp, "sb3_supersuit_n_steps": int(cfg.collector.frames_per_batch), "versions": _versions(), "machine": platform.machine(), "cpus": os.cpu_count(),
-            "python": platform.python_version(), "results": rows}
+    return {
+        "scenario": args.scenario,
+        "n_agents": args.agents,
+        "seed": args.seed,
+        "env_overrides": args.env or [],
+        "num_envs": args.num_envs,
+        "budget": {"env_steps": args.frames, "agent_steps": args.frames * args.agents},
+        "eval": {"episodes_per_seed": args.episodes, "first_episode_seeds": episode_seeds(args)},
+        "marl_drive_config": {
+            "algo": dict(cfg.algo),
+            "model": dict(cfg.model),
+            "frames_per_batch": int(cfg.collector.frames_per_batch),
+            "torch_threads": int(cfg.torch_threads),
+        },
+        "sb3_ppo_kwargs": hp,
+        "sb3_supersuit_n_steps": int(cfg.collector.frames_per_batch),
+        "versions": _versions(),
+        "machine": platform.machine(),
+        "cpus": os.cpu_count(),
+        "python": platform.python_version(),
+        "results": rows,
+    }
 
 
 def _argv(args) -> list[str]:
-    out = ["--scenario", args.scenario, "--agents", str(args.agents), "--frames", str(args.frames),
-           "--seed", str(args.seed), "--episodes", str(args.episodes)]
+    out = [
+        "--scenario",
+        args.scenario,
+        "--agents",
+        str(args.agents),
+        "--frames",
+        str(args.frames),
+        "--seed",
+        str(args.seed),
+        "--episodes",
+        str(args.episodes),
+    ]
     if args.eval_seeds:
         out += ["--eval-seeds", *map(str, args.eval_seeds)]
     if args.num_envs > 1:
@@ -469,17 +572,21 @@ def _versions() -> dict:
 
 def table(report: dict) -> str:
     fmt = lambda v, spec: "-" if v is None else format(v, spec)  # noqa: E731
-    lines = [f"{report['scenario']}, {report['n_agents']} egos, seed {report['seed']}: budget "
-             f"{report['budget']['env_steps']} env steps = {report['budget']['agent_steps']} agent-steps; "
-             f"evaluation {report['results'][0]['eval_episodes']} episodes (deterministic)",
-             f"{'setup':>13} {'env steps':>9} {'agent steps':>11} {'train s':>7} {'cpu s':>6} {'env st/s':>8} "
-             f"{'agent st/s':>10} {'steady ag/s':>11} {'ag st/cpu s':>11} {'success':>7} {'collision':>9} "
-             f"{'off_road':>8} {'return':>7}"]
+    lines = [
+        f"{report['scenario']}, {report['n_agents']} egos, seed {report['seed']}: budget "
+        f"{report['budget']['env_steps']} env steps = {report['budget']['agent_steps']} agent-steps; "
+        f"evaluation {report['results'][0]['eval_episodes']} episodes (deterministic)",
+        f"{'setup':>13} {'env steps':>9} {'agent steps':>11} {'train s':>7} {'cpu s':>6} {'env st/s':>8} "
+        f"{'agent st/s':>10} {'steady ag/s':>11} {'ag st/cpu s':>11} {'success':>7} {'collision':>9} "
+        f"{'off_road':>8} {'return':>7}",
+    ]
     for r in report["results"]:
-        lines.append(f"{r['setup']:>13} {r['env_steps']:>9} {r['agent_steps']:>11} {r['train_wall_s']:>7.1f} "
-                     f"{r['train_cpu_s']:>6.1f} {r['env_steps_per_s']:>8.0f} {r['agent_steps_per_s']:>10.0f} "
-                     f"{fmt(r['steady_agent_steps_per_s'], '11.0f'):>11} {r['agent_steps_per_cpu_s']:>11.0f} "
-                     f"{r['success']:>7.2f} {r['collision']:>9.2f} {r['off_road']:>8.2f} {r['return']:>7.1f}")
+        lines.append(
+            f"{r['setup']:>13} {r['env_steps']:>9} {r['agent_steps']:>11} {r['train_wall_s']:>7.1f} "
+            f"{r['train_cpu_s']:>6.1f} {r['env_steps_per_s']:>8.0f} {r['agent_steps_per_s']:>10.0f} "
+            f"{fmt(r['steady_agent_steps_per_s'], '11.0f'):>11} {r['agent_steps_per_cpu_s']:>11.0f} "
+            f"{r['success']:>7.2f} {r['collision']:>9.2f} {r['off_road']:>8.2f} {r['return']:>7.1f}"
+        )
     return "\n".join(lines)
 
 
@@ -490,19 +597,37 @@ def parse_args(argv=None):
     parser.add_argument("--frames", type=int, default=20_000, help="budget in env steps (x agents = agent-steps)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--episodes", type=int, default=10, help="evaluation episodes per evaluation seed")
-    parser.add_argument("--eval-seeds", type=int, nargs="+", default=None,
-                        help="as marl-drive eval seeds=[...] (default: one, the training seed + 10000)")
-    parser.add_argument("--frames-per-batch", type=int, default=None,
-                        help="env steps per PPO iteration (default: collector.frames_per_batch)")
-    parser.add_argument("--minibatch", type=int, default=None,
-                        help="env steps per minibatch (default: algo.minibatch_size)")
-    parser.add_argument("--num-envs", type=int, default=1,
-                        help="marl_drive and sb3 (sb3_vec_env): scenes in the one simulation (env.num_envs); a frame "
-                             "is one step of one scene, so the budget in agent-steps stays the same. SB3 + SuperSuit "
-                             "keeps one env: libsumo allows one simulation per process")
-    parser.add_argument("--env", action="append", metavar="KEY=VALUE",
-                        help="an environment setting or scenario parameter for both (env.overrides), e.g. "
-                             "--env safety=off --env episode_steps=300; repeatable")
+    parser.add_argument(
+        "--eval-seeds",
+        type=int,
+        nargs="+",
+        default=None,
+        help="as marl-drive eval seeds=[...] (default: one, the training seed + 10000)",
+    )
+    parser.add_argument(
+        "--frames-per-batch",
+        type=int,
+        default=None,
+        help="env steps per PPO iteration (default: collector.frames_per_batch)",
+    )
+    parser.add_argument(
+        "--minibatch", type=int, default=None, help="env steps per minibatch (default: algo.minibatch_size)"
+    )
+    parser.add_argument(
+        "--num-envs",
+        type=int,
+        default=1,
+        help="marl_drive and sb3 (sb3_vec_env): scenes in the one simulation (env.num_envs); a frame "
+        "is one step of one scene, so the budget in agent-steps stays the same. SB3 + SuperSuit "
+        "keeps one env: libsumo allows one simulation per process",
+    )
+    parser.add_argument(
+        "--env",
+        action="append",
+        metavar="KEY=VALUE",
+        help="an environment setting or scenario parameter for both (env.overrides), e.g. "
+        "--env safety=off --env episode_steps=300; repeatable",
+    )
     parser.add_argument("--out", default=str(DEFAULT_OUT))
     parser.add_argument("--setup", choices=SETUPS, help=argparse.SUPPRESS)  # internal: run one setup
     parser.add_argument("--setup-out", help=argparse.SUPPRESS)

@@ -6,6 +6,7 @@ numba, first allocations), so the slope is fitted over the second half.
   python benchmarks/train_memory.py [--iterations 200] [--workers 2] [--agents 2]
       [--frames-per-batch 16] [--out benchmarks/results/train_memory.json]
 """
+
 from __future__ import annotations
 
 import argparse
@@ -71,18 +72,35 @@ def main() -> None:
 
     def sampling_end_iteration(run, cfg, counters, state):
         workers = {pid: rss_mib(pid) for pid in children(os.getpid())}
-        samples.append({"iteration": counters.iterations, "learner_mib": rss_mib(os.getpid()),
-                        "workers_mib": {str(k): v for k, v in workers.items() if v is not None},
-                        "elapsed_s": time.perf_counter() - t0})
+        samples.append(
+            {
+                "iteration": counters.iterations,
+                "learner_mib": rss_mib(os.getpid()),
+                "workers_mib": {str(k): v for k, v in workers.items() if v is not None},
+                "elapsed_s": time.perf_counter() - t0,
+            }
+        )
         return end_iteration(run, cfg, counters, state)
 
     common.end_iteration = sampling_end_iteration
     fpb = args.frames_per_batch * args.workers
     with tempfile.TemporaryDirectory() as tmp:
-        cfg = compose(["algo=ppo", "scenario=loop", f"env.n_agents={args.agents}", "model=small", "logger=csv",
-                       "algo.minibatch_size=8", "algo.epochs=1", f"collector.workers={args.workers}",
-                       f"collector.frames_per_batch={fpb}", f"collector.total_frames={fpb * args.iterations}",
-                       "checkpoint_every=50", f"run_dir={tmp}/run"])
+        cfg = compose(
+            [
+                "algo=ppo",
+                "scenario=loop",
+                f"env.n_agents={args.agents}",
+                "model=small",
+                "logger=csv",
+                "algo.minibatch_size=8",
+                "algo.epochs=1",
+                f"collector.workers={args.workers}",
+                f"collector.frames_per_batch={fpb}",
+                f"collector.total_frames={fpb * args.iterations}",
+                "checkpoint_every=50",
+                f"run_dir={tmp}/run",
+            ]
+        )
         train_from_config(cfg)
     common.end_iteration = end_iteration
 
@@ -90,16 +108,32 @@ def main() -> None:
     workers = [sum(s["workers_mib"].values()) for s in samples]
     half = len(samples) // 2
     result = {
-        "config": {"algo": "ppo", "scenario": "loop", "n_agents": args.agents, "workers": args.workers,
-                   "frames_per_batch": fpb, "iterations": len(samples)},
-        "learner": {"first_mib": learner[0], "last_mib": learner[-1], "max_mib": max(learner),
-                    "slope_mib_per_iter_all": slope(learner), "slope_mib_per_iter_second_half": slope(learner[half:])},
-        "workers_total": {"first_mib": workers[0], "last_mib": workers[-1], "max_mib": max(workers),
-                          "slope_mib_per_iter_all": slope(workers),
-                          "slope_mib_per_iter_second_half": slope(workers[half:])},
+        "config": {
+            "algo": "ppo",
+            "scenario": "loop",
+            "n_agents": args.agents,
+            "workers": args.workers,
+            "frames_per_batch": fpb,
+            "iterations": len(samples),
+        },
+        "learner": {
+            "first_mib": learner[0],
+            "last_mib": learner[-1],
+            "max_mib": max(learner),
+            "slope_mib_per_iter_all": slope(learner),
+            "slope_mib_per_iter_second_half": slope(learner[half:]),
+        },
+        "workers_total": {
+            "first_mib": workers[0],
+            "last_mib": workers[-1],
+            "max_mib": max(workers),
+            "slope_mib_per_iter_all": slope(workers),
+            "slope_mib_per_iter_second_half": slope(workers[half:]),
+        },
         "worker_pids_seen": sorted({p for s in samples for p in s["workers_mib"]}),
         "wall_s": time.perf_counter() - t0,
-        "platform": platform.platform(), "cpus": os.cpu_count(),
+        "platform": platform.platform(),
+        "cpus": os.cpu_count(),
         "samples": samples,
     }
     out = Path(args.out)
@@ -107,9 +141,11 @@ def main() -> None:
     out.write_text(json.dumps(result, indent=1))
     for who in ("learner", "workers_total"):
         r = result[who]
-        print(f"{who:14s} first {r['first_mib']:7.1f} MiB  last {r['last_mib']:7.1f} MiB  max {r['max_mib']:7.1f} MiB  "
-              f"slope {r['slope_mib_per_iter_all']:+.4f} MiB/iter "
-              f"(second half {r['slope_mib_per_iter_second_half']:+.4f})")
+        print(
+            f"{who:14s} first {r['first_mib']:7.1f} MiB  last {r['last_mib']:7.1f} MiB  max {r['max_mib']:7.1f} MiB  "
+            f"slope {r['slope_mib_per_iter_all']:+.4f} MiB/iter "
+            f"(second half {r['slope_mib_per_iter_second_half']:+.4f})"
+        )
     print(f"{len(samples)} iterations in {result['wall_s']:.0f} s -> {out}")
 
 

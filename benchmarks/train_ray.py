@@ -9,6 +9,7 @@ start-up (worker processes, Ray actors, SUMO) is left out; it is reported apart.
   python benchmarks/train_ray.py [--workers 1 2] [--backends local ray] [--agents 4]
       [--frames-per-batch 400] [--iterations 5] [--address HOST:PORT] [--out FILE]
 """
+
 from __future__ import annotations
 
 import argparse
@@ -41,26 +42,63 @@ def main() -> None:
     print(f"{'backend':>7} {'workers':>7} {'frames/s':>9} {'agent-frames/s':>14} {'start-up s':>10} {'wall s':>7}")
     for backend in args.backends:
         for workers in args.workers:
-            ray_args = ["collector.backend=ray", "ray.num_cpus_per_worker=1",
-                        *([f"ray.address={args.address}"] if args.address else [])] if backend == "ray" else []
+            ray_args = (
+                [
+                    "collector.backend=ray",
+                    "ray.num_cpus_per_worker=1",
+                    *([f"ray.address={args.address}"] if args.address else []),
+                ]
+                if backend == "ray"
+                else []
+            )
             with tempfile.TemporaryDirectory() as tmp:
-                cfg = compose(["algo=ppo", "scenario=loop", f"env.n_agents={args.agents}", "model.share_params=true",
-                               f"collector.workers={workers}", f"collector.frames_per_batch={fpb}",
-                               f"collector.total_frames={fpb * args.iterations}", "logger=csv",
-                               f"run_dir={tmp}/run", "checkpoint_every=1000", *ray_args])
+                cfg = compose(
+                    [
+                        "algo=ppo",
+                        "scenario=loop",
+                        f"env.n_agents={args.agents}",
+                        "model.share_params=true",
+                        f"collector.workers={workers}",
+                        f"collector.frames_per_batch={fpb}",
+                        f"collector.total_frames={fpb * args.iterations}",
+                        "logger=csv",
+                        f"run_dir={tmp}/run",
+                        "checkpoint_every=1000",
+                        *ray_args,
+                    ]
+                )
                 t = time.perf_counter()
                 train_from_config(cfg)
                 wall = time.perf_counter() - t
                 fps, seconds = steady_fps(Path(tmp) / "run")
             startup = wall - seconds
-            rows.append({"backend": backend, "workers": workers, "frames_per_s": fps,
-                         "agent_frames_per_s": fps * args.agents, "measured_s": seconds, "startup_s": startup,
-                         "wall_s": wall})
-            print(f"{backend:>7} {workers:>7} {fps:>9.0f} {fps * args.agents:>14.0f} {startup:>10.1f} {wall:>7.1f}",
-                  flush=True)
-    out = {"scenario": "loop", "algo": "ppo", "agents": args.agents, "frames_per_batch": fpb,
-           "iterations": args.iterations, "ray_address": args.address, "machine": platform.machine(),
-           "cpus": os.cpu_count(), "python": platform.python_version(), "results": rows}
+            rows.append(
+                {
+                    "backend": backend,
+                    "workers": workers,
+                    "frames_per_s": fps,
+                    "agent_frames_per_s": fps * args.agents,
+                    "measured_s": seconds,
+                    "startup_s": startup,
+                    "wall_s": wall,
+                }
+            )
+            print(
+                f"{backend:>7} {workers:>7} {fps:>9.0f} {fps * args.agents:>14.0f} {startup:>10.1f} {wall:>7.1f}",
+                flush=True,
+            )
+    out = {
+        "scenario": "loop",
+        "algo": "ppo",
+        "agents": args.agents,
+        "frames_per_batch": fpb,
+        "iterations": args.iterations,
+        "ray_address": args.address,
+        "machine": platform.machine(),
+        "cpus": os.cpu_count(),
+        "python": platform.python_version(),
+        "results": rows,
+    }
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(out, indent=2))
     print(f"written: {args.out}")

@@ -10,6 +10,7 @@ processes, SUMO, numba) is left out.
   python benchmarks/train_throughput.py [--algos dqn ppo sac] [--agents 1 4 16] [--num-envs 1 8]
       [--workers 1 2] [--share true false] [--frames-per-batch 800] [--iterations 4] [--out FILE]
 """
+
 from __future__ import annotations
 
 import argparse
@@ -33,6 +34,7 @@ ALGO_ARGS = {
 
 def steady_fps(run_dir: Path) -> tuple[float, float]:
     """(frames/s, seconds) between the end of the first iteration and the end of the last."""
+
     def read(name):
         rows = csv.reader((run_dir / "csv" / "scalars" / f"{name}.csv").read_text().splitlines())
         return [(int(r[0]), float(r[1])) for r in rows]
@@ -79,8 +81,10 @@ def main() -> None:
 
     fpb = args.frames_per_batch
     rows, env_rate = [], {}
-    print(f"{'algo':>5} {'agents':>6} {'scenes':>6} {'workers':>7} {'shared':>6} {'frames/s':>9} "
-          f"{'agent-frames/s':>14} {'env-only':>9} {'share':>6} {'updates':>7}")
+    print(
+        f"{'algo':>5} {'agents':>6} {'scenes':>6} {'workers':>7} {'shared':>6} {'frames/s':>9} "
+        f"{'agent-frames/s':>14} {'env-only':>9} {'share':>6} {'updates':>7}"
+    )
     for algo in args.algos:
         action = "continuous" if algo == "sac" else "lane"
         for n in args.agents:
@@ -90,27 +94,57 @@ def main() -> None:
                 for workers in args.workers:
                     for share in args.share:
                         with tempfile.TemporaryDirectory() as tmp:
-                            cfg = compose([f"algo={algo}", "scenario=loop", f"env.n_agents={n}", f"env.num_envs={k}",
-                                           f"model.share_params={share}", f"collector.workers={workers}",
-                                           f"collector.frames_per_batch={fpb}",
-                                           f"collector.total_frames={fpb * args.iterations}", "logger=csv",
-                                           f"run_dir={tmp}/run", "checkpoint_every=1000", *ALGO_ARGS[algo],
-                                           *([f"algo.warmup_frames={fpb}"] if algo != "ppo" else [])])
+                            cfg = compose(
+                                [
+                                    f"algo={algo}",
+                                    "scenario=loop",
+                                    f"env.n_agents={n}",
+                                    f"env.num_envs={k}",
+                                    f"model.share_params={share}",
+                                    f"collector.workers={workers}",
+                                    f"collector.frames_per_batch={fpb}",
+                                    f"collector.total_frames={fpb * args.iterations}",
+                                    "logger=csv",
+                                    f"run_dir={tmp}/run",
+                                    "checkpoint_every=1000",
+                                    *ALGO_ARGS[algo],
+                                    *([f"algo.warmup_frames={fpb}"] if algo != "ppo" else []),
+                                ]
+                            )
                             t = time.perf_counter()
                             result = train_from_config(cfg)
                             wall = time.perf_counter() - t
                             fps, seconds = steady_fps(Path(tmp) / "run")
                         alone = env_rate[n, k, action]
-                        row = {"algo": algo, "agents": n, "num_envs": k, "workers": workers, "share_params": share,
-                               "frames_per_s": fps, "agent_frames_per_s": fps * n, "env_only_agent_steps_per_s": alone,
-                               "share_of_env_only": fps * n / alone, "measured_s": seconds, "wall_s": wall,
-                               "updates": result["counters"].updates}
+                        row = {
+                            "algo": algo,
+                            "agents": n,
+                            "num_envs": k,
+                            "workers": workers,
+                            "share_params": share,
+                            "frames_per_s": fps,
+                            "agent_frames_per_s": fps * n,
+                            "env_only_agent_steps_per_s": alone,
+                            "share_of_env_only": fps * n / alone,
+                            "measured_s": seconds,
+                            "wall_s": wall,
+                            "updates": result["counters"].updates,
+                        }
                         rows.append(row)
-                        print(f"{algo:>5} {n:>6} {k:>6} {workers:>7} {share:>6} {fps:>9.0f} {fps * n:>14.0f} "
-                              f"{alone:>9.0f} {fps * n / alone:>6.2f} {row['updates']:>7}", flush=True)
-    out = {"scenario": "loop", "frames_per_batch": fpb, "iterations": args.iterations,
-           "machine": platform.machine(), "cpus": os.cpu_count(), "python": platform.python_version(),
-           "results": rows}
+                        print(
+                            f"{algo:>5} {n:>6} {k:>6} {workers:>7} {share:>6} {fps:>9.0f} {fps * n:>14.0f} "
+                            f"{alone:>9.0f} {fps * n / alone:>6.2f} {row['updates']:>7}",
+                            flush=True,
+                        )
+    out = {
+        "scenario": "loop",
+        "frames_per_batch": fpb,
+        "iterations": args.iterations,
+        "machine": platform.machine(),
+        "cpus": os.cpu_count(),
+        "python": platform.python_version(),
+        "results": rows,
+    }
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(out, indent=2))
     print(f"written: {args.out}")

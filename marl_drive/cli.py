@@ -15,13 +15,13 @@
 train, eval and study take --config-dir DIR (or $MARL_DRIVE_CONFIG_DIR=DIR): presets of your
 own as DIR/GROUP/NAME.yaml (GROUP: algo, scenario, model, logger) beside the built-in ones.
 """
+
 from __future__ import annotations
 
 import argparse
 import json
 import sys
 import time
-
 
 
 def _cmd_scenarios(args) -> int:
@@ -54,9 +54,11 @@ def _episode(env, policy, seed, frames=None, frame_every: int = 1, pace: float =
             returns[a] += r
             if terms[a] or truncs[a]:
                 ev = infos[a]["events"]
-                outcome[a] = {"outcome": next((e for e in EVENTS if ev[e]), "done"),
-                              "return": round(returns[a], 2),
-                              "route_progress_m": round(infos[a]["route_progress"], 1)}
+                outcome[a] = {
+                    "outcome": next((e for e in EVENTS if ev[e]), "done"),
+                    "return": round(returns[a], 2),
+                    "route_progress_m": round(infos[a]["route_progress"], 1),
+                }
     return steps, time.perf_counter() - t0, outcome
 
 
@@ -71,8 +73,14 @@ def _make(args, **extra):
     from . import make_env
     from .envs.config import DEFAULT_OBSERVATIONS
 
-    return make_env(args.scenario, n_agents=args.agents, seed=args.seed, action=args.action,
-                    observations=DEFAULT_OBSERVATIONS, **extra)
+    return make_env(
+        args.scenario,
+        n_agents=args.agents,
+        seed=args.seed,
+        action=args.action,
+        observations=DEFAULT_OBSERVATIONS,
+        **extra,
+    )
 
 
 def _cmd_run(args) -> int:
@@ -88,8 +96,9 @@ def _cmd_run(args) -> int:
     try:
         policy = make_policy(args.policy, env, seed=args.seed)
         for episode in range(args.episodes):
-            steps, elapsed, outcome = _episode(env, policy, None if args.seed is None else args.seed + episode,
-                                               pace=pace)
+            steps, elapsed, outcome = _episode(
+                env, policy, None if args.seed is None else args.seed + episode, pace=pace
+            )
             _print_outcome(episode, steps, elapsed, outcome)
             results.append({"episode": episode, "steps": steps, "agents": outcome})
     finally:
@@ -98,8 +107,10 @@ def _cmd_run(args) -> int:
         with open(args.json, "w") as f:
             json.dump(results, f, indent=2)
     if args.record:
-        print(f"recorded {len(env.core.recorder.written)} episode(s) in {args.record}; "
-              f"replay them with: marl-drive view {args.record}")
+        print(
+            f"recorded {len(env.core.recorder.written)} episode(s) in {args.record}; "
+            f"replay them with: marl-drive view {args.record}"
+        )
     return 0
 
 
@@ -111,12 +122,15 @@ def _cmd_view(args) -> int:
     except OSError as exc:
         if isinstance(exc, FileNotFoundError):
             raise
-        raise ValueError(f"cannot listen on {args.host}:{args.port}: {exc.strerror or exc}; pick another --port "
-                         "(0: any free one)") from None
+        raise ValueError(
+            f"cannot listen on {args.host}:{args.port}: {exc.strerror or exc}; pick another --port (0: any free one)"
+        ) from None
     print(f"marl-drive view: serving {args.path} at {server.url} (Ctrl-C to stop)", flush=True)
     if args.host not in ("127.0.0.1", "localhost", "::1"):
-        print(f"marl-drive view: listening on {args.host}: anyone who can reach this machine can view the "
-              "recordings", file=sys.stderr)
+        print(
+            f"marl-drive view: listening on {args.host}: anyone who can reach this machine can view the recordings",
+            file=sys.stderr,
+        )
     try:
         server.serve_forever()
     except KeyboardInterrupt:
@@ -154,6 +168,8 @@ def version() -> str:
     from . import __version__
 
     return __version__
+
+
 def _size(text: str) -> tuple[int, int]:
     w, sep, h = text.lower().partition("x")
     if not (sep and w.isdigit() and h.isdigit() and int(w) >= 64 and int(h) >= 64):
@@ -161,8 +177,12 @@ def _size(text: str) -> tuple[int, int]:
     return int(w), int(h)
 
 
-_FORWARDED = {"train": "marl_drive.train.cli:train", "eval": "marl_drive.train.cli:evaluate",
-              "zoo": "marl_drive.zoo.cli:main", "study": "marl_drive.study:main"}
+_FORWARDED = {
+    "train": "marl_drive.train.cli:train",
+    "eval": "marl_drive.train.cli:evaluate",
+    "zoo": "marl_drive.zoo.cli:main",
+    "study": "marl_drive.study:main",
+}
 
 
 def main(argv=None) -> int:
@@ -186,14 +206,17 @@ def main(argv=None) -> int:
 
         module, fn = _FORWARDED[argv[0]].split(":")
         return int(getattr(importlib.import_module(module), fn)(argv[1:]) or 0)
-    parser = argparse.ArgumentParser(prog="marl-drive", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        prog="marl-drive", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--version", action="version", version=f"marl-drive {version()}")
     sub = parser.add_subparsers(dest="command", required=True)
     sub.add_parser("scenarios", help="list the built-in scenarios").set_defaults(fn=_cmd_scenarios)
     sub.add_parser("train", help="train an algorithm: marl-drive train algo=ppo scenario=merge ...")
-    sub.add_parser("eval", help="evaluate a checkpoint or baseline: "
-                   "marl-drive eval checkpoint=PATH|policy=sumo episodes=N seeds=[0,1]")
+    sub.add_parser(
+        "eval",
+        help="evaluate a checkpoint or baseline: marl-drive eval checkpoint=PATH|policy=sumo episodes=N seeds=[0,1]",
+    )
     sub.add_parser("zoo", help="the social agent zoo: marl-drive zoo list | add CHECKPOINT NAME")
     sub.add_parser("study", help="the scaling study: marl-drive study scaling n_agents=[1,2,4] frames=20000 ...")
     run = sub.add_parser("run", help="drive episodes with a baseline policy and print per-agent outcomes")
@@ -202,14 +225,18 @@ def main(argv=None) -> int:
         p.add_argument("scenario", nargs="?", default="loop", help="built-in name or a .net.xml/.sumocfg path")
         p.add_argument("--agents", type=int, default=4)
         p.add_argument("--action", choices=ACTION_TYPES, default="lane")
-        p.add_argument("--policy", default="random" if p is run else "keep_lane",
-                       help=f"{' or '.join(POLICIES)}, or any zoo agent name (marl-drive zoo list)")
+        p.add_argument(
+            "--policy",
+            default="random" if p is run else "keep_lane",
+            help=f"{' or '.join(POLICIES)}, or any zoo agent name (marl-drive zoo list)",
+        )
         p.add_argument("--seed", type=int, default=0)
     run.add_argument("--episodes", type=int, default=1)
     run.add_argument("--json", help="also write the outcomes to this JSON file")
     run.add_argument("--record", metavar="DIR", help="write every episode into DIR (replay: marl-drive view DIR)")
-    run.add_argument("--view", action="store_true", help="watch the episodes live in the browser (at --speed x "
-                     "real time)")
+    run.add_argument(
+        "--view", action="store_true", help="watch the episodes live in the browser (at --speed x real time)"
+    )
     run.add_argument("--speed", type=float, default=1.0, help="with --view: simulated seconds per wall second")
     run.set_defaults(fn=_cmd_run)
     demo.add_argument("--out", default="demo.gif", help="output file, .gif or .mp4")

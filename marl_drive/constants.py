@@ -2,6 +2,7 @@
 their layouts, event names, limits. A leaf: it imports nothing of marl_drive, so the zoo
 can speak the env's language without importing the env (and the env never imports the zoo).
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -35,8 +36,20 @@ IMAGE_KINDS = ("occupancy_grid", "drivable_area", "top_down_rgb")  # drawn from 
 OBSERVATION_KINDS = VECTOR_KINDS + IMAGE_KINDS  # every valid kind
 DEFAULT_OBSERVATIONS = VECTOR_KINDS
 
-EGO_FIELDS = ("x", "y", "heading", "speed", "acceleration", "yaw_rate", "lane_index",
-              "lateral_offset", "speed_limit", "route_progress", "distance_to_goal", "steering")
+EGO_FIELDS = (
+    "x",
+    "y",
+    "heading",
+    "speed",
+    "acceleration",
+    "yaw_rate",
+    "lane_index",
+    "lateral_offset",
+    "speed_limit",
+    "route_progress",
+    "distance_to_goal",
+    "steering",
+)
 NEIGHBOR_FIELDS = ("rel_x", "rel_y", "rel_heading", "speed", "length", "width")
 WAYPOINT_FIELDS = ("rel_x", "rel_y", "rel_heading", "lane_width", "speed_limit")
 WAYPOINT_LANES = ("left", "current", "right")  # lane offsets +1, 0, -1

@@ -1,4 +1,5 @@
 """Errors shared by the layers: a bad config is named before anything starts."""
+
 from __future__ import annotations
 
 

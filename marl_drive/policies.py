@@ -11,6 +11,7 @@ car-following and lane-change models (`DrivingCore.set_sumo_driven`), the expert
 its actions are ignored. Any other zoo name works too; an agent marked `sumo_driven` always
 hands the egos to SUMO.
 """
+
 from __future__ import annotations
 
 import difflib
@@ -53,8 +54,10 @@ def make_policy(name: str, env, seed: int | None = None) -> ZooPolicy:
     if name not in POLICIES and ":" not in zoo_name and zoo_name not in zoo.names():
         close = difflib.get_close_matches(name, [*POLICIES, *zoo.names()], n=1)
         hint = f"did you mean {close[0]!r}? " if close else ""
-        raise ValueError(f"unknown policy {name!r}; {hint}choose one of {list(POLICIES)} or a zoo agent "
-                         f"({', '.join(zoo.names())}; marl-drive zoo list)")
+        raise ValueError(
+            f"unknown policy {name!r}; {hint}choose one of {list(POLICIES)} or a zoo agent "
+            f"({', '.join(zoo.names())}; marl-drive zoo list)"
+        )
     try:
         agent = zoo.make(zoo_name, env=env)
     except ValueError as exc:

@@ -11,6 +11,7 @@ final checkpoint. A cell whose JSON exists is done: a rerun skips it (resume); a
 one (failed, timed out, interrupted) starts again from an empty run folder. At the end
 study/<name>/report.md gathers the cells into tables and PNG plots, with results.csv.
 """
+
 from __future__ import annotations
 
 import csv
@@ -33,6 +34,7 @@ from .train.config import ConfigError
 @dataclass
 class ScalingConfig:
     """`marl-drive study scaling` arguments (key=value)."""
+
     name: str = "scaling"  # the study's folder: <root>/<name>
     n_agents: list = field(default_factory=lambda: [1, 2, 4, 8, 16])  # ego counts N, one cell row each
     share_params: list = field(default_factory=lambda: [True, False])  # shared and / or per-ego networks
@@ -73,9 +75,12 @@ def cell_name(n: int, shared: bool, seed: int) -> str:
 
 
 def cells(cfg: ScalingConfig) -> list[dict]:
-    return [{"n_agents": int(n), "share_params": bool(s), "seed": int(seed),
-             "name": cell_name(int(n), bool(s), int(seed))}
-            for n in cfg.n_agents for s in cfg.share_params for seed in cfg.seeds]
+    return [
+        {"n_agents": int(n), "share_params": bool(s), "seed": int(seed), "name": cell_name(int(n), bool(s), int(seed))}
+        for n in cfg.n_agents
+        for s in cfg.share_params
+        for seed in cfg.seeds
+    ]
 
 
 def checkpoint_every(iterations: int, eval_points: int) -> int:
@@ -96,13 +101,23 @@ def training_overrides(cfg: ScalingConfig, cell: dict, run_dir: Path) -> list[st
     fpb = max(16, min(1000, cfg.frames // 4))  # a few iterations even on tiny budgets
     iterations = -(-cfg.frames // fpb)
     every = checkpoint_every(iterations, cfg.eval_points)
-    return [f"algo={cfg.algo}", f"scenario={cfg.scenario}", f"env.n_agents={cell['n_agents']}",
-            f"model.share_params={str(cell['share_params']).lower()}", f"seed={cell['seed']}",
-            f"collector.total_frames={cfg.frames}", f"collector.frames_per_batch={fpb}",
-            "logger=csv", f"run_dir={run_dir}", f"checkpoint_every={every}", "keep_checkpoints=1000",
-            # collection in the cell's own process, so that its peak RSS and CPU cover all of
-            # it; a crash loses only the cell, which runs in a subprocess of its own
-            "collector.isolate=false", *cfg.train_args]
+    return [
+        f"algo={cfg.algo}",
+        f"scenario={cfg.scenario}",
+        f"env.n_agents={cell['n_agents']}",
+        f"model.share_params={str(cell['share_params']).lower()}",
+        f"seed={cell['seed']}",
+        f"collector.total_frames={cfg.frames}",
+        f"collector.frames_per_batch={fpb}",
+        "logger=csv",
+        f"run_dir={run_dir}",
+        f"checkpoint_every={every}",
+        "keep_checkpoints=1000",
+        # collection in the cell's own process, so that its peak RSS and CPU cover all of
+        # it; a crash loses only the cell, which runs in a subprocess of its own
+        "collector.isolate=false",
+        *cfg.train_args,
+    ]
 
 
 # -- one cell, in its own process --------------------------------------------------------------
@@ -145,23 +160,37 @@ def run_cell(spec: dict) -> dict:
     try:
         for path in sorted((run_dir / "checkpoints").glob("iter_*.pt")):
             state = common.load_checkpoint(path)
-            episodes, _ = common.run_episodes(env, common.eval_policy(state, env), spec["eval_episodes"],
-                                              seed=spec["eval_seed"])
+            episodes, _ = common.run_episodes(
+                env, common.eval_policy(state, env), spec["eval_episodes"], seed=spec["eval_seed"]
+            )
             summary = common.summarise(episodes)
             eval_curve.append({"frames": state["counters"]["frames"], **summary["overall"]})
     finally:
         env.close()
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # KiB -> MiB (Linux)
     n = int(cfg.env.n_agents)
-    return {**{k: spec[k] for k in ("name", "n_agents", "share_params", "seed")},
-            "env_agent_steps_per_s": env_sps, "train_frames": frames, "train_frames_per_s": frames / train_wall,
-            "train_agent_steps_per_s": frames * n / train_wall,
-            "us_per_agent_step_train": 1e6 * train_wall / max(frames * n, 1),
-            "us_per_agent_step_env": 1e6 / env_sps, "peak_rss_mb": rss, "wall_s": time.perf_counter() - t0,
-            "train_wall_s": train_wall, "curve": read_curve(run_dir), "eval_curve": eval_curve,
-            "eval": {"episodes": summary["episodes"], "seeds": [spec["eval_seed"] + k for k in range(spec["eval_episodes"])],
-                     **summary["overall"], "ci95": summary["ci95"]},
-            "torch_threads": torch.get_num_threads(), "numpy": np.__version__}
+    return {
+        **{k: spec[k] for k in ("name", "n_agents", "share_params", "seed")},
+        "env_agent_steps_per_s": env_sps,
+        "train_frames": frames,
+        "train_frames_per_s": frames / train_wall,
+        "train_agent_steps_per_s": frames * n / train_wall,
+        "us_per_agent_step_train": 1e6 * train_wall / max(frames * n, 1),
+        "us_per_agent_step_env": 1e6 / env_sps,
+        "peak_rss_mb": rss,
+        "wall_s": time.perf_counter() - t0,
+        "train_wall_s": train_wall,
+        "curve": read_curve(run_dir),
+        "eval_curve": eval_curve,
+        "eval": {
+            "episodes": summary["episodes"],
+            "seeds": [spec["eval_seed"] + k for k in range(spec["eval_episodes"])],
+            **summary["overall"],
+            "ci95": summary["ci95"],
+        },
+        "torch_threads": torch.get_num_threads(),
+        "numpy": np.__version__,
+    }
 
 
 def read_curve(run_dir: Path) -> list[dict]:
@@ -210,21 +239,31 @@ def sweep(cfg: ScalingConfig, log=print) -> dict:
             skipped.append(cell["name"])
             log(f"[{k}/{len(todo)}] {cell['name']}: done before, skipped")
             continue
-        remaining = sum(1 for c in todo[k - 1:] if not (root / "cells" / f"{c['name']}.json").is_file())
+        remaining = sum(1 for c in todo[k - 1 :] if not (root / "cells" / f"{c['name']}.json").is_file())
         eta = f", ETA {sum(spent) / len(spent) * remaining / 60:.1f} min" if spent else ""
         log(f"[{k}/{len(todo)}] {cell['name']}: training {cfg.frames} frames of {cfg.algo} on {cfg.scenario}{eta}")
         run_dir = root / "runs" / cell["name"]
         if run_dir.exists():  # what a failed or interrupted attempt left: the cell starts clean
             shutil.rmtree(run_dir)
-        spec = {**cell, "run_dir": str(run_dir), "out": str(out), "env_steps": cfg.env_steps,
-                "eval_episodes": cfg.eval_episodes, "eval_seed": eval_seed(cfg, cell["seed"]),
-                "overrides": training_overrides(cfg, cell, run_dir)}
+        spec = {
+            **cell,
+            "run_dir": str(run_dir),
+            "out": str(out),
+            "env_steps": cfg.env_steps,
+            "eval_episodes": cfg.eval_episodes,
+            "eval_seed": eval_seed(cfg, cell["seed"]),
+            "overrides": training_overrides(cfg, cell, run_dir),
+        }
         spec_path = root / "cells" / f"{cell['name']}.spec.json"
         spec_path.write_text(json.dumps(spec, indent=2))
         start = time.perf_counter()
         try:
-            proc = subprocess.run([sys.executable, "-m", "marl_drive.study", str(spec_path)],
-                                  timeout=cfg.timeout_s or None, capture_output=True, text=True)
+            proc = subprocess.run(
+                [sys.executable, "-m", "marl_drive.study", str(spec_path)],
+                timeout=cfg.timeout_s or None,
+                capture_output=True,
+                text=True,
+            )
             code, err = proc.returncode, proc.stderr
         except subprocess.TimeoutExpired:
             code, err = -1, f"timed out after {cfg.timeout_s} s"
@@ -233,14 +272,18 @@ def sweep(cfg: ScalingConfig, log=print) -> dict:
             ran.append(cell["name"])
             (root / "cells" / f"{cell['name']}.error.txt").unlink(missing_ok=True)
             r = json.loads(out.read_text())
-            log(f"    {r['train_frames']} frames in {r['train_wall_s']:.1f} s "
+            log(
+                f"    {r['train_frames']} frames in {r['train_wall_s']:.1f} s "
                 f"({r['train_frames_per_s']:.0f} frames/s), "
-                f"env {r['env_agent_steps_per_s']:.0f} agent-steps/s, eval success {r['eval']['success']:.2f}")
+                f"env {r['env_agent_steps_per_s']:.0f} agent-steps/s, eval success {r['eval']['success']:.2f}"
+            )
         else:
             failed.append(cell["name"])
             (root / "cells" / f"{cell['name']}.error.txt").write_text(err or f"exit code {code}")
-            log(f"    FAILED (exit {code}): {(err or '').strip().splitlines()[-1:] or ''}; "
-                f"see {root / 'cells' / (cell['name'] + '.error.txt')}")
+            log(
+                f"    FAILED (exit {code}): {(err or '').strip().splitlines()[-1:] or ''}; "
+                f"see {root / 'cells' / (cell['name'] + '.error.txt')}"
+            )
     report = write_report(cfg, root)
     log(f"report: {report}")
     return {"ran": ran, "skipped": skipped, "failed": failed, "report": str(report)}
@@ -248,8 +291,11 @@ def sweep(cfg: ScalingConfig, log=print) -> dict:
 
 # -- the report -------------------------------------------------------------------------------------
 def load_results(root: Path) -> list[dict]:
-    return [json.loads(p.read_text()) for p in sorted((root / "cells").glob("n*-s*.json"))
-            if not p.name.endswith(".spec.json")]
+    return [
+        json.loads(p.read_text())
+        for p in sorted((root / "cells").glob("n*-s*.json"))
+        if not p.name.endswith(".spec.json")
+    ]
 
 
 def _group(results: list[dict]) -> dict:
@@ -261,12 +307,17 @@ def _group(results: list[dict]) -> dict:
     table = {}
     for key, rows in sorted(groups.items()):
         stats = {}
-        for name, f in [("env_agent_steps_per_s", lambda r: r["env_agent_steps_per_s"]),
-                        ("train_frames_per_s", lambda r: r["train_frames_per_s"]),
-                        ("us_per_agent_step_train", lambda r: r["us_per_agent_step_train"]),
-                        ("peak_rss_mb", lambda r: r["peak_rss_mb"]), ("wall_s", lambda r: r["wall_s"]),
-                        ("success", lambda r: r["eval"]["success"]), ("collision", lambda r: r["eval"]["collision"]),
-                        ("off_road", lambda r: r["eval"]["off_road"]), ("return", lambda r: r["eval"]["return"])]:
+        for name, f in [
+            ("env_agent_steps_per_s", lambda r: r["env_agent_steps_per_s"]),
+            ("train_frames_per_s", lambda r: r["train_frames_per_s"]),
+            ("us_per_agent_step_train", lambda r: r["us_per_agent_step_train"]),
+            ("peak_rss_mb", lambda r: r["peak_rss_mb"]),
+            ("wall_s", lambda r: r["wall_s"]),
+            ("success", lambda r: r["eval"]["success"]),
+            ("collision", lambda r: r["eval"]["collision"]),
+            ("off_road", lambda r: r["eval"]["off_road"]),
+            ("return", lambda r: r["eval"]["return"]),
+        ]:
             values = np.array([f(r) for r in rows], float)
             stats[name] = (float(values.mean()), float(values.std(ddof=1)) if len(values) > 1 else 0.0)
         table[key] = {"seeds": len(rows), **stats}
@@ -290,20 +341,55 @@ def write_report(cfg: ScalingConfig, root: Path) -> Path:
     results = load_results(root)
     table = _group(results)
     with open(root / "results.csv", "w", newline="") as f:
-        keys = ["name", "n_agents", "share_params", "seed", "env_agent_steps_per_s", "train_frames",
-                "train_frames_per_s", "us_per_agent_step_train", "us_per_agent_step_env", "peak_rss_mb", "wall_s"]
+        keys = [
+            "name",
+            "n_agents",
+            "share_params",
+            "seed",
+            "env_agent_steps_per_s",
+            "train_frames",
+            "train_frames_per_s",
+            "us_per_agent_step_train",
+            "us_per_agent_step_env",
+            "peak_rss_mb",
+            "wall_s",
+        ]
         w = csv.writer(f)
         w.writerow(keys + ["success", "collision", "off_road", "return"])
         for r in results:
             w.writerow([r[k] for k in keys] + [r["eval"][k] for k in ("success", "collision", "off_road", "return")])
     with open(root / "eval_curves.csv", "w", newline="") as f:
         w = csv.writer(f)
-        w.writerow(["name", "n_agents", "share_params", "seed", "frames", "success", "collision", "off_road",
-                    "route_completion", "return"])
+        w.writerow(
+            [
+                "name",
+                "n_agents",
+                "share_params",
+                "seed",
+                "frames",
+                "success",
+                "collision",
+                "off_road",
+                "route_completion",
+                "return",
+            ]
+        )
         for r in results:
             for c in r.get("eval_curve", []):
-                w.writerow([r["name"], r["n_agents"], r["share_params"], r["seed"], c["frames"], c["success"],
-                            c["collision"], c["off_road"], c["route_completion"], c["return"]])
+                w.writerow(
+                    [
+                        r["name"],
+                        r["n_agents"],
+                        r["share_params"],
+                        r["seed"],
+                        c["frames"],
+                        c["success"],
+                        c["collision"],
+                        c["off_road"],
+                        c["route_completion"],
+                        c["return"],
+                    ]
+                )
     (root / "results.json").write_text(json.dumps(results, indent=2))
 
     plots = {}
@@ -330,8 +416,12 @@ def write_report(cfg: ScalingConfig, root: Path) -> Path:
 
         line_plot("throughput.png", "train_frames_per_s", "training frames/s", "Training throughput vs N")
         line_plot("env_throughput.png", "env_agent_steps_per_s", "env agent-steps/s", "Env throughput vs N")
-        line_plot("cost_per_agent_step.png", "us_per_agent_step_train", "µs per agent-step (training)",
-                  "Cost per agent-step vs N")
+        line_plot(
+            "cost_per_agent_step.png",
+            "us_per_agent_step_train",
+            "µs per agent-step (training)",
+            "Cost per agent-step vs N",
+        )
         line_plot("final_success.png", "success", "eval success rate", "Final success vs N")
 
         all_n = sorted({x["n_agents"] for x in results})
@@ -346,8 +436,13 @@ def write_report(cfg: ScalingConfig, root: Path) -> Path:
                     for k, r in enumerate(x for x in results if x["n_agents"] == n and x["share_params"] == s):
                         pts = points(r)
                         if pts:
-                            ax.plot(*zip(*pts, strict=True), color=f"C{all_n.index(n)}", alpha=0.8,
-                                    label=f"N={n}" if k == 0 else None, **style)
+                            ax.plot(
+                                *zip(*pts, strict=True),
+                                color=f"C{all_n.index(n)}",
+                                alpha=0.8,
+                                label=f"N={n}" if k == 0 else None,
+                                **style,
+                            )
                 ax.set_xlabel("frames")
                 ax.set_ylabel(ylabel)
                 if ylim:
@@ -359,35 +454,69 @@ def write_report(cfg: ScalingConfig, root: Path) -> Path:
             fig.savefig(root / file, dpi=100)
             plt.close(fig)
 
-        curve_plot("learning_curves.png", "Learning curves", "training episode return",
-                   lambda r: [(c["frames"], c["episode_return"]) for c in r["curve"] if "episode_return" in c])
+        curve_plot(
+            "learning_curves.png",
+            "Learning curves",
+            "training episode return",
+            lambda r: [(c["frames"], c["episode_return"]) for c in r["curve"] if "episode_return" in c],
+        )
         plots["Learning curves per N"] = "learning_curves.png"
-        curve_plot("eval_curves.png", "Evaluated checkpoints", "eval success rate",
-                   lambda r: [(c["frames"], c["success"]) for c in r.get("eval_curve", [])],
-                   marker="o", ylim=(-0.05, 1.05))
+        curve_plot(
+            "eval_curves.png",
+            "Evaluated checkpoints",
+            "eval success rate",
+            lambda r: [(c["frames"], c["success"]) for c in r.get("eval_curve", [])],
+            marker="o",
+            ylim=(-0.05, 1.05),
+        )
         plots["Evaluation success by frames per N"] = "eval_curves.png"
 
-    lines = [f"# Scaling study `{cfg.name}`", "",
-             f"{cfg.algo} on `{cfg.scenario}`, {cfg.frames} training frames per cell, seeds {list(cfg.seeds)}; "
-             f"{len(results)} of {len(cells(cfg))} cells done. Values: mean ± std over seeds. Final evaluation: "
-             f"{cfg.eval_episodes} deterministic episodes of the last checkpoint (`eval_curves.png`: of each "
-             f"of {_points(results)} checkpoints per cell), on evaluation seeds of each training seed's own.", "",
-             "| N | params | seeds | env agent-steps/s | train frames/s | µs/agent-step | peak RSS MB | wall s "
-             "| success | collision | off-road | return |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    lines = [
+        f"# Scaling study `{cfg.name}`",
+        "",
+        f"{cfg.algo} on `{cfg.scenario}`, {cfg.frames} training frames per cell, seeds {list(cfg.seeds)}; "
+        f"{len(results)} of {len(cells(cfg))} cells done. Values: mean ± std over seeds. Final evaluation: "
+        f"{cfg.eval_episodes} deterministic episodes of the last checkpoint (`eval_curves.png`: of each "
+        f"of {_points(results)} checkpoints per cell), on evaluation seeds of each training seed's own.",
+        "",
+        "| N | params | seeds | env agent-steps/s | train frames/s | µs/agent-step | peak RSS MB | wall s "
+        "| success | collision | off-road | return |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
     for (n, s), row in table.items():
-        cols = [f"{row[k][0]:.{d}f} ± {row[k][1]:.{d}f}" for k, d in
-                [("env_agent_steps_per_s", 0), ("train_frames_per_s", 0), ("us_per_agent_step_train", 0),
-                 ("peak_rss_mb", 0), ("wall_s", 1), ("success", 2), ("collision", 2), ("off_road", 2), ("return", 2)]]
+        cols = [
+            f"{row[k][0]:.{d}f} ± {row[k][1]:.{d}f}"
+            for k, d in [
+                ("env_agent_steps_per_s", 0),
+                ("train_frames_per_s", 0),
+                ("us_per_agent_step_train", 0),
+                ("peak_rss_mb", 0),
+                ("wall_s", 1),
+                ("success", 2),
+                ("collision", 2),
+                ("off_road", 2),
+                ("return", 2),
+            ]
+        ]
         lines.append(f"| {n} | {label(s)} | {row['seeds']} | " + " | ".join(cols) + " |")
-    lines += ["", "## Cells", "", "| cell | frames | train frames/s | success | collision | return |",
-              "|---|---|---|---|---|---|"]
+    lines += [
+        "",
+        "## Cells",
+        "",
+        "| cell | frames | train frames/s | success | collision | return |",
+        "|---|---|---|---|---|---|",
+    ]
     for r in results:
         e = r["eval"]
-        lines.append(f"| {r['name']} | {r['train_frames']} | {r['train_frames_per_s']:.0f} | {e['success']:.2f} "
-                     f"| {e['collision']:.2f} | {e['return']:.2f} |")
-    failed = sorted(p.name[: -len(".error.txt")] for p in (root / "cells").glob("*.error.txt")
-                    if not (root / "cells" / p.name.replace(".error.txt", ".json")).is_file())
+        lines.append(
+            f"| {r['name']} | {r['train_frames']} | {r['train_frames_per_s']:.0f} | {e['success']:.2f} "
+            f"| {e['collision']:.2f} | {e['return']:.2f} |"
+        )
+    failed = sorted(
+        p.name[: -len(".error.txt")]
+        for p in (root / "cells").glob("*.error.txt")
+        if not (root / "cells" / p.name.replace(".error.txt", ".json")).is_file()
+    )
     if failed:
         lines += ["", f"Failed cells (rerun to retry): {', '.join(failed)}"]
     lines += [""] + [f"## {title}\n\n![{title}]({file})\n" for title, file in plots.items()]
@@ -397,8 +526,10 @@ def write_report(cfg: ScalingConfig, root: Path) -> Path:
     return report
 
 
-USAGE = ("usage: marl-drive study scaling [key=value ...] (name=, n_agents=[..], share_params=[..], "
-         "seeds=[..], algo=, scenario=, frames=, eval_episodes=, train_args=[..]); --help: every key")
+USAGE = (
+    "usage: marl-drive study scaling [key=value ...] (name=, n_agents=[..], share_params=[..], "
+    "seeds=[..], algo=, scenario=, frames=, eval_episodes=, train_args=[..]); --help: every key"
+)
 
 SCALING_EXAMPLES = (
     "marl-drive study scaling name=quick n_agents=[1,2,4] seeds=[0] frames=2000",
@@ -413,9 +544,19 @@ def scaling_help() -> str:
     descriptions from ScalingConfig) and examples."""
     from .train.config import schema_help
 
-    return "\n".join(["usage: marl-drive study scaling [key=value ...]", "", __doc__.strip(), "",
-                      "keys (ScalingConfig in marl_drive/study.py):", *schema_help(ScalingConfig), "",
-                      "examples:", *(f"  {e}" for e in SCALING_EXAMPLES)])
+    return "\n".join(
+        [
+            "usage: marl-drive study scaling [key=value ...]",
+            "",
+            __doc__.strip(),
+            "",
+            "keys (ScalingConfig in marl_drive/study.py):",
+            *schema_help(ScalingConfig),
+            "",
+            "examples:",
+            *(f"  {e}" for e in SCALING_EXAMPLES),
+        ]
+    )
 
 
 def main(argv=()) -> int:
@@ -425,8 +566,10 @@ def main(argv=()) -> int:
         print(scaling_help())
         return 0
     if not argv or argv[0] != "scaling":
-        print(USAGE + "\n  scaling: how cost and learning change with the number of egos", file=sys.stdout
-              if wants_help else sys.stderr)
+        print(
+            USAGE + "\n  scaling: how cost and learning change with the number of egos",
+            file=sys.stdout if wants_help else sys.stderr,
+        )
         return 0 if wants_help else 2
     try:
         cfg = parse(argv[1:])

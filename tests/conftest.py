@@ -8,6 +8,7 @@ autouse check fails any test that leaves a SUMO simulation loaded.
 Small road networks for the behaviour tests are built here from plain XML with SUMO's own
 netconvert / netgenerate (from the eclipse-sumo wheel), into temporary folders.
 """
+
 from __future__ import annotations
 
 import subprocess
@@ -29,7 +30,8 @@ NEIGHBOR = {name: i for i, name in enumerate(NEIGHBOR_FIELDS)}
 WAYPOINT = {name: i for i, name in enumerate(WAYPOINT_FIELDS)}
 WP_LANE = {name: i for i, name in enumerate(WAYPOINT_LANES)}  # left, current, right
 KEEP_LANE, SLOW_DOWN, CHANGE_LEFT, CHANGE_RIGHT = (
-    LANE_ACTIONS.index(a) for a in ("keep_lane", "slow_down", "change_lane_left", "change_lane_right"))
+    LANE_ACTIONS.index(a) for a in ("keep_lane", "slow_down", "change_lane_left", "change_lane_right")
+)
 BUILTINS = marl_drive.scenarios.names()
 
 
@@ -37,6 +39,7 @@ sumo_tool = sumo_binary  # path of a SUMO executable (netconvert, netgenerate, .
 
 
 # ------------------------------------------------------------------------------ fixtures
+
 
 @pytest.fixture(scope="session", autouse=True)
 def marl_drive_cache(tmp_path_factory):
@@ -118,6 +121,7 @@ def make():
 
 # ------------------------------------------------------------------------ running episodes
 
+
 def random_policy(seed: int = 0) -> Callable:
     """A policy drawing uniform lane actions from its own generator."""
     rng = np.random.default_rng(seed)
@@ -151,8 +155,15 @@ class Episode:
     reset_infos: dict | None = None
 
 
-def run_episode(env, policy=KEEP_LANE, *, seed=None, max_steps: int | None = None,
-                record: bool = False, actions_for_done: bool = False) -> Episode:
+def run_episode(
+    env,
+    policy=KEEP_LANE,
+    *,
+    seed=None,
+    max_steps: int | None = None,
+    record: bool = False,
+    actions_for_done: bool = False,
+) -> Episode:
     """Reset `env` (PettingZoo view) and step it until every ego is done or `max_steps`.
 
     `policy` is an action for everyone, or `policy(agent, obs, step) -> action`. With
@@ -169,8 +180,7 @@ def run_episode(env, policy=KEEP_LANE, *, seed=None, max_steps: int | None = Non
     while env.agents and (max_steps is None or episode.steps < max_steps):
         live = list(env.agents)
         who = env.possible_agents if actions_for_done else live
-        actions = {a: policy(a, last_obs.get(a), episode.steps) if callable(policy) else policy
-                   for a in who}
+        actions = {a: policy(a, last_obs.get(a), episode.steps) if callable(policy) else policy for a in who}
         obs, rewards, terms, truncs, infos = env.step(actions)
         episode.steps += 1
         for d in (obs, rewards, terms, truncs, infos):
@@ -181,8 +191,9 @@ def run_episode(env, policy=KEEP_LANE, *, seed=None, max_steps: int | None = Non
             assert (a in env.agents) == (not done), (a, done, env.agents)
             episode.returns[a] += rewards[a]
             if done:
-                episode.outcomes[a] = Outcome(episode.steps, terms[a], truncs[a], events_of(infos[a]),
-                                              rewards[a], infos[a])
+                episode.outcomes[a] = Outcome(
+                    episode.steps, terms[a], truncs[a], events_of(infos[a]), rewards[a], infos[a]
+                )
         assert set(env.agents) <= set(live)
         last_obs.update(obs)
         if record:
@@ -219,12 +230,18 @@ def build_straight_road(folder: Path, lanes: int) -> Path:
     """A straight one-edge road `road`, (0, 0) -> (400, 0), with `lanes` lanes, 20 m/s."""
     folder.mkdir(parents=True, exist_ok=True)
     (folder / "road.nod.xml").write_text(
-        f'<nodes><node id="a" x="0" y="0"/><node id="b" x="{ROAD_LENGTH}" y="0"/></nodes>')
+        f'<nodes><node id="a" x="0" y="0"/><node id="b" x="{ROAD_LENGTH}" y="0"/></nodes>'
+    )
     (folder / "road.edg.xml").write_text(
-        f'<edges><edge id="road" from="a" to="b" numLanes="{lanes}" speed="{ROAD_SPEED}"/></edges>')
+        f'<edges><edge id="road" from="a" to="b" numLanes="{lanes}" speed="{ROAD_SPEED}"/></edges>'
+    )
     net = folder / "road.net.xml"
-    subprocess.run([sumo_tool("netconvert"), "-n", "road.nod.xml", "-e", "road.edg.xml",
-                    "-o", net.name], cwd=folder, check=True, capture_output=True)
+    subprocess.run(
+        [sumo_tool("netconvert"), "-n", "road.nod.xml", "-e", "road.edg.xml", "-o", net.name],
+        cwd=folder,
+        check=True,
+        capture_output=True,
+    )
     return net
 
 
@@ -232,8 +249,10 @@ def write_sumocfg(folder: Path, name: str, net: Path, routes: str) -> Path:
     """A .sumocfg naming `net` and a route file holding `routes` (XML text)."""
     (folder / f"{name}.rou.xml").write_text(routes)
     cfg = folder / f"{name}.sumocfg"
-    cfg.write_text(f'<configuration><input><net-file value="{net.name}"/>'
-                   f'<route-files value="{name}.rou.xml"/></input></configuration>')
+    cfg.write_text(
+        f'<configuration><input><net-file value="{net.name}"/>'
+        f'<route-files value="{name}.rou.xml"/></input></configuration>'
+    )
     return cfg
 
 
@@ -261,24 +280,44 @@ def straight_road(tmp_path_factory) -> Callable[[int], StraightRoad]:
         if lanes not in built:
             folder = tmp_path_factory.mktemp(f"road_{lanes}_lanes")
             net = build_straight_road(folder, lanes)
-            built[lanes] = StraightRoad(net, write_sumocfg(folder, "empty", net, "<routes/>"),
-                                        write_sumocfg(folder, "blocked", net, BLOCKER_ROUTES))
+            built[lanes] = StraightRoad(
+                net,
+                write_sumocfg(folder, "empty", net, "<routes/>"),
+                write_sumocfg(folder, "blocked", net, BLOCKER_ROUTES),
+            )
         return built[lanes]
 
     return get
 
 
-def road_mission(lane: int = 0, pos: float = 20.0, speed: float = 15.0,
-                 goal: float | None = ROAD_LENGTH - 10.0) -> marl_drive.scenarios.Mission:
-    return marl_drive.scenarios.Mission(route=("road",), start_lane=lane, start_pos=pos,
-                                        goal_pos=goal, start_speed=speed)
+def road_mission(
+    lane: int = 0, pos: float = 20.0, speed: float = 15.0, goal: float | None = ROAD_LENGTH - 10.0
+) -> marl_drive.scenarios.Mission:
+    return marl_drive.scenarios.Mission(
+        route=("road",), start_lane=lane, start_pos=pos, goal_pos=goal, start_speed=speed
+    )
 
 
 @pytest.fixture(scope="session")
 def grid_net(tmp_path_factory) -> Path:
     """A 3x3 two-lane grid (100 m blocks) made by netgenerate."""
     path = tmp_path_factory.mktemp("grid") / "grid.net.xml"
-    subprocess.run([sumo_tool("netgenerate"), "--grid", "--grid.number", "3",
-                    "--grid.length", "100", "--default.lanenumber", "2",
-                    "--no-turnarounds", "true", "-o", str(path)], check=True, capture_output=True)
+    subprocess.run(
+        [
+            sumo_tool("netgenerate"),
+            "--grid",
+            "--grid.number",
+            "3",
+            "--grid.length",
+            "100",
+            "--default.lanenumber",
+            "2",
+            "--no-turnarounds",
+            "true",
+            "-o",
+            str(path),
+        ],
+        check=True,
+        capture_output=True,
+    )
     return path

@@ -1,5 +1,6 @@
 """PettingZoo env factories the interop tests hand to `marl-drive train env.factory=...`
 (importable in collection workers: the tests put this folder on PYTHONPATH)."""
+
 from __future__ import annotations
 
 from pettingzoo.utils import BaseParallelWrapper

@@ -9,6 +9,7 @@ started by this script), (3) SUMO's own parquet writer works and pyarrow reads i
 Run: python tests/pyarrow_mix.py (needs pyarrow installed); tests/test_packaging.py and the
 wheel smoke of .ci/run both run it. Prints one JSON line; exit 1 when a check fails.
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -64,8 +65,21 @@ def sumo_parquet_rows() -> int:
     built = build("merge", 2)
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "fcd.parquet"
-        libsumo.start([sumo_binary("sumo"), "-n", str(built.net_file), "-r", ",".join(map(str, built.route_files)),
-                       "--fcd-output", str(out), "--end", "30", "--no-step-log", "--no-warnings"])
+        libsumo.start(
+            [
+                sumo_binary("sumo"),
+                "-n",
+                str(built.net_file),
+                "-r",
+                ",".join(map(str, built.route_files)),
+                "--fcd-output",
+                str(out),
+                "--end",
+                "30",
+                "--no-step-log",
+                "--no-warnings",
+            ]
+        )
         try:
             for _ in range(300):
                 libsumo.simulationStep()
@@ -82,9 +96,8 @@ def main() -> int:
         result["pyarrow_loaded"] = "pyarrow" in sys.modules
         print(json.dumps(result))
         return 0
-    import pyarrow
-
     import libsumo
+    import pyarrow
 
     mix = episode_digest()
     libarrows = mapped_libarrows()
@@ -95,10 +108,15 @@ def main() -> int:
         return 1
     alone = json.loads(child.stdout.strip().splitlines()[-1])  # libsumo's own warning lines come first
     child_loaded_pyarrow = alone.pop("pyarrow_loaded")
-    report = {"pyarrow": pyarrow.__version__, "libsumo": libsumo.__version__,
-              "libsumo_arrow_so": libsumo.simulation.getParameter("", "buildConfig.ARROW_SO_VERSION"),
-              "libarrows_mapped": libarrows, "episode_with_pyarrow": mix, "episode_without_pyarrow": alone,
-              "sumo_parquet_rows": rows}
+    report = {
+        "pyarrow": pyarrow.__version__,
+        "libsumo": libsumo.__version__,
+        "libsumo_arrow_so": libsumo.simulation.getParameter("", "buildConfig.ARROW_SO_VERSION"),
+        "libarrows_mapped": libarrows,
+        "episode_with_pyarrow": mix,
+        "episode_without_pyarrow": alone,
+        "sumo_parquet_rows": rows,
+    }
     print(json.dumps(report))
     checks = {
         "both libarrows mapped": any("libsumo.libs" in p or "eclipse_sumo.libs" in p for p in libarrows)

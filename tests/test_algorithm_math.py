@@ -7,6 +7,7 @@ TensorDict written out by hand. Where the answer must be exact, the networks are
 modules with known outputs (a Q or V that is linear in the first ego feature x); elsewhere
 they are the project's own networks built from an env's specs (no SUMO is started).
 """
+
 from __future__ import annotations
 
 import math
@@ -51,6 +52,7 @@ def spec_env(action: str = "lane", n_agents: int = 2):
 
 # ------------------------------------------------------------------------ hand-built batches
 
+
 def ego_obs(x) -> torch.Tensor:
     """Ego features with x in column 0 and zeros elsewhere: (*B, N) -> (*B, N, 12)."""
     x = torch.as_tensor(x, dtype=torch.float32)
@@ -63,8 +65,9 @@ def flags(values) -> torch.Tensor:
     return torch.as_tensor(values, dtype=torch.bool).unsqueeze(-1)  # (*B, N, 1)
 
 
-def transitions(x, next_x, reward, *, terminated, truncated, mask=None, action=None,
-                obs=None, next_obs=None) -> TensorDict:
+def transitions(
+    x, next_x, reward, *, terminated, truncated, mask=None, action=None, obs=None, next_obs=None
+) -> TensorDict:
     """A batch of (*B) transitions of N egos laid out as the TorchRL env writes them.
 
     x / next_x: the ego feature x at the step and after it, (*B, N); reward, terminated,
@@ -81,18 +84,37 @@ def transitions(x, next_x, reward, *, terminated, truncated, mask=None, action=N
     done = term | trunc
     over = done.all(-2)
     next_mask = mask & ~done.squeeze(-1)
-    return TensorDict({
-        "agents": TensorDict({"observation": obs, "action": action, "mask": mask}, shape),
-        "done": torch.zeros(*batch, 1, dtype=torch.bool),
-        "terminated": torch.zeros(*batch, 1, dtype=torch.bool),
-        "next": TensorDict({
-            "agents": TensorDict({"observation": next_obs, "reward": reward.unsqueeze(-1), "done": done,
-                                  "terminated": term, "truncated": trunc, "mask": next_mask}, shape),
-            "done": over, "terminated": over & term.all(-2), "truncated": over & ~term.all(-2)}, batch),
-    }, batch)
+    return TensorDict(
+        {
+            "agents": TensorDict({"observation": obs, "action": action, "mask": mask}, shape),
+            "done": torch.zeros(*batch, 1, dtype=torch.bool),
+            "terminated": torch.zeros(*batch, 1, dtype=torch.bool),
+            "next": TensorDict(
+                {
+                    "agents": TensorDict(
+                        {
+                            "observation": next_obs,
+                            "reward": reward.unsqueeze(-1),
+                            "done": done,
+                            "terminated": term,
+                            "truncated": trunc,
+                            "mask": next_mask,
+                        },
+                        shape,
+                    ),
+                    "done": over,
+                    "terminated": over & term.all(-2),
+                    "truncated": over & ~term.all(-2),
+                },
+                batch,
+            ),
+        },
+        batch,
+    )
 
 
 # ------------------------------------------------------------------------ networks with known outputs
+
 
 class LinearInX(nn.Module):
     """out = bias + slope * x, x the first ego feature: (*B, N, 12) -> (*B, N, k)."""
@@ -203,13 +225,21 @@ DQN_CASES = dict(  # 2 transitions x 2 egos
 @pytest.mark.parametrize("double", [True, False], ids=["double_dqn", "dqn"])
 def test_dqn_target_is_hand_computed(double):
     loss = dqn_with_known_q(double)
-    batch = transitions(torch.full((2, 2), 100.0), DQN_CASES["next_x"], DQN_CASES["reward"],
-                        terminated=DQN_CASES["terminated"], truncated=[[False, False], [False, False]],
-                        mask=DQN_CASES["mask"])
+    batch = transitions(
+        torch.full((2, 2), 100.0),
+        DQN_CASES["next_x"],
+        DQN_CASES["reward"],
+        terminated=DQN_CASES["terminated"],
+        truncated=[[False, False], [False, False]],
+        mask=DQN_CASES["mask"],
+    )
     targets, value = dqn_targets(loss, batch)
-    expected = torch.tensor([[hand_dqn_target(r, x, t, double) for r, x, t in zip(*rows, strict=True)]
-                             for rows in zip(DQN_CASES["reward"], DQN_CASES["next_x"], DQN_CASES["terminated"],
-                                             strict=True)])
+    expected = torch.tensor(
+        [
+            [hand_dqn_target(r, x, t, double) for r, x, t in zip(*rows, strict=True)]
+            for rows in zip(DQN_CASES["reward"], DQN_CASES["next_x"], DQN_CASES["terminated"], strict=True)
+        ]
+    )
     # double: [[1 + .9 * 2, .9 * 4], [-1, .5 + .9 * 2]]; plain: [[1 + .9 * 3, .9 * 4], [-1, .5 + .9 * 3]]
     by_hand = [[2.8, 3.6], [-1.0, 2.3]] if double else [[3.7, 3.6], [-1.0, 3.2]]
     torch.testing.assert_close(expected, torch.tensor(by_hand))
@@ -220,9 +250,14 @@ def test_dqn_target_is_hand_computed(double):
 
 
 def test_double_dqn_differs_from_dqn_exactly_where_the_argmaxes_differ():
-    batch = transitions(torch.full((2, 2), 100.0), DQN_CASES["next_x"], DQN_CASES["reward"],
-                        terminated=DQN_CASES["terminated"], truncated=[[False, False], [False, False]],
-                        mask=DQN_CASES["mask"])
+    batch = transitions(
+        torch.full((2, 2), 100.0),
+        DQN_CASES["next_x"],
+        DQN_CASES["reward"],
+        terminated=DQN_CASES["terminated"],
+        truncated=[[False, False], [False, False]],
+        mask=DQN_CASES["mask"],
+    )
     double, _ = dqn_targets(dqn_with_known_q(True), batch)
     plain, _ = dqn_targets(dqn_with_known_q(False), batch)
     # x' = 0.5: online argmax 1 (Q_target 2), target argmax 2 (3): double is lower by gamma * 1
@@ -235,13 +270,15 @@ def test_double_dqn_differs_from_dqn_exactly_where_the_argmaxes_differ():
 
 # ------------------------------------------------------------------------ TD(0) and GAE at episode ends
 
+
 @pytest.mark.parametrize("double", [True, False], ids=["double_dqn", "dqn"])
 def test_td0_truncated_ego_bootstraps_from_its_final_observation_terminated_does_not(double):
     loss = dqn_with_known_q(double)
     # both egos end this step with the same final observation x' = 2 and reward 0.5:
     # ego 0 at the time limit (truncated), ego 1 in a collision (terminated)
-    batch = transitions([[100.0, 100.0]], [[2.0, 2.0]], [[0.5, 0.5]], terminated=[[False, True]],
-                        truncated=[[True, False]])
+    batch = transitions(
+        [[100.0, 100.0]], [[2.0, 2.0]], [[0.5, 0.5]], terminated=[[False, True]], truncated=[[True, False]]
+    )
     targets, _ = dqn_targets(loss, batch)
     # Q_online(2) = [2, 1, 0, 0] -> action 0; Q_target(2) = [3, 2, 3, 0]: 3 either way
     torch.testing.assert_close(targets, torch.tensor([[0.5 + GAMMA * 3.0, 0.5]]), atol=1e-4, rtol=0)
@@ -254,8 +291,7 @@ def ppo_with_value_of_x():
 def run_gae(loss, batch):
     batch = batch.clone()
     with torch.no_grad():
-        loss.value_estimator(batch, params=loss.critic_network_params,
-                             target_params=loss.target_critic_network_params)
+        loss.value_estimator(batch, params=loss.critic_network_params, target_params=loss.target_critic_network_params)
     return batch["agents", "advantage"].squeeze(-1), batch["agents", "value_target"].squeeze(-1)
 
 
@@ -267,9 +303,14 @@ def test_gae_bootstraps_truncated_egos_from_the_final_observation_and_runs_along
     x = [[1.0, 4.0], [2.0, 0.0], [5.0, 8.0]]
     next_x = [[2.0, 9.0], [3.0, 0.0], [6.0, 2.0]]
     reward = [[0.5, -1.0], [0.25, 0.0], [1.0, 0.5]]
-    batch = transitions(x, next_x, reward, terminated=[[False, True], [False, True], [False, False]],
-                        truncated=[[False, False], [True, False], [False, False]],
-                        mask=[[True, True], [True, False], [True, True]])
+    batch = transitions(
+        x,
+        next_x,
+        reward,
+        terminated=[[False, True], [False, True], [False, False]],
+        truncated=[[False, False], [True, False], [False, False]],
+        mask=[[True, True], [True, False], [True, True]],
+    )
     adv, target = run_gae(ppo_with_value_of_x(), batch)
 
     g, gl = GAMMA, GAMMA * LMBDA
@@ -299,8 +340,9 @@ def project_batch(env, mask, terminated, seed=0):
     torch.manual_seed(seed + 2)
     reward = torch.randn(T, N) * dead.logical_not()
     term = torch.as_tensor(terminated)
-    return transitions(None, None, reward, terminated=term, truncated=torch.zeros_like(term), mask=mask,
-                       obs=obs, next_obs=next_obs)
+    return transitions(
+        None, None, reward, terminated=term, truncated=torch.zeros_like(term), mask=mask, obs=obs, next_obs=next_obs
+    )
 
 
 def perturb_dead_slots(batch) -> TensorDict:
@@ -312,8 +354,9 @@ def perturb_dead_slots(batch) -> TensorDict:
         observation = out.get((*root, "agents", "observation"))
         for key in observation.keys(include_nested=True, leaves_only=True):
             leaf = observation.get(key)
-            leaf[dead] = (torch.full_like(leaf[dead], 37) if leaf.dtype.is_floating_point
-                          else torch.ones_like(leaf[dead]))
+            leaf[dead] = (
+                torch.full_like(leaf[dead], 37) if leaf.dtype.is_floating_point else torch.ones_like(leaf[dead])
+            )
     return out
 
 
@@ -323,10 +366,14 @@ def test_gae_ignores_masked_slots(share):
     cfg = ModelConfig(hidden=16, share_params=share)
     loss = ppo_loss(stochastic_actor(env, cfg), state_value_critic(env, cfg), gamma=GAMMA, lmbda=LMBDA)
     # 5 steps of 3 egos: ego 2 crashes at step 0, ego 1 at step 2, ego 0 lives throughout
-    mask = [[True, True, True], [True, True, False], [True, True, False], [True, False, False],
-            [True, False, False]]
-    terminated = [[False, False, True], [False, False, True], [False, True, True], [False, True, True],
-                  [False, True, True]]
+    mask = [[True, True, True], [True, True, False], [True, True, False], [True, False, False], [True, False, False]]
+    terminated = [
+        [False, False, True],
+        [False, False, True],
+        [False, True, True],
+        [False, True, True],
+        [False, True, True],
+    ]
     batch = project_batch(env, mask, terminated)
     live = batch["agents", "mask"]
     adv, target = run_gae(loss, batch)
@@ -338,6 +385,7 @@ def test_gae_ignores_masked_slots(share):
 
 # ------------------------------------------------------------------------ MAPPO
 
+
 @pytest.mark.parametrize("share", [True, False], ids=["shared", "per_ego"])
 def test_mappo_critic_sees_the_other_egos_and_ippo_does_not(share):
     from marl_drive.train import compose
@@ -346,8 +394,10 @@ def test_mappo_critic_sees_the_other_egos_and_ippo_does_not(share):
     env = spec_env("lane", 3)
     cfgs = {algo: compose([f"algo={algo}", "model=small", f"model.share_params={share}"]) for algo in ("mappo", "ppo")}
     # built the way the training script builds it (ppo.main)
-    critics = {algo: state_value_critic(env, model_config(c, centralised_critic=c.algo.centralised_critic))
-               for algo, c in cfgs.items()}
+    critics = {
+        algo: state_value_critic(env, model_config(c, centralised_critic=c.algo.centralised_critic))
+        for algo, c in cfgs.items()
+    }
     obs = full_obs(env, (4,))
     moved = obs.clone()
     moved["ego"][:, 1] += 3.0  # only ego 1's own features change
@@ -379,6 +429,7 @@ def test_mappo_critic_sees_the_other_egos_and_ippo_does_not(share):
 
 # ------------------------------------------------------------------------ SAC: twin Q minimum
 
+
 def hand_twin(x, q0, q1):
     """min over the two target nets, element-wise: q_i = (bias, slope)."""
     return min(q0[0] + q0[1] * x, q1[0] + q1[1] * x)
@@ -389,17 +440,22 @@ def sac_with_known_q(action: str, target_nets, n_actions: int = 4):
     two target nets are (bias, slope) pairs in x."""
     env = spec_env(action)
     discrete = action == "lane"
-    qnet = q_of_x(n_actions if discrete else 1, ("agents", "action_value") if discrete
-                  else ("agents", "state_action_value"), with_action=not discrete)
+    qnet = q_of_x(
+        n_actions if discrete else 1,
+        ("agents", "action_value") if discrete else ("agents", "state_action_value"),
+        with_action=not discrete,
+    )
     torch.manual_seed(0)
     actor = stochastic_actor(env, CFG)
     loss = sac_loss(actor, qnet, action_spec(env), gamma=GAMMA)
     set_params(loss.qvalue_network_params, bias=100.0, slope=0.0)
     (b0, s0), (b1, s1) = target_nets
     k = n_actions if discrete else 1
-    set_params(loss.target_qvalue_network_params,
-               bias=torch.tensor([[b0] * k, [b1] * k], dtype=torch.float32),
-               slope=torch.tensor([[s0] * k, [s1] * k], dtype=torch.float32))
+    set_params(
+        loss.target_qvalue_network_params,
+        bias=torch.tensor([[b0] * k, [b1] * k], dtype=torch.float32),
+        slope=torch.tensor([[s0] * k, [s1] * k], dtype=torch.float32),
+    )
     return env, actor, loss
 
 
@@ -422,8 +478,9 @@ def sac_batch(env):
     obs, next_obs = full_obs(env, (2,), 0), full_obs(env, (2,), 1)
     next_obs["ego"][..., 0] = torch.tensor(SAC_X)
     action = env.full_action_spec["agents", "action"].rand(torch.Size([2]))
-    return transitions(None, None, SAC_REWARD, terminated=SAC_TERM, truncated=SAC_TRUNC, obs=obs,
-                       next_obs=next_obs, action=action)
+    return transitions(
+        None, None, SAC_REWARD, terminated=SAC_TERM, truncated=SAC_TRUNC, obs=obs, next_obs=next_obs, action=action
+    )
 
 
 def test_continuous_sac_target_takes_the_minimum_of_the_twin_target_qs():
@@ -435,8 +492,12 @@ def test_continuous_sac_target_takes_the_minimum_of_the_twin_target_qs():
     zero = sac_targets(sac_with_known_q("continuous", [(0.0, 0.0), (0.0, 0.0)])[2], batch)
     twin = [(0.0, 1.0), (3.0, 0.0)]  # Q'_0 = x', Q'_1 = 3
     live = ~torch.tensor(SAC_TERM)
-    expected = torch.tensor([[GAMMA * hand_twin(x, *twin) if not t else 0.0 for x, t in zip(xs, ts, strict=True)]
-                             for xs, ts in zip(SAC_X, SAC_TERM, strict=True)])
+    expected = torch.tensor(
+        [
+            [GAMMA * hand_twin(x, *twin) if not t else 0.0 for x, t in zip(xs, ts, strict=True)]
+            for xs, ts in zip(SAC_X, SAC_TERM, strict=True)
+        ]
+    )
     torch.testing.assert_close(expected, torch.tensor([[0.45, 2.7], [1.8, 0.0]]))
     for nets in (twin, twin[::-1]):  # which net is the minimum does not matter, nor their order
         got = sac_targets(sac_with_known_q("continuous", nets)[2], batch) - zero
@@ -464,11 +525,13 @@ def test_discrete_sac_target_is_the_policy_expectation_of_the_twin_minimum():
     # taking the mean or the max of the twins would give other targets
     for other in (lambda a, b: (a + b) / 2, max):
         wrong = SAC_REWARD[0][0] + GAMMA * sum(
-            float(p) * (other(SAC_X[0][0], 3.0) - alpha * math.log(float(p))) for p in probs[0, 0])
+            float(p) * (other(SAC_X[0][0], 3.0) - alpha * math.log(float(p))) for p in probs[0, 0]
+        )
         assert abs(wrong - float(got[0, 0])) > 0.1
 
 
 # ------------------------------------------------------------------------ SAC: the temperature
+
 
 def alpha_step(loss, batch, seed=0):
     """One Adam step on the whole loss (as the training script does); returns the gradient
@@ -477,7 +540,7 @@ def alpha_step(loss, batch, seed=0):
     optim = torch.optim.Adam(loss.parameters(), lr=1e-2)
     torch.manual_seed(seed)
     out = loss(batch.clone())
-    grad, = torch.autograd.grad(out["loss_alpha"], loss.log_alpha, retain_graph=True)
+    (grad,) = torch.autograd.grad(out["loss_alpha"], loss.log_alpha, retain_graph=True)
     before = float(loss.log_alpha.exp())
     optim.zero_grad()
     sum(v for k, v in out.items() if k.startswith("loss")).backward()
@@ -493,8 +556,7 @@ def test_continuous_sac_alpha_moves_toward_the_target_entropy(regime):
     # loc 0; scale parameter -20 (scale ~1e-4, entropy far below -3) or 0 (scale 1, above)
     scale = -20.0 if regime == "narrow" else 0.0
     set_actor_output(actor, [[0.0, 0.0, 0.0, scale, scale, scale]])
-    loss = sac_loss(actor, q_of_x(1, ("agents", "state_action_value"), with_action=True), action_spec(env),
-                    gamma=GAMMA)
+    loss = sac_loss(actor, q_of_x(1, ("agents", "state_action_value"), with_action=True), action_spec(env), gamma=GAMMA)
     target_entropy = float(loss.target_entropy)
     assert target_entropy == -3.0  # minus the action dimension
     grad, out, before, after = alpha_step(loss, sac_batch(env))
@@ -513,11 +575,15 @@ def entropy_of_logits(logits) -> float:
 PEAKED, UNIFORM = [6.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 0.0]
 
 
-@pytest.mark.parametrize("live, grows", [
-    ([True, True], True),  # mean of a peaked ego (entropy 0.06) and a uniform one (log 4): below target
-    ([True, False], True),  # only the peaked ego counts: alpha grows
-    ([False, True], False),  # only the uniform ego counts: entropy log 4 > 0.98 log 4, alpha shrinks
-], ids=["both", "peaked_only", "uniform_only"])
+@pytest.mark.parametrize(
+    "live, grows",
+    [
+        ([True, True], True),  # mean of a peaked ego (entropy 0.06) and a uniform one (log 4): below target
+        ([True, False], True),  # only the peaked ego counts: alpha grows
+        ([False, True], False),  # only the uniform ego counts: entropy log 4 > 0.98 log 4, alpha shrinks
+    ],
+    ids=["both", "peaked_only", "uniform_only"],
+)
 def test_discrete_sac_alpha_moves_toward_the_target_entropy_over_live_egos(live, grows):
     env = spec_env("lane")
     torch.manual_seed(0)

@@ -1,6 +1,7 @@
 """API conformance: PettingZoo and Gymnasium checkers, the scenario listing and CLI, the
 observation spaces, and agreement of the three views (PettingZoo, Gymnasium, array core).
 """
+
 from __future__ import annotations
 
 import os
@@ -26,6 +27,7 @@ REPO = Path(__file__).resolve().parents[1]
 
 # ------------------------------------------------------------------------- API checkers
 
+
 @pytest.mark.parametrize("n_agents", [1, 3])
 @pytest.mark.parametrize("name", BUILTINS)
 def test_pettingzoo_parallel_api(make, name, n_agents):
@@ -48,8 +50,7 @@ def test_gymnasium_check_env(make, name):
             env_render_passive_checker(env.unwrapped)
     # the observation Boxes are unbounded on purpose (and a scene render has no frame rate);
     # anything else the checker says is a defect
-    other = [str(w.message) for w in caught
-             if "infinity" not in str(w.message) and "render_fps" not in str(w.message)]
+    other = [str(w.message) for w in caught if "infinity" not in str(w.message) and "render_fps" not in str(w.message)]
     assert not other, other
 
 
@@ -68,6 +69,7 @@ def test_gymnasium_registration_and_one_episode(make):
 
 
 # ---------------------------------------------------------------- scenario listing and CLI
+
 
 def test_scenario_names():
     names = marl_drive.scenarios.names()
@@ -90,15 +92,22 @@ def _cli_env() -> dict:
 
 
 def test_cli_lists_scenarios():
-    done = subprocess.run([sys.executable, "-m", "marl_drive.cli", "scenarios"], cwd=REPO,
-                          env=_cli_env(), capture_output=True, text=True, timeout=120)
+    done = subprocess.run(
+        [sys.executable, "-m", "marl_drive.cli", "scenarios"],
+        cwd=REPO,
+        env=_cli_env(),
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert done.returncode == 0, done.stderr
     _check_listing(done.stdout)
 
 
 def test_console_script_lists_scenarios():
-    script = shutil.which("marl-drive", path=os.pathsep.join([str(Path(sys.executable).parent),
-                                                              os.environ.get("PATH", "")]))
+    script = shutil.which(
+        "marl-drive", path=os.pathsep.join([str(Path(sys.executable).parent), os.environ.get("PATH", "")])
+    )
     if script is None:
         pytest.skip("the marl-drive console script is not installed (pip install -e . adds it)")
     done = subprocess.run([script, "scenarios"], capture_output=True, text=True, timeout=120)
@@ -108,14 +117,37 @@ def test_console_script_lists_scenarios():
 
 def test_cli_run_and_its_errors(tmp_path):
     out = tmp_path / "run.json"
-    done = subprocess.run([sys.executable, "-m", "marl_drive.cli", "run", "merge", "--agents", "2",
-                           "--policy", "keep_lane", "--json", str(out)], cwd=REPO, env=_cli_env(),
-                          capture_output=True, text=True, timeout=300)
+    done = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "marl_drive.cli",
+            "run",
+            "merge",
+            "--agents",
+            "2",
+            "--policy",
+            "keep_lane",
+            "--json",
+            str(out),
+        ],
+        cwd=REPO,
+        env=_cli_env(),
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert done.returncode == 0, done.stderr
     assert "ego_0" in done.stdout and "ego_1" in done.stdout
     assert out.is_file()
-    bad = subprocess.run([sys.executable, "-m", "marl_drive.cli", "run", "looop"], cwd=REPO,
-                         env=_cli_env(), capture_output=True, text=True, timeout=120)
+    bad = subprocess.run(
+        [sys.executable, "-m", "marl_drive.cli", "run", "looop"],
+        cwd=REPO,
+        env=_cli_env(),
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert bad.returncode == 2
     assert "unknown scenario" in bad.stderr and "loop" in bad.stderr
 
@@ -123,8 +155,16 @@ def test_cli_run_and_its_errors(tmp_path):
 # ----------------------------------------------------------------------- observation spaces
 
 VECTOR_KINDS = ("ego", "neighbors", "waypoints", "events")
-SELECTIONS = [("ego",), ("neighbors",), ("waypoints",), ("events",), ("ego", "events"),
-              ("waypoints", "neighbors"), VECTOR_KINDS, "ego"]
+SELECTIONS = [
+    ("ego",),
+    ("neighbors",),
+    ("waypoints",),
+    ("events",),
+    ("ego", "events"),
+    ("waypoints", "neighbors"),
+    VECTOR_KINDS,
+    "ego",
+]
 
 
 @pytest.mark.parametrize("kinds", SELECTIONS, ids=lambda k: "+".join(k) if not isinstance(k, str) else k)
@@ -132,9 +172,10 @@ def test_observation_keys_follow_the_selection(make, kinds):
     want = {kinds} if isinstance(kinds, str) else set(kinds)
     env = make("loop", n_agents=2, observations=kinds, neighbors=3, waypoints=4, seed=0)
     shapes = {"ego": (len(EGO_FIELDS),), "events": (len(EVENTS),)}
-    nested = {"neighbors": {"features": (3, len(NEIGHBOR_FIELDS)), "mask": (3,)},
-              "waypoints": {"features": (len(WAYPOINT_LANES), 4, len(WAYPOINT_FIELDS)),
-                            "mask": (len(WAYPOINT_LANES), 4)}}
+    nested = {
+        "neighbors": {"features": (3, len(NEIGHBOR_FIELDS)), "mask": (3,)},
+        "waypoints": {"features": (len(WAYPOINT_LANES), 4, len(WAYPOINT_FIELDS)), "mask": (len(WAYPOINT_LANES), 4)},
+    }
     for agent in env.possible_agents:
         space = env.observation_space(agent)
         assert set(space.spaces) == want
@@ -170,6 +211,7 @@ def _leaves(obs):
 
 # --------------------------------------------------------------------- the views agree
 
+
 def _drive_gym(env, seed, actions):
     """Reset with `seed`, step the actions; (reset observation, [(obs, reward, term, trunc, info)])."""
     first, _ = env.reset(seed=seed)
@@ -192,8 +234,9 @@ def test_pettingzoo_and_gymnasium_views_agree(make, name):
     first, trace = _drive_gym(gym_env, 11, actions)
     assert_obs_equal(episode.reset_obs["ego_0"], first, "reset")
     assert len(trace) == len(episode.trace) == episode.steps
-    for k, ((_, obs, rewards, terms, truncs, infos), (g_obs, g_rew, g_term, g_trunc, g_info)) in \
-            enumerate(zip(episode.trace, trace, strict=True)):
+    for k, ((_, obs, rewards, terms, truncs, infos), (g_obs, g_rew, g_term, g_trunc, g_info)) in enumerate(
+        zip(episode.trace, trace, strict=True)
+    ):
         assert_obs_equal(obs["ego_0"], g_obs, f"step {k}")
         assert rewards["ego_0"] == g_rew, k
         assert (terms["ego_0"], truncs["ego_0"]) == (g_term, g_trunc), k
@@ -228,8 +271,9 @@ def test_pettingzoo_values_equal_the_core_arrays(make, name):
         assert_obs_equal(obs[a], _slot(steps[0][1], i), f"reset {a}")
     for k, acts in enumerate(plan):
         live = list(env.agents)
-        obs, rewards, terms, truncs, infos = env.step({a: int(acts[i]) for i, a in enumerate(env.possible_agents)
-                                                       if a in live})
+        obs, rewards, terms, truncs, infos = env.step(
+            {a: int(acts[i]) for i, a in enumerate(env.possible_agents) if a in live}
+        )
         step, arrays, progress = steps[k + 1]
         assert sorted(obs) == sorted(a for i, a in enumerate(env.possible_agents) if step.active[i])
         for i, a in enumerate(env.possible_agents):

@@ -1,5 +1,6 @@
 """The `sumo` baseline (egos handed to SUMO's own driver models) and baseline evaluation
 with confidence intervals."""
+
 from __future__ import annotations
 
 import json
@@ -62,8 +63,21 @@ def test_eval_of_a_baseline_gives_rates_with_confidence_intervals(tmp_path, caps
     from marl_drive.train.cli import evaluate
 
     out = tmp_path / "eval.json"
-    assert evaluate(["policy=sumo", "scenario=merge", "env.n_agents=2", "episodes=2", "seeds=[0,1]",
-                     "video=false", "env.overrides.safety=on", f"out={out}"]) == 0
+    assert (
+        evaluate(
+            [
+                "policy=sumo",
+                "scenario=merge",
+                "env.n_agents=2",
+                "episodes=2",
+                "seeds=[0,1]",
+                "video=false",
+                "env.overrides.safety=on",
+                f"out={out}",
+            ]
+        )
+        == 0
+    )
     summary = json.loads(out.read_text())
     assert summary["policy"] == "sumo" and summary["seeds"] == [0, 1] and summary["episodes"] == 4
     assert [r["episode_seed"] for r in summary["results"]] == [0, 1, 1000, 1001]
@@ -82,8 +96,14 @@ def test_eval_puts_the_baselines_beside_the_policy_on_the_same_episodes(tmp_path
     the evaluated policy, and eval.json keeps their rates (equal to evaluating them alone)."""
     from marl_drive.train.cli import evaluate
 
-    common = ["scenario=loop", "env.n_agents=4", "episodes=2", "video=false", "scenario.params.episode_steps=300",
-              "env.overrides.safety=off"]
+    common = [
+        "scenario=loop",
+        "env.n_agents=4",
+        "episodes=2",
+        "video=false",
+        "scenario.params.episode_steps=300",
+        "env.overrides.safety=off",
+    ]
     out = tmp_path / "eval.json"
     assert evaluate(["policy=sumo", *common, "baselines=[random,keep_lane]", f"out={out}"]) == 0
     summary = json.loads(out.read_text())
@@ -102,8 +122,21 @@ def test_on_the_endless_loop_success_is_reaching_the_time_limit_unharmed(tmp_pat
     rates = {}
     for policy in ("sumo", "random"):
         out = tmp_path / f"{policy}.json"
-        assert evaluate([f"policy={policy}", "scenario=loop", "env.n_agents=4", "episodes=2", "video=false",
-                         "scenario.params.episode_steps=300", "env.overrides.safety=off", f"out={out}"]) == 0
+        assert (
+            evaluate(
+                [
+                    f"policy={policy}",
+                    "scenario=loop",
+                    "env.n_agents=4",
+                    "episodes=2",
+                    "video=false",
+                    "scenario.params.episode_steps=300",
+                    "env.overrides.safety=off",
+                    f"out={out}",
+                ]
+            )
+            == 0
+        )
         summary = json.loads(out.read_text())
         assert summary["overall"]["route_completion"] is None  # no goal on the loop
         for r in summary["results"]:
@@ -122,13 +155,16 @@ def test_wilson_interval():
     assert lo == pytest.approx(1 - hi) and 0.40 < lo < 0.41
 
 
-@pytest.mark.parametrize("argv, message", [
-    (["episodes=2"], "checkpoint=PATH .* or policy=NAME"),
-    (["policy=sumo", "checkpoint=x.pt"], "one of them"),
-    (["checkpoint=x.pt", "scenario=merge"], "brings its own scenario"),
-    (["policy=sumo", "seeds=[]"], "non-empty list"),
-    (["policy=sumo", "baselines=[random,keep_lan]"], r"unknown \['keep_lan'\]"),
-])
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["episodes=2"], "checkpoint=PATH .* or policy=NAME"),
+        (["policy=sumo", "checkpoint=x.pt"], "one of them"),
+        (["checkpoint=x.pt", "scenario=merge"], "brings its own scenario"),
+        (["policy=sumo", "seeds=[]"], "non-empty list"),
+        (["policy=sumo", "baselines=[random,keep_lan]"], r"unknown \['keep_lan'\]"),
+    ],
+)
 def test_eval_argument_errors(argv, message):
     from marl_drive.train.cli import _eval_config
     from marl_drive.train.config import ConfigError

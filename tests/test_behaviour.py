@@ -2,6 +2,7 @@
 limits, episode ends, in-place resets, determinism, custom rewards and done criteria, and
 the neighbour and waypoint observations.
 """
+
 from __future__ import annotations
 
 import math
@@ -39,16 +40,24 @@ def ego(obs, agent="ego_0", field=None):
 
 # --------------------------------------------------------------------- stopped vehicle ahead
 
+
 @pytest.mark.parametrize("lanes", [1, 2])
 def test_keep_lane_into_a_stopped_vehicle_collides_with_safety_off(make, straight_road, lanes):
     """The ego keeps lane 0 at full speed towards a vehicle stopped on lane 0: it crashes."""
-    env = make(straight_road(lanes).blocked, n_agents=1, missions=[road_mission(lane=0)],
-               safety="off", episode_steps=300, seed=0)
+    env = make(
+        straight_road(lanes).blocked,
+        n_agents=1,
+        missions=[road_mission(lane=0)],
+        safety="off",
+        episode_steps=300,
+        seed=0,
+    )
     episode = run_episode(env, KEEP_LANE, record=True)
     lanes_driven = {ego(t[1], field="lane_index") for t in episode.trace}
     assert lanes_driven == {0.0}, (
         f"keep_lane left lane 0 (lanes seen: {sorted(lanes_driven)}): SUMO changed lanes on its own "
-        "to pass the stopped vehicle")
+        "to pass the stopped vehicle"
+    )
     out = episode.outcomes["ego_0"]
     assert out.terminated and not out.truncated
     assert "collision" in out.events and "reached_goal" not in out.events
@@ -62,8 +71,9 @@ def test_keep_lane_into_a_stopped_vehicle_collides_with_safety_off(make, straigh
 
 
 def test_keep_lane_behind_a_stopped_vehicle_stops_with_safety_on(make, straight_road):
-    env = make(straight_road(1).blocked, n_agents=1, missions=[road_mission(lane=0)],
-               safety="on", episode_steps=200, seed=0)
+    env = make(
+        straight_road(1).blocked, n_agents=1, missions=[road_mission(lane=0)], safety="on", episode_steps=200, seed=0
+    )
     episode = run_episode(env, KEEP_LANE, record=True)
     out = episode.outcomes["ego_0"]
     assert out.truncated and not out.terminated and out.events == {"reached_max_steps"}
@@ -80,8 +90,7 @@ def test_terminated_wins_over_the_time_limit_on_the_same_step(make, straight_roa
     mission = [road_mission(lane=0)]
     env = make(straight_road(1).blocked, n_agents=1, missions=mission, safety="off", seed=0)
     crash_step = run_episode(env, KEEP_LANE).outcomes["ego_0"].step
-    env = make(straight_road(1).blocked, n_agents=1, missions=mission, safety="off", seed=0,
-               episode_steps=crash_step)
+    env = make(straight_road(1).blocked, n_agents=1, missions=mission, safety="off", seed=0, episode_steps=crash_step)
     out = run_episode(env, KEEP_LANE).outcomes["ego_0"]
     assert out.step == crash_step
     assert {"collision", "reached_max_steps"} <= out.events
@@ -89,6 +98,7 @@ def test_terminated_wins_over_the_time_limit_on_the_same_step(make, straight_roa
 
 
 # ---------------------------------------------------------------------------- lane actions
+
 
 def _drive(env, actions, seed=0):
     """Reset, apply the list of actions to ego_0, return the observations after each step."""
@@ -126,6 +136,7 @@ def test_slow_down_reduces_speed(make):
 
 # ----------------------------------------------------------------------- progress and reward
 
+
 def test_keep_lane_makes_route_progress_on_the_loop(make):
     env = make("loop", n_agents=2, seed=0, episode_steps=400)
     dt = env.core.dt
@@ -140,8 +151,7 @@ def test_keep_lane_makes_route_progress_on_the_loop(make):
             prev[a] = now
     for a in env.possible_agents:
         assert prev[a] - ego(episode.reset_obs, a, "route_progress") > 100.0
-        assert episode.returns[a] == pytest.approx(prev[a] - ego(episode.reset_obs, a, "route_progress"),
-                                                   rel=1e-3)
+        assert episode.returns[a] == pytest.approx(prev[a] - ego(episode.reset_obs, a, "route_progress"), rel=1e-3)
 
 
 @pytest.mark.parametrize("name", BUILTINS)
@@ -159,8 +169,10 @@ def test_route_progress_tracks_the_distance_driven_through_junctions(make, name)
             if not infos[a]["events"]["reached_goal"] or not terms[a]:
                 expected = ego(obs, a, "speed") * dt
                 if abs(now - prev[a] - expected) > 0.05:
-                    bad.append(f"step {k + 1} {a}: progress {prev[a]:.2f} -> {now:.2f} "
-                               f"(+{now - prev[a]:.2f} m) while driving {expected:.2f} m")
+                    bad.append(
+                        f"step {k + 1} {a}: progress {prev[a]:.2f} -> {now:.2f} "
+                        f"(+{now - prev[a]:.2f} m) while driving {expected:.2f} m"
+                    )
             prev[a] = now
     assert not bad, f"{len(bad)} bad steps, e.g.: " + "; ".join(bad[:4])
 
@@ -180,12 +192,12 @@ def test_ego_on_the_merge_reaches_its_goal(make):
 def test_all_egos_on_the_merge_reach_their_goals(make):
     env = make("merge", n_agents=3, seed=0, safety="on")
     episode = run_episode(env, KEEP_LANE)
-    assert {a: o.events for a, o in episode.outcomes.items()} == {
-        a: {"reached_goal"} for a in env.possible_agents}
+    assert {a: o.events for a, o in episode.outcomes.items()} == {a: {"reached_goal"} for a in env.possible_agents}
     assert all(o.terminated for o in episode.outcomes.values())
 
 
 # ---------------------------------------------------------------------------- custom network
+
 
 def test_custom_grid_network_with_random_missions(make, grid_net):
     env = make(grid_net, n_agents=3, seed=1, episode_steps=300)
@@ -199,6 +211,7 @@ def test_custom_grid_network_with_random_missions(make, grid_net):
 
 
 # --------------------------------------------------------------------------- episode ends
+
 
 def test_time_limit_truncates_every_ego(make):
     env = make("loop", n_agents=4, seed=0, episode_steps=20)
@@ -244,6 +257,7 @@ def test_episode_ends_when_every_ego_is_done_and_done_actions_are_ignored(make):
 
 # ---------------------------------------------------------------------------- resets
 
+
 def test_reset_reloads_in_place(make):
     env = make("loop", n_agents=2, seed=0)
     sim = env.core.sim
@@ -263,6 +277,7 @@ def test_reset_reloads_in_place(make):
 
 # ---------------------------------------------------------------------------- determinism
 
+
 def _trajectory(env, seed, steps=80):
     episode = run_episode(env, random_policy(9), seed=seed, max_steps=steps, record=True)
     obs = [{a: flat_obs(o) for a, o in episode.reset_obs.items()}]
@@ -272,8 +287,9 @@ def _trajectory(env, seed, steps=80):
 
 
 def _same(a, b) -> bool:
-    return len(a) == len(b) and all(x.keys() == y.keys() and all(np.array_equal(x[k], y[k]) for k in x)
-                                    for x, y in zip(a, b, strict=True))
+    return len(a) == len(b) and all(
+        x.keys() == y.keys() and all(np.array_equal(x[k], y[k]) for k in x) for x, y in zip(a, b, strict=True)
+    )
 
 
 @pytest.mark.parametrize("name", BUILTINS)
@@ -305,8 +321,7 @@ def test_different_seeds_give_different_traffic(make, name):
 
     def neighbours(seed):
         episode = run_episode(env, KEEP_LANE, seed=seed, max_steps=100, record=True)
-        return [np.concatenate([t[1][a]["neighbors"]["features"].ravel() for a in sorted(t[1])])
-                for t in episode.trace]
+        return [np.concatenate([t[1][a]["neighbors"]["features"].ravel() for a in sorted(t[1])]) for t in episode.trace]
 
     a, b, again = neighbours(0), neighbours(1), neighbours(0)
     # the same seed: the very same neighbour arrays at every step
@@ -321,20 +336,33 @@ def test_different_seeds_give_different_traffic(make, name):
 
 # ----------------------------------------------------------------- rewards and done criteria
 
+
 def test_custom_reward_term(make):
     def speed_bonus(step):
         return step.ego.speed
 
-    env = make("loop", n_agents=2, seed=0, episode_steps=60, reward_terms={"speed_bonus": speed_bonus},
-               reward_weights={"speed_bonus": 0.5, "progress": 0.0})
+    env = make(
+        "loop",
+        n_agents=2,
+        seed=0,
+        episode_steps=60,
+        reward_terms={"speed_bonus": speed_bonus},
+        reward_weights={"speed_bonus": 0.5, "progress": 0.0},
+    )
     episode = run_episode(env, KEEP_LANE, record=True)
     for _, obs, rewards, *_ in episode.trace:
         for a in obs:
             assert rewards[a] == pytest.approx(0.5 * ego(obs, a, "speed"), abs=1e-4)
     assert all(r > 0 for r in episode.returns.values())
     # with progress back on, the reward is the sum of both terms
-    env = make("loop", n_agents=1, seed=0, episode_steps=60, reward_terms={"speed_bonus": speed_bonus},
-               reward_weights={"speed_bonus": 0.5})
+    env = make(
+        "loop",
+        n_agents=1,
+        seed=0,
+        episode_steps=60,
+        reward_terms={"speed_bonus": speed_bonus},
+        reward_weights={"speed_bonus": 0.5},
+    )
     episode2 = run_episode(env, KEEP_LANE, record=True)
     prev = ego(episode2.reset_obs, field="route_progress")
     for _, obs, rewards, *_ in episode2.trace:
@@ -350,8 +378,9 @@ def test_reward_term_sees_the_step_context(make):
         seen.append((step.actions.copy(), step.active.copy(), step.dt, step.events.shape))
         return np.where(step.actions == SLOW_DOWN, -1.0, 0.0)
 
-    env = make("loop", n_agents=2, seed=0, episode_steps=10, reward_terms={"probe": probe},
-               reward_weights={"progress": 0.0})
+    env = make(
+        "loop", n_agents=2, seed=0, episode_steps=10, reward_terms={"probe": probe}, reward_weights={"progress": 0.0}
+    )
     episode = run_episode(env, lambda a, o, k: SLOW_DOWN if a == "ego_1" else KEEP_LANE, record=True)
     assert len(seen) == 10
     for actions, active, dt, _ in seen:
@@ -379,6 +408,7 @@ def test_not_moving_terminates_an_ego_that_stops(make):
 
 # ---------------------------------------------------------------------- neighbours, waypoints
 
+
 def _centres():
     """Every vehicle's box centre, heading and size, straight from libsumo."""
     out = {}
@@ -386,8 +416,14 @@ def _centres():
         x, y = libsumo.vehicle.getPosition(v)
         h = math.radians(90.0 - libsumo.vehicle.getAngle(v))
         length = libsumo.vehicle.getLength(v)
-        out[v] = (x - 0.5 * length * math.cos(h), y - 0.5 * length * math.sin(h), h,
-                  libsumo.vehicle.getSpeed(v), length, libsumo.vehicle.getWidth(v))
+        out[v] = (
+            x - 0.5 * length * math.cos(h),
+            y - 0.5 * length * math.sin(h),
+            h,
+            libsumo.vehicle.getSpeed(v),
+            length,
+            libsumo.vehicle.getWidth(v),
+        )
     return out
 
 
@@ -407,9 +443,17 @@ def test_neighbours_are_the_nearest_sorted_and_masked(make):
                     continue
                 dx, dy = x - ex, y - ey
                 if math.hypot(dx, dy) <= radius:
-                    near.append((math.hypot(dx, dy), dx * math.cos(eh) + dy * math.sin(eh),
-                                 -dx * math.sin(eh) + dy * math.cos(eh),
-                                 math.remainder(h - eh, 2 * math.pi), speed, length, width))
+                    near.append(
+                        (
+                            math.hypot(dx, dy),
+                            dx * math.cos(eh) + dy * math.sin(eh),
+                            -dx * math.sin(eh) + dy * math.cos(eh),
+                            math.remainder(h - eh, 2 * math.pi),
+                            speed,
+                            length,
+                            width,
+                        )
+                    )
             near.sort()
             n = min(k, len(near))
             saw_full |= n == k
@@ -418,8 +462,7 @@ def test_neighbours_are_the_nearest_sorted_and_masked(make):
             assert (f[n:] == 0).all()
             dist = np.hypot(f[:n, NEIGHBOR["rel_x"]], f[:n, NEIGHBOR["rel_y"]])
             assert (np.diff(dist) >= -1e-4).all() and (dist <= radius + 1e-4).all()
-            np.testing.assert_allclose(f[:n], np.array([r[1:] for r in near[:n]]).reshape(n, 6),
-                                       atol=1e-3)
+            np.testing.assert_allclose(f[:n], np.array([r[1:] for r in near[:n]]).reshape(n, 6), atol=1e-3)
         obs, *_ = env.step({a: KEEP_LANE for a in env.agents})
     assert saw_full  # the loop's traffic fills all K slots at times
 
@@ -442,8 +485,14 @@ def test_neighbours_beyond_the_radius_are_masked(make, straight_road):
 
 def test_waypoints_on_a_straight_road(make, straight_road):
     spacing, n_wp = 3.0, 6
-    env = make(straight_road(2).empty, n_agents=1, missions=[road_mission(lane=0, speed=10.0)],
-               waypoints=n_wp, waypoint_spacing=spacing, seed=0)
+    env = make(
+        straight_road(2).empty,
+        n_agents=1,
+        missions=[road_mission(lane=0, speed=10.0)],
+        waypoints=n_wp,
+        waypoint_spacing=spacing,
+        seed=0,
+    )
     obs, _ = env.reset()
     for step in range(15):
         wp = obs["ego_0"]["waypoints"]
@@ -470,8 +519,14 @@ def test_waypoints_on_a_straight_road(make, straight_road):
 
 
 def test_waypoints_end_with_the_route(make, straight_road):
-    env = make(straight_road(1).empty, n_agents=1, waypoints=12, waypoint_spacing=3.0, seed=0,
-               missions=[road_mission(lane=0, pos=ROAD_LENGTH - 15.0, speed=0.0, goal=None)])
+    env = make(
+        straight_road(1).empty,
+        n_agents=1,
+        waypoints=12,
+        waypoint_spacing=3.0,
+        seed=0,
+        missions=[road_mission(lane=0, pos=ROAD_LENGTH - 15.0, speed=0.0, goal=None)],
+    )
     obs, _ = env.reset()
     m = obs["ego_0"]["waypoints"]["mask"][WP_LANE["current"]]
     ahead = int(m.sum())
@@ -496,8 +551,10 @@ def test_first_waypoint_is_just_ahead_of_the_ego(make, name):
                 continue
             x, y = wp["features"][WP_LANE["current"], 0, [WAYPOINT["rel_x"], WAYPOINT["rel_y"]]]
             if not (0.0 < x <= half_length + spacing + 1.0 and abs(y) < 2.0):
-                bad.append(f"step {k + 1} {a} at route metre {infos[a]['route_progress']:.1f}: "
-                           f"first waypoint at ({x:.1f}, {y:.1f}) m")
+                bad.append(
+                    f"step {k + 1} {a} at route metre {infos[a]['route_progress']:.1f}: "
+                    f"first waypoint at ({x:.1f}, {y:.1f}) m"
+                )
     assert not bad, f"{len(bad)} bad steps, e.g.: " + "; ".join(bad[:3])
 
 

@@ -3,6 +3,7 @@ the airlock, driven by a zoo agent inside, handed back to SUMO on their own rout
 capacity and vType limits; bubbles that follow an ego; vehicles social agents drive from
 the start; the egos' API untouched; clear errors for bad settings; a short PPO run against
 social agents."""
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -34,6 +35,7 @@ def own_registrations(monkeypatch):
 @pytest.fixture
 def braking_agent():
     """A zoo agent that always slows down: vehicles it drives crawl, so its control shows."""
+
     @zoo.register("always_brake-v0", actions="lane", description="slow_down, always")
     class AlwaysBrake(zoo.ZooAgent):
         calls = []
@@ -75,10 +77,20 @@ def test_a_vehicle_is_observed_driven_and_handed_back_on_its_route(make, action)
                 continue
             route = tuple(libsumo.vehicle.getRoute(target))
         state = held.get(target, "sumo")
-        trace.append((state, distance(target), libsumo.vehicle.getSpeedMode(target),
-                      libsumo.vehicle.getLaneChangeMode(target), libsumo.vehicle.getRouteIndex(target)))
-        if state == "sumo" and any(t[0] == "driven" for t in trace) and len(trace) > 40 + trace.index(
-                next(t for t in trace if t[0] == "sumo")):
+        trace.append(
+            (
+                state,
+                distance(target),
+                libsumo.vehicle.getSpeedMode(target),
+                libsumo.vehicle.getLaneChangeMode(target),
+                libsumo.vehicle.getRouteIndex(target),
+            )
+        )
+        if (
+            state == "sumo"
+            and any(t[0] == "driven" for t in trace)
+            and len(trace) > 40 + trace.index(next(t for t in trace if t[0] == "sumo"))
+        ):
             break
     assert target is not None, "no vehicle reached the airlock"
     states = [t[0] for t in trace]
@@ -98,7 +110,7 @@ def test_a_vehicle_is_observed_driven_and_handed_back_on_its_route(make, action)
     assert all((t[2], t[3]) == SUMO_MODES for t in after)  # SUMO's own modes restored
     # its route is the one it had: the same edges ahead, and it keeps driving along them
     now = tuple(libsumo.vehicle.getRoute(target))
-    assert now == route[len(route) - len(now):] and now[-1] == route[-1]
+    assert now == route[len(route) - len(now) :] and now[-1] == route[-1]
     assert after[-1][4] > after[0][4] or libsumo.vehicle.getSpeed(target) > 1.0
     assert target in libsumo.vehicle.getIDList()  # never lost
     stats = env.social_stats()
@@ -151,8 +163,13 @@ def test_routes_of_captured_vehicles_are_forgotten_between_episodes_past_a_limit
 
 
 def test_capacity_and_vehicle_types_limit_what_a_bubble_takes(make):
-    big = {"zone": {"polygon": [[40, -90], [160, -90], [160, 90], [40, 90]]}, "airlock": 20.0,
-           "agent": "keep_lane-v0", "capacity": 2, "vtypes": ["van"]}
+    big = {
+        "zone": {"polygon": [[40, -90], [160, -90], [160, 90], [40, 90]]},
+        "airlock": 20.0,
+        "agent": "keep_lane-v0",
+        "capacity": 2,
+        "vtypes": ["van"],
+    }
     env = make("loop", seed=1, density=40.0, bubbles=[big])
     obs, _ = env.reset(seed=1)
     policy = keep_lane(env)
@@ -175,8 +192,12 @@ def test_capacity_and_vehicle_types_limit_what_a_bubble_takes(make):
 
 
 def test_a_moving_bubble_follows_its_ego_and_never_takes_an_ego(make):
-    follow = {"zone": {"circle": [0.0, 0.0, 20.0], "follow": "ego_1"}, "airlock": 10.0,
-              "agent": "keep_lane-v0", "capacity": 20}
+    follow = {
+        "zone": {"circle": [0.0, 0.0, 20.0], "follow": "ego_1"},
+        "airlock": 10.0,
+        "agent": "keep_lane-v0",
+        "capacity": 20,
+    }
     env = make("loop", n_agents=2, seed=0, density=30.0, bubbles=[follow])
     obs, _ = env.reset(seed=0)
     policy = keep_lane(env)
@@ -215,8 +236,9 @@ def test_social_agents_placed_from_the_start(make, action):
 
 
 def test_social_agents_are_driven_by_their_zoo_agent(make, braking_agent):
-    env = make("merge", seed=0, social_agents=[{"agent": "always_brake-v0", "count": 2},
-                                                {"agent": "keep_lane-v0", "count": 1}])
+    env = make(
+        "merge", seed=0, social_agents=[{"agent": "always_brake-v0", "count": 2}, {"agent": "keep_lane-v0", "count": 1}]
+    )
     obs, _ = env.reset(seed=0)
     braking_agent.calls.clear()
     for _ in range(100):
@@ -245,17 +267,21 @@ def test_social_vehicles_reaching_their_goal_leave_and_are_counted_apart(make):
 CENTRE_BUBBLE = {"zone": {"circle": [0.0, 0.0, 40.0]}, "airlock": 15.0, "agent": "sumo-v0", "capacity": 20}
 
 
-@pytest.mark.parametrize("scenario, settings, seed, steps", [
-    ("loop", dict(n_agents=2, bubbles=[{**BUBBLE, "agent": "sumo-v0"}]), 3, 60),
-    # egos without safety checks crash into traffic, and vehicles the bubble holds are hit
-    ("intersection", dict(n_agents=4, safety="off", bubbles=[CENTRE_BUBBLE]), 0, 60),
-    ("roundabout", dict(n_agents=4, safety="off", bubbles=[CENTRE_BUBBLE]), 2, 150),
-])
+@pytest.mark.parametrize(
+    "scenario, settings, seed, steps",
+    [
+        ("loop", dict(n_agents=2, bubbles=[{**BUBBLE, "agent": "sumo-v0"}]), 3, 60),
+        # egos without safety checks crash into traffic, and vehicles the bubble holds are hit
+        ("intersection", dict(n_agents=4, safety="off", bubbles=[CENTRE_BUBBLE]), 0, 60),
+        ("roundabout", dict(n_agents=4, safety="off", bubbles=[CENTRE_BUBBLE]), 2, 150),
+    ],
+)
 def test_a_sumo_bubble_is_a_control_run(make, scenario, settings, seed, steps):
     """With sumo-v0 a bubble changes nothing: every vehicle is where it is in the same run
     without the bubble, step by step, and the egos' observations, rewards and infos are the
     same, also where vehicles the bubble holds collide (SUMO keeps them, as it keeps
     vehicles outside the bubble)."""
+
     def run(**kw):
         env = make(scenario, seed=seed, **kw)
         obs, _ = env.reset(seed=seed)
@@ -274,7 +300,7 @@ def test_a_sumo_bubble_is_a_control_run(make, scenario, settings, seed, steps):
     if scenario != "loop":
         assert stats["collision"] >= 1 and crashed, "no vehicle the bubble held collided: the test proves little"
     assert len(plain_traffic) == len(traffic)
-    for k, (a, b) in enumerate(zip(plain_traffic, traffic)):
+    for k, (a, b) in enumerate(zip(plain_traffic, traffic, strict=False)):
         assert a == b, f"step {k + 1}: traffic differs; only without the bubble: {sorted(set(a) - set(b))}"
     assert_obs_equal(plain[0]["ego_0"], bubbled[0]["ego_0"])
     for a, b in zip(plain[1:], bubbled[1:], strict=True):
@@ -287,9 +313,16 @@ def test_captured_vehicles_keep_to_red_lights_and_right_of_way_unless_told_other
     """At the signalised crossing, vehicles a keep_lane-v0 bubble drives (lane actions) take
     SUMO's safety checks by default (social_safety="on"), whatever the egos' safety: none
     crashes; with the egos' relaxed modes they run red lights and crash."""
+
     def collisions(**kw):
-        env = make("intersection", seed=0, safety="relaxed", episode_steps=300, bubbles=[
-            {"zone": {"circle": [0.0, 0.0, 40.0]}, "airlock": 15.0, "agent": "keep_lane-v0", "capacity": 20}], **kw)
+        env = make(
+            "intersection",
+            seed=0,
+            safety="relaxed",
+            episode_steps=300,
+            bubbles=[{"zone": {"circle": [0.0, 0.0, 40.0]}, "airlock": 15.0, "agent": "keep_lane-v0", "capacity": 20}],
+            **kw,
+        )
         env.reset(seed=0)
         captured = crashed = 0
         for _ in range(2):  # two episodes (the ego's ends at its goal)
@@ -306,12 +339,14 @@ def test_captured_vehicles_keep_to_red_lights_and_right_of_way_unless_told_other
     assert captured >= 20 and crashed >= 1
 
 
-@pytest.mark.parametrize("scenario, zone", [("loop", {"circle": [*CENTRE, 20.0]}),
-                                            ("intersection", {"circle": [0.0, 0.0, 20.0]})])
+@pytest.mark.parametrize(
+    "scenario, zone", [("loop", {"circle": [*CENTRE, 20.0]}), ("intersection", {"circle": [0.0, 0.0, 20.0]})]
+)
 def test_a_slot_refilled_as_its_vehicle_vanishes_starts_without_its_events(make, scenario, zone):
     """A held vehicle vanishes (removed from SUMO) while another waits in the airlock of a
     full bubble: in the same update its slot takes the waiting vehicle, which is reported,
     and observed, without the lost vehicle's events."""
+
     @zoo.register("recording-v0", actions="lane", observations=("ego", "events"))
     class Recording(zoo.ZooAgent):
         seen = []
@@ -321,8 +356,13 @@ def test_a_slot_refilled_as_its_vehicle_vanishes_starts_without_its_events(make,
             return np.full(zoo.batch_size(obs), SLOW_DOWN, np.int64)
 
     airlock = 40.0
-    env = make(scenario, seed=0, density=30.0, episode_steps=1000,
-               bubbles=[{"zone": zone, "airlock": airlock, "agent": "recording-v0", "capacity": 1}])
+    env = make(
+        scenario,
+        seed=0,
+        density=30.0,
+        episode_steps=1000,
+        bubbles=[{"zone": zone, "airlock": airlock, "agent": "recording-v0", "capacity": 1}],
+    )
     env.reset(seed=0)
     fleet, centre, radius = env.core.social, zone["circle"][:2], zone["circle"][2]
 
@@ -333,8 +373,11 @@ def test_a_slot_refilled_as_its_vehicle_vanishes_starts_without_its_events(make,
     for _ in range(400):
         env.step({a: 0 for a in env.agents})
         held = fleet.ids[0]
-        waiting = [v for v in libsumo.vehicle.getIDList() if v != held and not v.startswith("ego_")
-                   and radius + 8.0 < centre_distance(v) < radius + airlock - 8.0]
+        waiting = [
+            v
+            for v in libsumo.vehicle.getIDList()
+            if v != held and not v.startswith("ego_") and radius + 8.0 < centre_distance(v) < radius + airlock - 8.0
+        ]
         if held is not None and fleet.state[0] == 2 and waiting:
             break
     else:
@@ -355,12 +398,18 @@ def test_parallel_api_with_bubbles_and_social_agents(make):
     parallel_api_test(env, num_cycles=100)
 
 
-@pytest.mark.parametrize("settings, message", [
-    ({"bubbles": [{**BUBBLE, "agent": "keep_lan-v0"}]}, r"bubbles\[0\].agent: unknown zoo agent 'keep_lan-v0' "
-                                                         r"\(did you mean 'keep_lane-v0'\?\); registered: \["),
-    ({"social_agents": [{"agent": "nobody-v0"}]}, r"social_agents\[0\].agent: unknown zoo agent 'nobody-v0'"),
-    ({"bubbles": [{**BUBBLE, "agent": "keep_lane"}]}, "no version"),
-])
+@pytest.mark.parametrize(
+    "settings, message",
+    [
+        (
+            {"bubbles": [{**BUBBLE, "agent": "keep_lan-v0"}]},
+            r"bubbles\[0\].agent: unknown zoo agent 'keep_lan-v0' "
+            r"\(did you mean 'keep_lane-v0'\?\); registered: \[",
+        ),
+        ({"social_agents": [{"agent": "nobody-v0"}]}, r"social_agents\[0\].agent: unknown zoo agent 'nobody-v0'"),
+        ({"bubbles": [{**BUBBLE, "agent": "keep_lane"}]}, "no version"),
+    ],
+)
 def test_bad_zoo_names_are_named_before_sumo_starts(settings, message):
     """EnvConfig does not consult the zoo (it is above the env); make_core checks the names."""
     EnvConfig(**settings)
@@ -369,32 +418,40 @@ def test_bad_zoo_names_are_named_before_sumo_starts(settings, message):
     assert not libsumo.simulation.isLoaded()
 
 
-@pytest.mark.parametrize("settings, message", [
-    ({"bubbles": [{**BUBBLE, "zone": {"circle": [1, 2]}}]}, r"circle=\[1, 2\]: must be \[x, y, radius\]"),
-    ({"bubbles": [{**BUBBLE, "zone": {"circle": [1, 2, -5]}}]}, "radius=-5: must be > 0"),
-    ({"bubbles": [{**BUBBLE, "zone": {"square": [1, 2, 3]}}]}, r"needs exactly one of \['circle', 'polygon'\]"),
-    ({"bubbles": [{**BUBBLE, "zone": {"polygon": [[0, 0], [1, 1]]}}]}, "at least 3"),
-    ({"bubbles": [{**BUBBLE, "zone": {"polygon": [[0, 0], [1, 1], [2, 2]]}}]}, "has no area"),
-    ({"bubbles": [{**BUBBLE, "zone": {"circle": [0, 0, 5], "follow": "ego_4"}}]}, "follow='ego_4': no such ego"),
-    ({"bubbles": [{**BUBBLE, "zone": {"polygon": [[0, 0], [1, 0], [0, 1]], "follow": "ego_0"}}]},
-     "only a circle can follow"),
-    ({"bubbles": [{**BUBBLE, "capacity": 0}]}, "capacity=0: must be an integer >= 1"),
-    ({"bubbles": [{**BUBBLE, "airlock": -1}]}, "airlock=-1: must be > 0"),
-    ({"bubbles": [{**BUBBLE, "airlock": 0}]}, "airlock=0: must be > 0"),
-    ({"bubbles": [{**BUBBLE, "vtypes": [3]}]}, "vtypes=.*list of SUMO vType ids"),
-    ({"bubbles": [{**BUBBLE, "size": 3}]}, r"bubbles\[0\]: unknown key\(s\) \['size'\]"),
-    ({"bubbles": {"zone": {"circle": [0, 0, 1]}}}, "bubbles=.*must be a list"),
-    ({"social_agents": [{"agent": "keep_lane-v0", "count": 0}]}, "count=0"),
-    ({"social_safety": "strict"}, r"social_safety='strict' is not known; choose one of \['on', 'relaxed', 'off'\]"),
-])
+@pytest.mark.parametrize(
+    "settings, message",
+    [
+        ({"bubbles": [{**BUBBLE, "zone": {"circle": [1, 2]}}]}, r"circle=\[1, 2\]: must be \[x, y, radius\]"),
+        ({"bubbles": [{**BUBBLE, "zone": {"circle": [1, 2, -5]}}]}, "radius=-5: must be > 0"),
+        ({"bubbles": [{**BUBBLE, "zone": {"square": [1, 2, 3]}}]}, r"needs exactly one of \['circle', 'polygon'\]"),
+        ({"bubbles": [{**BUBBLE, "zone": {"polygon": [[0, 0], [1, 1]]}}]}, "at least 3"),
+        ({"bubbles": [{**BUBBLE, "zone": {"polygon": [[0, 0], [1, 1], [2, 2]]}}]}, "has no area"),
+        ({"bubbles": [{**BUBBLE, "zone": {"circle": [0, 0, 5], "follow": "ego_4"}}]}, "follow='ego_4': no such ego"),
+        (
+            {"bubbles": [{**BUBBLE, "zone": {"polygon": [[0, 0], [1, 0], [0, 1]], "follow": "ego_0"}}]},
+            "only a circle can follow",
+        ),
+        ({"bubbles": [{**BUBBLE, "capacity": 0}]}, "capacity=0: must be an integer >= 1"),
+        ({"bubbles": [{**BUBBLE, "airlock": -1}]}, "airlock=-1: must be > 0"),
+        ({"bubbles": [{**BUBBLE, "airlock": 0}]}, "airlock=0: must be > 0"),
+        ({"bubbles": [{**BUBBLE, "vtypes": [3]}]}, "vtypes=.*list of SUMO vType ids"),
+        ({"bubbles": [{**BUBBLE, "size": 3}]}, r"bubbles\[0\]: unknown key\(s\) \['size'\]"),
+        ({"bubbles": {"zone": {"circle": [0, 0, 1]}}}, "bubbles=.*must be a list"),
+        ({"social_agents": [{"agent": "keep_lane-v0", "count": 0}]}, "count=0"),
+        ({"social_safety": "strict"}, r"social_safety='strict' is not known; choose one of \['on', 'relaxed', 'off'\]"),
+    ],
+)
 def test_bad_settings_give_clear_errors(settings, message):
     with pytest.raises(ValueError, match=message):
         EnvConfig(**settings)
 
 
 def test_an_agent_that_cannot_drive_the_env_action_type(make, braking_agent):
-    with pytest.raises(ValueError, match=r"bubbles\[0\].agent: zoo agent 'always_brake-v0' cannot emit "
-                                         r"'continuous' actions .*it emits \['lane'\]"):
+    with pytest.raises(
+        ValueError,
+        match=r"bubbles\[0\].agent: zoo agent 'always_brake-v0' cannot emit "
+        r"'continuous' actions .*it emits \['lane'\]",
+    ):
         make("loop", action="continuous", bubbles=[{**BUBBLE, "agent": "always_brake-v0"}])
     assert not libsumo.simulation.isLoaded()
 
@@ -431,9 +488,13 @@ def ppo_against_social_agents(tmp_path_factory):
     from marl_drive.train.common import spec_env
     from test_train_algorithms import fast_config
 
-    cfg = fast_config(tmp_path_factory.mktemp("social"), "ppo", "env.n_agents=2",
-                      "env.overrides={social_agents: [{agent: keep_lane-v0, count: 2}], "
-                      "bubbles: [{zone: {circle: [100, 0, 30]}, airlock: 10, agent: random-v0, capacity: 5}]}")
+    cfg = fast_config(
+        tmp_path_factory.mktemp("social"),
+        "ppo",
+        "env.n_agents=2",
+        "env.overrides={social_agents: [{agent: keep_lane-v0, count: 2}], "
+        "bubbles: [{zone: {circle: [100, 0, 30]}, airlock: 10, agent: random-v0, capacity: 5}]}",
+    )
     env = spec_env(cfg)  # the training env has them
     assert [g.count for g in env.core.config.social_agents] == [2] and len(env.core.config.bubbles) == 1
     env.close()
@@ -442,8 +503,12 @@ def ppo_against_social_agents(tmp_path_factory):
 
     def recording_update(self, table, report):
         update(self, table, report)
-        steps.append({"driven": {v for v, state in self.vehicles().items() if state == "driven"},
-                      "driven_steps": self.stats["driven_steps"]})
+        steps.append(
+            {
+                "driven": {v for v, state in self.vehicles().items() if state == "driven"},
+                "driven_steps": self.stats["driven_steps"],
+            }
+        )
 
     def recording_apply(self):
         driven = (self.state == social.DRIVEN) & ~self.sumo_driven
@@ -483,9 +548,21 @@ def test_eval_reports_social_vehicles_apart_from_the_egos(tmp_path):
     from marl_drive.train.cli import evaluate
 
     out = tmp_path / "eval.json"
-    assert evaluate(["policy=keep_lane", "scenario=loop", "env.n_agents=2", "episodes=2", "video=false",
-                     "scenario.params.episode_steps=100",
-                     "env.overrides={social_agents: [{agent: keep_lane-v0, count: 3}]}", f"out={out}"]) == 0
+    assert (
+        evaluate(
+            [
+                "policy=keep_lane",
+                "scenario=loop",
+                "env.n_agents=2",
+                "episodes=2",
+                "video=false",
+                "scenario.params.episode_steps=100",
+                "env.overrides={social_agents: [{agent: keep_lane-v0, count: 3}]}",
+                f"out={out}",
+            ]
+        )
+        == 0
+    )
     summary = json.loads(out.read_text())
     assert all(len(r["agents"]) == 2 for r in summary["results"])  # egos only
     per_episode = [r["social"] for r in summary["results"]]

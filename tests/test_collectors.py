@@ -2,6 +2,7 @@
 backend give exactly the frames of a rollout done by hand, and the TorchRL internals the
 package relies on (collectors/internals.py, and the WeightSyncScheme extension points that
 collectors/ray.py implements) are still there."""
+
 from __future__ import annotations
 
 import inspect
@@ -83,8 +84,12 @@ def test_the_torchrl_weight_sync_protocol_the_ray_scheme_relies_on(monkeypatch):
     (put, value), *rest = events
     assert put == "put", events
     assert not isinstance(value["weight"], torch.nn.Parameter) and torch.equal(value["weight"], policy.weight)
-    assert rest == [("a0", ("ref",), {"model_id": "policy"}), ("a1", ("ref",), {"model_id": "policy"}),
-                    ("get", "done a0"), ("get", "done a1")], "one put, every actor called, then every call waited for"
+    assert rest == [
+        ("a0", ("ref",), {"model_id": "policy"}),
+        ("a1", ("ref",), {"model_id": "policy"}),
+        ("get", "done a0"),
+        ("get", "done a1"),
+    ], "one put, every actor called, then every call waited for"
     # the copy each actor gets (RayCollector: register_scheme_receiver) leaves the handles behind,
     # and is pickled by reference to marl_drive.collectors.ray
     blob = pickle.dumps(scheme)
@@ -125,8 +130,14 @@ def _by_hand(cfg, steps: int, worker: int = 0) -> TensorDict:
         env.close()
 
 
-KEYS = [(GROUP, "observation", "ego"), (GROUP, "mask"), ("next", GROUP, "reward"), ("next", GROUP, "mask"),
-        ("next", "done"), ("next", GROUP, "info", "episode_return")]
+KEYS = [
+    (GROUP, "observation", "ego"),
+    (GROUP, "mask"),
+    ("next", GROUP, "reward"),
+    ("next", GROUP, "mask"),
+    ("next", "done"),
+    ("next", GROUP, "info", "episode_return"),
+]
 
 
 WHERE = {
@@ -138,10 +149,16 @@ WHERE = {
 }
 
 
-@pytest.mark.parametrize("where", [
-    "in_learner", "worker_process", "worker_process_async",
-    pytest.param("two_workers", marks=pytest.mark.slow),
-    pytest.param("ray", marks=pytest.mark.slow)])
+@pytest.mark.parametrize(
+    "where",
+    [
+        "in_learner",
+        "worker_process",
+        "worker_process_async",
+        pytest.param("two_workers", marks=pytest.mark.slow),
+        pytest.param("ray", marks=pytest.mark.slow),
+    ],
+)
 def test_collection_of_scenes_matches_a_rollout_by_hand(tmp_path, where):
     """Each backend's batch of 3 scenes, with partial resets, holds exactly the frames of
     each worker's env driven by hand (same seeds, a deterministic policy)."""
@@ -150,10 +167,20 @@ def test_collection_of_scenes_matches_a_rollout_by_hand(tmp_path, where):
         cloudpickle.register_pickle_by_value(sys.modules[__name__])
     steps, scenes = 40, 3
     workers = 2 if where in ("two_workers", "ray") else 1
-    cfg = compose(["algo=ppo", "scenario=loop", "env.n_agents=2", f"env.num_envs={scenes}",
-                   f"collector.frames_per_batch={steps * scenes * workers}",
-                   f"collector.total_frames={steps * scenes * workers}", *WHERE[where],
-                   "scenario.params.episode_steps=15", "env.overrides={safety: 'off'}", f"run_dir={tmp_path}"])
+    cfg = compose(
+        [
+            "algo=ppo",
+            "scenario=loop",
+            "env.n_agents=2",
+            f"env.num_envs={scenes}",
+            f"collector.frames_per_batch={steps * scenes * workers}",
+            f"collector.total_frames={steps * scenes * workers}",
+            *WHERE[where],
+            "scenario.params.episode_steps=15",
+            "env.overrides={safety: 'off'}",
+            f"run_dir={tmp_path}",
+        ]
+    )
     collector = make_collector(cfg, common.worker_envs(cfg), ConstantPolicy(), common.Counters())
     try:
         (batch,) = list(collector)

@@ -1,5 +1,6 @@
 """Continuous and steering-rate control: the bicycle model driving real SUMO vehicles,
 collisions and off-road decided by our own geometry."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -35,8 +36,14 @@ def test_action_space(make):
 
 
 def test_full_throttle_accelerates_along_the_lane(make):
-    env = make("merge", n_agents=1, seed=0, action="continuous", **EMPTY,
-               missions=[Mission(MAIN, start_lane=0, start_pos=50.0, goal_pos=300.0)])
+    env = make(
+        "merge",
+        n_agents=1,
+        seed=0,
+        action="continuous",
+        **EMPTY,
+        missions=[Mission(MAIN, start_lane=0, start_pos=50.0, goal_pos=300.0)],
+    )
     obs, _ = env.reset(seed=0)
     start = obs["ego_0"]["ego"].copy()
     speeds = []
@@ -52,18 +59,27 @@ def test_full_throttle_accelerates_along_the_lane(make):
     assert end[EGO["y"]] == pytest.approx(start[EGO["y"]], abs=1e-3)  # straight ahead
     gained = end[EGO["route_progress"]] - start[EGO["route_progress"]]
     assert gained == pytest.approx(end[EGO["x"]] - start[EGO["x"]], abs=0.05)
-    assert gained == pytest.approx(0.5 * accel * 5.0 ** 2, rel=0.02)
+    assert gained == pytest.approx(0.5 * accel * 5.0**2, rel=0.02)
     assert abs(end[EGO["lateral_offset"]]) < 0.05 and end[EGO["lane_index"]] == 0
 
 
 def test_steering_hard_off_the_road_gives_off_road(make):
-    env = make("merge", n_agents=2, seed=0, action="continuous", **EMPTY,
-               missions=[Mission(MAIN, start_lane=0, start_pos=50.0, goal_pos=300.0, start_speed=10.0),
-                         Mission(MAIN, start_lane=1, start_pos=150.0, goal_pos=300.0)])
+    env = make(
+        "merge",
+        n_agents=2,
+        seed=0,
+        action="continuous",
+        **EMPTY,
+        missions=[
+            Mission(MAIN, start_lane=0, start_pos=50.0, goal_pos=300.0, start_speed=10.0),
+            Mission(MAIN, start_lane=1, start_pos=150.0, goal_pos=300.0),
+        ],
+    )
     env.reset(seed=0)
     for step in range(40):  # noqa: B007 - read after the loop: the step the ego left the road
-        obs, rewards, terms, truncs, infos = env.step({a: act(throttle=0.3, steer=-1.0 if a == "ego_0" else 0.0)
-                                                       for a in env.agents})
+        obs, rewards, terms, truncs, infos = env.step(
+            {a: act(throttle=0.3, steer=-1.0 if a == "ego_0" else 0.0) for a in env.agents}
+        )
         if "ego_0" not in env.agents:
             break
     assert terms["ego_0"] and not truncs["ego_0"]
@@ -76,13 +92,22 @@ def test_steering_hard_off_the_road_gives_off_road(make):
 
 
 def test_driving_into_a_stopped_vehicle_gives_collision(make):
-    env = make("merge", n_agents=2, seed=0, action="continuous", **EMPTY,
-               missions=[Mission(MAIN, start_lane=0, start_pos=60.0, goal_pos=300.0),
-                         Mission(MAIN, start_lane=0, start_pos=110.0, goal_pos=300.0)])
+    env = make(
+        "merge",
+        n_agents=2,
+        seed=0,
+        action="continuous",
+        **EMPTY,
+        missions=[
+            Mission(MAIN, start_lane=0, start_pos=60.0, goal_pos=300.0),
+            Mission(MAIN, start_lane=0, start_pos=110.0, goal_pos=300.0),
+        ],
+    )
     env.reset(seed=0)
     for _ in range(100):
         obs, rewards, terms, truncs, infos = env.step(
-            {a: act(throttle=1.0) if a == "ego_0" else act(brake=1.0) for a in env.agents})
+            {a: act(throttle=1.0) if a == "ego_0" else act(brake=1.0) for a in env.agents}
+        )
         if not env.agents or len(env.agents) < 2:
             break
     assert terms["ego_0"] and infos["ego_0"]["events"]["collision"]
@@ -93,9 +118,17 @@ def test_driving_into_a_stopped_vehicle_gives_collision(make):
 
 
 def test_no_collision_when_apart(make):
-    env = make("merge", n_agents=2, seed=0, action="continuous", **EMPTY,
-               missions=[Mission(MAIN, start_lane=0, start_pos=60.0, goal_pos=300.0),
-                         Mission(MAIN, start_lane=1, start_pos=60.0, goal_pos=300.0)])
+    env = make(
+        "merge",
+        n_agents=2,
+        seed=0,
+        action="continuous",
+        **EMPTY,
+        missions=[
+            Mission(MAIN, start_lane=0, start_pos=60.0, goal_pos=300.0),
+            Mission(MAIN, start_lane=1, start_pos=60.0, goal_pos=300.0),
+        ],
+    )
     env.reset(seed=0)
     for _ in range(60):  # side by side in neighbouring lanes, 3.2 m apart: no overlap
         obs, rewards, terms, truncs, infos = env.step({a: act(throttle=0.5) for a in env.agents})
@@ -117,8 +150,14 @@ def test_zero_steering_rate_keeps_the_steering_angle(make):
 
 
 def test_steering_turns_the_ego_left(make):
-    env = make("merge", n_agents=1, seed=0, action="continuous", **EMPTY,
-               missions=[Mission(MAIN, start_lane=0, start_pos=50.0, goal_pos=300.0, start_speed=8.0)])
+    env = make(
+        "merge",
+        n_agents=1,
+        seed=0,
+        action="continuous",
+        **EMPTY,
+        missions=[Mission(MAIN, start_lane=0, start_pos=50.0, goal_pos=300.0, start_speed=8.0)],
+    )
     env.reset(seed=0)
     for _ in range(5):
         obs, *_ = env.step({"ego_0": act(throttle=0.1, steer=0.3)})
@@ -130,8 +169,14 @@ def test_steering_turns_the_ego_left(make):
 def test_bad_continuous_actions(make):
     env = make("merge", n_agents=2, seed=0, action="continuous")
     env.reset(seed=0)
-    for bad in (act(throttle=1.5), act(steer=-2.0), np.array([np.nan, 0, 0], np.float32),
-                np.zeros(2, np.float32), 1, "x"):
+    for bad in (
+        act(throttle=1.5),
+        act(steer=-2.0),
+        np.array([np.nan, 0, 0], np.float32),
+        np.zeros(2, np.float32),
+        1,
+        "x",
+    ):
         with pytest.raises(ValueError, match="ego_1"):
             env.step({"ego_0": act(), "ego_1": bad})
     obs, *_ = env.step({"ego_0": act(), "ego_1": act()})  # still usable
@@ -140,8 +185,17 @@ def test_bad_continuous_actions(make):
 
 def test_background_traffic_reacts_to_a_placed_ego(make):
     """A SUMO vehicle behind a stopped continuous ego brakes instead of driving through it."""
-    env = make("merge", n_agents=1, seed=0, action="continuous", density=0.0, flow_rate=600.0, lanes=1,
-               ramp_flow_rate=0.0, missions=[Mission(MAIN, start_lane=0, start_pos=120.0, goal_pos=300.0)])
+    env = make(
+        "merge",
+        n_agents=1,
+        seed=0,
+        action="continuous",
+        density=0.0,
+        flow_rate=600.0,
+        lanes=1,
+        ramp_flow_rate=0.0,
+        missions=[Mission(MAIN, start_lane=0, start_pos=120.0, goal_pos=300.0)],
+    )
     env.reset(seed=0)
     for _ in range(300):
         obs, rewards, terms, truncs, infos = env.step({"ego_0": act(brake=1.0)})

@@ -1,6 +1,7 @@
 """Bad input and failures: each raises early with a message that names the problem, and
 the environment (or the next one) still works afterwards.
 """
+
 from __future__ import annotations
 
 import libsumo
@@ -19,8 +20,21 @@ def assert_words(exc: BaseException, *words: str) -> None:
 
 # ------------------------------------------------------------------------------- actions
 
-BAD_ACTIONS = [4, -1, 17, "a", [1, 2], np.array([0, 1]), 1.5, float("nan"), float("inf"), True,
-               np.bool_(False), None, {"x": 1}]
+BAD_ACTIONS = [
+    4,
+    -1,
+    17,
+    "a",
+    [1, 2],
+    np.array([0, 1]),
+    1.5,
+    float("nan"),
+    float("inf"),
+    True,
+    np.bool_(False),
+    None,
+    {"x": 1},
+]
 
 
 @pytest.fixture
@@ -89,6 +103,7 @@ def test_step_after_the_episode_ended(make):
 
 # ------------------------------------------------------------------ scenarios and settings
 
+
 def test_unknown_scenario_lists_the_builtins_before_sumo_starts():
     with pytest.raises(ScenarioError) as err:
         marl_drive.make_env("looop")
@@ -144,25 +159,29 @@ def test_bad_scenario_parameter_value():
     assert_words(err.value, "'lanes'", "int")
 
 
-@pytest.mark.parametrize("kwargs,words", [
-    (dict(observations=("ego", "lidar")), ["'lidar'", "ego", "neighbors", "waypoints"]),
-    (dict(observations="lidar"), ["'lidar'", "ego"]),
-    (dict(observations=()), ["observations", "ego"]),
-    (dict(action="steer"), ["'steer'", "lane"]),
-    (dict(safety="maybe"), ["'maybe'", "on", "off", "relaxed"]),
-    (dict(safety=True), ["safety", "relaxed"]),
-    (dict(n_agents=0), ["n_agents", "0", "1 to 32"]),
-    (dict(n_agents=33), ["n_agents", "33", "1 to 32"]),
-    (dict(n_agents=2.0), ["n_agents", "2.0"]),
-    (dict(n_agents=True), ["n_agents", "True"]),
-    (dict(neighbors=0), ["neighbors", "at least 1"]),
-    (dict(waypoints=0), ["waypoints", "at least 1"]),
-    (dict(neighbor_radius=-1.0), ["neighbor_radius", "positive"]),
-    (dict(done_on={"crash": True}), ["'crash'", "collision"]),
-    (dict(reward_weights={"speed": 1.0}), ["'speed'", "progress"]),
-    (dict(reward_terms={"progress": lambda s: 0.0}), ["'progress'", "built-in"]),
-    (dict(reward_terms={"bonus": 3.0}), ["'bonus'", "callable"]),
-], ids=lambda v: str(v) if not isinstance(v, dict) else ",".join(v))
+@pytest.mark.parametrize(
+    "kwargs,words",
+    [
+        (dict(observations=("ego", "lidar")), ["'lidar'", "ego", "neighbors", "waypoints"]),
+        (dict(observations="lidar"), ["'lidar'", "ego"]),
+        (dict(observations=()), ["observations", "ego"]),
+        (dict(action="steer"), ["'steer'", "lane"]),
+        (dict(safety="maybe"), ["'maybe'", "on", "off", "relaxed"]),
+        (dict(safety=True), ["safety", "relaxed"]),
+        (dict(n_agents=0), ["n_agents", "0", "1 to 32"]),
+        (dict(n_agents=33), ["n_agents", "33", "1 to 32"]),
+        (dict(n_agents=2.0), ["n_agents", "2.0"]),
+        (dict(n_agents=True), ["n_agents", "True"]),
+        (dict(neighbors=0), ["neighbors", "at least 1"]),
+        (dict(waypoints=0), ["waypoints", "at least 1"]),
+        (dict(neighbor_radius=-1.0), ["neighbor_radius", "positive"]),
+        (dict(done_on={"crash": True}), ["'crash'", "collision"]),
+        (dict(reward_weights={"speed": 1.0}), ["'speed'", "progress"]),
+        (dict(reward_terms={"progress": lambda s: 0.0}), ["'progress'", "built-in"]),
+        (dict(reward_terms={"bonus": 3.0}), ["'bonus'", "callable"]),
+    ],
+    ids=lambda v: str(v) if not isinstance(v, dict) else ",".join(v),
+)
 def test_bad_environment_settings(kwargs, words):
     with pytest.raises(ValueError) as err:
         marl_drive.make_env("loop", **kwargs)
@@ -175,49 +194,53 @@ NAN = float("nan")
 
 # issue 13: inputs that passed silently or failed badly; each must name the field, the value
 # and what is allowed, before SUMO starts
-@pytest.mark.parametrize("kwargs,words", [
-    (dict(reward_weights={"goal": NAN}), ["reward_weights['goal']", "nan", "finite number"]),
-    (dict(reward_weights={"progress": "1"}), ["reward_weights['progress']", "'1'", "finite number"]),
-    (dict(reward_weights={"goal": float("inf")}), ["reward_weights['goal']", "inf", "finite number"]),
-    (dict(reward_weights={"goal": True}), ["reward_weights['goal']", "True", "finite number"]),
-    (dict(reward_weights="goal"), ["reward_weights='goal'", "dict", "progress"]),
-    (dict(not_moving_seconds=-1, done_on={"not_moving": True}), ["not_moving_seconds=-1", "positive number"]),
-    (dict(not_moving_seconds="60"), ["not_moving_seconds='60'", "positive number"]),
-    (dict(not_moving_distance=0.0), ["not_moving_distance=0.0", "positive number"]),
-    (dict(not_moving_distance=NAN), ["not_moving_distance=nan", "positive number"]),
-    (dict(sumo_args="--begin 5"), ["sumo_args='--begin 5'", "list of strings", "['--begin', '5']"]),
-    (dict(sumo_args=["--begin", 5]), ["sumo_args=['--begin', 5]", "strings", "['--begin', '5']"]),
-    (dict(sumo_args=None), ["sumo_args=None", "list or tuple of strings"]),
-    (dict(time_to_teleport="soon"), ["time_to_teleport='soon'", "number of seconds"]),
-    (dict(time_to_teleport=NAN), ["time_to_teleport=nan", "finite number"]),
-    (dict(speed_mode=-7), ["speed_mode=-7", "0 to 127"]),
-    (dict(speed_mode=128), ["speed_mode=128", "0 to 127"]),
-    (dict(speed_mode=31.0), ["speed_mode=31.0", "integer"]),
-    (dict(speed_mode=True), ["speed_mode=True", "integer"]),
-    (dict(lane_change_mode=4096), ["lane_change_mode=4096", "0 to 4095"]),
-    (dict(lane_change_mode=-1), ["lane_change_mode=-1", "0 to 4095"]),
-    (dict(done_on="collision"), ["done_on='collision'", "dict", "True/False", "off_road"]),
-    (dict(done_on={"collision": "yes"}), ["done_on['collision']='yes'", "True or False"]),
-    (dict(done_on={"not_moving": 1}), ["done_on['not_moving']=1", "True or False"]),
-    (dict(seed=1.5), ["seed=1.5", "int or None"]),
-    (dict(seed=True), ["seed=True", "int or None"]),
-    (dict(seed="1"), ["seed='1'", "int or None"]),
-    (dict(n_agents=np.float64(2.0)), ["n_agents=", "2.0", "integer"]),
-    (dict(num_envs=True), ["num_envs=True", "integer"]),
-    (dict(neighbors=True), ["neighbors=True", "at least 1"]),
-    (dict(waypoints=np.float64(3.0)), ["waypoints=", "3.0", "integer"]),
-    (dict(occupancy_size=2.0), ["occupancy_size=2.0", "integer"]),
-    (dict(rgb_size=False), ["rgb_size=False", "integer"]),
-    (dict(neighbor_radius=NAN), ["neighbor_radius=nan", "positive number"]),
-    (dict(neighbor_radius="50"), ["neighbor_radius='50'", "positive number"]),
-    (dict(lane_change_duration=-1.0), ["lane_change_duration=-1.0", "at least 0"]),
-    (dict(wheelbase="3"), ["wheelbase='3'", "positive"]),
-    (dict(safety=["on"]), ["safety=['on']", "relaxed"]),
-    (dict(density=NAN), ["'density'", "nan", "finite number"]),
-    (dict(flow_rate=float("inf")), ["'flow_rate'", "inf", "finite number"]),
-    (dict(vehicle_types={"car": {"probability": NAN}}), ["'probability'", "nan", "finite number"]),
-    (dict(vehicle_types={"car": {"probability": -1.0}}), ["'probability'", "-1.0", "> 0"]),
-], ids=lambda v: repr(v) if not isinstance(v, dict) else repr(v)[:60])
+@pytest.mark.parametrize(
+    "kwargs,words",
+    [
+        (dict(reward_weights={"goal": NAN}), ["reward_weights['goal']", "nan", "finite number"]),
+        (dict(reward_weights={"progress": "1"}), ["reward_weights['progress']", "'1'", "finite number"]),
+        (dict(reward_weights={"goal": float("inf")}), ["reward_weights['goal']", "inf", "finite number"]),
+        (dict(reward_weights={"goal": True}), ["reward_weights['goal']", "True", "finite number"]),
+        (dict(reward_weights="goal"), ["reward_weights='goal'", "dict", "progress"]),
+        (dict(not_moving_seconds=-1, done_on={"not_moving": True}), ["not_moving_seconds=-1", "positive number"]),
+        (dict(not_moving_seconds="60"), ["not_moving_seconds='60'", "positive number"]),
+        (dict(not_moving_distance=0.0), ["not_moving_distance=0.0", "positive number"]),
+        (dict(not_moving_distance=NAN), ["not_moving_distance=nan", "positive number"]),
+        (dict(sumo_args="--begin 5"), ["sumo_args='--begin 5'", "list of strings", "['--begin', '5']"]),
+        (dict(sumo_args=["--begin", 5]), ["sumo_args=['--begin', 5]", "strings", "['--begin', '5']"]),
+        (dict(sumo_args=None), ["sumo_args=None", "list or tuple of strings"]),
+        (dict(time_to_teleport="soon"), ["time_to_teleport='soon'", "number of seconds"]),
+        (dict(time_to_teleport=NAN), ["time_to_teleport=nan", "finite number"]),
+        (dict(speed_mode=-7), ["speed_mode=-7", "0 to 127"]),
+        (dict(speed_mode=128), ["speed_mode=128", "0 to 127"]),
+        (dict(speed_mode=31.0), ["speed_mode=31.0", "integer"]),
+        (dict(speed_mode=True), ["speed_mode=True", "integer"]),
+        (dict(lane_change_mode=4096), ["lane_change_mode=4096", "0 to 4095"]),
+        (dict(lane_change_mode=-1), ["lane_change_mode=-1", "0 to 4095"]),
+        (dict(done_on="collision"), ["done_on='collision'", "dict", "True/False", "off_road"]),
+        (dict(done_on={"collision": "yes"}), ["done_on['collision']='yes'", "True or False"]),
+        (dict(done_on={"not_moving": 1}), ["done_on['not_moving']=1", "True or False"]),
+        (dict(seed=1.5), ["seed=1.5", "int or None"]),
+        (dict(seed=True), ["seed=True", "int or None"]),
+        (dict(seed="1"), ["seed='1'", "int or None"]),
+        (dict(n_agents=np.float64(2.0)), ["n_agents=", "2.0", "integer"]),
+        (dict(num_envs=True), ["num_envs=True", "integer"]),
+        (dict(neighbors=True), ["neighbors=True", "at least 1"]),
+        (dict(waypoints=np.float64(3.0)), ["waypoints=", "3.0", "integer"]),
+        (dict(occupancy_size=2.0), ["occupancy_size=2.0", "integer"]),
+        (dict(rgb_size=False), ["rgb_size=False", "integer"]),
+        (dict(neighbor_radius=NAN), ["neighbor_radius=nan", "positive number"]),
+        (dict(neighbor_radius="50"), ["neighbor_radius='50'", "positive number"]),
+        (dict(lane_change_duration=-1.0), ["lane_change_duration=-1.0", "at least 0"]),
+        (dict(wheelbase="3"), ["wheelbase='3'", "positive"]),
+        (dict(safety=["on"]), ["safety=['on']", "relaxed"]),
+        (dict(density=NAN), ["'density'", "nan", "finite number"]),
+        (dict(flow_rate=float("inf")), ["'flow_rate'", "inf", "finite number"]),
+        (dict(vehicle_types={"car": {"probability": NAN}}), ["'probability'", "nan", "finite number"]),
+        (dict(vehicle_types={"car": {"probability": -1.0}}), ["'probability'", "-1.0", "> 0"]),
+    ],
+    ids=lambda v: repr(v) if not isinstance(v, dict) else repr(v)[:60],
+)
 def test_bad_values_name_the_field_the_value_and_what_is_allowed(kwargs, words):
     with pytest.raises(ValueError) as err:  # ScenarioError (a ValueError) for scenario parameters
         marl_drive.make_env("loop", **kwargs)
@@ -228,12 +251,30 @@ def test_bad_values_name_the_field_the_value_and_what_is_allowed(kwargs, words):
 
 @pytest.mark.parametrize("integer", [np.int64, np.int32, np.uint16, int])
 def test_integers_of_any_type_are_accepted_and_made_ints(integer):
-    config = marl_drive.EnvConfig(n_agents=integer(2), num_envs=integer(3), seed=integer(7),
-                                  neighbors=integer(4), waypoints=integer(5), occupancy_size=integer(16),
-                                  rgb_size=integer(8), speed_mode=integer(31), lane_change_mode=integer(513),
-                                  reward_weights={"goal": integer(5)}, not_moving_seconds=integer(10))
-    for name in ("n_agents", "num_envs", "seed", "neighbors", "waypoints", "occupancy_size", "rgb_size",
-                 "speed_mode", "lane_change_mode"):
+    config = marl_drive.EnvConfig(
+        n_agents=integer(2),
+        num_envs=integer(3),
+        seed=integer(7),
+        neighbors=integer(4),
+        waypoints=integer(5),
+        occupancy_size=integer(16),
+        rgb_size=integer(8),
+        speed_mode=integer(31),
+        lane_change_mode=integer(513),
+        reward_weights={"goal": integer(5)},
+        not_moving_seconds=integer(10),
+    )
+    for name in (
+        "n_agents",
+        "num_envs",
+        "seed",
+        "neighbors",
+        "waypoints",
+        "occupancy_size",
+        "rgb_size",
+        "speed_mode",
+        "lane_change_mode",
+    ):
         assert type(getattr(config, name)) is int and getattr(config, name) > 0, name
     assert type(config.reward_weights["goal"]) is float and config.reward_weights["goal"] == 5.0
     assert config.sumo_modes == (31, 513)
@@ -242,8 +283,15 @@ def test_integers_of_any_type_are_accepted_and_made_ints(integer):
 
 
 def test_numpy_integer_settings_work_through_make_env(make):
-    env = make("loop", n_agents=np.int64(2), num_envs=np.int64(1), seed=np.int64(0), neighbors=np.int32(4),
-               sumo_args=["--begin", "0"], reward_weights={"goal": np.float32(10.0)})
+    env = make(
+        "loop",
+        n_agents=np.int64(2),
+        num_envs=np.int64(1),
+        seed=np.int64(0),
+        neighbors=np.int32(4),
+        sumo_args=["--begin", "0"],
+        reward_weights={"goal": np.float32(10.0)},
+    )
     assert env.core.config.n_agents == 2 and type(env.core.config.n_agents) is int
     assert env.possible_agents == ["ego_0", "ego_1"]
     assert env.core.config.sumo_args == ("--begin", "0")
@@ -282,6 +330,7 @@ def test_bad_reward_term_output(make):
 
 # --------------------------------------------------------------- one simulation per process
 
+
 def test_second_env_in_the_same_process(make):
     first = make("loop", n_agents=1, seed=0)
     first.reset()
@@ -312,6 +361,7 @@ def test_close_is_idempotent_and_frees_the_process(make):
 
 # --------------------------------------------------------------------------- SUMO failures
 
+
 def test_ego_removed_behind_the_envs_back_is_lost(make):
     env = make("loop", n_agents=3, seed=0, episode_steps=50)
     env.reset(seed=0)
@@ -333,10 +383,16 @@ def test_ego_removed_behind_the_envs_back_is_lost(make):
     assert all(events_of(infos[a]) == {"reached_max_steps"} for a in ("ego_1", "ego_2"))
 
 
-@pytest.mark.parametrize("action_type,action", [
-    ("lane", KEEP_LANE), ("lane", SLOW_DOWN), ("lane", CHANGE_LEFT),
-    ("continuous", np.array([0.5, 0.0, 0.0], np.float32))],
-    ids=["keep_lane", "slow_down", "change_lane_left", "continuous"])
+@pytest.mark.parametrize(
+    "action_type,action",
+    [
+        ("lane", KEEP_LANE),
+        ("lane", SLOW_DOWN),
+        ("lane", CHANGE_LEFT),
+        ("continuous", np.array([0.5, 0.0, 0.0], np.float32)),
+    ],
+    ids=["keep_lane", "slow_down", "change_lane_left", "continuous"],
+)
 def test_sumo_closed_behind_the_envs_back_then_reset_recovers(make, action_type, action):
     env = make("loop", n_agents=2, seed=0, action=action_type)
     env.reset(seed=0)

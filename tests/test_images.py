@@ -1,4 +1,5 @@
 """Image observations (occupancy grid, drivable area, top-down RGB) and the scene render."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -16,9 +17,17 @@ EMPTY = dict(density=0.0, flow_rate=0.0, ramp_flow_rate=0.0)
 
 def two_egos(gap: float, **kw) -> dict:
     """Two egos in lane 0 of the merge's straight main road, `gap` metres apart."""
-    return dict(n_agents=2, seed=0, observations=IMAGES, **EMPTY, **kw,
-                missions=[Mission(MAIN, start_lane=0, start_pos=100.0, goal_pos=300.0),
-                          Mission(MAIN, start_lane=0, start_pos=100.0 + gap, goal_pos=300.0)])
+    return dict(
+        n_agents=2,
+        seed=0,
+        observations=IMAGES,
+        **EMPTY,
+        **kw,
+        missions=[
+            Mission(MAIN, start_lane=0, start_pos=100.0, goal_pos=300.0),
+            Mission(MAIN, start_lane=0, start_pos=100.0 + gap, goal_pos=300.0),
+        ],
+    )
 
 
 @pytest.mark.parametrize("scenario", BUILTINS)
@@ -38,12 +47,12 @@ def test_occupancy_grid_marks_a_vehicle_ten_metres_ahead(make):
     occ = obs["ego_0"]["occupancy_grid"][..., 0]
     centre = size // 2
     ahead_row = centre - int(10.0 / res)  # heading up: 10 m ahead is 20 cells up
-    assert occ[ahead_row - 1: ahead_row + 1, centre - 1: centre + 1].all()
-    assert occ[centre - 1: centre + 1, centre - 1: centre + 1].all()  # the ego itself
+    assert occ[ahead_row - 1 : ahead_row + 1, centre - 1 : centre + 1].all()
+    assert occ[centre - 1 : centre + 1, centre - 1 : centre + 1].all()  # the ego itself
     # 5 m long boxes: nothing between them (gap 5 m) and nothing beside or behind
-    assert not occ[centre - 14: centre - 6, :].any()
-    assert not occ[centre + 8:, :].any()
-    assert not occ[:, : centre - 4].any() and not occ[:, centre + 4:].any()
+    assert not occ[centre - 14 : centre - 6, :].any()
+    assert not occ[centre + 8 :, :].any()
+    assert not occ[:, : centre - 4].any() and not occ[:, centre + 4 :].any()
     # the vehicle ahead sees ego_0 ten metres behind it
     occ1 = obs["ego_1"]["occupancy_grid"][..., 0]
     assert occ1[centre + int(10.0 / res), centre] and not occ1[ahead_row, centre]
@@ -65,7 +74,7 @@ def test_top_down_rgb_shows_the_ego_at_the_centre_in_its_colour(make):
     obs, _ = env.reset(seed=0)
     img = obs["ego_0"]["top_down_rgb"]
     c = img.shape[0] // 2
-    assert (img[c - 2: c + 2, c - 1: c + 1] == PALETTE[THIS_EGO]).all()
+    assert (img[c - 2 : c + 2, c - 1 : c + 1] == PALETTE[THIS_EGO]).all()
     assert (img[c - 20, c] == PALETTE[OTHER_EGO]).all()  # the other ego, 10 m ahead
     assert (img[c, c - 6] == PALETTE[ROAD]).all()  # road beside (lane 1 to the left)
     colours = {tuple(p) for p in img.reshape(-1, 3)}
@@ -89,8 +98,8 @@ def test_images_rotate_with_the_ego(make):
     for agent in ("ego_0", "ego_1"):  # start on different ring edges, headings differ
         img = obs[agent]["top_down_rgb"]
         c = img.shape[0] // 2
-        assert (img[c - 4: c + 4, c] == PALETTE[THIS_EGO]).all()  # 5 m long, vertical
-        assert not (img[c, c - 4: c + 5] == PALETTE[THIS_EGO]).all(axis=1).all()  # not 4.5 m wide
+        assert (img[c - 4 : c + 4, c] == PALETTE[THIS_EGO]).all()  # 5 m long, vertical
+        assert not (img[c, c - 4 : c + 5] == PALETTE[THIS_EGO]).all(axis=1).all()  # not 4.5 m wide
 
 
 def test_render_shows_the_whole_scene(make):

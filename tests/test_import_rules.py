@@ -2,6 +2,7 @@
 scenarios and the shared constants; neither the core nor EnvConfig imports the zoo (the env
 factory hands the core its zoo agents); the zoo reads the env's vocabulary from
 marl_drive.constants and never imports the env."""
+
 from __future__ import annotations
 
 import ast
@@ -80,8 +81,7 @@ def test_the_zoo_never_imports_the_env(path):
 
 
 def _run(code: str) -> str:
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=PACKAGE.parent,
-                         timeout=300)
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=PACKAGE.parent, timeout=300)
     assert out.returncode == 0, out.stderr
     return out.stdout.strip()
 
@@ -97,7 +97,8 @@ def test_importing_and_using_the_zoo_loads_no_env_module():
         "assert 'keep_lane-v0' in zoo.names() and zoo.info('random-v0').actions\n"
         "for action in ('lane', 'continuous', 'actuator_dynamic'):\n"
         "    zoo.make('keep_lane-v0', action=action); zoo.make('random-v0', action=action)\n"
-        "print(sorted(m for m in sys.modules if m.startswith('marl_drive.envs')))\n")
+        "print(sorted(m for m in sys.modules if m.startswith('marl_drive.envs')))\n"
+    )
     assert loaded == "[]"
 
 
@@ -108,7 +109,8 @@ def test_env_settings_with_social_agents_load_no_zoo_module():
         "import marl_drive.envs.core\n"
         "EnvConfig(bubbles=[{'zone': {'circle': [0, 0, 10]}, 'agent': 'keep_lane-v0'}],\n"
         "          social_agents=[{'agent': 'random-v0', 'count': 2}])\n"
-        "print(sorted(m for m in sys.modules if m.startswith('marl_drive.zoo')))\n")
+        "print(sorted(m for m in sys.modules if m.startswith('marl_drive.zoo')))\n"
+    )
     assert loaded == "[]"
 
 
@@ -127,8 +129,11 @@ def test_a_core_with_social_agents_needs_them_handed_in():
         core.close()
     config = EnvConfig(social_agents=[{"agent": "keep_lane-v0"}])
     built = scenarios.build("loop", 1, n_social=1)
-    with pytest.raises(ValueError, match=r"no zoo agents were handed to DrivingCore: build the core with "
-                                         r"marl_drive\.envs\.make_core"):
+    with pytest.raises(
+        ValueError,
+        match=r"no zoo agents were handed to DrivingCore: build the core with "
+        r"marl_drive\.envs\.make_core",
+    ):
         DrivingCore(built, config)
     with pytest.raises(ValueError, match=r"no agent for the zoo name\(s\) \['keep_lane-v0'\].*make_core makes them"):
         DrivingCore(built, config, social_agents={"random-v0": object()})

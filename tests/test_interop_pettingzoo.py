@@ -2,6 +2,7 @@
 `marl-drive train env.factory=pkg.mod:make_env`): MPE2's simple_spread (discrete and
 continuous), and marl_drive's own env behind a PettingZoo wrapper (agents that leave one by
 one) on the generic path, checked against the array fast path."""
+
 from __future__ import annotations
 
 import csv
@@ -28,8 +29,9 @@ from mpe2 import simple_spread_v4  # noqa: E402
 HERE = Path(__file__).resolve().parent
 SPREAD = ["env.factory=mpe2.simple_spread_v4:parallel_env", "env.factory_kwargs.max_cycles=25", "env.n_agents=3"]
 # egos stop (slow_down) and are done after 3 s not moving: agents leave at chosen times
-STAGGERED = dict(scenario="loop", n_agents=3, seed=0, episode_steps=40, done_on={"not_moving": True},
-                 not_moving_seconds=3.0)
+STAGGERED = dict(
+    scenario="loop", n_agents=3, seed=0, episode_steps=40, done_on={"not_moving": True}, not_moving_seconds=3.0
+)
 
 
 def returns(run_dir: Path) -> list[float]:
@@ -100,17 +102,37 @@ def test_generic_path_matches_the_fast_path_when_agents_leave_one_by_one():
     fast = rollout(fast_env)
     left = generic["agents", "done"].squeeze(-1).float().argmax(0).tolist()
     assert left[0] < left[1] == left[2] == len(generic) - 1  # ego 0 left first, the others at the time limit
-    for key in [("agents", "reward"), ("agents", "terminated"), ("agents", "truncated"), ("agents", "mask"),
-                ("agents", "info", "episode_return"), "done", ("agents", "observation", "ego"),
-                ("agents", "observation", "neighbors", "features")]:
+    for key in [
+        ("agents", "reward"),
+        ("agents", "terminated"),
+        ("agents", "truncated"),
+        ("agents", "mask"),
+        ("agents", "info", "episode_return"),
+        "done",
+        ("agents", "observation", "ego"),
+        ("agents", "observation", "neighbors", "features"),
+    ]:
         torch.testing.assert_close(generic[key], fast[key], msg=str(key))
 
 
 @pytest.mark.slow
 def test_ppo_learns_on_mpe2_simple_spread(tmp_path):
-    cfg = compose(["algo=ppo", *SPREAD, "collector.total_frames=6000", "collector.frames_per_batch=500",
-                   "algo.minibatch_size=100", "algo.epochs=4", "algo.lr=1e-3", "model=small", "logger=csv",
-                   f"run_dir={tmp_path / 'run'}", "seed=0", "collector.isolate=false"])
+    cfg = compose(
+        [
+            "algo=ppo",
+            *SPREAD,
+            "collector.total_frames=6000",
+            "collector.frames_per_batch=500",
+            "algo.minibatch_size=100",
+            "algo.epochs=4",
+            "algo.lr=1e-3",
+            "model=small",
+            "logger=csv",
+            f"run_dir={tmp_path / 'run'}",
+            "seed=0",
+            "collector.isolate=false",
+        ]
+    )
     train_from_config(cfg)
     curve = returns(tmp_path / "run")  # mean episode return per iteration (20 episodes each)
     first, last = np.mean(curve[:3]), np.mean(curve[-3:])
@@ -119,9 +141,22 @@ def test_ppo_learns_on_mpe2_simple_spread(tmp_path):
 
 
 def test_ppo_trains_on_continuous_mpe2_actions_within_their_box(tmp_path):
-    cfg = compose(["algo=ppo", *SPREAD, "env.factory_kwargs.continuous_actions=true", "collector.total_frames=500",
-                   "collector.frames_per_batch=250", "algo.minibatch_size=125", "algo.epochs=1", "model=small",
-                   "logger=csv", f"run_dir={tmp_path / 'run'}", "seed=0", "collector.isolate=false"])
+    cfg = compose(
+        [
+            "algo=ppo",
+            *SPREAD,
+            "env.factory_kwargs.continuous_actions=true",
+            "collector.total_frames=500",
+            "collector.frames_per_batch=250",
+            "algo.minibatch_size=125",
+            "algo.epochs=1",
+            "model=small",
+            "logger=csv",
+            f"run_dir={tmp_path / 'run'}",
+            "seed=0",
+            "collector.isolate=false",
+        ]
+    )
     env = from_pettingzoo(simple_spread_v4.parallel_env(max_cycles=25, continuous_actions=True))
     spec = env.action_spec["agents", "action"]
     env.close()
@@ -138,15 +173,34 @@ def test_cli_trains_ppo_on_a_factory_env_whose_agents_leave_one_by_one(tmp_path)
     over the run."""
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(HERE), str(HERE.parent), os.environ.get("PYTHONPATH", "")])}
     run = tmp_path / "run"
-    cmd = [sys.executable, "-m", "marl_drive.cli", "train", "algo=ppo",
-           "env.factory=pettingzoo_factories:wrapped_driving_env", "env.factory_kwargs.scenario=loop",
-           "env.factory_kwargs.n_agents=2", "env.factory_kwargs.seed=0", "env.factory_kwargs.episode_steps=200",
-           "env.n_agents=2", "model=small", "collector.total_frames=8000", "collector.frames_per_batch=1000",
-           "algo.minibatch_size=250", "algo.epochs=4", "algo.lr=1e-3", "logger=csv", f"run_dir={run}", "seed=0",
-           "logger.progress_bar=false"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "marl_drive.cli",
+        "train",
+        "algo=ppo",
+        "env.factory=pettingzoo_factories:wrapped_driving_env",
+        "env.factory_kwargs.scenario=loop",
+        "env.factory_kwargs.n_agents=2",
+        "env.factory_kwargs.seed=0",
+        "env.factory_kwargs.episode_steps=200",
+        "env.n_agents=2",
+        "model=small",
+        "collector.total_frames=8000",
+        "collector.frames_per_batch=1000",
+        "algo.minibatch_size=250",
+        "algo.epochs=4",
+        "algo.lr=1e-3",
+        "logger=csv",
+        f"run_dir={run}",
+        "seed=0",
+        "logger.progress_bar=false",
+    ]
     done = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr[-3000:]
     assert "factory: pettingzoo_factories:wrapped_driving_env" in (run / "config.yaml").read_text()
     curve = returns(run)
     print(f"PPO through env.factory on the wrapped driving env: episode return per iteration {curve}")
-    assert len(curve) == 8 and np.mean(curve[-2:]) > np.mean(curve[:2]) + max(30.0, 0.2 * abs(np.mean(curve[:2]))), curve
+    assert len(curve) == 8 and np.mean(curve[-2:]) > np.mean(curve[:2]) + max(30.0, 0.2 * abs(np.mean(curve[:2]))), (
+        curve
+    )

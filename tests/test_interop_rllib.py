@@ -1,6 +1,7 @@
 """marl_drive.interop.rllib_env: an RLlib MultiAgentEnv on the core's arrays (RLlib's current API
 stack). Its episodes follow RLlib's multi-agent conventions, and RLlib PPO trains on it with a
 shared policy and with one policy per ego (a policy mapping), on a local Ray instance."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -71,8 +72,7 @@ def local_ray():
     torch.set_num_threads(1)
     started = not ray.is_initialized()
     if started:  # a fresh local instance, never a cluster some other process started
-        ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False,
-                 logging_level="warning")
+        ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False, logging_level="warning")
     from marl_drive.interop.rllib import register
 
     register()  # Tune keeps env names in the cluster: an instance started after an earlier one needs them again
@@ -86,14 +86,19 @@ def train_ppo(policies: set[str], mapping, iterations: int) -> list[dict]:
     from ray.rllib.core.rl_module.multi_rl_module import MultiRLModuleSpec
     from ray.rllib.core.rl_module.rl_module import RLModuleSpec
 
-    config = (PPOConfig()
-              .environment("marl_drive", env_config=ENV)  # the name marl_drive.interop registers
-              .env_runners(num_env_runners=0)  # sample in this process (libsumo: one SUMO per process)
-              .multi_agent(policies=policies, policy_mapping_fn=mapping)
-              .rl_module(rl_module_spec=MultiRLModuleSpec(rl_module_specs={
-                  p: RLModuleSpec(model_config={"fcnet_hiddens": [64, 64]}) for p in policies}))
-              .training(train_batch_size_per_learner=400, minibatch_size=200, num_epochs=2, lr=1e-3)
-              .debugging(seed=0))
+    config = (
+        PPOConfig()
+        .environment("marl_drive", env_config=ENV)  # the name marl_drive.interop registers
+        .env_runners(num_env_runners=0)  # sample in this process (libsumo: one SUMO per process)
+        .multi_agent(policies=policies, policy_mapping_fn=mapping)
+        .rl_module(
+            rl_module_spec=MultiRLModuleSpec(
+                rl_module_specs={p: RLModuleSpec(model_config={"fcnet_hiddens": [64, 64]}) for p in policies}
+            )
+        )
+        .training(train_batch_size_per_learner=400, minibatch_size=200, num_epochs=2, lr=1e-3)
+        .debugging(seed=0)
+    )
     algo = config.build_algo()
     try:
         return [algo.train() for _ in range(iterations)]
@@ -110,6 +115,8 @@ def test_rllib_ppo_trains_on_it(local_ray, shared):
     results = train_ppo(policies, mapping, iterations=4)
     assert set(results[-1]["learners"]) == policies | {"__all_modules__"}  # every policy was trained
     ret = results[-1]["env_runners"]["episode_return_mean"]
-    print(f"RLlib PPO ({'shared' if shared else 'per ego'}), 4 iterations: episode return {ret:.1f} "
-          f"vs random {random:.1f}")
+    print(
+        f"RLlib PPO ({'shared' if shared else 'per ego'}), 4 iterations: episode return {ret:.1f} "
+        f"vs random {random:.1f}"
+    )
     assert ret > random + max(30.0, 0.25 * abs(random)), (ret, random)

@@ -1,6 +1,7 @@
 """marl_drive.interop.sb3_vec_env: a Stable-Baselines3 VecEnv on the core's arrays, one index
 per ego slot. SB3's conventions (auto-reset, terminal_observation, TimeLimit.truncated,
 seeding, get_attr / env_method), SB3's own wrappers on it, and SB3 PPO learning on it."""
+
 from __future__ import annotations
 
 import gymnasium
@@ -101,9 +102,9 @@ def test_seed_replays_the_same_episodes():
 
     try:
         first, again, other = run(7), run(7), run(8)
-        for a, b in zip(first, again):
+        for a, b in zip(first, again, strict=False):
             np.testing.assert_array_equal(a, b)
-        assert any(not np.array_equal(a, b) for a, b in zip(first, other))
+        assert any(not np.array_equal(a, b) for a, b in zip(first, other, strict=False))
     finally:
         env.close()
 
@@ -146,8 +147,17 @@ def test_sb3_ppo_learns_on_it():
     torch.set_num_threads(1)
     env = sb3_vec_env("loop", n_agents=2, num_envs=4, seed=0, episode_steps=200)
     try:
-        model = PPO("MlpPolicy", env, n_steps=128, batch_size=256, n_epochs=4, learning_rate=1e-3, seed=0,
-                    device="cpu", policy_kwargs=dict(net_arch=[64, 64]))
+        model = PPO(
+            "MlpPolicy",
+            env,
+            n_steps=128,
+            batch_size=256,
+            n_epochs=4,
+            learning_rate=1e-3,
+            seed=0,
+            device="cpu",
+            policy_kwargs=dict(net_arch=[64, 64]),
+        )
         model.learn(8192)
         env.seed(123)
         trained, _ = evaluate_policy(model, env, n_eval_episodes=16, deterministic=True, warn=False)

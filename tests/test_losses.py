@@ -1,5 +1,6 @@
 """Losses: keyed to the agents group, finished egos masked out of every loss, and custom
 terms composed from Python or from a config entry. Batches come from real SUMO episodes."""
+
 from __future__ import annotations
 
 import pytest
@@ -44,7 +45,7 @@ def episode(action: str):
     ended = data["next", "done"].squeeze(-1).nonzero()
     data = data[: int(ended[0]) + 1] if len(ended) else data
     if data["agents", "mask"].all():  # every ego lasted to the end: mask ego_0's second half
-        data["agents", "mask"][data.shape[0] // 2:, 0] = False
+        data["agents", "mask"][data.shape[0] // 2 :, 0] = False
     return env, data
 
 
@@ -93,8 +94,10 @@ def test_dqn_loss_masks_finished_egos(lane_episode):
     assert_masked(loss, data)
     assert loss_term_names(loss, data) == set(loss_terms(compose(["algo=dqn"]).algo))
     with pytest.raises(ValueError, match="DQN needs discrete"):
-        dqn_loss(greedy_q_policy(env, qnet), marl_drive.make_torchrl_env("loop", action="continuous").full_action_spec[
-            "agents", "action"])
+        dqn_loss(
+            greedy_q_policy(env, qnet),
+            marl_drive.make_torchrl_env("loop", action="continuous").full_action_spec["agents", "action"],
+        )
 
 
 def test_ppo_loss_masks_finished_egos(lane_episode):
@@ -208,8 +211,10 @@ def test_terms_from_config_entries(lane_episode):
     assert terms[0].name == "keep_lane_bc" and terms[0].weight == 0.1
     composed = ComposedLoss(base, extra=terms)
     assert not torch.allclose(grads(ComposedLoss(base), data), grads(composed, data))
-    for bad, match in [({"target": "marl_drive.losses.nope"}, "has no 'nope'"),
-                       ({"target": "no_such_pkg.fn"}, "cannot import"),
-                       ({"target": "marl_drive.losses.examples.keep_lane_bc", "wieght": 1}, "unknown key")]:
+    for bad, match in [
+        ({"target": "marl_drive.losses.nope"}, "has no 'nope'"),
+        ({"target": "no_such_pkg.fn"}, "cannot import"),
+        ({"target": "marl_drive.losses.examples.keep_lane_bc", "wieght": 1}, "unknown key"),
+    ]:
         with pytest.raises(ValueError, match=match):
             terms_from_config([bad], {"qnet": qnet})

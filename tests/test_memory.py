@@ -1,4 +1,5 @@
 """Resets reload SUMO in place: a thousand of them in one process keep the memory flat."""
+
 from __future__ import annotations
 
 from conftest import KEEP_LANE
@@ -24,6 +25,9 @@ def test_thousand_resets_keep_rss_flat(make):
         if k in (1, 100, 500, 1000):
             figures[k] = rss_mb()
     assert env.core.sim is sim
-    print("VmRSS after n resets (MB): " + ", ".join(f"{k}: {v:.1f}" for k, v in figures.items())
-          + f"; growth 100 -> 1000: {figures[1000] - figures[100]:+.1f} MB")
+    print(
+        "VmRSS after n resets (MB): "
+        + ", ".join(f"{k}: {v:.1f}" for k, v in figures.items())
+        + f"; growth 100 -> 1000: {figures[1000] - figures[100]:+.1f} MB"
+    )
     assert figures[1000] - figures[100] < TOLERANCE_MB, figures

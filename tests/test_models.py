@@ -1,5 +1,6 @@
 """Models: keys and shapes from the env's specs, CNNs for image kinds, shared vs per-ego
 parameters, decentralised vs centralised critics. The envs here never reset, so no SUMO runs."""
+
 from __future__ import annotations
 
 import pytest
@@ -53,8 +54,10 @@ def test_declared_keys_and_shapes(action):
     assert all(k[:2] == ("agents", "observation") for k in keys)
     td = sample(env)
     actor(td), critic(td), qnet(td)
-    assert td["agents", "action"].shape == env.full_action_spec["agents", "action"].shape[:0] + (5,) + \
-        env.full_action_spec["agents", "action"].shape
+    assert (
+        td["agents", "action"].shape
+        == env.full_action_spec["agents", "action"].shape[:0] + (5,) + env.full_action_spec["agents", "action"].shape
+    )
     assert env.full_action_spec["agents", "action"].is_in(td["agents", "action"][0])
     assert td["agents", "action_log_prob"].shape == (5, N)
     assert td["agents", "state_value"].shape == (5, N, 1)
@@ -93,8 +96,10 @@ def test_the_collection_sampler_draws_what_the_actor_draws(share):
     with set_exploration_type(ExplorationType.RANDOM), torch.no_grad():
         drawn = sampler(td.clone())["agents", "action"]
     assert len(drawn.unique()) > 1, "sampling draws more than the most likely action"
-    assert collection_policy(stochastic_actor(spec_env("continuous"), ModelConfig(hidden=32))).__class__ \
+    assert (
+        collection_policy(stochastic_actor(spec_env("continuous"), ModelConfig(hidden=32))).__class__
         is not CategoricalSampler
+    )
 
 
 def test_image_kinds_get_a_cnn_and_vector_kinds_an_mlp():
@@ -144,6 +149,7 @@ def test_centralised_critic_sees_every_ego(share):
 
 # --------------------------------------------------------------------- one network per ego, vectorised
 
+
 class OldPerAgent(torch.nn.Module):
     """PerAgent before the networks were stacked (one module per ego in a ModuleList, a loop):
     checkpoints of that layout must still load."""
@@ -159,8 +165,10 @@ class OldPerAgent(torch.nn.Module):
     def forward(self, *inputs):
         if self.share_params:
             return self.net(*inputs)
-        outs = [net(*(x.select(x.ndim - 1 - d, i) for x, d in zip(inputs, self.event_dims, strict=True)))
-                for i, net in enumerate(self.nets)]
+        outs = [
+            net(*(x.select(x.ndim - 1 - d, i) for x, d in zip(inputs, self.event_dims, strict=True)))
+            for i, net in enumerate(self.nets)
+        ]
         return torch.stack(outs, -2)
 
 
@@ -176,6 +184,7 @@ def old_layout(monkeypatch):
         with monkeypatch.context() as m:
             m.setattr(multiagent, "PerAgent", OldPerAgent)
             yield
+
     return use
 
 
@@ -197,9 +206,13 @@ def reference_outputs(copies, inputs, leaves, centralised):
     its own copy's encoder, then copy i's head (on every ego's features when centralised)."""
     n = len(copies)
     event = [len(leaf.shape) for leaf in leaves]
-    feats = torch.stack([copies[j].encoder.net(*(x.select(x.ndim - 1 - d, j)
-                                                 for x, d in zip(inputs, event, strict=True)))
-                         for j in range(n)], -2)
+    feats = torch.stack(
+        [
+            copies[j].encoder.net(*(x.select(x.ndim - 1 - d, j) for x, d in zip(inputs, event, strict=True)))
+            for j in range(n)
+        ],
+        -2,
+    )
     outs = []
     for i, net in enumerate(copies):
         own = feats[..., i, :]
@@ -219,8 +232,10 @@ def test_vectorised_independent_networks_match_separate_shared_copies(obs, centr
     net = MultiAgentNet(leaves, 4, N, share_params=False, centralised=centralised, method=method, **SMALL)
     assert net.encoder.method == net.head.method == ("batched" if method == "auto" else "vmap")
     # the stacked layout by hand: encoder.stack.<name> = the copies' encoder.net.<name>, stacked
-    stacked = {k.replace(".net.", ".stack.", 1): torch.stack([c.state_dict()[k] for c in copies])
-               for k in copies[0].state_dict()}
+    stacked = {
+        k.replace(".net.", ".stack.", 1): torch.stack([c.state_dict()[k] for c in copies])
+        for k in copies[0].state_dict()
+    }
     assert set(stacked) == set(net.state_dict())
     net.load_state_dict(stacked)
     out = net(*inputs)
@@ -241,8 +256,9 @@ def test_vectorised_independent_networks_match_separate_shared_copies(obs, centr
     if not centralised:
         one = MultiAgentNet(leaves, 4, 1, share_params=True, **SMALL)
         one.load_state_dict(net.agent_state_dict(2))  # what a zoo agent of ego_2 holds
-        ego_2 = [x[(..., slice(2, 3), *([slice(None)] * len(leaf.shape)))]
-                 for x, leaf in zip(inputs, leaves, strict=True)]
+        ego_2 = [
+            x[(..., slice(2, 3), *([slice(None)] * len(leaf.shape)))] for x, leaf in zip(inputs, leaves, strict=True)
+        ]
         torch.testing.assert_close(one(*ego_2)[..., 0, :], out[..., 2, :], rtol=1e-5, atol=1e-5)
 
 
@@ -287,8 +303,9 @@ def test_checkpoints_of_the_old_per_agent_layout_still_load(tmp_path, old_layout
     new.load_state_dict(torch.load(tmp_path / "old.pt", weights_only=True))  # strict
     assert not any(".nets." in k for k in new.state_dict())
     td = env.full_observation_spec.rand((2, 3))
-    torch.testing.assert_close(new(td.clone())["agents", "state_value"], old(td.clone())["agents", "state_value"],
-                               rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(
+        new(td.clone())["agents", "state_value"], old(td.clone())["agents", "state_value"], rtol=1e-5, atol=1e-5
+    )
     # old-layout egos that do not match this network are reported, not stacked
     with old_layout():
         other = state_value_critic(spec_env(observations=OBS_SETS[obs], n=N + 1), cfg)
@@ -306,8 +323,9 @@ def test_shared_parameters_keep_their_state_dict(old_layout, obs):
     assert [(k, v.shape) for k, v in new.state_dict().items()] == [(k, v.shape) for k, v in old.state_dict().items()]
     new.load_state_dict(old.state_dict())
     td = env.full_observation_spec.rand((3,))
-    torch.testing.assert_close(new.module[0](td.clone())["agents", "logits"],
-                               old.module[0](td.clone())["agents", "logits"])
+    torch.testing.assert_close(
+        new.module[0](td.clone())["agents", "logits"], old.module[0](td.clone())["agents", "logits"]
+    )
 
 
 def test_per_agent_views_write_through_to_the_stack():
@@ -407,6 +425,7 @@ def test_stacked_networks_under_an_outer_vmap(method):
     def call(p):
         with p.to_module(net):
             return net(*inputs)
+
     out = torch.vmap(call)(twins)
     out.square().sum().backward()
     for k in range(2):

@@ -2,6 +2,7 @@
 beside them, the version and the installation are recorded, and `python -m build` gives a
 wheel holding the package and nothing else, with complete metadata. (.ci/run installs that
 wheel into a fresh venv and trains, evaluates and runs a study cell from outside the clone.)"""
+
 from __future__ import annotations
 
 import json
@@ -36,14 +37,16 @@ def my_configs(tmp_path, monkeypatch):
     """A user's config folder with a scenario and an algorithm preset of its own."""
     monkeypatch.delenv(CONFIG_DIR_ENV, raising=False)
     folder = tmp_path / "my_configs"
-    write(folder / "scenario" / "busy_merge.yaml",
-          "defaults:\n  - scenario_schema\nname: merge\nparams: {flow_rate: 1200}\n")
+    write(
+        folder / "scenario" / "busy_merge.yaml",
+        "defaults:\n  - scenario_schema\nname: merge\nparams: {flow_rate: 1200}\n",
+    )
     write(folder / "algo" / "fast_ppo.yaml", "# PPO with a larger step\ndefaults:\n  - ppo_schema\nlr: 0.001\n")
     return folder
 
 
 def test_built_in_presets_live_inside_the_package():
-    assert CONFIG_DIR == Path(marl_drive.__file__).parent / "configs"
+    assert Path(marl_drive.__file__).parent / "configs" == CONFIG_DIR
     assert (CONFIG_DIR / "train.yaml").is_file()
     assert not (REPO / "configs").exists(), "one copy of the presets: marl_drive/configs"
     assert {p.stem for p in (CONFIG_DIR / "algo").glob("*.yaml")} == {"dqn", "mappo", "ppo", "sac"}
@@ -74,8 +77,11 @@ def test_bad_config_folders_are_errors_that_say_what_to_do(my_configs, tmp_path)
     with pytest.raises(ConfigError, match="cannot replace the primary config"):
         user_config_dirs([tmp_path / "primary"])
     write(my_configs / "scenario" / "merge.yaml", "defaults:\n  - scenario_schema\nname: loop\n")
-    with pytest.raises(ConfigError, match=r"scenario/merge.yaml has the name of the preset .*configs/scenario/"
-                                          r"merge.yaml \(scenario=merge\); rename yours"):
+    with pytest.raises(
+        ConfigError,
+        match=r"scenario/merge.yaml has the name of the preset .*configs/scenario/"
+        r"merge.yaml \(scenario=merge\); rename yours",
+    ):
         compose(["scenario=merge"], config_dirs=[my_configs])
 
 
@@ -104,8 +110,9 @@ def test_provenance_names_the_installation_and_no_stray_git_revision(tmp_path):
     subprocess.run(["git", "init", "-q", str(tmp_path / "project")], check=True)
     code = "import json; from marl_drive.train.run import git_revision as g; print(json.dumps(g()))"
     env = {**os.environ, "PYTHONPATH": str(site)}
-    out = subprocess.run([sys.executable, "-c", code], env=env, cwd=tmp_path, capture_output=True, text=True,
-                         check=True).stdout
+    out = subprocess.run(
+        [sys.executable, "-c", code], env=env, cwd=tmp_path, capture_output=True, text=True, check=True
+    ).stdout
     assert json.loads(out.strip().splitlines()[-1]) == {"revision": None, "dirty": None}
 
 
@@ -120,10 +127,13 @@ def dists(tmp_path_factory):
         if (REPO / name).is_file():
             (src / name).parent.mkdir(parents=True, exist_ok=True)
             shutil.copy2(REPO / name, src / name)
-    subprocess.run([sys.executable, "-m", "build", "--no-isolation", "--outdir", str(out), str(src)], check=True,
-                   capture_output=True)
-    wheel, = out.glob("*.whl")
-    sdist, = out.glob("*.tar.gz")
+    subprocess.run(
+        [sys.executable, "-m", "build", "--no-isolation", "--outdir", str(out), str(src)],
+        check=True,
+        capture_output=True,
+    )
+    (wheel,) = out.glob("*.whl")
+    (sdist,) = out.glob("*.tar.gz")
     return wheel, sdist, src
 
 
@@ -135,15 +145,20 @@ def test_the_wheel_holds_the_package_with_its_data_and_nothing_else(dists):
     assert not [n for n in names if "__pycache__" in n or n.endswith(".pyc")]
     package = {str(p.relative_to(src)) for p in (src / "marl_drive").rglob("*") if p.is_file()}
     assert package - set(names) == set(), "every file of the package, presets included"
-    assert {"marl_drive/configs/train.yaml", "marl_drive/configs/scenario/merge.yaml", info + "licenses/LICENSE",
-            info + "entry_points.txt"} <= set(names)
+    assert {
+        "marl_drive/configs/train.yaml",
+        "marl_drive/configs/scenario/merge.yaml",
+        info + "licenses/LICENSE",
+        info + "entry_points.txt",
+    } <= set(names)
     assert "marl-drive = marl_drive.cli:main" in zipfile.ZipFile(wheel).read(info + "entry_points.txt").decode()
 
 
 def test_the_metadata_is_complete(dists):
     wheel, sdist, _ = dists
-    meta = Parser().parsestr(zipfile.ZipFile(wheel).read(
-        f"marl_drive-{marl_drive.__version__}.dist-info/METADATA").decode())
+    meta = Parser().parsestr(
+        zipfile.ZipFile(wheel).read(f"marl_drive-{marl_drive.__version__}.dist-info/METADATA").decode()
+    )
     assert meta["Name"] == "marl_drive" and meta["Version"] == marl_drive.__version__
     assert meta["Summary"] and meta["Description-Content-Type"] == "text/markdown"
     assert meta.get_payload().startswith("# marl_drive")  # the README
@@ -151,11 +166,13 @@ def test_the_metadata_is_complete(dists):
     assert meta["Requires-Python"] and len(meta.get_all("Classifier")) >= 5
     assert {"ray", "compare", "test"} <= set(meta.get_all("Provides-Extra"))
     requires = meta.get_all("Requires-Dist")
-    assert any(r.startswith("torch<2.14,>=2.13") for r in requires) and any("extra == \"ray\"" in r for r in requires)
-    members = tarfile.open(sdist).getnames()
+    assert any(r.startswith("torch<2.14,>=2.13") for r in requires) and any('extra == "ray"' in r for r in requires)
+    with tarfile.open(sdist) as archive:
+        members = archive.getnames()
     top = f"marl_drive-{marl_drive.__version__}/"
-    assert {top + "LICENSE", top + "README.md", top + "pyproject.toml", top + "marl_drive/configs/train.yaml"} \
-        <= set(members)
+    assert {top + "LICENSE", top + "README.md", top + "pyproject.toml", top + "marl_drive/configs/train.yaml"} <= set(
+        members
+    )
     assert not [m for m in members if m.startswith((top + "tests", top + "results", top + "runs"))]
 
 
@@ -166,8 +183,9 @@ def test_pyarrow_and_libsumo_in_one_process():
     SUMO's parquet output is read by pyarrow. The wheel smoke in .ci/run installs pyarrow 26 and
     runs it there; here it runs where pyarrow is installed."""
     pytest.importorskip("pyarrow")
-    done = subprocess.run([sys.executable, str(REPO / "tests" / "pyarrow_mix.py")], capture_output=True, text=True,
-                          timeout=600)
+    done = subprocess.run(
+        [sys.executable, str(REPO / "tests" / "pyarrow_mix.py")], capture_output=True, text=True, timeout=600
+    )
     assert done.returncode == 0, done.stdout + done.stderr
     report = json.loads(done.stdout.strip().splitlines()[-1])
     assert report["episode_with_pyarrow"] == report["episode_without_pyarrow"]

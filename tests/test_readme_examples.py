@@ -1,5 +1,6 @@
 """The README's interoperability examples run as written (each block marked
 `<!-- example: NAME -->` is executed in a fresh namespace)."""
+
 from __future__ import annotations
 
 import re

@@ -2,6 +2,7 @@
 (OpenStreetMap imports, city models) whose junctions are irregular, unlike the built-ins'.
 4 egos on random missions, one episode under the scripted keep_lane policy and one under
 SUMO's own driver. Real SUMO through libsumo."""
+
 from __future__ import annotations
 
 import glob
@@ -19,8 +20,14 @@ from marl_drive.scenarios import ScenarioError
 TOOLS = os.path.join(sumo.SUMO_HOME, "tools")
 GAME = ("fkk_in", "A10KW", "bs3d", "DRT", "highway", "cross", "grid6", "square", "ramp", "corridor", "kuehne")
 NETWORKS = {name: glob.glob(os.path.join(TOOLS, "game", name, "*.net.xml*"))[0] for name in GAME}
-NETWORKS.update({f"rilsa{i}": os.path.join(TOOLS, "sumolib", "scenario", "scenarios", "RealWorld",
-                                           f"RiLSA_example{i}", f"rilsa{i}.net.xml") for i in (1, 2, 3, 4)})
+NETWORKS.update(
+    {
+        f"rilsa{i}": os.path.join(
+            TOOLS, "sumolib", "scenario", "scenarios", "RealWorld", f"RiLSA_example{i}", f"rilsa{i}.net.xml"
+        )
+        for i in (1, 2, 3, 4)
+    }
+)
 STEPS = 300
 SLACK = 0.05  # metres: route progress may run ahead of SUMO's odometer by this much in a step
 
@@ -56,8 +63,14 @@ def _episode(env, policy_name: str, segments) -> dict:
     core = env.core
     policy = make_policy(policy_name, env)
     obs, _ = env.reset(seed=0)
-    bad = {"ahead_of_odometer": [], "backwards": [], "wrong_way": [], "off_route": [], "waypoint_off_lane": [],
-           "not_finite": []}
+    bad = {
+        "ahead_of_odometer": [],
+        "backwards": [],
+        "wrong_way": [],
+        "off_route": [],
+        "waypoint_off_lane": [],
+        "not_finite": [],
+    }
     odometer = {a: libsumo.vehicle.getDistance(a) for a in env.agents}
     progress = core.ego.progress.copy()
     steps = 0
@@ -116,10 +129,8 @@ def test_progress_does_not_jump_leaving_a_junction_of_uneven_connections():
     """Ingolstadt: from 30399663#1 to 28639688#1 the three junction connections are 66.0,
     42.4 and 36.1 m long. The progress of an ego on the shorter one once jumped ~31 m as it
     left the junction (reward 30.95 for 1.1 m driven)."""
-    mission = marl_drive.scenarios.Mission(route=("30399663#1", "28639688#1"), start_lane=4, start_pos=30,
-                                           goal_pos=15)
-    env = marl_drive.make_env(NETWORKS["fkk_in"], n_agents=1, density=0.0, flow_rate=0.0, seed=0,
-                              missions=[mission])
+    mission = marl_drive.scenarios.Mission(route=("30399663#1", "28639688#1"), start_lane=4, start_pos=30, goal_pos=15)
+    env = marl_drive.make_env(NETWORKS["fkk_in"], n_agents=1, density=0.0, flow_rate=0.0, seed=0, missions=[mission])
     try:
         env.reset(seed=0)
         before, odometer, steps = env.core.ego.progress[0], libsumo.vehicle.getDistance("ego_0"), 0
@@ -141,10 +152,18 @@ def test_no_false_wrong_way_after_a_u_turn():
     """Ingolstadt's U-turn -306431310#1 -> 306431310#1: the lane direction was taken up to a
     waypoint spacing ahead of the front bumper, so a keep_lane ego was flagged wrong_way
     (and, with done_on wrong_way, terminated) as it came out of the turn."""
-    mission = marl_drive.scenarios.Mission(route=("-306431310#1", "306431310#1"), start_lane=1, start_pos=10,
-                                           goal_pos=20)
-    env = marl_drive.make_env(NETWORKS["fkk_in"], n_agents=1, density=0.0, flow_rate=0.0, seed=0,
-                              missions=[mission], done_on={"wrong_way": True})
+    mission = marl_drive.scenarios.Mission(
+        route=("-306431310#1", "306431310#1"), start_lane=1, start_pos=10, goal_pos=20
+    )
+    env = marl_drive.make_env(
+        NETWORKS["fkk_in"],
+        n_agents=1,
+        density=0.0,
+        flow_rate=0.0,
+        seed=0,
+        missions=[mission],
+        done_on={"wrong_way": True},
+    )
     try:
         env.reset(seed=0)
         while env.agents:

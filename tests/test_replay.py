@@ -1,6 +1,7 @@
 """Recorded episodes (marl_drive.replay): what is written is what the env saw, read back
 exactly; bad files are clear errors; the viewer server serves the recordings and its own
 files and nothing else. Real SUMO throughout; the browser tests are in test_viewer_browser.py."""
+
 from __future__ import annotations
 
 import http.client
@@ -14,12 +15,11 @@ import libsumo
 import numpy as np
 import pytest
 
+from conftest import KEEP_LANE, road_mission
 from marl_drive import replay
-from marl_drive.envs.core import DrivingCore, EVENTS
+from marl_drive.envs.core import EVENTS, DrivingCore
 from marl_drive.replay import schema
 from marl_drive.replay.server import bundle, make_server, start
-
-from conftest import KEEP_LANE, road_mission
 
 
 def _centre(vid: str) -> tuple[float, float]:
@@ -34,8 +34,15 @@ def test_a_recording_holds_what_the_env_saw_each_step(make, straight_road, tmp_p
     """Two egos on a two-lane road, a vehicle stopped on lane 0: ego 0 crashes into it, ego 1
     reaches its goal. Every frame's vehicles, kinds, slots, rewards and events equal what
     libsumo and the env reported at that step, and the outcomes are in the metadata."""
-    env = make(straight_road(2).blocked, n_agents=2, missions=[road_mission(lane=0), road_mission(lane=1)],
-               safety="off", episode_steps=300, seed=0, record=tmp_path / "rec")
+    env = make(
+        straight_road(2).blocked,
+        n_agents=2,
+        missions=[road_mission(lane=0), road_mission(lane=1)],
+        safety="off",
+        episode_steps=300,
+        seed=0,
+        record=tmp_path / "rec",
+    )
     obs, _ = env.reset(seed=0)
     seen = []  # per step: {id: (x, y)} from libsumo, rewards, events of the live egos
 
@@ -60,7 +67,7 @@ def test_a_recording_holds_what_the_env_saw_each_step(make, straight_road, tmp_p
     assert rec.frames == len(seen)
     for t, (positions, rewards, infos) in enumerate(seen):
         v = rec.vehicles(t)
-        by_id = dict(zip(v["ids"].tolist(), range(v["x"].size)))
+        by_id = dict(zip(v["ids"].tolist(), range(v["x"].size), strict=False))
         assert set(positions) <= set(by_id)  # plus the egos SUMO dropped at their last step
         for vid, (x, y) in positions.items():
             r = by_id[vid]
@@ -144,9 +151,26 @@ def test_an_env_without_record_is_untouched(make, tmp_path):
 def recorded(tmp_path_factory):
     """A folder with two short recorded loop episodes (made in a subprocess: one SUMO each)."""
     folder = tmp_path_factory.mktemp("recorded")
-    out = subprocess.run([sys.executable, "-m", "marl_drive.cli", "run", "loop", "--agents", "2", "--episodes", "2",
-                          "--policy", "keep_lane", "--record", str(folder)], capture_output=True, text=True,
-                         timeout=300)
+    out = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "marl_drive.cli",
+            "run",
+            "loop",
+            "--agents",
+            "2",
+            "--episodes",
+            "2",
+            "--policy",
+            "keep_lane",
+            "--record",
+            str(folder),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert out.returncode == 0, out.stderr
     assert f"recorded 2 episode(s) in {folder}; replay them with: marl-drive view {folder}" in out.stdout
     return folder
@@ -191,7 +215,7 @@ def _get(server, path: str):
 def _parse_bundle(body: bytes) -> tuple[dict, dict]:
     assert body[:4] == b"MDRP"
     length = int(np.frombuffer(body[4:8], "<u4")[0])
-    header = json.loads(body[8:8 + length])
+    header = json.loads(body[8 : 8 + length])
     base = 8 + length
     assert base % 8 == 0
     arrays = {}
@@ -221,8 +245,10 @@ def test_the_viewer_server_serves_recordings_and_its_files_only(recorded, tmp_pa
         listing = {e["name"]: e for e in json.loads(body)["episodes"]}
         assert sorted(listing) == ["broken.npz", "episode_00000.npz", "episode_00001.npz"]
         assert "truncated or corrupt" in listing["broken.npz"]["error"]
-        assert listing["episode_00000.npz"]["outcome"] == {"reached_max_steps": 2} or \
-            sum(listing["episode_00000.npz"]["outcome"].values()) == 2
+        assert (
+            listing["episode_00000.npz"]["outcome"] == {"reached_max_steps": 2}
+            or sum(listing["episode_00000.npz"]["outcome"].values()) == 2
+        )
         status, kind, body = _get(server, "/api/episode/episode_00001.npz")
         assert status == 200 and kind == "application/octet-stream"
         header, arrays = _parse_bundle(body)
@@ -232,10 +258,20 @@ def test_the_viewer_server_serves_recordings_and_its_files_only(recorded, tmp_pa
             np.testing.assert_array_equal(a, rec[name].astype(a.dtype), err_msg=name)
         status, _, body = _get(server, "/api/episode/broken.npz")
         assert status == 422 and "truncated or corrupt" in json.loads(body)["error"]
-        for path in ("/../secret.npz", "/api/episode/../secret.npz", "/api/episode/..%2Fsecret.npz",
-                     "/api/episode/%2Fetc%2Fpasswd", "/api/episode/notes.txt", "/static/../server.py",
-                     "/static/..%2Fserver.py", "/etc/passwd", "//etc/passwd", "/api/episode/",
-                     "/static/index.html/../../reader.py", "/api/live"):
+        for path in (
+            "/../secret.npz",
+            "/api/episode/../secret.npz",
+            "/api/episode/..%2Fsecret.npz",
+            "/api/episode/%2Fetc%2Fpasswd",
+            "/api/episode/notes.txt",
+            "/static/../server.py",
+            "/static/..%2Fserver.py",
+            "/etc/passwd",
+            "//etc/passwd",
+            "/api/episode/",
+            "/static/index.html/../../reader.py",
+            "/api/live",
+        ):
             assert _get(server, path)[0] == 404, path
         host, port = server.server_address[:2]
         conn = http.client.HTTPConnection(host, port, timeout=30)
@@ -249,12 +285,20 @@ def test_the_viewer_server_serves_recordings_and_its_files_only(recorded, tmp_pa
 
 
 def test_view_command_errors(tmp_path):
-    out = subprocess.run([sys.executable, "-m", "marl_drive.cli", "view", str(tmp_path / "nothing")],
-                         capture_output=True, text=True, timeout=120)
+    out = subprocess.run(
+        [sys.executable, "-m", "marl_drive.cli", "view", str(tmp_path / "nothing")],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert out.returncode == 2 and "no such recording file or folder" in out.stderr
     (tmp_path / "a.txt").write_text("x")
-    out = subprocess.run([sys.executable, "-m", "marl_drive.cli", "view", str(tmp_path / "a.txt")],
-                         capture_output=True, text=True, timeout=120)
+    out = subprocess.run(
+        [sys.executable, "-m", "marl_drive.cli", "view", str(tmp_path / "a.txt")],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert out.returncode == 2 and "not a recording (.npz)" in out.stderr
 
 
@@ -262,30 +306,65 @@ def test_eval_records_each_episode_with_the_outcomes_it_reports(tmp_path):
     from marl_drive.train.cli import evaluate
 
     out = tmp_path / "eval" / "eval.json"
-    assert evaluate(["policy=sumo", "scenario=merge", "env.n_agents=2", "episodes=2", "record=true",
-                     "env.overrides.safety=on", f"out={out}"]) == 0
+    assert (
+        evaluate(
+            [
+                "policy=sumo",
+                "scenario=merge",
+                "env.n_agents=2",
+                "episodes=2",
+                "record=true",
+                "env.overrides.safety=on",
+                f"out={out}",
+            ]
+        )
+        == 0
+    )
     summary = json.loads(out.read_text())
     _check_video(out.parent / "eval_episode.gif", (640, 360))
     folder = tmp_path / "eval" / "recordings"
     assert summary["recordings"] == str(folder)
     recs = [replay.load(p) for p in sorted(folder.glob("*.npz"))]
     assert len(recs) == 2 and [r.meta["seed"] for r in recs] == [r["episode_seed"] for r in summary["results"]]
-    for rec, result in zip(recs, summary["results"]):
+    for rec, result in zip(recs, summary["results"], strict=False):
         assert rec.meta["steps"] == result["steps"]
-        for ego, agent in zip(rec.meta["egos"], result["agents"]):
+        for ego, agent in zip(rec.meta["egos"], result["agents"], strict=False):
             assert (ego["outcome"] == "reached_goal") == agent["success"]
             assert ego["return"] == pytest.approx(agent["return"], abs=1e-3)
 
 
 def test_run_with_a_live_view_paces_the_episode_and_serves_it():
-    out = subprocess.run([sys.executable, "-m", "marl_drive.cli", "run", "merge", "--agents", "1", "--policy", "keep_lane",
-                          "--view", "--port", "0", "--speed", "40"], capture_output=True, text=True, timeout=300)
+    out = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "marl_drive.cli",
+            "run",
+            "merge",
+            "--agents",
+            "1",
+            "--policy",
+            "keep_lane",
+            "--view",
+            "--port",
+            "0",
+            "--speed",
+            "40",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert out.returncode == 0, out.stderr
     assert "live view at http://127.0.0.1:" in out.stdout and "(the episodes run at 40x real time)" in out.stdout
     steps, seconds = (float(v) for v in re.search(r"episode 0: (\d+) steps in ([\d.]+) s", out.stdout).groups())
     assert seconds >= 0.9 * steps * 0.1 / 40  # paced: dt = 0.1 s per step, 40x real time
-    bad = subprocess.run([sys.executable, "-m", "marl_drive.cli", "run", "--view", "--speed", "0"],
-                         capture_output=True, text=True, timeout=120)
+    bad = subprocess.run(
+        [sys.executable, "-m", "marl_drive.cli", "run", "--view", "--speed", "0"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert bad.returncode == 2 and "--speed 0: give a positive factor" in bad.stderr
 
 
@@ -304,14 +383,32 @@ def _check_video(path, size) -> None:
 
 
 def test_demo_writes_a_video_that_follows_the_egos(tmp_path):
-    out = subprocess.run([sys.executable, "-m", "marl_drive.cli", "demo", "merge", "--agents", "2", "--size", "480x270",
-                          "--frame-every", "4", "--out", str(tmp_path / "demo.gif")], capture_output=True, text=True,
-                         timeout=300)
+    out = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "marl_drive.cli",
+            "demo",
+            "merge",
+            "--agents",
+            "2",
+            "--size",
+            "480x270",
+            "--frame-every",
+            "4",
+            "--out",
+            str(tmp_path / "demo.gif"),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert out.returncode == 0, out.stderr
     assert "480x270, the camera following the egos" in out.stdout
     _check_video(tmp_path / "demo.gif", (480, 270))
-    bad = subprocess.run([sys.executable, "-m", "marl_drive.cli", "demo", "--size", "big"], capture_output=True,
-                         text=True, timeout=120)
+    bad = subprocess.run(
+        [sys.executable, "-m", "marl_drive.cli", "demo", "--size", "big"], capture_output=True, text=True, timeout=120
+    )
     assert bad.returncode == 2 and "--size 'big': give WIDTHxHEIGHT" in bad.stderr
 
 
@@ -321,11 +418,19 @@ def test_training_evaluates_in_its_own_process_and_logs_rates_and_a_video(tmp_pa
     process of its own, beside training; its rates reach the CSV and wandb loggers at the
     checkpoint's frames, its first episode a GIF (also logged to wandb) and recordings."""
     from marl_drive.train import train_from_config
-
     from test_train_algorithms import fast_config
 
-    cfg = fast_config(tmp_path, "ppo", "env.n_agents=2", "logger=default", "logger.progress_bar=false",
-                      "eval.every=1", "eval.episodes=1", "eval.record=true", "scenario.params.episode_steps=60")
+    cfg = fast_config(
+        tmp_path,
+        "ppo",
+        "env.n_agents=2",
+        "logger=default",
+        "logger.progress_bar=false",
+        "eval.every=1",
+        "eval.episodes=1",
+        "eval.record=true",
+        "scenario.params.episode_steps=60",
+    )
     run = Path(train_from_config(cfg)["run_dir"])
     first = run / "eval" / "iter_000001"
     summary = json.loads((first / "eval.json").read_text())
@@ -346,8 +451,14 @@ def test_bubble_and_social_vehicles_are_recorded_with_their_kind(make, tmp_path)
     from marl_drive.policies import make_policy
 
     bubble = {"zone": {"circle": [100.0, 0.0, 30.0]}, "airlock": 15.0, "agent": "keep_lane-v0", "capacity": 10}
-    env = make("loop", seed=0, bubbles=[bubble], social_agents=[{"agent": "keep_lane-v0", "count": 1}],
-               episode_steps=250, record=tmp_path)
+    env = make(
+        "loop",
+        seed=0,
+        bubbles=[bubble],
+        social_agents=[{"agent": "keep_lane-v0", "count": 1}],
+        episode_steps=250,
+        record=tmp_path,
+    )
     policy = make_policy("keep_lane", env)
     obs, _ = env.reset(seed=0)
     held = [env.social_stats()["vehicles"]]
@@ -360,7 +471,7 @@ def test_bubble_and_social_vehicles_are_recorded_with_their_kind(make, tmp_path)
     seen = set()
     for t, now in enumerate(held):
         v = rec.vehicles(t)
-        for vid, kind in zip(v["ids"].tolist(), v["kind"].tolist()):
+        for vid, kind in zip(v["ids"].tolist(), v["kind"].tolist(), strict=False):
             expected = schema.EGO if vid.startswith("ego_") else kinds.get(now.get(vid), schema.BACKGROUND)
             assert kind == expected, (t, vid, now.get(vid))
             seen.add(kind)

@@ -1,4 +1,5 @@
 """The shipped checkpoints behind the README's results table reproduce their evaluation."""
+
 from __future__ import annotations
 
 import json
@@ -16,8 +17,18 @@ def test_a_shipped_checkpoint_repeats_its_recorded_episode(name, tmp_path):
     recorded = json.loads((RESULTS / "eval" / f"{name}.json").read_text())
     first = next(r for r in recorded["results"] if r["episode_seed"] == 0)
     out = tmp_path / "eval.json"
-    assert evaluate([f"checkpoint={RESULTS / 'checkpoints' / f'{name}.pt'}", "episodes=1", "seeds=[0]",
-                     "video=false", f"out={out}"]) == 0
+    assert (
+        evaluate(
+            [
+                f"checkpoint={RESULTS / 'checkpoints' / f'{name}.pt'}",
+                "episodes=1",
+                "seeds=[0]",
+                "video=false",
+                f"out={out}",
+            ]
+        )
+        == 0
+    )
     again = json.loads(out.read_text())
     assert again["frames"] == recorded["frames"] and again["algo"] == recorded["algo"]
     (episode,) = again["results"]

@@ -4,6 +4,7 @@ through SuperSuit) trains, is evaluated and gives a row.
 Skipped unless stable_baselines3 and supersuit are installed (they are not marl_drive
 dependencies; see the header of benchmarks/sb3_compare.py for the install).
 """
+
 from __future__ import annotations
 
 import importlib.util
@@ -64,8 +65,9 @@ def test_native_vec_env_sees_the_same_env_as_the_supersuit_route(sb3_compare):
         np.testing.assert_array_equal(native.reset(), first)  # same seed, same flat layout
     finally:
         native.close()
-    scenes = sb3_compare.make_native_vec_env(sb3_compare.make_config(sb3_compare.parse_args(
-        ["--agents", "2", "--frames", "100", "--num-envs", "2"])))
+    scenes = sb3_compare.make_native_vec_env(
+        sb3_compare.make_config(sb3_compare.parse_args(["--agents", "2", "--frames", "100", "--num-envs", "2"]))
+    )
     try:
         assert scenes.num_envs == 4  # the config's scenes x egos
     finally:
@@ -73,8 +75,22 @@ def test_native_vec_env_sees_the_same_env_as_the_supersuit_route(sb3_compare):
 
 
 def test_tiny_comparison_gives_every_row(sb3_compare, tmp_path):
-    args = sb3_compare.parse_args(["--agents", "2", "--frames", "120", "--frames-per-batch", "60", "--minibatch", "30",
-                                   "--episodes", "1", "--env", "episode_steps=60"])
+    args = sb3_compare.parse_args(
+        [
+            "--agents",
+            "2",
+            "--frames",
+            "120",
+            "--frames-per-batch",
+            "60",
+            "--minibatch",
+            "30",
+            "--episodes",
+            "1",
+            "--env",
+            "episode_steps=60",
+        ]
+    )
     report = sb3_compare.compare(args, isolate=False)
     rows = {r["setup"]: r for r in report["results"]}
     assert set(rows) == {"marl_drive", "sb3", "sb3_supersuit"}
@@ -101,4 +117,10 @@ def test_network_and_hyperparameters_follow_the_marl_drive_config(sb3_compare):
     assert hp["batch_size"] == cfg.algo.minibatch_size * 4
     assert sb3_compare.sb3_hyperparameters(cfg, scenes=4)["n_steps"] == cfg.collector.frames_per_batch // 4
     assert (hp["gamma"], hp["gae_lambda"], hp["clip_range"], hp["ent_coef"], hp["n_epochs"], hp["learning_rate"]) == (
-        cfg.algo.gamma, cfg.algo.lmbda, cfg.algo.clip_epsilon, cfg.algo.entropy_coeff, cfg.algo.epochs, cfg.algo.lr)
+        cfg.algo.gamma,
+        cfg.algo.lmbda,
+        cfg.algo.clip_epsilon,
+        cfg.algo.entropy_coeff,
+        cfg.algo.epochs,
+        cfg.algo.lr,
+    )

@@ -3,6 +3,7 @@
 Real netconvert, sumolib and libsumo; no mocks. The cache lives in a temporary folder, so
 every network is built once per test session.
 """
+
 from __future__ import annotations
 
 import multiprocessing
@@ -35,9 +36,24 @@ def cache(tmp_path_factory):
 def grid_net(tmp_path_factory) -> Path:
     """A 4x4 two-lane grid made by netgenerate."""
     path = tmp_path_factory.mktemp("grid") / "grid.net.xml"
-    subprocess.run([sumo_binary("netgenerate"), "--grid", "--grid.number", "4",
-                    "--grid.length", "120", "--default.lanenumber", "2",
-                    "--no-turnarounds", "true", "-o", str(path)], check=True, capture_output=True)
+    subprocess.run(
+        [
+            sumo_binary("netgenerate"),
+            "--grid",
+            "--grid.number",
+            "4",
+            "--grid.length",
+            "120",
+            "--default.lanenumber",
+            "2",
+            "--no-turnarounds",
+            "true",
+            "-o",
+            str(path),
+        ],
+        check=True,
+        capture_output=True,
+    )
     return path
 
 
@@ -73,16 +89,36 @@ def simulate(built: scenarios.BuiltScenario, steps: int = 50) -> tuple[list[str]
     background vehicles seen)."""
     import libsumo
 
-    libsumo.start([sumo_binary("sumo"), "-n", str(built.net_file),
-                   "-r", ",".join(map(str, built.route_files)),
-                   "--step-length", str(built.step_length), "--no-step-log", "true",
-                   "--no-warnings", "true", "--seed", "7", *built.sumo_args])
+    libsumo.start(
+        [
+            sumo_binary("sumo"),
+            "-n",
+            str(built.net_file),
+            "-r",
+            ",".join(map(str, built.route_files)),
+            "--step-length",
+            str(built.step_length),
+            "--no-step-log",
+            "true",
+            "--no-warnings",
+            "true",
+            "--seed",
+            "7",
+            *built.sumo_args,
+        ]
+    )
     try:
         for i, m in enumerate(built.missions):
             libsumo.route.add(f"ego_route_{i}", list(m.route))
-            libsumo.vehicle.add(f"ego_{i}", f"ego_route_{i}", typeID=EGO_TYPE, depart="now",
-                                departLane=str(m.start_lane), departPos=str(m.start_pos),
-                                departSpeed=str(m.start_speed))
+            libsumo.vehicle.add(
+                f"ego_{i}",
+                f"ego_route_{i}",
+                typeID=EGO_TYPE,
+                depart="now",
+                departLane=str(m.start_lane),
+                departPos=str(m.start_pos),
+                departSpeed=str(m.start_speed),
+            )
         libsumo.simulationStep()
         present = [v for v in libsumo.vehicle.getIDList() if v.startswith("ego_")]
         background = set()
@@ -100,8 +136,16 @@ def test_names_info_and_params():
         info = scenarios.info(name)
         assert info.name == name and info.description
         params = scenarios.scenario_params(name)
-        for key in ("density", "flow_rate", "vehicle_types", "ego_type", "missions",
-                    "episode_steps", "step_length", "action_repeat"):
+        for key in (
+            "density",
+            "flow_rate",
+            "vehicle_types",
+            "ego_type",
+            "missions",
+            "episode_steps",
+            "step_length",
+            "action_repeat",
+        ):
             assert key in params
         params["vehicle_types"].clear()  # a copy: the defaults stay intact
         assert scenarios.scenario_params(name)["vehicle_types"]
@@ -118,8 +162,9 @@ def test_builtin_builds_valid_missions(name, n_agents):
     assert_departures_after_first_step(built)
     if name == "loop":
         assert all(m.goal_pos is None for m in built.missions)
-        ring_length = sum(sumolib.net.readNet(str(built.net_file)).getEdge(e).getLength()
-                          for e in built.missions[0].route)
+        ring_length = sum(
+            sumolib.net.readNet(str(built.net_file)).getEdge(e).getLength() for e in built.missions[0].route
+        )
         assert ring_length >= built.episode_steps * built.step_length * built.params["speed_limit"]
     else:
         assert all(m.goal_pos is not None for m in built.missions)
@@ -158,8 +203,9 @@ def test_cache_is_reused_and_keyed_by_network_params(cache):
 
 
 def test_parameters_are_applied():
-    built = scenarios.build("loop", 1, lanes=2, step_length=0.05, action_repeat=2,
-                            ego_type={"accel": 4.0}, episode_steps=50)
+    built = scenarios.build(
+        "loop", 1, lanes=2, step_length=0.05, action_repeat=2, ego_type={"accel": 4.0}, episode_steps=50
+    )
     net = sumolib.net.readNet(str(built.net_file))
     assert net.getEdge("ring_0").getLaneNumber() == 2
     assert (built.step_length, built.action_repeat, built.episode_steps) == (0.05, 2, 50)
@@ -170,8 +216,7 @@ def test_parameters_are_applied():
 
 def test_netconvert_failure_is_reported_and_cleaned_up(cache):
     with pytest.raises(ScenarioError, match="netconvert failed(.|\n)*Missing position"):
-        cache_module.build_net("broken", {"nodes": "<nodes><node id='a' x='0'/></nodes>",
-                                          "edges": "<edges/>"})
+        cache_module.build_net("broken", {"nodes": "<nodes><node id='a' x='0'/></nodes>", "edges": "<edges/>"})
     assert not [p for p in cache.iterdir() if p.name.startswith(".")]  # no temp folders left
 
 
@@ -188,8 +233,7 @@ def test_parallel_builds_race_safely(tmp_path, monkeypatch):
 
 
 def test_user_missions_are_used_as_given():
-    mission = Mission(route=("ramp", "accel", "main_out"), start_lane=0, start_pos=50.0,
-                      goal_pos=100.0)
+    mission = Mission(route=("ramp", "accel", "main_out"), start_lane=0, start_pos=50.0, goal_pos=100.0)
     as_dict = {"route": ["main_in", "accel", "main_out"], "start_lane": 1, "start_pos": 30.0}
     built = scenarios.build("merge", 2, missions=[mission, as_dict])
     assert built.missions[0] == mission
@@ -204,46 +248,58 @@ def _bad_net(tmp_path: Path) -> Path:
 
 def _walkway_net(tmp_path: Path) -> Path:
     path = tmp_path / "walk.net.xml"
-    subprocess.run([sumo_binary("netgenerate"), "--grid", "--grid.number", "2",
-                    "--default.allow", "pedestrian", "-o", str(path)],
-                   check=True, capture_output=True)
+    subprocess.run(
+        [sumo_binary("netgenerate"), "--grid", "--grid.number", "2", "--default.allow", "pedestrian", "-o", str(path)],
+        check=True,
+        capture_output=True,
+    )
     return path
 
 
 MERGE_ROUTE = ["ramp", "accel", "main_out"]
 ERRORS = [
-    (lambda tmp: scenarios.build("looop", 1),
-     ["unknown scenario", "'looop'", "loop", "roundabout", ".net.xml"]),
+    (lambda tmp: scenarios.build("looop", 1), ["unknown scenario", "'looop'", "loop", "roundabout", ".net.xml"]),
     (lambda tmp: scenarios.info("nope"), ["unknown scenario", "merge"]),
-    (lambda tmp: scenarios.build(tmp / "missing.net.xml", 1),
-     ["does not exist", "missing.net.xml"]),
+    (lambda tmp: scenarios.build(tmp / "missing.net.xml", 1), ["does not exist", "missing.net.xml"]),
     (lambda tmp: scenarios.build(tmp / "map.osm", 1), ["extension", ".net.xml", ".sumocfg"]),
     (lambda tmp: scenarios.scenario_params("map.txt"), ["extension"]),
     (lambda tmp: scenarios.build(_bad_net(tmp), 1), ["cannot read", "broken.net.xml"]),
     (lambda tmp: scenarios.build(_walkway_net(tmp), 1), ["no drivable edges", "passenger"]),
-    (lambda tmp: scenarios.build("loop", 1, lanse=2),
-     ["unknown parameter", "'lanse'", "lanes", "radius"]),
+    (lambda tmp: scenarios.build("loop", 1, lanse=2), ["unknown parameter", "'lanse'", "lanes", "radius"]),
     (lambda tmp: scenarios.build("loop", 1, lanes="3"), ["'lanes'", "must be an int", "'3'"]),
     (lambda tmp: scenarios.build("loop", 1, density="high"), ["'density'", "must be a number"]),
     (lambda tmp: scenarios.build("loop", 1, missions="ramp"), ["'missions'", "list"]),
     (lambda tmp: scenarios.build("loop", 1, lanes=0), ["'lanes'", "between 1 and 6", "0"]),
     (lambda tmp: scenarios.build("loop", 0), ["n_agents", "1 to 32", "0"]),
     (lambda tmp: scenarios.build("loop", 33), ["n_agents", "1 to 32", "33"]),
-    (lambda tmp: scenarios.build("merge", 1, missions=[{"route": ["ramp", "nope"]}]),
-     ["unknown edge", "'nope'", "main_out"]),
-    (lambda tmp: scenarios.build("merge", 2, missions=[{"route": MERGE_ROUTE, "start_pos": 50.0}]),
-     ["1 mission", "n_agents=2"]),
-    (lambda tmp: scenarios.build("merge", 1, missions=[{"route": ["main_out", "ramp"]}]),
-     ["not connected", "'main_out'", "'ramp'"]),
-    (lambda tmp: scenarios.build("merge", 1, missions=[{"route": MERGE_ROUTE, "start_lane": 3}]),
-     ["start_lane 3", "valid lanes"]),
-    (lambda tmp: scenarios.build("merge", 1, missions=[{"route": MERGE_ROUTE, "speed": 3}]),
-     ["unknown key", "speed", "start_speed"]),
-    (lambda tmp: scenarios.build("merge", 2,
-                                 missions=[{"route": MERGE_ROUTE, "start_pos": 50.0}] * 2),
-     ["apart", "'ramp'"]),
-    (lambda tmp: scenarios.build("intersection_unsignalised", 1, junction_type="stop"),
-     ["'junction_type'", "right_before_left", "'stop'"]),
+    (
+        lambda tmp: scenarios.build("merge", 1, missions=[{"route": ["ramp", "nope"]}]),
+        ["unknown edge", "'nope'", "main_out"],
+    ),
+    (
+        lambda tmp: scenarios.build("merge", 2, missions=[{"route": MERGE_ROUTE, "start_pos": 50.0}]),
+        ["1 mission", "n_agents=2"],
+    ),
+    (
+        lambda tmp: scenarios.build("merge", 1, missions=[{"route": ["main_out", "ramp"]}]),
+        ["not connected", "'main_out'", "'ramp'"],
+    ),
+    (
+        lambda tmp: scenarios.build("merge", 1, missions=[{"route": MERGE_ROUTE, "start_lane": 3}]),
+        ["start_lane 3", "valid lanes"],
+    ),
+    (
+        lambda tmp: scenarios.build("merge", 1, missions=[{"route": MERGE_ROUTE, "speed": 3}]),
+        ["unknown key", "speed", "start_speed"],
+    ),
+    (
+        lambda tmp: scenarios.build("merge", 2, missions=[{"route": MERGE_ROUTE, "start_pos": 50.0}] * 2),
+        ["apart", "'ramp'"],
+    ),
+    (
+        lambda tmp: scenarios.build("intersection_unsignalised", 1, junction_type="stop"),
+        ["'junction_type'", "right_before_left", "'stop'"],
+    ),
     (lambda tmp: scenarios.build("intersection", 32, arm_length=60.0), ["no room", "fewer agents"]),
 ]
 
@@ -276,12 +332,13 @@ def test_custom_net_random_missions(grid_net):
 
 def test_custom_sumocfg_keeps_its_routes(grid_net, tmp_path):
     routes = tmp_path / "mine.rou.xml"
-    routes.write_text('<routes><flow id="f" begin="1" end="100" period="2" from="A0B0" '
-                      'to="B0C0"/></routes>')
+    routes.write_text('<routes><flow id="f" begin="1" end="100" period="2" from="A0B0" to="B0C0"/></routes>')
     cfg = tmp_path / "sim.sumocfg"
     rel_net = os.path.relpath(grid_net, tmp_path)
-    cfg.write_text(f'<configuration><input><net-file value="{rel_net}"/>'
-                   '<route-files value="mine.rou.xml"/></input></configuration>')
+    cfg.write_text(
+        f'<configuration><input><net-file value="{rel_net}"/>'
+        '<route-files value="mine.rou.xml"/></input></configuration>'
+    )
     built = scenarios.build(cfg, 4, seed=1)
     assert built.net_file == grid_net.resolve() and built.route_files[1] == routes.resolve()
     assert EGO_TYPE in built.route_files[0].read_text()

@@ -4,6 +4,7 @@ The geometry checks compare every scene of the merged network with the source ne
 shifted by k * pitch: lanes (junction-internal ones included) with sumolib, and every
 element and attribute of the XML (junctions, connections, traffic-light programs, ...).
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -34,14 +35,15 @@ def ingolstadt(tmp_path_factory):
     .sumocfg scenario (without the game's output files)."""
     cfg = tmp_path_factory.mktemp("ingolstadt") / "fkk_in.sumocfg"
     cfg.write_text(f"""<configuration><input>
-        <net-file value="{INGOLSTADT / 'ingolstadt.net.xml.gz'}"/>
-        <route-files value="{INGOLSTADT / 'fkk_in.rou.xml'}"/>
-        <additional-files value="{INGOLSTADT / 'fkk_in.tls.add.xml'}"/>
+        <net-file value="{INGOLSTADT / "ingolstadt.net.xml.gz"}"/>
+        <route-files value="{INGOLSTADT / "fkk_in.rou.xml"}"/>
+        <additional-files value="{INGOLSTADT / "fkk_in.tls.add.xml"}"/>
     </input></configuration>""")
     return scenarios.build(cfg, 2, seed=0)
 
 
 # ------------------------------------------------------------------------------- helpers
+
 
 def unprefix(value: str, prefix: str) -> str | None:
     """Ids in `value` without the scene prefix; None if one lacks it (another scene's)."""
@@ -52,15 +54,29 @@ def unprefix(value: str, prefix: str) -> str | None:
             out.append(t)
             continue
         colon = ":" if t.startswith(":") else ""
-        bare = t[len(colon):]
+        bare = t[len(colon) :]
         if not bare.startswith(prefix):
             return None
-        out.append(colon + bare[len(prefix):])
+        out.append(colon + bare[len(prefix) :])
     return "".join(out)
 
 
-ID_ATTRS = {"id", "from", "to", "via", "tl", "incLanes", "intLanes", "edges", "nodes", "lane",
-            "crossingEdges", "bidi", "prohibitor", "prohibited"}
+ID_ATTRS = {
+    "id",
+    "from",
+    "to",
+    "via",
+    "tl",
+    "incLanes",
+    "intLanes",
+    "edges",
+    "nodes",
+    "lane",
+    "crossingEdges",
+    "bidi",
+    "prohibitor",
+    "prohibited",
+}
 SHAPE_ATTRS = {"shape", "outlineShape"}
 
 
@@ -85,15 +101,24 @@ def canonical(root: ET.Element, prefix: str, dx: float) -> dict:
                     if value is None:
                         break  # another scene's element
                 elif name in SHAPE_ATTRS:
-                    value = [(float(p.split(",")[0]) - dx, *map(float, p.split(",")[1:]))
-                             for p in value.split()]
+                    value = [(float(p.split(",")[0]) - dx, *map(float, p.split(",")[1:])) for p in value.split()]
                 elif name == "x" and child.tag == "junction":
                     value = float(value) - dx
                 attrs[name] = value
             else:
-                key = (parent_key, child.tag, attrs.get("id"), attrs.get("from"), attrs.get("to"),
-                       attrs.get("fromLane"), attrs.get("toLane"), attrs.get("programID"),
-                       attrs.get("index"), attrs.get("key"), i if child.tag == "phase" else None)
+                key = (
+                    parent_key,
+                    child.tag,
+                    attrs.get("id"),
+                    attrs.get("from"),
+                    attrs.get("to"),
+                    attrs.get("fromLane"),
+                    attrs.get("toLane"),
+                    attrs.get("programID"),
+                    attrs.get("index"),
+                    attrs.get("key"),
+                    i if child.tag == "phase" else None,
+                )
                 assert key not in out, key
                 out[key] = attrs
                 walk(child, key)
@@ -106,9 +131,14 @@ def same(a, b) -> bool:
     if isinstance(a, float):
         return isinstance(b, float) and abs(a - b) <= TOL
     if isinstance(a, list):
-        return isinstance(b, list) and len(a) == len(b) and all(
-            len(p) == len(q) and all(abs(u - v) <= TOL for u, v in zip(p, q, strict=True))
-            for p, q in zip(a, b, strict=True))
+        return (
+            isinstance(b, list)
+            and len(a) == len(b)
+            and all(
+                len(p) == len(q) and all(abs(u - v) <= TOL for u, v in zip(p, q, strict=True))
+                for p, q in zip(a, b, strict=True)
+            )
+        )
     return a == b
 
 
@@ -116,14 +146,19 @@ def assert_scene_is_source(source: Path, merged: Path, prefix: str, dx: float) -
     """Every element and attribute of scene `prefix` equals the source's; returns the count."""
     src, scene = canonical(parse(source), "", 0.0), canonical(parse(merged), prefix, dx)
     assert src.keys() == scene.keys()
-    bad = [(k, name, a.get(name), scene[k].get(name)) for k, a in src.items()
-           for name in set(a) | set(scene[k]) if not same(a.get(name), scene[k].get(name))]
+    bad = [
+        (k, name, a.get(name), scene[k].get(name))
+        for k, a in src.items()
+        for name in set(a) | set(scene[k])
+        if not same(a.get(name), scene[k].get(name))
+    ]
     assert not bad, bad[:5]
     return len(src)
 
 
 def assert_lanes_shifted(src: sumolib.net.Net, merged: sumolib.net.Net, prefix: str, dx: float):
     """sumolib's view: lanes (internal ones too), connections, traffic lights of the scene."""
+
     def pid(i):
         return ":" + prefix + i[1:] if i.startswith(":") else prefix + i
 
@@ -140,24 +175,34 @@ def assert_lanes_shifted(src: sumolib.net.Net, merged: sumolib.net.Net, prefix: 
         outgoing = {to.getID(): conns for to, conns in copy.getOutgoing().items()}
         assert len(outgoing) == len(edge.getOutgoing())
         for to, conns in edge.getOutgoing().items():
+
             def links(cs, ids):
-                return sorted((c.getFromLane().getIndex(), c.getToLane().getIndex(),
-                               c.getDirection(), c.getState(), c.getTLLinkIndex(),
-                               ids(c.getTLSID()), ids(c.getViaLaneID())) for c in cs)
-            assert links(conns, lambda i: pid(i) if i else "") == \
-                   links(outgoing[pid(to.getID())], lambda i: i)
+                return sorted(
+                    (
+                        c.getFromLane().getIndex(),
+                        c.getToLane().getIndex(),
+                        c.getDirection(),
+                        c.getState(),
+                        c.getTLLinkIndex(),
+                        ids(c.getTLSID()),
+                        ids(c.getViaLaneID()),
+                    )
+                    for c in cs
+                )
+
+            assert links(conns, lambda i: pid(i) if i else "") == links(outgoing[pid(to.getID())], lambda i: i)
     for tls in src.getTrafficLights():
         other = merged.getTLS(prefix + tls.getID())
         for pid_, prog in tls.getPrograms().items():
-            assert [(p.state, p.duration) for p in prog.getPhases()] == \
-                   [(p.state, p.duration) for p in other.getPrograms()[pid_].getPhases()]
+            assert [(p.state, p.duration) for p in prog.getPhases()] == [
+                (p.state, p.duration) for p in other.getPrograms()[pid_].getPhases()
+            ]
     return n
 
 
 def scene_boxes(net: sumolib.net.Net, prefixes) -> list[list[float]]:
     boxes = [[float("inf"), float("inf"), -float("inf"), -float("inf")] for _ in prefixes]
-    points = [(e.getID(), p) for e in net.getEdges(withInternal=True) for lane in e.getLanes()
-              for p in lane.getShape()]
+    points = [(e.getID(), p) for e in net.getEdges(withInternal=True) for lane in e.getLanes() for p in lane.getShape()]
     points += [(n.getID(), p) for n in net.getNodes() for p in n.getShape()]
     for ident, (x, y) in points:
         b = boxes[scene_of(ident, prefixes)]
@@ -168,9 +213,20 @@ def scene_boxes(net: sumolib.net.Net, prefixes) -> list[list[float]]:
 def simulate(s: scenes.Scenes, steps: int = 100) -> dict[int, int]:
     """Run the merged scenario; every vehicle must stay in its own scene's x-range."""
     per_scene = {k: 0 for k in range(s.count)}
-    libsumo.start([cache.sumo_binary("sumo"), "-n", str(s.built.net_file),
-                   "-r", ",".join(map(str, s.built.route_files)), *s.built.sumo_args,
-                   "--no-step-log", "true", "--no-warnings", "true"])
+    libsumo.start(
+        [
+            cache.sumo_binary("sumo"),
+            "-n",
+            str(s.built.net_file),
+            "-r",
+            ",".join(map(str, s.built.route_files)),
+            *s.built.sumo_args,
+            "--no-step-log",
+            "true",
+            "--no-warnings",
+            "true",
+        ]
+    )
     try:
         seen = set()
         for _ in range(steps):
@@ -193,8 +249,8 @@ def simulate(s: scenes.Scenes, steps: int = 100) -> dict[int, int]:
 
 # --------------------------------------------------------------------------------- tests
 
-@pytest.mark.parametrize("name, count", [("loop", 4), ("merge", 2), ("intersection", 2),
-                                         ("roundabout", 2)])
+
+@pytest.mark.parametrize("name, count", [("loop", 4), ("merge", 2), ("intersection", 2), ("roundabout", 2)])
 def test_builtin_scenes_have_the_source_geometry(name, count):
     built = scenarios.build(name, 2)
     s = replicate(built, count)
@@ -220,8 +276,7 @@ def test_ingolstadt_scenes_have_the_source_geometry(ingolstadt):
     merged = sumolib.net.readNet(str(s.built.net_file), withInternal=True)
     for k, prefix in enumerate(s.prefixes):
         assert assert_lanes_shifted(src, merged, prefix, k * s.pitch) == 325  # 189 internal
-        assert assert_scene_is_source(ingolstadt.net_file, s.built.net_file, prefix,
-                                      k * s.pitch) > 1000
+        assert assert_scene_is_source(ingolstadt.net_file, s.built.net_file, prefix, k * s.pitch) > 1000
     a, b = scene_boxes(merged, s.prefixes)
     assert b[0] - a[2] >= 300.0 - TOL
     assert s.tls == (("s0_335525545", "s0_gneJ21"), ("s1_335525545", "s1_gneJ21"))
@@ -242,10 +297,18 @@ def test_ingolstadt_scenes_simulate_apart(ingolstadt):
 def test_a_lone_scene_resets_from_its_initial_vehicles():
     s = replicate(scenarios.build("loop", 2), 3)
     assert [len(v) for v in s.initial_vehicles] == [32, 32, 32]
-    assert all(d["id"].startswith("s1_") and d["route"].startswith("s1_") and d["type"]
-               for d in s.initial_vehicles[1])
-    libsumo.start([cache.sumo_binary("sumo"), "-n", str(s.built.net_file),
-                   "-r", ",".join(map(str, s.built.route_files)), "--no-step-log", "true"])
+    assert all(d["id"].startswith("s1_") and d["route"].startswith("s1_") and d["type"] for d in s.initial_vehicles[1])
+    libsumo.start(
+        [
+            cache.sumo_binary("sumo"),
+            "-n",
+            str(s.built.net_file),
+            "-r",
+            ",".join(map(str, s.built.route_files)),
+            "--no-step-log",
+            "true",
+        ]
+    )
     try:
         for _ in range(20):
             libsumo.simulationStep()
@@ -255,9 +318,15 @@ def test_a_lone_scene_resets_from_its_initial_vehicles():
         libsumo.simulationStep()
         assert not any(v.startswith("s1_") for v in libsumo.vehicle.getIDList())
         for d in s.initial_vehicles[1]:
-            libsumo.vehicle.add(d["id"], d["route"], typeID=d["type"], depart="now",
-                                departLane=d["departLane"], departPos=d["departPos"],
-                                departSpeed=d["departSpeed"])
+            libsumo.vehicle.add(
+                d["id"],
+                d["route"],
+                typeID=d["type"],
+                depart="now",
+                departLane=d["departLane"],
+                departPos=d["departPos"],
+                departSpeed=d["departSpeed"],
+            )
         for _ in range(5):
             libsumo.simulationStep()
         ids = libsumo.vehicle.getIDList()
@@ -273,8 +342,7 @@ def test_routes_missions_and_vtypes_per_scene():
     assert len(s.built.missions) == 2 * n and len(s.built.social_missions) == 4
     for k, prefix in enumerate(s.prefixes):
         for i, m in enumerate(built.missions):
-            assert s.built.missions[k * n + i] == dataclasses.replace(
-                m, route=tuple(prefix + e for e in m.route))
+            assert s.built.missions[k * n + i] == dataclasses.replace(m, route=tuple(prefix + e for e in m.route))
         assert s.built.social_missions[2 * k].route[0] == prefix + built.social_missions[0].route[0]
     root = ET.parse(s.built.route_files[0]).getroot()
     vtypes = [el.get("id") for el in root.iter("vType")]
@@ -282,8 +350,7 @@ def test_routes_missions_and_vtypes_per_scene():
     source = ET.parse(built.route_files[0]).getroot()
     for tag in ("route", "vehicle", "flow"):
         ids = [el.get("id") for el in root.iter(tag)]
-        assert sorted(ids) == sorted(p + el.get("id") for el in source.iter(tag)
-                                     for p in s.prefixes)
+        assert sorted(ids) == sorted(p + el.get("id") for el in source.iter(tag) for p in s.prefixes)
     for el in root.iter("route"):
         k = scene_of(el.get("id"), s.prefixes)
         assert all(scene_of(e, s.prefixes) == k for e in el.get("edges").split())
@@ -326,9 +393,16 @@ def test_inline_routes_get_ids(tmp_path):
     one = replicate(custom, 1)
     assert one.built.route_files[0] == built.route_files[0]
     assert one.initial_vehicles[0][-1]["route"] == "b__route"
-    assert one.initial_vehicles[0][-2] == {"id": "a", "route": "r", "type": "car",
-                                           "departLane": "first", "departPos": "20",
-                                           "departSpeed": "0", "depart": "0.1", "stops": []}
+    assert one.initial_vehicles[0][-2] == {
+        "id": "a",
+        "route": "r",
+        "type": "car",
+        "departLane": "first",
+        "departPos": "20",
+        "departSpeed": "0",
+        "depart": "0.1",
+        "stops": [],
+    }
     two = replicate(custom, 2)
     assert [d["id"] for d in two.initial_vehicles[1][-2:]] == ["s1_a", "s1_b"]
     root = ET.parse(two.built.route_files[1]).getroot()

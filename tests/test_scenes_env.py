@@ -1,6 +1,7 @@
 """Scenes in the core and the batched TorchRL view: K copies of a scenario in one SUMO
 simulation, each with its own traffic, egos and episode; scenes that reset alone; egos that
 respawn. Real SUMO through libsumo."""
+
 from __future__ import annotations
 
 import glob
@@ -64,8 +65,9 @@ def test_batched_specs_pass_check_env_specs(torchrl_env, action, num_envs):
 
 
 def test_batched_specs_with_every_observation_kind(torchrl_env):
-    env = torchrl_env("intersection", n_agents=2, num_envs=2, seed=0, observations=OBSERVATION_KINDS,
-                      occupancy_size=16, rgb_size=16)
+    env = torchrl_env(
+        "intersection", n_agents=2, num_envs=2, seed=0, observations=OBSERVATION_KINDS, occupancy_size=16, rgb_size=16
+    )
     check_env_specs(env, seed=0)
 
 
@@ -75,6 +77,7 @@ def test_dict_views_refuse_scenes_and_respawn_naming_the_torchrl_view():
     with pytest.raises(ValueError, match="make_torchrl_env"):
         marl_drive.make_env("loop", respawn=True)
     import gymnasium as gym
+
     with pytest.raises(ValueError, match="make_torchrl_env"):
         gym.make("marl_drive/Driving-v0", scenario="loop", num_envs=2)
 
@@ -191,16 +194,20 @@ def test_same_seed_same_actions_same_batch_of_episodes(torchrl_env):
         return torch.stack(steps)
 
     a, b = run(), run()
-    assert (a["next", "done"].sum() > 0)  # scenes ended and were reset alone
-    for key in [(GROUP, "observation", "ego"), (GROUP, "observation", "neighbors", "features"),
-                ("next", GROUP, "reward"), ("next", GROUP, "mask"), ("next", "done")]:
+    assert a["next", "done"].sum() > 0  # scenes ended and were reset alone
+    for key in [
+        (GROUP, "observation", "ego"),
+        (GROUP, "observation", "neighbors", "features"),
+        ("next", GROUP, "reward"),
+        ("next", GROUP, "mask"),
+        ("next", "done"),
+    ]:
         assert torch.equal(a[key], b[key]), key
 
 
 def test_the_collector_resets_finished_scenes_and_never_steps_stale_state(torchrl_env):
     def make():
-        return marl_drive.make_torchrl_env("loop", n_agents=2, num_envs=3, seed=0, episode_steps=25,
-                                           safety="off")
+        return marl_drive.make_torchrl_env("loop", n_agents=2, num_envs=3, seed=0, episode_steps=25, safety="off")
 
     collector = Collector(make, policy=None, frames_per_batch=3 * 90, total_frames=3 * 90)
     try:
@@ -227,6 +234,7 @@ def test_the_collector_resets_finished_scenes_and_never_steps_stale_state(torchr
 def test_scene_statistics_match_one_scene_episodes(torchrl_env):
     """The same scenario and policy give the same kind of episodes in a scene of a K=4 env
     as in a one-scene env: mean speed, mean reward per step and outcome rates."""
+
     def stats(env, episodes_per_env: int):
         core = env.core
         speeds, rewards, goals = [], [], []
@@ -248,8 +256,9 @@ def test_scene_statistics_match_one_scene_episodes(torchrl_env):
 
 # -- respawn -----------------------------------------------------------------------------------
 def test_respawned_egos_refill_their_slots_safely(torchrl_env):
-    env = torchrl_env("loop", n_agents=4, num_envs=2, seed=0, respawn=True, safety="off", episode_steps=250,
-                      density=10.0)
+    env = torchrl_env(
+        "loop", n_agents=4, num_envs=2, seed=0, respawn=True, safety="off", episode_steps=250, density=10.0
+    )
     steps = torch.stack(rollout(env, 260, seed=1))
     nxt = steps["next"]
     done = nxt[GROUP, "done"].squeeze(-1)  # (T, K, N)
@@ -299,8 +308,15 @@ def test_a_custom_sumocfg_runs_as_scenes_and_a_scene_reset_brings_its_stops_back
     ego halts behind it as the other scene's does."""
     from conftest import BLOCKER_POS, road_mission
 
-    env = torchrl_env(straight_road(1).blocked, n_agents=1, num_envs=2, missions=[road_mission(lane=0)],
-                      safety="on", seed=0, episode_steps=400)
+    env = torchrl_env(
+        straight_road(1).blocked,
+        n_agents=1,
+        num_envs=2,
+        missions=[road_mission(lane=0)],
+        safety="on",
+        seed=0,
+        episode_steps=400,
+    )
     core = env.core
     core.reset()
     for _ in range(5):
@@ -366,10 +382,13 @@ def test_one_scene_runs_route_files_that_cannot_be_copied_into_scenes(tmp_path):
     (tmp_path / "r.rou.xml").write_text(
         '<routes><vType id="car"/><route id="r" edges="ring_0 ring_1"/>'
         '<vehicle id="v" type="car" route="r" depart="1"/>'
-        '<person id="p" depart="0"><walk edges="ring_0 ring_1"/></person></routes>')
+        '<person id="p" depart="0"><walk edges="ring_0 ring_1"/></person></routes>'
+    )
     cfg = tmp_path / "c.sumocfg"
-    cfg.write_text(f'<configuration><input><net-file value="{built.net_file}"/>'
-                   '<route-files value="r.rou.xml"/></input></configuration>')
+    cfg.write_text(
+        f'<configuration><input><net-file value="{built.net_file}"/>'
+        '<route-files value="r.rou.xml"/></input></configuration>'
+    )
     env = marl_drive.make_env(str(cfg), n_agents=1, seed=0)
     try:
         env.reset(seed=0)

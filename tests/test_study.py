@@ -1,6 +1,7 @@
 """`marl-drive study scaling` on a tiny sweep: cells in subprocesses, resume, report, the
 evaluated checkpoints and seeds, the report's statistics against its cells, crashed and
 re-run cells."""
+
 from __future__ import annotations
 
 import json
@@ -11,8 +12,15 @@ import pytest
 from marl_drive.cli import main as cli_main
 
 TRAIN_ARGS = "model=small,scenario.params.episode_steps=40,algo.minibatch_size=8,algo.epochs=1"
-TINY = ["n_agents=[1,2]", "share_params=[true]", "seeds=[0]", "frames=32", "env_steps=20", "eval_episodes=1",
-        f"train_args=[{TRAIN_ARGS}]"]
+TINY = [
+    "n_agents=[1,2]",
+    "share_params=[true]",
+    "seeds=[0]",
+    "frames=32",
+    "env_steps=20",
+    "eval_episodes=1",
+    f"train_args=[{TRAIN_ARGS}]",
+]
 
 
 def test_tiny_scaling_sweep_resumes_and_reports(tmp_path, capsys):
@@ -31,7 +39,9 @@ def test_tiny_scaling_sweep_resumes_and_reports(tmp_path, capsys):
     assert 0.0 <= result["eval"]["success"] <= 1.0
     assert [c["frames"] for c in result["eval_curve"]] == [32, 64]  # the checkpoints evaluated, the last included
     assert sorted(p.name for p in (root / "runs" / "n02-shared-s0" / "checkpoints").glob("iter_*.pt")) == [
-        "iter_000002.pt", "iter_000004.pt"]
+        "iter_000002.pt",
+        "iter_000004.pt",
+    ]
     assert result["eval_curve"][-1]["return"] == result["eval"]["return"]
     assert result["eval"]["seeds"] == [10_000]
 
@@ -44,8 +54,14 @@ def test_tiny_scaling_sweep_resumes_and_reports(tmp_path, capsys):
     report = (root / "report.md").read_text()
     assert "| 1 | shared |" in report and "| 2 | shared |" in report and "n02-shared-s0" in report
     assert "of each of 2 checkpoints per cell" in report
-    for png in ("throughput.png", "env_throughput.png", "cost_per_agent_step.png", "learning_curves.png",
-                "eval_curves.png", "final_success.png"):
+    for png in (
+        "throughput.png",
+        "env_throughput.png",
+        "cost_per_agent_step.png",
+        "learning_curves.png",
+        "eval_curves.png",
+        "final_success.png",
+    ):
         assert (root / png).read_bytes()[:4] == b"\x89PNG" and f"({png})" in report
     assert (root / "results.csv").read_text().count("\n") == 3  # header + 2 cells
     assert (root / "eval_curves.csv").read_text().count("\n") == 5  # header + 2 cells x 2 checkpoints
@@ -58,11 +74,21 @@ def _row(report: str, start: str) -> list[str]:
 
 @pytest.mark.slow
 def test_crashed_and_rerun_cells_start_clean_and_the_report_is_their_mean_and_std(tmp_path, capsys):
-    base = ["study", "scaling", "name=rerun", f"root={tmp_path}", "n_agents=[1]", "share_params=[true]",
-            "env_steps=20", "eval_episodes=2"]
+    base = [
+        "study",
+        "scaling",
+        "name=rerun",
+        f"root={tmp_path}",
+        "n_agents=[1]",
+        "share_params=[true]",
+        "env_steps=20",
+        "eval_episodes=2",
+    ]
     root = tmp_path / "rerun"
     # a cell that crashes: its traceback is kept, the report names it
-    assert cli_main([*base, "seeds=[0]", "frames=64", f"train_args=[{TRAIN_ARGS},'env.overrides={{safety: nope}}']"]) == 1
+    assert (
+        cli_main([*base, "seeds=[0]", "frames=64", f"train_args=[{TRAIN_ARGS},'env.overrides={{safety: nope}}']"]) == 1
+    )
     error = (root / "cells" / "n01-shared-s0.error.txt").read_text()
     assert "Traceback (most recent call last)" in error and "safety='nope' is not known" in error
     assert "Failed cells (rerun to retry): n01-shared-s0" in (root / "report.md").read_text()
@@ -77,8 +103,13 @@ def test_crashed_and_rerun_cells_start_clean_and_the_report_is_their_mean_and_st
     assert "Failed cells" not in report
     row = _row(report, "| 1 | shared |")
     assert row[2] == "2"  # seeds
-    for col, key, digits in ((3, "env_agent_steps_per_s", 0), (4, "train_frames_per_s", 0), (8, "success", 2),
-                             (9, "collision", 2), (11, "return", 2)):
+    for col, key, digits in (
+        (3, "env_agent_steps_per_s", 0),
+        (4, "train_frames_per_s", 0),
+        (8, "success", 2),
+        (9, "collision", 2),
+        (11, "return", 2),
+    ):
         values = np.array([c[key] if key in c else c["eval"][key] for c in cells])
         assert row[col] == f"{values.mean():.{digits}f} ± {values.std(ddof=1):.{digits}f}", (key, row[col])
     # a cell whose result is gone is run again, from an empty run folder: the 64-frame run's
@@ -92,7 +123,9 @@ def test_crashed_and_rerun_cells_start_clean_and_the_report_is_their_mean_and_st
     assert [c["frames"] for c in again["eval_curve"]] == [16, 32]
     assert max(c["frames"] for c in again["curve"]) == 32
     assert sorted(p.name for p in (root / "runs" / "n01-shared-s0" / "checkpoints").glob("*.pt")) == [
-        "iter_000001.pt", "iter_000002.pt"]
+        "iter_000001.pt",
+        "iter_000002.pt",
+    ]
 
 
 def test_study_rejects_bad_arguments(tmp_path, capsys):
@@ -108,8 +141,10 @@ def test_a_failed_cell_is_recorded_and_the_sweep_goes_on(tmp_path, capsys):
     root = tmp_path / "fails"
     out = capsys.readouterr().out
     assert out.count("FAILED") == 2 and "[2/2]" in out
-    assert {p.name for p in (root / "cells").glob("*.error.txt")} == {"n01-shared-s0.error.txt",
-                                                                      "n02-shared-s0.error.txt"}
+    assert {p.name for p in (root / "cells").glob("*.error.txt")} == {
+        "n01-shared-s0.error.txt",
+        "n02-shared-s0.error.txt",
+    }
     assert "Failed cells (rerun to retry): n01-shared-s0, n02-shared-s0" in (root / "report.md").read_text()
 
 
@@ -118,9 +153,17 @@ def test_each_group_of_the_report_table_is_computed_from_its_own_cells():
     from marl_drive.study import _group
 
     def cell(n, shared, seed, value):
-        return {"n_agents": n, "share_params": shared, "seed": seed, "env_agent_steps_per_s": value,
-                "train_frames_per_s": 2 * value, "us_per_agent_step_train": 1.0, "peak_rss_mb": 100.0, "wall_s": 1.0,
-                "eval": {"success": 0.5, "collision": 0.0, "off_road": 0.0, "return": value}}
+        return {
+            "n_agents": n,
+            "share_params": shared,
+            "seed": seed,
+            "env_agent_steps_per_s": value,
+            "train_frames_per_s": 2 * value,
+            "us_per_agent_step_train": 1.0,
+            "peak_rss_mb": 100.0,
+            "wall_s": 1.0,
+            "eval": {"success": 0.5, "collision": 0.0, "off_road": 0.0, "return": value},
+        }
 
     table = _group([cell(1, True, 0, 10.0), cell(1, True, 1, 20.0), cell(4, True, 0, 100.0), cell(4, False, 0, 7.0)])
     assert set(table) == {(1, True), (4, True), (4, False)}

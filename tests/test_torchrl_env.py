@@ -1,5 +1,6 @@
 """The TorchRL view: specs pass TorchRL's checker, agrees with the PettingZoo view, masks
 finished egos, and runs inside ParallelEnv and a two-process Collector. Real SUMO."""
+
 from __future__ import annotations
 
 import functools
@@ -66,14 +67,14 @@ def test_same_episode_as_the_pettingzoo_view(torchrl_env):
         for t in range(len(actions)):
             if not pz.agents:
                 break
-            obs, rew, term, trunc, _ = pz.step({a: int(actions[t, i]) for i, a in enumerate(pz.possible_agents)
-                                                 if a in pz.agents})
+            obs, rew, term, trunc, _ = pz.step(
+                {a: int(actions[t, i]) for i, a in enumerate(pz.possible_agents) if a in pz.agents}
+            )
             pz_rewards.append([rew.get(a, 0.0) for a in pz.possible_agents])
             done |= [term.get(a, False) or trunc.get(a, False) for a in pz.possible_agents]
             pz_dones.append(done.copy())
             zero = np.zeros(pz.observation_space("ego_0")["ego"].shape, np.float32)
-            pz_ego.append(np.stack([obs[a]["ego"] if a in obs else zero
-                                    for a in pz.possible_agents]))
+            pz_ego.append(np.stack([obs[a]["ego"] if a in obs else zero for a in pz.possible_agents]))
     finally:
         pz.close()
     steps = len(pz_rewards)

@@ -1,5 +1,6 @@
 """Every training script runs on real SUMO with tiny batches: each algorithm x shared /
 per-ego networks x 1 / 3 egos does two iterations and its parameters move."""
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -9,20 +10,39 @@ import torch
 
 from marl_drive.train import compose, train_from_config
 
-FAST = ["scenario=merge", "scenario.params.episode_steps=100", "model=small", "logger=csv",
-        "collector.frames_per_batch=16", "collector.total_frames=32", "checkpoint_every=1",
-        "collector.isolate=false"]  # collect in the test's process: no worker start-up per test
+FAST = [
+    "scenario=merge",
+    "scenario.params.episode_steps=100",
+    "model=small",
+    "logger=csv",
+    "collector.frames_per_batch=16",
+    "collector.total_frames=32",
+    "checkpoint_every=1",
+    "collector.isolate=false",
+]  # collect in the test's process: no worker start-up per test
 ALGO_FAST = {
     "dqn": ["algo.warmup_frames=0", "algo.buffer_size=64", "algo.batch_size=8", "algo.updates_per_batch=2"],
     "ppo": ["algo.minibatch_size=8", "algo.epochs=2"],
-    "sac": ["algo.warmup_frames=0", "algo.buffer_size=64", "algo.batch_size=8", "algo.updates_per_batch=2",
-            "env.action=continuous"],
+    "sac": [
+        "algo.warmup_frames=0",
+        "algo.buffer_size=64",
+        "algo.batch_size=8",
+        "algo.updates_per_batch=2",
+        "env.action=continuous",
+    ],
 }
 
 
 def fast_config(tmp_path: Path, algo: str, *extra: str):
-    return compose([f"algo={algo}", *FAST, *ALGO_FAST["sac" if algo == "sac" else algo.replace("mappo", "ppo")],
-                    f"run_dir={tmp_path / 'run'}", *extra])
+    return compose(
+        [
+            f"algo={algo}",
+            *FAST,
+            *ALGO_FAST["sac" if algo == "sac" else algo.replace("mappo", "ppo")],
+            f"run_dir={tmp_path / 'run'}",
+            *extra,
+        ]
+    )
 
 
 def network_params(checkpoint: Path) -> dict:
@@ -48,13 +68,22 @@ def test_two_iterations_move_the_parameters(tmp_path, algo, share, n_agents):
     assert_parameters_moved(Path(result["run_dir"]))
 
 
-@pytest.mark.parametrize("algo, extra", [
-    ("mappo", ["env.n_agents=3"]),  # centralised critic
-    ("ppo", ["env.action=continuous", "env.n_agents=2"]),
-    ("sac", ["env.action=lane", "env.n_agents=2"]),  # discrete SAC
-    ("ppo", ["env.n_agents=2", "loss.extra_terms=[{target: marl_drive.losses.examples.keep_lane_bc, weight: 0.1}]",
-             "loss.weights={loss_entropy: 2.0}"]),
-])
+@pytest.mark.parametrize(
+    "algo, extra",
+    [
+        ("mappo", ["env.n_agents=3"]),  # centralised critic
+        ("ppo", ["env.action=continuous", "env.n_agents=2"]),
+        ("sac", ["env.action=lane", "env.n_agents=2"]),  # discrete SAC
+        (
+            "ppo",
+            [
+                "env.n_agents=2",
+                "loss.extra_terms=[{target: marl_drive.losses.examples.keep_lane_bc, weight: 0.1}]",
+                "loss.weights={loss_entropy: 2.0}",
+            ],
+        ),
+    ],
+)
 def test_variants_train(tmp_path, algo, extra):
     result = train_from_config(fast_config(tmp_path, algo, *extra))
     assert result["counters"].iterations == 2

@@ -1,6 +1,7 @@
 """The training command line: --help of train, eval and study scaling (generated from the
 config schemas), config errors as one line with exit status 2, and progress printed while a
 run goes on, whatever the logger."""
+
 from __future__ import annotations
 
 import dataclasses
@@ -18,8 +19,18 @@ from test_train_algorithms import fast_config
 SECTIONS = [f for f in dataclasses.fields(config.TrainConfig) if dataclasses.is_dataclass(f.default_factory)]
 
 
-@pytest.mark.parametrize("schema", [config.TrainConfig, *(f.default_factory for f in SECTIONS), config.DQNConfig,
-                                    config.PPOConfig, config.SACConfig, EvalConfig, ScalingConfig])
+@pytest.mark.parametrize(
+    "schema",
+    [
+        config.TrainConfig,
+        *(f.default_factory for f in SECTIONS),
+        config.DQNConfig,
+        config.PPOConfig,
+        config.SACConfig,
+        EvalConfig,
+        ScalingConfig,
+    ],
+)
 def test_every_config_key_has_a_description(schema):
     docs = config.field_docs(schema)
     keys = [f for f in dataclasses.fields(schema) if not dataclasses.is_dataclass(f.default_factory)]  # sections:
@@ -95,11 +106,14 @@ def test_study_scaling_help(capsys):
     assert cli_main(["study"]) == 2  # no subcommand is still an error
 
 
-@pytest.mark.parametrize("algo, valid", [
-    ("dqn", "['loss']"),
-    ("ppo", "['loss_objective', 'loss_critic', 'loss_entropy']"),
-    ("sac", "['loss_actor', 'loss_qvalue', 'loss_alpha']"),
-])
+@pytest.mark.parametrize(
+    "algo, valid",
+    [
+        ("dqn", "['loss']"),
+        ("ppo", "['loss_objective', 'loss_critic', 'loss_entropy']"),
+        ("sac", "['loss_actor', 'loss_qvalue', 'loss_alpha']"),
+    ],
+)
 def test_misspelt_loss_weight_is_a_one_line_config_error(tmp_path, capsys, algo, valid):
     argv = ["train", f"algo={algo}", "loss.weights={loss_entopy: 2.0}", f"run_dir={tmp_path / 'run'}"]
     assert cli_main(argv) == 2

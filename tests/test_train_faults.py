@@ -1,6 +1,7 @@
 """Training that survives faults: a run killed with SIGKILL between or during checkpoint
 writes resumes from its last complete checkpoint, reaches its budget, and leaves a clean
 run folder (no half-written checkpoint, `latest` loadable, CSV logs without duplicates)."""
+
 from __future__ import annotations
 
 import os
@@ -19,9 +20,18 @@ from marl_drive.train import compose
 from marl_drive.train.common import Counters, batches, find_checkpoint, load_checkpoint, start_run, worker_envs
 
 FPB, BUDGET = 16, 16 * 12
-ARGS = ["scenario=loop", "env.n_agents=2", "model=small", "logger=csv", "algo.minibatch_size=8", "algo.epochs=1",
-        f"collector.frames_per_batch={FPB}", f"collector.total_frames={BUDGET}", "checkpoint_every=1",
-        "keep_checkpoints=100"]
+ARGS = [
+    "scenario=loop",
+    "env.n_agents=2",
+    "model=small",
+    "logger=csv",
+    "algo.minibatch_size=8",
+    "algo.epochs=1",
+    f"collector.frames_per_batch={FPB}",
+    f"collector.total_frames={BUDGET}",
+    "checkpoint_every=1",
+    "keep_checkpoints=100",
+]
 
 
 STARTED: list[subprocess.Popen] = []
@@ -38,8 +48,12 @@ def _kill_leftovers():
 
 
 def ppo(run: Path, *extra: str) -> subprocess.Popen:
-    proc = subprocess.Popen([sys.executable, "-m", "marl_drive.train.ppo", *ARGS, f"run_dir={run}", *extra],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "marl_drive.train.ppo", *ARGS, f"run_dir={run}", *extra],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     STARTED.append(proc)
     return proc
 
@@ -90,7 +104,6 @@ def test_sigkilled_run_resumes_from_its_last_checkpoint(tmp_path):
         assert csv_steps(run, name) == [FPB * i for i in range(1, BUDGET // FPB + 1)], name
 
 
-
 def worker_pids(parent: int) -> list[int]:
     """Collection worker processes of `parent` (multiprocessing spawn children; not its
     resource tracker)."""
@@ -136,8 +149,12 @@ def test_ctrl_c_while_collecting_saves_the_iterations_done(tmp_path):
     """No periodic checkpoint is due (checkpoint_every=1000); Ctrl-C (SIGINT) during the
     second batch's collection saves iteration 1 before the run stops, and resume goes on."""
     run, fpb = tmp_path / "run", 2000  # a batch collects for seconds, its update takes ~0.1 s
-    args = ["checkpoint_every=1000", f"collector.frames_per_batch={fpb}", f"collector.total_frames={fpb * 2}",
-            "algo.minibatch_size=500"]
+    args = [
+        "checkpoint_every=1000",
+        f"collector.frames_per_batch={fpb}",
+        f"collector.total_frames={fpb * 2}",
+        "algo.minibatch_size=500",
+    ]
     proc = ppo(run, *args)
     frames_log = run / "csv" / "scalars" / "frames.csv"
     deadline = time.monotonic() + 120
@@ -169,10 +186,12 @@ class NoisyKeepLane(torch.nn.Module):
 
 def test_workers_draw_their_exploration_noise_from_seeded_generators():
     def noise(*extra):
-        cfg = compose(["scenario=loop", "env.n_agents=2", "collector.frames_per_batch=16", "collector.total_frames=16",
-                       *extra])
-        policy = TensorDictModule(NoisyKeepLane(), in_keys=[("agents", "mask")],
-                                  out_keys=[("agents", "action"), "noise"])
+        cfg = compose(
+            ["scenario=loop", "env.n_agents=2", "collector.frames_per_batch=16", "collector.total_frames=16", *extra]
+        )
+        policy = TensorDictModule(
+            NoisyKeepLane(), in_keys=[("agents", "mask")], out_keys=[("agents", "action"), "noise"]
+        )
         collector = make_collector(cfg, worker_envs(cfg), policy, Counters())
         try:
             return next(iter(collector)).get("noise").reshape(cfg.collector.workers, -1)  # (worker, step)

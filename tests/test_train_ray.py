@@ -4,6 +4,7 @@ learner's weights reach the actors after each update (the actions of the next ba
 from the new weights; the actors' parameters equal the learner's; they go through Ray's object
 store, without TorchRL's deprecated weight updaters), DQN keeps its replay buffer in a Ray
 actor, and a SIGKILLed actor is replaced while the run reaches its frame budget."""
+
 from __future__ import annotations
 
 import os
@@ -83,8 +84,11 @@ def weight_sync_warnings(recorded) -> list[str]:
     """TorchRL's warnings about how weights reach the workers: a deprecated WeightUpdaterBase
     (the old RayWeightUpdater, or a subclass of it), or a RayCollector iterating before its
     weight sync scheme was connected."""
-    return [f"{w.category.__name__}: {w.message}" for w in recorded
-            if "WeightUpdaterBase" in str(w.message) or "weight synchronization" in str(w.message)]
+    return [
+        f"{w.category.__name__}: {w.message}"
+        for w in recorded
+        if "WeightUpdaterBase" in str(w.message) or "weight synchronization" in str(w.message)
+    ]
 
 
 def test_ppo_trains_through_a_ray_cluster(tmp_path, cluster, recwarn):
@@ -101,8 +105,19 @@ def test_ppo_trains_through_a_ray_cluster(tmp_path, cluster, recwarn):
 @pytest.mark.parametrize("backend", ["ray", "local"])
 def test_weights_reach_the_workers_after_each_update(tmp_path, cluster, backend):
     extra = on_ray(cluster) if backend == "ray" else ["collector.workers=2"]
-    cfg = compose(["algo=ppo", "scenario=loop", "env.n_agents=2", "model=small", "logger=csv",
-                   "collector.frames_per_batch=32", "collector.total_frames=96", f"run_dir={tmp_path}", *extra])
+    cfg = compose(
+        [
+            "algo=ppo",
+            "scenario=loop",
+            "env.n_agents=2",
+            "model=small",
+            "logger=csv",
+            "collector.frames_per_batch=32",
+            "collector.total_frames=96",
+            f"run_dir={tmp_path}",
+            *extra,
+        ]
+    )
     env = common.spec_env(cfg)
     actor = stochastic_actor(env, common.model_config(cfg))
     env.close()
@@ -127,9 +142,19 @@ def test_weights_reach_the_workers_after_each_update(tmp_path, cluster, backend)
 
 
 def test_the_actors_policy_weights_equal_the_learners_after_an_update(tmp_path, cluster):
-    cfg = compose(["algo=ppo", "scenario=loop", "env.n_agents=2", "model=small", "logger=csv",
-                   "collector.frames_per_batch=32", "collector.total_frames=64", f"run_dir={tmp_path}",
-                   *on_ray(cluster)])
+    cfg = compose(
+        [
+            "algo=ppo",
+            "scenario=loop",
+            "env.n_agents=2",
+            "model=small",
+            "logger=csv",
+            "collector.frames_per_batch=32",
+            "collector.total_frames=64",
+            f"run_dir={tmp_path}",
+            *on_ray(cluster),
+        ]
+    )
     env = common.spec_env(cfg)
     actor = stochastic_actor(env, common.model_config(cfg))
     env.close()
@@ -162,8 +187,15 @@ def test_the_actors_policy_weights_equal_the_learners_after_an_update(tmp_path, 
 
 def test_dqn_replay_buffer_on_ray_and_a_killed_actor_is_replaced(tmp_path, cluster):
     fpb, budget = 16, 16 * 6
-    cfg = fast_config(tmp_path, "dqn", "env.n_agents=2", *on_ray(cluster), "buffer.backend=ray",
-                      f"collector.frames_per_batch={fpb}", f"collector.total_frames={budget}")
+    cfg = fast_config(
+        tmp_path,
+        "dqn",
+        "env.n_agents=2",
+        *on_ray(cluster),
+        "buffer.backend=ray",
+        f"collector.frames_per_batch={fpb}",
+        f"collector.total_frames={budget}",
+    )
     killed = []
 
     def kill_one_actor_after_the_second_checkpoint():
@@ -212,8 +244,13 @@ def test_frozen_zoo_agents_reach_the_actors(tmp_path, cluster, own_zoo):
 
     source = train_from_config(fast_config(tmp_path / "source", "ppo", "env.n_agents=2"))
     freeze(source["run_dir"], "ppo_ray-v0")  # into $MARL_DRIVE_ZOO, which the actors are given
-    cfg = fast_config(tmp_path, "ppo", "env.n_agents=2", *on_ray(cluster),
-                      "env.overrides={social_agents: [{agent: ppo_ray-v0, count: 1}]}")
+    cfg = fast_config(
+        tmp_path,
+        "ppo",
+        "env.n_agents=2",
+        *on_ray(cluster),
+        "env.overrides={social_agents: [{agent: ppo_ray-v0, count: 1}]}",
+    )
     result = train_from_config(cfg)
     assert result["counters"].frames == 32 and result["counters"].worker_restarts == 0
     assert result["social_driven_per_step"] >= 1.0  # the actors' envs drove the frozen agent's vehicle
@@ -229,11 +266,19 @@ def test_an_actor_that_cannot_build_its_env_is_a_configuration_error_at_once(tmp
         def act(self, obs):
             return np.zeros(zoo.batch_size(obs), np.int64)
 
-    cfg = fast_config(tmp_path, "ppo", "env.n_agents=2", *on_ray(cluster),
-                      "env.overrides={social_agents: [{agent: learner_only-v0, count: 1}]}")
+    cfg = fast_config(
+        tmp_path,
+        "ppo",
+        "env.n_agents=2",
+        *on_ray(cluster),
+        "env.overrides={social_agents: [{agent: learner_only-v0, count: 1}]}",
+    )
     start = time.monotonic()
-    with pytest.raises(ConfigError, match=r"collection worker \(Ray actor\) could not build its env: ValueError: "
-                                          r"social_agents\[0\].agent: unknown zoo agent 'learner_only-v0'"):
+    with pytest.raises(
+        ConfigError,
+        match=r"collection worker \(Ray actor\) could not build its env: ValueError: "
+        r"social_agents\[0\].agent: unknown zoo agent 'learner_only-v0'",
+    ):
         train_from_config(cfg)
     assert "worker restart" not in capfd.readouterr().err, "a configuration error was taken for a worker death"
     assert time.monotonic() - start < 120
@@ -242,16 +287,25 @@ def test_an_actor_that_cannot_build_its_env_is_a_configuration_error_at_once(tmp
 
 
 def test_a_run_that_fails_before_collecting_leaves_ray(tmp_path, cluster):
-    cfg = fast_config(tmp_path, "dqn", "env.n_agents=2", *on_ray(cluster), "buffer.backend=ray",
-                      f"resume={tmp_path / 'missing.pt'}")
+    cfg = fast_config(
+        tmp_path, "dqn", "env.n_agents=2", *on_ray(cluster), "buffer.backend=ray", f"resume={tmp_path / 'missing.pt'}"
+    )
     with pytest.raises(FileNotFoundError):
         train_from_config(cfg)  # the buffer actor connected to Ray, then the resume failed
     assert not ray.is_initialized()
 
 
 def test_each_actor_can_step_several_envs(tmp_path, cluster):
-    cfg = fast_config(tmp_path, "ppo", "env.n_agents=2", *on_ray(cluster), "collector.workers=1",
-                      "ray.envs_per_worker=2", "collector.frames_per_batch=32", "collector.total_frames=64")
+    cfg = fast_config(
+        tmp_path,
+        "ppo",
+        "env.n_agents=2",
+        *on_ray(cluster),
+        "collector.workers=1",
+        "ray.envs_per_worker=2",
+        "collector.frames_per_batch=32",
+        "collector.total_frames=64",
+    )
     result = train_from_config(cfg)
     assert result["counters"].frames == 64 and result["counters"].worker_restarts == 0
     assert_parameters_moved(Path(result["run_dir"]))
@@ -272,8 +326,15 @@ def test_each_actor_can_step_several_envs(tmp_path, cluster):
 
 def test_more_actors_than_the_cluster_has_room_for_is_an_error(tmp_path, cluster):
     # two one-CPU nodes, three one-CPU actors: Ray would queue the third for ever
-    cfg = fast_config(tmp_path, "ppo", "env.n_agents=2", *on_ray(cluster), "collector.workers=3",
-                      "collector.frames_per_batch=48", "ray.start_timeout_s=2")
+    cfg = fast_config(
+        tmp_path,
+        "ppo",
+        "env.n_agents=2",
+        *on_ray(cluster),
+        "collector.workers=3",
+        "collector.frames_per_batch=48",
+        "ray.start_timeout_s=2",
+    )
     with pytest.raises(ConfigError, match=r"cluster has 2 CPUs in all.*actors need 3 CPUs.*collector.workers=3"):
         train_from_config(cfg)
     assert not ray.is_initialized()
@@ -286,8 +347,9 @@ def test_bad_ray_settings_are_errors_before_any_simulation(tmp_path):
     with pytest.raises(ConfigError, match="PPO keeps no replay buffer"):
         compose(["algo=ppo", "buffer.backend=ray"])
     with pytest.raises(ConfigError, match="multiple of collector.workers x ray.envs_per_worker"):
-        compose(["collector.backend=ray", "collector.workers=2", "ray.envs_per_worker=3",
-                 "collector.frames_per_batch=32"])
+        compose(
+            ["collector.backend=ray", "collector.workers=2", "ray.envs_per_worker=3", "collector.frames_per_batch=32"]
+        )
     with pytest.raises(ConfigError, match="ray.start_timeout_s=0"):
         compose(["collector.backend=ray", "ray.start_timeout_s=0"])
 

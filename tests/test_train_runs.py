@@ -1,6 +1,7 @@
 """Runs around the algorithms: run folder contents (config, provenance, wandb offline, CSV),
 checkpoints and resume, evaluation of a checkpoint, two collector workers, and bad input
 rejected before any simulation starts."""
+
 from __future__ import annotations
 
 import json
@@ -34,8 +35,9 @@ def test_resume_continues_from_the_checkpoint(tmp_path):
     run = Path(first["run_dir"])
     saved = network_params(run / "checkpoints" / "iter_000002.pt")
     # lr=0: the resumed run must start from exactly the saved parameters and keep them
-    resumed = train_from_config(fast_config(tmp_path, "dqn", "env.n_agents=2", f"resume={run}",
-                                            "collector.total_frames=48", "algo.lr=0.0"))
+    resumed = train_from_config(
+        fast_config(tmp_path, "dqn", "env.n_agents=2", f"resume={run}", "collector.total_frames=48", "algo.lr=0.0")
+    )
     assert resumed["counters"].frames == 48 and resumed["counters"].iterations == 3
     last = find_checkpoint(run)
     assert last.name == "iter_000003.pt"
@@ -66,8 +68,9 @@ def test_off_policy_resume_restores_counters_and_buffer_and_reaches_the_budget(t
     saved = torch.load(find_checkpoint(run), weights_only=False)
     assert saved["counters"]["frames"] == 32 and saved["counters"]["iterations"] == 2
     assert saved["counters"]["episodes"] >= 3 and saved["counters"]["episodes"] == logged_episodes(run)
-    resumed = train_from_config(fast_config(tmp_path, algo, "env.n_agents=2", short, f"resume={run}",
-                                            "collector.total_frames=64"))
+    resumed = train_from_config(
+        fast_config(tmp_path, algo, "env.n_agents=2", short, f"resume={run}", "collector.total_frames=64")
+    )
     c = resumed["counters"]
     assert (c.frames, c.iterations) == (64, 4)
     assert c.updates == saved["counters"]["updates"] + 2 * 2  # updates_per_batch=2, two more iterations
@@ -78,6 +81,7 @@ def test_off_policy_resume_restores_counters_and_buffer_and_reaches_the_budget(t
     assert last["counters"]["frames"] == 64 and last["counters"]["episodes"] == c.episodes
     # the replay buffer came back with the checkpoint: 32 saved + 32 new transitions (capacity 64)
     from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+
     buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(64), batch_size=8)
     buffer.load_state_dict(last["buffer"])
     assert len(buffer) == 64
@@ -88,8 +92,7 @@ def test_resumed_run_continues_its_wandb_run(tmp_path):
     run = Path(train_from_config(fast_config(tmp_path, "ppo", *wandb_on))["run_dir"])
     run_id = (run / "wandb_run_id").read_text().strip()
     assert run_id
-    train_from_config(fast_config(tmp_path, "ppo", *wandb_on, f"resume={run}",
-                                  "collector.total_frames=48"))
+    train_from_config(fast_config(tmp_path, "ppo", *wandb_on, f"resume={run}", "collector.total_frames=48"))
     assert (run / "wandb_run_id").read_text().strip() == run_id
     offline = sorted((run / "wandb").glob("offline-run-*"))
     assert len(offline) == 2, offline  # a folder per session, one run id: `wandb sync` uploads both to that run
@@ -126,8 +129,7 @@ def test_sac_user_term_trains_the_critic_sac_uses(tmp_path):
     zero = "loss.weights={loss_actor: 0.0, loss_qvalue: 0.0, loss_alpha: 0.0}"
     term = "loss.extra_terms=[{target: test_losses.q_value_term, weight: 1.0, name: q}]"
     run = Path(train_from_config(fast_config(tmp_path, "sac", zero, term))["run_dir"])
-    first, second = (torch.load(run / "checkpoints" / f"iter_{i:06d}.pt", weights_only=False)["loss"]
-                     for i in (1, 2))
+    first, second = (torch.load(run / "checkpoints" / f"iter_{i:06d}.pt", weights_only=False)["loss"] for i in (1, 2))
     q_keys = [k for k in first if k.startswith("base.qvalue_network_params.")]
     assert q_keys and any(not torch.equal(first[k], second[k]) for k in q_keys)
     actor_keys = [k for k in first if k.startswith("base.actor_network_params.")]
@@ -153,8 +155,14 @@ def test_two_collector_workers(tmp_path, monkeypatch):
 
     monkeypatch.setattr(common, "env_factory", recording_factory)
     monkeypatch.setattr(common, "episode_metrics", recording_metrics)
-    cfg = fast_config(tmp_path, "ppo", "env.n_agents=2", "collector.workers=2", "collector.frames_per_batch=32",
-                      "collector.total_frames=64")
+    cfg = fast_config(
+        tmp_path,
+        "ppo",
+        "env.n_agents=2",
+        "collector.workers=2",
+        "collector.frames_per_batch=32",
+        "collector.total_frames=64",
+    )
     result = train_from_config(cfg)
     assert result["counters"].frames == 64 and result["counters"].iterations == 2
     # one env per worker, each with a seed of its own
@@ -171,18 +179,21 @@ def test_two_collector_workers(tmp_path, monkeypatch):
         assert differ >= 12, f"only {int(differ)} of 16 steps differ between the workers' envs"
 
 
-@pytest.mark.parametrize("argv, message", [
-    (["algo=dqn", "env.action=continuous"], "DQN needs discrete"),
-    (["algo=a2c"], "unknown algorithm 'a2c'"),
-    (["env.n_agent=3"], "n_agent"),
-    (["algo.lr=fast"], "algo.lr"),
-    (["+algo.momentum=0.9"], "momentum"),
-    (["resume=/no/such/checkpoint.pt"], "does not exist"),
-    (["scenario=merge", "scenario.params.densty=3"], "densty"),
-    (["algo=ppo", "loss.weights={loss_entopy: 2.0}"], "unknown term(s) ['loss_entopy'] for algo=ppo"),
-    (["loss.extra_terms=[{target: marl_drive.losses.examples.keep_lane_bc, wieght: 1}]"], "wieght"),
-    (["collector.sync=false", "collector.isolate=false"], "collector.sync=false needs worker processes"),
-])
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["algo=dqn", "env.action=continuous"], "DQN needs discrete"),
+        (["algo=a2c"], "unknown algorithm 'a2c'"),
+        (["env.n_agent=3"], "n_agent"),
+        (["algo.lr=fast"], "algo.lr"),
+        (["+algo.momentum=0.9"], "momentum"),
+        (["resume=/no/such/checkpoint.pt"], "does not exist"),
+        (["scenario=merge", "scenario.params.densty=3"], "densty"),
+        (["algo=ppo", "loss.weights={loss_entopy: 2.0}"], "unknown term(s) ['loss_entopy'] for algo=ppo"),
+        (["loss.extra_terms=[{target: marl_drive.losses.examples.keep_lane_bc, wieght: 1}]"], "wieght"),
+        (["collector.sync=false", "collector.isolate=false"], "collector.sync=false needs worker processes"),
+    ],
+)
 def test_bad_input_is_an_error_before_any_simulation(tmp_path, capsys, argv, message):
     assert cli_main(["train", *argv, f"run_dir={tmp_path / 'run'}", "logger=csv"]) == 2
     assert message in capsys.readouterr().err
@@ -198,8 +209,17 @@ def test_eval_bad_input(tmp_path, capsys):
 
 
 def test_scripts_and_cli_share_one_config():
-    cfg = compose(["algo=sac", "env.action=continuous", "model.share_params=false", "collector.workers=2",
-                   "collector.frames_per_batch=64", "seed=3", "run_dir=/tmp/x"])
+    cfg = compose(
+        [
+            "algo=sac",
+            "env.action=continuous",
+            "model.share_params=false",
+            "collector.workers=2",
+            "collector.frames_per_batch=64",
+            "seed=3",
+            "run_dir=/tmp/x",
+        ]
+    )
     assert (cfg.algo.name, cfg.model.share_params, cfg.collector.workers, cfg.seed) == ("sac", False, 2, 3)
     with pytest.raises(ConfigError, match="this script trains dqn"):
         compose(["algo=ppo"], algo="dqn")

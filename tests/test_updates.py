@@ -1,5 +1,6 @@
 """The shared gradient step: SAC's actor, critic and temperature each with an optimiser of
 their own, each clipped on its own; checkpoints of a single optimiser still load."""
+
 from __future__ import annotations
 
 import pytest
@@ -62,4 +63,5 @@ def test_a_single_optimiser_checkpoint_loads_into_the_parts(sac):
     again.load_state_dict(optim.state_dict())  # and its own format round-trips
     with pytest.raises(ValueError, match="same algorithm"):
         Optimisers.for_loss(sac, {"actor": "actor_network_params"}, lr=1e-3, max_grad_norm=1.0).load_state_dict(
-            optim.state_dict())
+            optim.state_dict()
+        )

@@ -5,6 +5,7 @@ the event timeline jumps to the collision, the episode list shows outcomes and e
 Real SUMO episodes are recorded first: two egos on a two-lane road with a vehicle stopped on
 lane 0 (ego 0 crashes into it, ego 1 reaches its goal), and one where both egos reach it.
 """
+
 from __future__ import annotations
 
 import io
@@ -13,19 +14,25 @@ import shutil
 import time
 
 import libsumo
-
 import numpy as np
 import pytest
 
 import marl_drive
+from conftest import KEEP_LANE, road_mission
 from marl_drive import replay
 from marl_drive.replay.server import make_server, start
 
-from conftest import KEEP_LANE, road_mission
-
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
-FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-         "--disable-background-networking", "--disable-component-update", "--disable-sync"]
+FLAGS = [
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-quic",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+]
 EGO_RGB, BACKGROUND_RGB = (230, 40, 40), (70, 130, 255)
 
 
@@ -40,10 +47,28 @@ def _drive(env) -> None:
 def folder(straight_road, tmp_path_factory):
     folder = tmp_path_factory.mktemp("viewer")
     road = straight_road(2).blocked
-    _drive(marl_drive.make_env(road, n_agents=2, missions=[road_mission(lane=0), road_mission(lane=1)],
-                               safety="off", episode_steps=300, seed=0, record=folder))
-    _drive(marl_drive.make_env(road, n_agents=2, missions=[road_mission(lane=1), road_mission(lane=1, pos=60.0)],
-                               safety="off", episode_steps=300, seed=0, record=folder))
+    _drive(
+        marl_drive.make_env(
+            road,
+            n_agents=2,
+            missions=[road_mission(lane=0), road_mission(lane=1)],
+            safety="off",
+            episode_steps=300,
+            seed=0,
+            record=folder,
+        )
+    )
+    _drive(
+        marl_drive.make_env(
+            road,
+            n_agents=2,
+            missions=[road_mission(lane=1), road_mission(lane=1, pos=60.0)],
+            safety="off",
+            episode_steps=300,
+            seed=0,
+            record=folder,
+        )
+    )
     (folder / "episode_00002.npz").write_bytes((folder / "episode_00000.npz").read_bytes()[:4000])
     return folder
 
@@ -89,8 +114,9 @@ def _canvas(page) -> np.ndarray:
 
 def _screen(page, x: float, y: float) -> tuple[float, float]:
     """Recorded world metres -> canvas pixels, from the page's camera (scale, centre) alone."""
-    v = page.evaluate("({...viewer.view, w: document.getElementById('view').width, "
-                      "h: document.getElementById('view').height})")
+    v = page.evaluate(
+        "({...viewer.view, w: document.getElementById('view').width, h: document.getElementById('view').height})"
+    )
     return v["w"] / 2 + (x - v["cx"]) * v["scale"], v["h"] / 2 - (y - v["cy"]) * v["scale"]
 
 
@@ -107,7 +133,7 @@ def _box_colour(page, image, rec, t: int, vid: str, along: float = -0.3) -> tupl
 
 
 def _close(colour, expected, tol: int = 12) -> bool:
-    return all(abs(int(c) - e) <= tol for c, e in zip(colour, expected))
+    return all(abs(int(c) - e) <= tol for c, e in zip(colour, expected, strict=False))
 
 
 def _frame(page, t: int) -> None:
@@ -211,7 +237,8 @@ def test_the_live_view_shows_a_running_env_moving(browser):
         page.wait_for_function("viewer.episode.frames >= 15")
         frames = page.evaluate("""() => { const ep = viewer.episode, out = [];
             for (let t = 0; t < ep.frames; t++) { const v = ep.vehicles(t);
-              for (let r = 0; r < v.n; r++) if (v.kind[r] === 1 && v.slot[r] === 0) out.push([ep.time(t), v.x[r], v.y[r], v.heading[r]]); }
+              for (let r = 0; r < v.n; r++)
+                if (v.kind[r] === 1 && v.slot[r] === 0) out.push([ep.time(t), v.x[r], v.y[r], v.heading[r]]); }
             return out; }""")
         matched = [(t, x, y) for t, x, y, _ in frames if round(t, 3) in truth]
         assert len(matched) >= 10

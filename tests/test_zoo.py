@@ -1,6 +1,7 @@
 """The social agent zoo: registry and errors, user agents (decorator, entry points), batched
 act on real observations, keep_lane-v0 driving, the policies.py adapter, and trained
 checkpoints frozen with `marl-drive zoo add` (real SUMO, real training runs)."""
+
 from __future__ import annotations
 
 import sys
@@ -39,32 +40,41 @@ def batch_of(obs: dict) -> dict:
 
 # ---------------------------------------------------------------------------- registry
 
+
 def test_names_and_specs_of_the_builtins():
     assert set(BUILTIN) <= set(zoo.names())
     for name in BUILTIN:
         spec = zoo.info(name)
         assert spec.actions == ACTION_TYPES and spec.source == "built-in" and spec.description
     keep = zoo.info("keep_lane-v0")
-    assert keep.observations == {"lane": (), "continuous": ("ego", "waypoints"),
-                                 "actuator_dynamic": ("ego", "waypoints")}
+    assert keep.observations == {
+        "lane": (),
+        "continuous": ("ego", "waypoints"),
+        "actuator_dynamic": ("ego", "waypoints"),
+    }
     agent = zoo.make("keep_lane-v0", action="continuous", dt=0.2, wheelbase=2.5)
     assert (agent.name, agent.action, agent.observations) == ("keep_lane-v0", "continuous", ("ego", "waypoints"))
     assert agent.interface.dt == 0.2 and agent.interface.wheelbase == 2.5 and not agent.sumo_driven
     assert zoo.make("sumo-v0", action="lane").sumo_driven
 
 
-@pytest.mark.parametrize("call, message", [
-    (lambda: zoo.make("keep_lan-v0", action="lane"), "did you mean 'keep_lane-v0'"),
-    (lambda: zoo.make("teleport-v3", action="lane"), "unknown zoo agent .teleport-v3.; registered: .*random-v0"),
-    (lambda: zoo.make("keep_lane", action="lane"), "no version.*did you mean 'keep_lane-v0'"),
-    (lambda: zoo.make("keep_lane-v0"), "give action="),
-    (lambda: zoo.make("keep_lane-v0", action="warp"), "'warp' is not an action type"),
-    (lambda: zoo.make("keep_lane-v0", action="continuous", observations=("ego",)),
-     r"reads the observations \['ego', 'waypoints'\]; the env lacks \['waypoints'\]"),
-    (lambda: zoo.make("keep_lane-v0", action="lane", wheel_base=3.0), "unknown agent interface.*wheel_base"),
-    (lambda: zoo.make("keep_lane-v0", action="lane", dt=0), "dt=0: must be a positive"),
-    (lambda: zoo.make("no.such.module:x-v0", action="lane"), "cannot import 'no.such.module'"),
-])
+@pytest.mark.parametrize(
+    "call, message",
+    [
+        (lambda: zoo.make("keep_lan-v0", action="lane"), "did you mean 'keep_lane-v0'"),
+        (lambda: zoo.make("teleport-v3", action="lane"), "unknown zoo agent .teleport-v3.; registered: .*random-v0"),
+        (lambda: zoo.make("keep_lane", action="lane"), "no version.*did you mean 'keep_lane-v0'"),
+        (lambda: zoo.make("keep_lane-v0"), "give action="),
+        (lambda: zoo.make("keep_lane-v0", action="warp"), "'warp' is not an action type"),
+        (
+            lambda: zoo.make("keep_lane-v0", action="continuous", observations=("ego",)),
+            r"reads the observations \['ego', 'waypoints'\]; the env lacks \['waypoints'\]",
+        ),
+        (lambda: zoo.make("keep_lane-v0", action="lane", wheel_base=3.0), "unknown agent interface.*wheel_base"),
+        (lambda: zoo.make("keep_lane-v0", action="lane", dt=0), "dt=0: must be a positive"),
+        (lambda: zoo.make("no.such.module:x-v0", action="lane"), "cannot import 'no.such.module'"),
+    ],
+)
 def test_make_errors(call, message):
     with pytest.raises(ValueError, match=message):
         call()
@@ -87,21 +97,30 @@ def test_an_agent_that_cannot_emit_the_env_action_type(make):
 
 
 def test_register_decorator_and_its_errors():
-    @zoo.register("creep-v0", actions=("continuous", "actuator_dynamic"), observations=("ego",),
-                  description="crawls straight ahead")
+    @zoo.register(
+        "creep-v0",
+        actions=("continuous", "actuator_dynamic"),
+        observations=("ego",),
+        description="crawls straight ahead",
+    )
     def make_creep(action, interface):
         class Creep:  # any object with act(); the registry sets name, action, observations
             def act(self, obs):
                 out = np.zeros((len(obs["ego"]), 3), np.float32)
                 out[:, 0] = 0.1
                 return out
+
         return Creep()
 
     assert "creep-v0" in zoo.names()
     assert zoo.info("creep-v0").source == f"module {__name__}"
     agent = zoo.make("creep-v0", action="actuator_dynamic")
     assert (agent.name, agent.action, agent.actions, agent.observations) == (
-        "creep-v0", "actuator_dynamic", ("continuous", "actuator_dynamic"), ("ego",))
+        "creep-v0",
+        "actuator_dynamic",
+        ("continuous", "actuator_dynamic"),
+        ("ego",),
+    )
     assert agent.sumo_driven is False
     agent.reset(3)  # a default reset is provided
     np.testing.assert_array_equal(agent.act({"ego": np.zeros((4, 12), np.float32)})[:, 0], np.float32(0.1))
@@ -124,7 +143,8 @@ def test_register_decorator_and_its_errors():
 def _write_plugin(folder, module: str, entry_points: str) -> None:
     """A module and an installed distribution (dist-info with entry_points.txt) on sys.path."""
     folder.mkdir()
-    (folder / f"{module}.py").write_text(textwrap.dedent("""
+    (folder / f"{module}.py").write_text(
+        textwrap.dedent("""
         import numpy as np
         from marl_drive import zoo
 
@@ -134,7 +154,8 @@ def _write_plugin(folder, module: str, entry_points: str) -> None:
                 def act(self, obs):
                     return np.full(len(obs["ego"]), 2, np.int64)
             return Left()
-        """))
+        """)
+    )
     info = folder / f"{module}-0.1.dist-info"
     info.mkdir()
     (info / "METADATA").write_text(f"Metadata-Version: 2.1\nName: {module}\nVersion: 0.1\n")
@@ -143,8 +164,11 @@ def _write_plugin(folder, module: str, entry_points: str) -> None:
 
 def test_entry_points_of_installed_packages_are_discovered(tmp_path, monkeypatch, capsys, make):
     module = f"zoo_plugin_{tmp_path.name}"[:60].replace("-", "_")
-    _write_plugin(tmp_path / "site", module, f"always_left-v0 = {module}:make_left\n"
-                                             f"broken-v0 = {module}:nothing\nnot_versioned = {module}:make_left")
+    _write_plugin(
+        tmp_path / "site",
+        module,
+        f"always_left-v0 = {module}:make_left\nbroken-v0 = {module}:nothing\nnot_versioned = {module}:make_left",
+    )
     monkeypatch.syspath_prepend(str(tmp_path / "site"))
     monkeypatch.delitem(sys.modules, module, raising=False)
     with pytest.warns(UserWarning, match="not_versioned"):
@@ -177,6 +201,7 @@ def test_module_prefixed_names_import_the_module(tmp_path, monkeypatch):
 
 # ------------------------------------------------------------------ batched act, real envs
 
+
 @pytest.mark.parametrize("action", ACTION_TYPES)
 def test_batched_act_on_real_observations(make, action):
     env = make("loop", n_agents=3, seed=0, action=action)
@@ -193,8 +218,9 @@ def test_batched_act_on_real_observations(make, action):
             else:
                 assert out.shape == (3, 3) and out.dtype == np.float32, (name, out)
             assert all(space.contains(a if action != "lane" else int(a)) for a in out), (name, out)
-            one = agent.act({k: v[1:2] if not isinstance(v, dict) else {s: w[1:2] for s, w in v.items()}
-                             for k, v in batch.items()})
+            one = agent.act(
+                {k: v[1:2] if not isinstance(v, dict) else {s: w[1:2] for s, w in v.items()} for k, v in batch.items()}
+            )
             assert one.shape == (1,) + out.shape[1:]
             if name != "random-v0":  # deterministic: a batch of one gives that vehicle's action
                 np.testing.assert_array_equal(one[0], out[1])
@@ -233,9 +259,23 @@ def test_keep_lane_follows_its_lane_through_every_turn_of_the_built_ins(make, ac
     tightest, included) and the roundabout and merge missions to their goals, on the road."""
     from marl_drive.scenarios.builtin import ARMS, _exit_of
 
-    runs = [("intersection_unsignalised", {"missions": [{"route": [f"{arm}_in", f"{_exit_of(arm, move)}_out"],
-                                                        "start_lane": 0, "start_pos": 50.0, "goal_pos": 40.0}]})
-            for arm in ARMS for move in ("right", "left", "straight")]
+    runs = [
+        (
+            "intersection_unsignalised",
+            {
+                "missions": [
+                    {
+                        "route": [f"{arm}_in", f"{_exit_of(arm, move)}_out"],
+                        "start_lane": 0,
+                        "start_pos": 50.0,
+                        "goal_pos": 40.0,
+                    }
+                ]
+            },
+        )
+        for arm in ARMS
+        for move in ("right", "left", "straight")
+    ]
     runs += [("roundabout", {"n_agents": 4}), ("merge", {"n_agents": 2})]
     for scenario, settings in runs:
         env = make(scenario, seed=0, action=action, density=0.0, flow_rate=0.0, **settings)
@@ -243,13 +283,13 @@ def test_keep_lane_follows_its_lane_through_every_turn_of_the_built_ins(make, ac
         obs, _ = env.reset(seed=0)
         ended = {}
         while env.agents:
-            obs, _, terms, truncs, infos = env.step(dict(zip(sorted(obs), agent.act(batch_of(obs)))))
-            ended.update({a: {e for e, on in infos[a]["events"].items() if on} for a in infos
-                          if terms[a] or truncs[a]})
+            obs, _, terms, truncs, infos = env.step(dict(zip(sorted(obs), agent.act(batch_of(obs)), strict=False)))
+            ended.update({a: {e for e, on in infos[a]["events"].items() if on} for a in infos if terms[a] or truncs[a]})
         assert ended and all(e == {"reached_goal"} for e in ended.values()), (scenario, settings, ended)
 
 
 # ---------------------------------------------------------------------- policies.py adapter
+
 
 @pytest.mark.parametrize("action", ACTION_TYPES)
 def test_make_policy_is_the_zoo_agent_on_the_stacked_batch(make, action):
@@ -282,14 +322,36 @@ def test_make_policy_is_the_zoo_agent_on_the_stacked_batch(make, action):
 
 # --------------------------------------------------------------------- trained, frozen agents
 
-TRAIN = ["scenario=merge", "scenario.params.episode_steps=100", "model=small", "logger=csv",
-         "logger.progress_bar=false", "collector.frames_per_batch=16", "collector.total_frames=16",
-         "checkpoint_every=1", "env.n_agents=2"]
-ALGO = {"ppo": ["algo=ppo", "algo.minibatch_size=8", "algo.epochs=1"],
-        "sac": ["algo=sac", "env.action=continuous", "algo.warmup_frames=0", "algo.buffer_size=32",
-                "algo.batch_size=8", "algo.updates_per_batch=1"],
-        "dqn": ["algo=dqn", "model.share_params=false", "algo.warmup_frames=0", "algo.buffer_size=32",
-                "algo.batch_size=8", "algo.updates_per_batch=1"]}
+TRAIN = [
+    "scenario=merge",
+    "scenario.params.episode_steps=100",
+    "model=small",
+    "logger=csv",
+    "logger.progress_bar=false",
+    "collector.frames_per_batch=16",
+    "collector.total_frames=16",
+    "checkpoint_every=1",
+    "env.n_agents=2",
+]
+ALGO = {
+    "ppo": ["algo=ppo", "algo.minibatch_size=8", "algo.epochs=1"],
+    "sac": [
+        "algo=sac",
+        "env.action=continuous",
+        "algo.warmup_frames=0",
+        "algo.buffer_size=32",
+        "algo.batch_size=8",
+        "algo.updates_per_batch=1",
+    ],
+    "dqn": [
+        "algo=dqn",
+        "model.share_params=false",
+        "algo.warmup_frames=0",
+        "algo.buffer_size=32",
+        "algo.batch_size=8",
+        "algo.updates_per_batch=1",
+    ],
+}
 
 
 @pytest.fixture(scope="module")
@@ -341,8 +403,9 @@ def test_zoo_add_freezes_the_policy_of_a_checkpoint(trained, zoo_folder, capsys,
             for _ in range(5):
                 td = policy(td)
                 obs = td.get(("agents", "observation")).numpy()
-                np.testing.assert_allclose(frozen.act(obs)[slots], td.get(("agents", "action")).numpy()[slots],
-                                           rtol=1e-6, atol=1e-7)
+                np.testing.assert_allclose(
+                    frozen.act(obs)[slots], td.get(("agents", "action")).numpy()[slots], rtol=1e-6, atol=1e-7
+                )
                 # and the network outputs themselves (an untrained argmax says little)
                 raw = frozen.net(*(torch.from_numpy(_leaf(obs, i["key"])) for i in frozen.payload["inputs"]))
                 scores = {"ppo": "logits", "sac": "params", "dqn": "action_value"}[algo]
@@ -396,9 +459,14 @@ def test_a_frozen_agent_drives_bubble_vehicles_with_its_own_actions(trained, zoo
 
     def source_actions(obs: dict) -> np.ndarray:
         """The training policy's action for each vehicle's observation, put in every ego slot."""
+
         def slots(x, i):
-            return {k: slots(v, i) for k, v in x.items()} if isinstance(x, dict) else \
-                torch.from_numpy(np.repeat(np.asarray(x)[i:i + 1], n, axis=0))
+            return (
+                {k: slots(v, i) for k, v in x.items()}
+                if isinstance(x, dict)
+                else torch.from_numpy(np.repeat(np.asarray(x)[i : i + 1], n, axis=0))
+            )
+
         out = []
         for i in range(zoo.batch_size(obs)):
             td = spec_env.fake_tensordict().exclude("next")

@@ -2,6 +2,7 @@
 worker processes) or on Ray actors, supervised so that a dead worker is replaced instead of
 killing the run. `make_collector` is the one entry point the training scripts use.
 """
+
 from __future__ import annotations
 
 import functools
@@ -13,8 +14,14 @@ from ..errors import ConfigError
 from .local import SUB_ENV_SEED_STRIDE, collects_in_learner, local_collector, seeding_worker
 from .supervised import SupervisedCollector, WorkerFault
 
-__all__ = ["SUB_ENV_SEED_STRIDE", "SupervisedCollector", "WorkerFault", "collects_in_learner", "make_collector",
-           "replay_buffer"]
+__all__ = [
+    "SUB_ENV_SEED_STRIDE",
+    "SupervisedCollector",
+    "WorkerFault",
+    "collects_in_learner",
+    "make_collector",
+    "replay_buffer",
+]
 
 RESTART_SEED_STRIDE = 7919  # seed offset of each generation of replacement workers
 
@@ -30,8 +37,10 @@ def make_collector(cfg: DictConfig, env_factory: Callable, policy, counters, ini
     c = cfg.collector
     remaining = c.total_frames - counters.frames
     if remaining <= 0:
-        raise ConfigError(f"the resumed run already has {counters.frames} frames, collector.total_frames="
-                          f"{c.total_frames}: raise collector.total_frames to train further")
+        raise ConfigError(
+            f"the resumed run already has {counters.frames} frames, collector.total_frames="
+            f"{c.total_frames}: raise collector.total_frames to train further"
+        )
     uses_ray = "ray" in (c.backend, cfg.buffer.backend)
     if uses_ray:
         from .ray import init_ray
@@ -51,16 +60,23 @@ def make_collector(cfg: DictConfig, env_factory: Callable, policy, counters, ini
         if c.backend == "ray":
             from .ray import ray_collector
 
-            return ray_collector(cfg, factories, policy, frames=frames, random_frames=random_frames,
-                                 check_room=generation == 0)  # replacements wait for Ray as Ray does
+            return ray_collector(
+                cfg, factories, policy, frames=frames, random_frames=random_frames, check_room=generation == 0
+            )  # replacements wait for Ray as Ray does
         return local_collector(cfg, factories, policy, frames=frames, random_frames=random_frames)
 
     def on_restart(reason: str) -> None:
         counters.worker_restarts += 1
 
     try:
-        collector = SupervisedCollector(build, total_frames=remaining, random_frames=init_random_frames - counters.frames,
-                                        max_restarts=c.max_worker_restarts, on_restart=on_restart, backend=c.backend)
+        collector = SupervisedCollector(
+            build,
+            total_frames=remaining,
+            random_frames=init_random_frames - counters.frames,
+            max_restarts=c.max_worker_restarts,
+            on_restart=on_restart,
+            backend=c.backend,
+        )
     except BaseException:
         if uses_ray:  # no collector to shut down: leave the Ray instance joined above
             from .ray import disconnect

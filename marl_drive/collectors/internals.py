@@ -10,6 +10,7 @@ so an upgrade that changes them fails loudly there.
 - `collector.shutdown(timeout=..., raise_on_error=...)`: the multi-process collector's
   shutdown takes both; the others take neither.
 """
+
 from __future__ import annotations
 
 

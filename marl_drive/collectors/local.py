@@ -1,5 +1,6 @@
 """Collection on this machine: in the learner's process, or in worker processes (one SUMO
 each) that share the learner's weights without acknowledgements."""
+
 from __future__ import annotations
 
 import torch
@@ -32,10 +33,20 @@ def local_collector(cfg: DictConfig, factories: list, policy, *, frames: int, ra
     from torchrl.collectors import Collector
     from torchrl.weight_update import SharedMemWeightSyncScheme
 
-    common = dict(frames_per_batch=cfg.collector.frames_per_batch, total_frames=frames,
-                  init_random_frames=random_frames, auto_register_policy_transforms=False)
+    common = dict(
+        frames_per_batch=cfg.collector.frames_per_batch,
+        total_frames=frames,
+        init_random_frames=random_frames,
+        auto_register_policy_transforms=False,
+    )
     if collects_in_learner(cfg):
         return Collector(factories[0], policy, **common)
     scheme = SharedMemWeightSyncScheme(atomic=False, sync=False)
-    return Collector(factories, policy, num_collectors=len(factories), sync=bool(cfg.collector.sync),
-                     backend_options={"weight_sync_schemes": {"policy": scheme}}, **common)
+    return Collector(
+        factories,
+        policy,
+        num_collectors=len(factories),
+        sync=bool(cfg.collector.sync),
+        backend_options={"weight_sync_schemes": {"policy": scheme}},
+        **common,
+    )

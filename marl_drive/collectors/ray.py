@@ -2,6 +2,7 @@
 through TorchRL's RayCollector, and the replay buffer in a Ray actor (TorchRL's
 RayReplayBuffer). Ray is an optional dependency: `pip install "marl_drive[ray]"`.
 """
+
 from __future__ import annotations
 
 import functools
@@ -40,16 +41,23 @@ def init_ray(cfg: DictConfig) -> None:
         return
     r = cfg.ray
     env_vars = {k: os.environ[k] for k in FORWARDED_ENV if k in os.environ}
-    kwargs = dict(address=r.address, include_dashboard=False, log_to_driver=r.log_to_driver,
-                  logging_level="warning", runtime_env={"env_vars": env_vars} if env_vars else None)
+    kwargs = dict(
+        address=r.address,
+        include_dashboard=False,
+        log_to_driver=r.log_to_driver,
+        logging_level="warning",
+        runtime_env={"env_vars": env_vars} if env_vars else None,
+    )
     if r.address is None:
         kwargs["num_cpus"] = r.num_cpus
         kwargs["num_gpus"] = 0 if r.num_gpus_per_worker == 0 else None
     try:
         ray.init(**kwargs)
     except ConnectionError as exc:
-        raise ConfigError(f"ray.address={r.address!r}: cannot join that Ray cluster ({exc}); start it with "
-                          "`ray start --head --port=PORT` and give ray.address=HEAD_IP:PORT") from None
+        raise ConfigError(
+            f"ray.address={r.address!r}: cannot join that Ray cluster ({exc}); start it with "
+            "`ray start --head --port=PORT` and give ray.address=HEAD_IP:PORT"
+        ) from None
     _connected_here = True
 
 
@@ -63,8 +71,9 @@ def disconnect() -> None:
         ray.shutdown()
 
 
-def ray_collector(cfg: DictConfig, factories: list, policy, *, frames: int, random_frames: int | None,
-                  check_room: bool = True):
+def ray_collector(
+    cfg: DictConfig, factories: list, policy, *, frames: int, random_frames: int | None, check_room: bool = True
+):
     """TorchRL's RayCollector: one actor per worker, each with its own env(s) and a copy of
     `policy`; batches are gathered synchronously (one slice of `frames_per_batch` per actor).
     Weights go to the actors through Ray's object store (`_object_store_weights`)."""
@@ -72,19 +81,30 @@ def ray_collector(cfg: DictConfig, factories: list, policy, *, frames: int, rand
 
     r, c = cfg.ray, cfg.collector
     remote = {"num_cpus": r.num_cpus_per_worker, "num_gpus": r.num_gpus_per_worker, "memory": None}
-    options = {"remote_configs": remote, "num_workers_per_collector": r.envs_per_worker,
-               "weight_sync_schemes": {"policy": _object_store_weights()},
-               "collector_class": MultiSyncCollector if r.envs_per_worker > 1 else Collector,
-               "collector_kwargs": {"auto_register_policy_transforms": False}}
+    options = {
+        "remote_configs": remote,
+        "num_workers_per_collector": r.envs_per_worker,
+        "weight_sync_schemes": {"policy": _object_store_weights()},
+        "collector_class": MultiSyncCollector if r.envs_per_worker > 1 else Collector,
+        "collector_kwargs": {"auto_register_policy_transforms": False},
+    }
     if r.envs_per_worker > 1:  # the actor's env processes share its factory: each gets its own seeds
         options["collector_kwargs"]["create_env_kwargs"] = [{"sub_env": i} for i in range(r.envs_per_worker)]
     if check_room:
         wait_for_room(cfg)
     problem = None
     try:
-        collector = Collector(factories, policy, backend="ray", num_collectors=c.workers, sync=True,
-                              backend_options=options, frames_per_batch=c.frames_per_batch, total_frames=frames,
-                              init_random_frames=random_frames)
+        collector = Collector(
+            factories,
+            policy,
+            backend="ray",
+            num_collectors=c.workers,
+            sync=True,
+            backend_options=options,
+            frames_per_batch=c.frames_per_batch,
+            total_frames=frames,
+            init_random_frames=random_frames,
+        )
     except worker_errors() as exc:  # RayCollector asks its actors about their envs as it starts them
         problem = start_error(exc)
         if problem is None:
@@ -138,8 +158,12 @@ def wait_for_room(cfg: DictConfig) -> None:
         if time.monotonic() >= deadline:
             break
         if not said:
-            print(f"waiting up to ray.start_timeout_s={r.start_timeout_s:g} s for nodes with "
-                  f"{', '.join(f'{need[k]:g} {k}s' for k in short)} in all", file=sys.stderr, flush=True)
+            print(
+                f"waiting up to ray.start_timeout_s={r.start_timeout_s:g} s for nodes with "
+                f"{', '.join(f'{need[k]:g} {k}s' for k in short)} in all",
+                file=sys.stderr,
+                flush=True,
+            )
             said = True
         time.sleep(1.0)
     wanted = ", ".join(f"{need[k]:g} {k}s" for k in short)
@@ -148,11 +172,15 @@ def wait_for_room(cfg: DictConfig) -> None:
         f"collection actors need {wanted} (collector.workers={c.workers} x ray.num_cpus_per_worker="
         f"{r.num_cpus_per_worker:g} CPUs, ray.num_gpus_per_worker={r.num_gpus_per_worker:g} GPUs"
         + (f", plus buffer.num_cpus={buffer_cpus:g}" if buffer_cpus else "")
-        + (f"); no node joined within ray.start_timeout_s={r.start_timeout_s:g} s. Lower collector.workers "
-           "or the per-worker resources, add nodes (`ray start --address=HEAD_IP:PORT`), or set "
-           "ray.start_timeout_s=null to wait for them" if r.address is not None else
-           "), and this machine's Ray instance cannot grow. Lower collector.workers or the per-worker "
-           "resources, or give the instance more with ray.num_cpus"))
+        + (
+            f"); no node joined within ray.start_timeout_s={r.start_timeout_s:g} s. Lower collector.workers "
+            "or the per-worker resources, add nodes (`ray start --address=HEAD_IP:PORT`), or set "
+            "ray.start_timeout_s=null to wait for them"
+            if r.address is not None
+            else "), and this machine's Ray instance cannot grow. Lower collector.workers or the per-worker "
+            "resources, or give the instance more with ray.num_cpus"
+        )
+    )
 
 
 def _object_store_weights():
@@ -221,8 +249,9 @@ def _weight_sync_classes() -> dict[str, type]:
         def create_transport(self, *, actor=None, **kwargs) -> ObjectStoreTransport:
             return ObjectStoreTransport(actor, self.model_id or "policy")
 
-        def _init_on_sender_impl(self, model_id: str, context=None, *, remote_collectors=None, model=None,
-                                 **kwargs) -> None:
+        def _init_on_sender_impl(
+            self, model_id: str, context=None, *, remote_collectors=None, model=None, **kwargs
+        ) -> None:
             if remote_collectors is None:
                 remote_collectors = getattr(context, "remote_collectors", None)
             if remote_collectors is None:
@@ -308,9 +337,11 @@ def start_error(exc: BaseException) -> str | None:
     lines = [x.split(mark, 1)[1].strip() for x in text.splitlines() if mark in x]
     if not lines:
         return None
-    return (f"a collection worker (Ray actor) could not build its env: {lines[0]}. Frozen zoo agents and "
-            "scenario files must be on every node, at the path this process uses (docs/cluster.md). "
-            "The actor's error:\n" + text)
+    return (
+        f"a collection worker (Ray actor) could not build its env: {lines[0]}. Frozen zoo agents and "
+        "scenario files must be on every node, at the path this process uses (docs/cluster.md). "
+        "The actor's error:\n" + text
+    )
 
 
 def replay_buffer(size: int, batch_size: int, num_cpus: float):
@@ -326,6 +357,9 @@ def replay_buffer(size: int, batch_size: int, num_cpus: float):
 
             ray.get(self._rb.load_state_dict.remote(state_dict))
 
-    return RemoteReplayBuffer(storage=functools.partial(LazyTensorStorage, size), batch_size=batch_size,
-                              replay_buffer_cls=TensorDictReplayBuffer,
-                              remote_config={"num_cpus": num_cpus, "num_gpus": 0})
+    return RemoteReplayBuffer(
+        storage=functools.partial(LazyTensorStorage, size),
+        batch_size=batch_size,
+        replay_buffer_cls=TensorDictReplayBuffer,
+        remote_config={"num_cpus": num_cpus, "num_gpus": 0},
+    )

@@ -10,6 +10,7 @@ timeout and notices a dead worker within about a second, but `update_policy_weig
 acknowledgement with no timeout. Here weights are shared without acknowledgements and worker
 liveness is checked before every call that talks to the workers.
 """
+
 from __future__ import annotations
 
 import sys
@@ -33,8 +34,16 @@ class SupervisedCollector:
     still to collect (`generation` counts rebuilds, for fresh env seeds). `on_restart(reason)`
     is called once per rebuild, after the lost batch has been dropped."""
 
-    def __init__(self, build: Callable, *, total_frames: int, random_frames: int, max_restarts: int,
-                 on_restart: Callable[[str], None], backend: str):
+    def __init__(
+        self,
+        build: Callable,
+        *,
+        total_frames: int,
+        random_frames: int,
+        max_restarts: int,
+        on_restart: Callable[[str], None],
+        backend: str,
+    ):
         self._build, self._on_restart = build, on_restart
         self.total_frames, self.random_frames, self.max_restarts = total_frames, random_frames, max_restarts
         self.backend = backend
@@ -63,8 +72,11 @@ class SupervisedCollector:
                 return
             except Exception as exc:  # a worker's death surfaces as RuntimeError, ValueError, OSError ...
                 self._raise_if_misconfigured(exc)
-                self._pending_fault = self._fault() or (f"{type(exc).__name__}: {(str(exc).splitlines() or [''])[0]}"
-                                                        if self._is_worker_death(exc) else None)
+                self._pending_fault = self._fault() or (
+                    f"{type(exc).__name__}: {(str(exc).splitlines() or [''])[0]}"
+                    if self._is_worker_death(exc)
+                    else None
+                )
                 if self._pending_fault is None:
                     raise
                 continue
@@ -83,8 +95,9 @@ class SupervisedCollector:
             self.collector.update_policy_weights_()
         except Exception as exc:
             self._raise_if_misconfigured(exc)
-            self._pending_fault = self._fault() or (f"{type(exc).__name__} while sending weights"
-                                                    if self._is_worker_death(exc) else None)
+            self._pending_fault = self._fault() or (
+                f"{type(exc).__name__} while sending weights" if self._is_worker_death(exc) else None
+            )
             if self._pending_fault is None:
                 raise
 
@@ -141,16 +154,24 @@ class SupervisedCollector:
         self._shutdown_collector(hard=True)
         self.restarts += 1
         if self.restarts > self.max_restarts:
-            raise WorkerFault(f"collection workers died {self.restarts} times (last: {reason}), more than "
-                              f"collector.max_worker_restarts={self.max_restarts}. See the workers' errors above")
+            raise WorkerFault(
+                f"collection workers died {self.restarts} times (last: {reason}), more than "
+                f"collector.max_worker_restarts={self.max_restarts}. See the workers' errors above"
+            )
         if failures_in_a_row > MAX_FAILURES_IN_A_ROW:
-            raise WorkerFault(f"collection workers died {failures_in_a_row} times in a row without delivering a "
-                              f"batch (last: {reason}); a run gives up after {MAX_FAILURES_IN_A_ROW} replacements "
-                              f"that die before their first batch, whatever collector.max_worker_restarts="
-                              f"{self.max_restarts}. See the workers' errors above")
+            raise WorkerFault(
+                f"collection workers died {failures_in_a_row} times in a row without delivering a "
+                f"batch (last: {reason}); a run gives up after {MAX_FAILURES_IN_A_ROW} replacements "
+                f"that die before their first batch, whatever collector.max_worker_restarts="
+                f"{self.max_restarts}. See the workers' errors above"
+            )
         t0 = time.perf_counter()
         self._pending_fault = None
         self.collector = self._new_collector()
-        print(f"worker restart {self.restarts}: {reason}; dropped the batch being collected, replacement "
-              f"collector built in {time.perf_counter() - t0:.1f} s", file=sys.stderr, flush=True)
+        print(
+            f"worker restart {self.restarts}: {reason}; dropped the batch being collected, replacement "
+            f"collector built in {time.perf_counter() - t0:.1f} s",
+            file=sys.stderr,
+            flush=True,
+        )
         self._on_restart(reason)

@@ -1,4 +1,5 @@
 """Environment settings: one validated dataclass, so a typo is an error, not a default."""
+
 from __future__ import annotations
 
 import dataclasses
@@ -119,8 +120,9 @@ class EnvConfig:
             raise ValueError(f"n_agents={self.n_agents!r}: must be an integer from 1 to {MAX_AGENTS}")
         self.n_agents = int(self.n_agents)
         if not is_int(self.num_envs) or not 1 <= self.num_envs <= MAX_SCENES:
-            raise ValueError(f"num_envs={self.num_envs!r}: must be an integer from 1 to {MAX_SCENES} "
-                             "(scenes in one simulation)")
+            raise ValueError(
+                f"num_envs={self.num_envs!r}: must be an integer from 1 to {MAX_SCENES} (scenes in one simulation)"
+            )
         self.num_envs = int(self.num_envs)
         if self.seed is not None:
             if not is_int(self.seed):
@@ -135,26 +137,35 @@ class EnvConfig:
         self.observations = tuple(self.observations)
         bad = [o for o in self.observations if o not in OBSERVATION_KINDS]
         if bad or not self.observations:
-            raise ValueError(f"observations={list(self.observations)!r}: unknown kind(s) {bad}; "
-                             f"choose one or more of {list(OBSERVATION_KINDS)}")
+            raise ValueError(
+                f"observations={list(self.observations)!r}: unknown kind(s) {bad}; "
+                f"choose one or more of {list(OBSERVATION_KINDS)}"
+            )
         for name in ("safety", "social_safety"):
             value = getattr(self, name)
             if not isinstance(value, str) or value not in SAFETY_MODES:
                 raise ValueError(f"{name}={value!r} is not known; choose one of {list(SAFETY_MODES)}")
-        for name, mode, high in (("speed_mode", self.speed_mode, MAX_SPEED_MODE),
-                                 ("lane_change_mode", self.lane_change_mode, MAX_LANE_CHANGE_MODE)):
+        for name, mode, high in (
+            ("speed_mode", self.speed_mode, MAX_SPEED_MODE),
+            ("lane_change_mode", self.lane_change_mode, MAX_LANE_CHANGE_MODE),
+        ):
             if mode is not None:
                 if not is_int(mode) or not 0 <= mode <= high:
-                    raise ValueError(f"{name}={mode!r}: must be None or a SUMO {name.replace('_', ' ')} "
-                                     f"bit field, an integer from 0 to {high}")
+                    raise ValueError(
+                        f"{name}={mode!r}: must be None or a SUMO {name.replace('_', ' ')} "
+                        f"bit field, an integer from 0 to {high}"
+                    )
                 setattr(self, name, int(mode))
         if not isinstance(self.done_on, Mapping):
-            raise ValueError(f"done_on={self.done_on!r}: must be a dict event -> True/False, e.g. "
-                             f"{{'collision': True}}; events: {list(DEFAULT_DONE_ON)}")
+            raise ValueError(
+                f"done_on={self.done_on!r}: must be a dict event -> True/False, e.g. "
+                f"{{'collision': True}}; events: {list(DEFAULT_DONE_ON)}"
+            )
         unknown = set(self.done_on) - set(DEFAULT_DONE_ON)
         if unknown:
-            raise ValueError(f"done_on has unknown event(s) {sorted(unknown, key=repr)}; "
-                             f"valid: {list(DEFAULT_DONE_ON)}")
+            raise ValueError(
+                f"done_on has unknown event(s) {sorted(unknown, key=repr)}; valid: {list(DEFAULT_DONE_ON)}"
+            )
         for event, value in self.done_on.items():
             if not isinstance(value, bool):
                 raise ValueError(f"done_on[{event!r}]={value!r}: must be True or False")
@@ -170,28 +181,43 @@ class EnvConfig:
             if name in DEFAULT_REWARD_WEIGHTS:
                 raise ValueError(f"reward_terms[{name!r}] shadows a built-in term; give it another name")
             if not callable(fn):
-                raise ValueError(f"reward_terms[{name!r}]={fn!r} is not callable; give a function "
-                                 "of the step context returning one value per agent")
+                raise ValueError(
+                    f"reward_terms[{name!r}]={fn!r} is not callable; give a function "
+                    "of the step context returning one value per agent"
+                )
         valid_terms = set(DEFAULT_REWARD_WEIGHTS) | set(self.reward_terms)
         if not isinstance(self.reward_weights, Mapping):
-            raise ValueError(f"reward_weights={self.reward_weights!r}: must be a dict term -> weight, e.g. "
-                             f"{{'goal': 20.0}}; terms: {sorted(valid_terms)}")
+            raise ValueError(
+                f"reward_weights={self.reward_weights!r}: must be a dict term -> weight, e.g. "
+                f"{{'goal': 20.0}}; terms: {sorted(valid_terms)}"
+            )
         unknown = set(self.reward_weights) - valid_terms
         if unknown:
-            raise ValueError(f"reward_weights has unknown term(s) {sorted(unknown, key=repr)}; "
-                             f"valid: {sorted(valid_terms)}")
+            raise ValueError(
+                f"reward_weights has unknown term(s) {sorted(unknown, key=repr)}; valid: {sorted(valid_terms)}"
+            )
         for name, weight in self.reward_weights.items():
             if not is_number(weight):
                 raise ValueError(f"reward_weights[{name!r}]={weight!r}: must be a finite number (int or float)")
-        self.reward_weights = {**DEFAULT_REWARD_WEIGHTS, **{k: 1.0 for k in self.reward_terms},
-                               **{k: float(w) for k, w in self.reward_weights.items()}}
+        self.reward_weights = {
+            **DEFAULT_REWARD_WEIGHTS,
+            **{k: 1.0 for k in self.reward_terms},
+            **{k: float(w) for k, w in self.reward_weights.items()},
+        }
         for name in ("neighbors", "waypoints", "occupancy_size", "rgb_size"):
             value = getattr(self, name)
             if not is_int(value) or value < 1:
                 raise ValueError(f"{name}={value!r}: must be an integer of at least 1")
             setattr(self, name, int(value))
-        for name in ("waypoint_spacing", "neighbor_radius", "occupancy_resolution", "rgb_resolution",
-                     "map_resolution", "max_steering", "max_steering_rate"):
+        for name in (
+            "waypoint_spacing",
+            "neighbor_radius",
+            "occupancy_resolution",
+            "rgb_resolution",
+            "map_resolution",
+            "max_steering",
+            "max_steering_rate",
+        ):
             value = getattr(self, name)
             if not is_number(value) or not value > 0:
                 raise ValueError(f"{name}={value!r}: must be a positive number")
@@ -202,22 +228,30 @@ class EnvConfig:
         if self.wheelbase is not None and (not is_number(self.wheelbase) or not self.wheelbase > 0):
             raise ValueError(f"wheelbase={self.wheelbase!r}: must be positive metres (or None)")
         if not is_number(self.time_to_teleport):
-            raise ValueError(f"time_to_teleport={self.time_to_teleport!r}: must be a finite number of seconds "
-                             "(negative disables SUMO's jam teleports)")
+            raise ValueError(
+                f"time_to_teleport={self.time_to_teleport!r}: must be a finite number of seconds "
+                "(negative disables SUMO's jam teleports)"
+            )
         if isinstance(self.sumo_args, str):
-            raise ValueError(f"sumo_args={self.sumo_args!r}: must be a list of strings, one per option and "
-                             f"value, e.g. {self.sumo_args.split()!r}, not one string")
+            raise ValueError(
+                f"sumo_args={self.sumo_args!r}: must be a list of strings, one per option and "
+                f"value, e.g. {self.sumo_args.split()!r}, not one string"
+            )
         if not isinstance(self.sumo_args, (list, tuple)) or not all(isinstance(a, str) for a in self.sumo_args):
-            raise ValueError(f"sumo_args={self.sumo_args!r}: must be a list or tuple of strings, one per option "
-                             "and value, e.g. ['--begin', '5']")
+            raise ValueError(
+                f"sumo_args={self.sumo_args!r}: must be a list or tuple of strings, one per option "
+                "and value, e.g. ['--begin', '5']"
+            )
         self.sumo_args = tuple(self.sumo_args)
         self.bubbles = parse_list(Bubble, self.bubbles, "bubbles")
         self.social_agents = parse_list(SocialAgents, self.social_agents, "social_agents")
         if self.bubbles or self.social_agents:  # the zoo names are checked by make_core (the zoo is above us)
             check_social(self, self.n_agents)
             if self.num_envs > 1:
-                raise ValueError(f"num_envs={self.num_envs} with bubbles or social agents is not supported yet; "
-                                 "use num_envs=1 (several envs in worker processes: collector.num_workers)")
+                raise ValueError(
+                    f"num_envs={self.num_envs} with bubbles or social agents is not supported yet; "
+                    "use num_envs=1 (several envs in worker processes: collector.num_workers)"
+                )
         assert set(DEFAULT_DONE_ON) < set(EVENTS)
 
     @property
@@ -233,15 +267,18 @@ class EnvConfig:
     @property
     def sumo_modes(self) -> tuple[int, int]:
         speed, lane_change = SAFETY_MODES[self.safety]
-        return (self.speed_mode if self.speed_mode is not None else speed,
-                self.lane_change_mode if self.lane_change_mode is not None else lane_change)
+        return (
+            self.speed_mode if self.speed_mode is not None else speed,
+            self.lane_change_mode if self.lane_change_mode is not None else lane_change,
+        )
 
 
 ENV_FIELDS = tuple(f.name for f in dataclasses.fields(EnvConfig))
 
 
-def split_overrides(overrides: Mapping[str, Any], scenario_params: Mapping[str, Any],
-                    scenario: str) -> tuple[dict, dict]:
+def split_overrides(
+    overrides: Mapping[str, Any], scenario_params: Mapping[str, Any], scenario: str
+) -> tuple[dict, dict]:
     """Split user overrides into env settings and scenario parameters; unknown names raise."""
     env, scen = {}, {}
     for key, value in overrides.items():

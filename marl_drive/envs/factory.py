@@ -1,6 +1,7 @@
 """From user arguments to a `DrivingCore`: resolve the scenario, validate every setting, make
 the zoo agents of the bubbles and social agents (the core is handed them: it never imports
 the zoo)."""
+
 from __future__ import annotations
 
 from .. import scenarios
@@ -14,16 +15,24 @@ from .core.core import scene_gap
 from .social import social_items
 
 
-def make_core(scenario="loop", *, n_agents: int = 1, action: str = "lane",
-              observations=DEFAULT_OBSERVATIONS, seed: int | None = None, **overrides) -> DrivingCore:
+def make_core(
+    scenario="loop",
+    *,
+    n_agents: int = 1,
+    action: str = "lane",
+    observations=DEFAULT_OBSERVATIONS,
+    seed: int | None = None,
+    **overrides,
+) -> DrivingCore:
     """Build the array core; every error here is raised before SUMO starts."""
     params = scenarios.scenario_params(scenario)
     env_kw, scenario_kw = split_overrides(overrides, params, str(scenario))
     config = EnvConfig(n_agents=n_agents, action=action, observations=observations, seed=seed, **env_kw)
     check_agents(config)
     built = scenarios.build(scenario, n_agents, seed=seed, n_social=config.n_social, **scenario_kw)
-    return DrivingCore(built, config, replicate(built, config.num_envs, scene_gap(config)),
-                       social_agents=make_agents(config, built))
+    return DrivingCore(
+        built, config, replicate(built, config.num_envs, scene_gap(config)), social_agents=make_agents(config, built)
+    )
 
 
 def check_agents(config: EnvConfig) -> None:
@@ -38,8 +47,10 @@ def check_agents(config: EnvConfig) -> None:
         except ValueError as exc:
             raise ValueError(f"{where}[{i}].agent: {exc}") from None
         if config.action not in spec.actions:
-            raise ValueError(f"{where}[{i}].agent: zoo agent {item.agent!r} cannot emit {config.action!r} "
-                             f"actions (the env's action type); it emits {list(spec.actions)}")
+            raise ValueError(
+                f"{where}[{i}].agent: zoo agent {item.agent!r} cannot emit {config.action!r} "
+                f"actions (the env's action type); it emits {list(spec.actions)}"
+            )
 
 
 def make_agents(config: EnvConfig, built) -> dict | None:
@@ -50,8 +61,9 @@ def make_agents(config: EnvConfig, built) -> dict | None:
         return None
     from .. import zoo
 
-    space = obs_lib.spaces(OBSERVATION_KINDS, config.neighbors, config.waypoints, config.occupancy_size,
-                           config.rgb_size)
+    space = obs_lib.spaces(
+        OBSERVATION_KINDS, config.neighbors, config.waypoints, config.occupancy_size, config.rgb_size
+    )
     interface = agent_interface(config, built, OBSERVATION_KINDS, space)
     agents = {}
     for name in names:

@@ -1,4 +1,5 @@
 """The Gymnasium single-agent view: one ego (`n_agents=1`) of the driving core."""
+
 from __future__ import annotations
 
 import gymnasium as gym
@@ -31,8 +32,13 @@ class DrivingEnv(gym.Env):
     def step(self, action):
         core = self.core
         step = core.step(action_array({"ego_0": action}, core.agent_ids, core.alive, self.action_space))
-        return (split_agents(step.obs)[0], float(step.reward[0]), bool(step.terminated[0]),
-                bool(step.truncated[0]), agent_infos(step, core, [0])[0])
+        return (
+            split_agents(step.obs)[0],
+            float(step.reward[0]),
+            bool(step.terminated[0]),
+            bool(step.truncated[0]),
+            agent_infos(step, core, [0])[0],
+        )
 
     def render(self):
         """RGB array (H, W, 3) of the whole scene, egos labelled with their ids."""

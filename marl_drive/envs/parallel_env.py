@@ -3,6 +3,7 @@
 Agents that finish (terminated or truncated) leave `env.agents`; the episode ends when
 every ego is done. Actions for agents that are already done are ignored.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -31,8 +32,10 @@ class DrivingParallelEnv(ParallelEnv):
         (it holds a live SUMO, which cannot travel); only envs from `make_env` can."""
         recipe = getattr(self, "_recipe", None)
         if recipe is None:
-            raise TypeError("this DrivingParallelEnv was not built by marl_drive.make_env, so it cannot be "
-                            "pickled; pickle a function that calls make_env instead")
+            raise TypeError(
+                "this DrivingParallelEnv was not built by marl_drive.make_env, so it cannot be "
+                "pickled; pickle a function that calls make_env instead"
+            )
         return _rebuild, recipe
 
     def observation_space(self, agent):

@@ -14,10 +14,11 @@ flags set until the episode ends (the driving view's convention, so the same los
 Every agent must have the same observation and action spaces: the networks are one per
 slot stack (shared or per-agent parameters over one input layout).
 """
+
 from __future__ import annotations
 
 import importlib
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 import torch
@@ -51,7 +52,8 @@ def check_same_spaces(env) -> tuple[gs.Space, gs.Space]:
                     f"{type(env).__name__}: agent {a!r} has {what} {other}, but agent {agents[0]!r} has {first}; "
                     "marl_drive's trainers need one space for every agent (the agents' networks read one input "
                     "layout). Pad them to one space first, e.g. with supersuit.pad_observations_v0 and "
-                    "supersuit.pad_action_space_v0, or train the groups of equal agents separately")
+                    "supersuit.pad_action_space_v0, or train the groups of equal agents separately"
+                )
     return env.observation_space(agents[0]), env.action_space(agents[0])
 
 
@@ -71,13 +73,15 @@ class PettingZooTorchEnv(EnvBase):
         self._act_space = act_space
         g = (n,)
         info = Composite(episode_return=Unbounded(g, dtype=torch.float32), shape=g)
-        self.observation_spec = Composite({GROUP: Composite(
-            observation=spec_from_space(self._obs_space, n), mask=_flag(g), info=info, shape=g)})
+        self.observation_spec = Composite(
+            {GROUP: Composite(observation=spec_from_space(self._obs_space, n), mask=_flag(g), info=info, shape=g)}
+        )
         self.action_spec = Composite({GROUP: Composite(action=spec_from_space(act_space, n), shape=g)})
         self.reward_spec = Composite({GROUP: Composite(reward=Unbounded((n, 1), dtype=torch.float32), shape=g)})
         dones = ("done", "terminated", "truncated")
-        self.done_spec = Composite({**{k: _flag((1,)) for k in dones},
-                                    GROUP: Composite({k: _flag((n, 1)) for k in dones}, shape=g)})
+        self.done_spec = Composite(
+            {**{k: _flag((1,)) for k in dones}, GROUP: Composite({k: _flag((n, 1)) for k in dones}, shape=g)}
+        )
         self._seed = seed
         self._terminated = np.zeros(n, bool)
         self._truncated = np.zeros(n, bool)
@@ -102,8 +106,7 @@ class PettingZooTorchEnv(EnvBase):
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         action = tensordict.get((GROUP, "action")).detach().cpu().numpy()
         discrete = isinstance(self._act_space, gs.Discrete)
-        actions = {a: (int(action[self._index[a]]) if discrete else action[self._index[a]])
-                   for a in self.env.agents}
+        actions = {a: (int(action[self._index[a]]) if discrete else action[self._index[a]]) for a in self.env.agents}
         obs, rewards, terms, truncs, _ = self.env.step(actions)
         reward = np.zeros(self.n_agents, np.float32)
         for a, r in rewards.items():
@@ -132,16 +135,27 @@ class PettingZooTorchEnv(EnvBase):
         observation = _stack(self._obs_space, values, rows, n)
         term = torch.from_numpy(self._terminated.reshape(n, 1).copy())
         trunc = torch.from_numpy(self._truncated.reshape(n, 1).copy())
-        agents = {"observation": observation, "mask": torch.from_numpy(live),
-                  "info": {"episode_return": torch.from_numpy(self._return.copy())},
-                  "done": term | trunc, "terminated": term, "truncated": trunc}
+        agents = {
+            "observation": observation,
+            "mask": torch.from_numpy(live),
+            "info": {"episode_return": torch.from_numpy(self._return.copy())},
+            "done": term | trunc,
+            "terminated": term,
+            "truncated": trunc,
+        }
         if reward is not None:
             agents["reward"] = torch.from_numpy(reward.reshape(n, 1))
         over = not live.any()
         all_term = bool(self._terminated.all())
-        out = TensorDict({GROUP: TensorDict(agents, batch_size=(n,)),
-                          "done": torch.tensor([over]), "terminated": torch.tensor([over and all_term]),
-                          "truncated": torch.tensor([over and not all_term])}, batch_size=())
+        out = TensorDict(
+            {
+                GROUP: TensorDict(agents, batch_size=(n,)),
+                "done": torch.tensor([over]),
+                "terminated": torch.tensor([over and all_term]),
+                "truncated": torch.tensor([over and not all_term]),
+            },
+            batch_size=(),
+        )
         self._last = out
         return out
 
@@ -155,7 +169,7 @@ def _stack(space: gs.Dict, values: list[dict], rows: list[int], n: int) -> dict:
             continue
         shape = tuple(np.atleast_1d(sub.n)) if isinstance(sub, gs.MultiBinary) else sub.shape
         a = np.zeros((n, *shape), sub.dtype)
-        for i, v in zip(rows, values):
+        for i, v in zip(rows, values, strict=False):
             a[i] = v[key]
         out[key] = torch.from_numpy(a)
     return out
@@ -188,13 +202,15 @@ def from_pettingzoo(env, *, device="cpu", seed: int | None = None) -> EnvBase:
             out.set_seed(seed)
         return out
     if not isinstance(env, ParallelEnv):
-        raise TypeError(f"from_pettingzoo: got {type(env).__name__}, not a pettingzoo.ParallelEnv; an AEC env "
-                        "converts with pettingzoo.utils.conversions.aec_to_parallel(env)")
+        raise TypeError(
+            f"from_pettingzoo: got {type(env).__name__}, not a pettingzoo.ParallelEnv; an AEC env "
+            "converts with pettingzoo.utils.conversions.aec_to_parallel(env)"
+        )
     return PettingZooTorchEnv(env, device=device, seed=seed)
 
 
 def resolve_factory(path: str) -> Callable:
-    """"pkg.mod:fn" (or "pkg.mod.fn") -> the function, with an error naming what is missing."""
+    """ "pkg.mod:fn" (or "pkg.mod.fn") -> the function, with an error naming what is missing."""
     module, sep, name = path.partition(":")
     if not sep:
         module, _, name = path.rpartition(".")

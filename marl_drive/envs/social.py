@@ -12,6 +12,7 @@ A background vehicle entering a bubble's airlock (the margin of `airlock` metres
 its zone) is observed by the bubble's zoo agent; entering the zone itself, the zoo agent
 drives it; leaving the zone, SUMO drives it again, on its own route. See docs/bubbles.md.
 """
+
 from __future__ import annotations
 
 import numbers
@@ -55,13 +56,17 @@ class Zone:
         if isinstance(value, Zone):
             return value
         if not isinstance(value, Mapping):
-            raise ValueError(f"{where}={value!r}: give a dict such as {{'circle': [x, y, r]}}, "
-                             f"{{'polygon': [[x, y], ...]}} or {{'circle': [dx, dy, r], 'follow': 'ego_0'}}")
+            raise ValueError(
+                f"{where}={value!r}: give a dict such as {{'circle': [x, y, r]}}, "
+                f"{{'polygon': [[x, y], ...]}} or {{'circle': [dx, dy, r], 'follow': 'ego_0'}}"
+            )
         unknown = sorted(set(value) - {*ZONE_SHAPES, "follow"})
         shapes = [s for s in ZONE_SHAPES if s in value]
         if unknown or len(shapes) != 1:
-            raise ValueError(f"{where}={dict(value)!r}: needs exactly one of {list(ZONE_SHAPES)} (and optionally "
-                             f"'follow'); unknown keys {unknown}")
+            raise ValueError(
+                f"{where}={dict(value)!r}: needs exactly one of {list(ZONE_SHAPES)} (and optionally "
+                f"'follow'); unknown keys {unknown}"
+            )
         follow = value.get("follow")
         if follow is not None and not (isinstance(follow, str) and follow.startswith("ego_")):
             raise ValueError(f"{where}.follow={follow!r}: must be an ego id such as 'ego_0'")
@@ -135,8 +140,9 @@ def _parse(cls, value, where: str):
     if isinstance(value, cls):
         return value
     if not isinstance(value, Mapping):
-        raise ValueError(f"{where}={value!r}: give a {cls.__name__} or a dict with keys "
-                         f"{[f.name for f in fields(cls)]}")
+        raise ValueError(
+            f"{where}={value!r}: give a {cls.__name__} or a dict with keys {[f.name for f in fields(cls)]}"
+        )
     unknown = sorted(set(value) - {f.name for f in fields(cls)})
     if unknown:
         raise ValueError(f"{where}: unknown key(s) {unknown}; valid: {[f.name for f in fields(cls)]}")
@@ -176,7 +182,8 @@ def check_social(config, n_agents: int) -> None:
         total += item.capacity if isinstance(item, Bubble) else item.count
         follow = getattr(getattr(item, "zone", None), "follow", None)
         if follow is not None and follow not in {f"ego_{k}" for k in range(n_agents)}:
-            raise ValueError(f"{where}[{i}].zone.follow={follow!r}: no such ego; egos are "
-                             f"{[f'ego_{k}' for k in range(n_agents)]}")
+            raise ValueError(
+                f"{where}[{i}].zone.follow={follow!r}: no such ego; egos are {[f'ego_{k}' for k in range(n_agents)]}"
+            )
     if total > MAX_SOCIAL:
         raise ValueError(f"bubble capacities and social_agents counts add up to {total}; at most {MAX_SOCIAL}")

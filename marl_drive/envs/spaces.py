@@ -1,4 +1,5 @@
 """Per-agent slicing of the core's (n_agents, ...) arrays for the dict views."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -22,8 +23,14 @@ def agent_infos(step, core, slots) -> list[dict]:
     happened = events.any(axis=1).tolist()
     progress = core.ego.progress.tolist()
     to_goal = core.ego.distance_to_goal.tolist()
-    return [{"events": dict(zip(EVENTS, events[i].tolist(), strict=True)) if happened[i] else _NO_EVENTS.copy(),
-             "route_progress": progress[i], "distance_to_goal": to_goal[i]} for i in slots]
+    return [
+        {
+            "events": dict(zip(EVENTS, events[i].tolist(), strict=True)) if happened[i] else _NO_EVENTS.copy(),
+            "route_progress": progress[i],
+            "distance_to_goal": to_goal[i],
+        }
+        for i in slots
+    ]
 
 
 def action_array(actions: dict, agents: list, alive: np.ndarray, space) -> np.ndarray:
@@ -36,8 +43,9 @@ def action_array(actions: dict, agents: list, alive: np.ndarray, space) -> np.nd
         if not alive[i]:
             continue
         if agent not in actions:
-            raise ValueError(f"no action for live agent {agent!r}; step() needs one action for every "
-                             f"agent in env.agents")
+            raise ValueError(
+                f"no action for live agent {agent!r}; step() needs one action for every agent in env.agents"
+            )
         v = actions[agent]
         if type(v) is int and not shape:  # the common discrete case
             values[i] = v
@@ -55,8 +63,12 @@ def check_one_scene(num_envs, respawn, view: str) -> None:
     """The dict views drive one scene whose agents leave as they finish: num_envs > 1 and
     respawn are for the TorchRL view."""
     if num_envs != 1:
-        raise ValueError(f"num_envs={num_envs!r}: the {view} view drives one scene; for several scenes in one "
-                         "simulation use marl_drive.make_torchrl_env(..., num_envs=K)")
+        raise ValueError(
+            f"num_envs={num_envs!r}: the {view} view drives one scene; for several scenes in one "
+            "simulation use marl_drive.make_torchrl_env(..., num_envs=K)"
+        )
     if respawn:
-        raise ValueError(f"respawn=True: the {view} view ends an agent when it finishes (agents leave "
-                         "env.agents); for slots that respawn use marl_drive.make_torchrl_env(..., respawn=True)")
+        raise ValueError(
+            f"respawn=True: the {view} view ends an agent when it finishes (agents leave "
+            "env.agents); for slots that respawn use marl_drive.make_torchrl_env(..., respawn=True)"
+        )

@@ -20,6 +20,7 @@ restarts the finished scenes alone (`DrivingCore.reset_scenes`): the restarted s
 slots are not live until the next step brings their first observations. Actions for
 slots that are not live are ignored. Core arrays go straight into tensors.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -60,21 +61,28 @@ class DrivingTorchEnv(EnvBase):
         self.num_envs = core.num_envs
         self.agent_ids = [f"ego_{i}" for i in range(n)]
         g = (*B, n)
-        info = Composite(events=_flag((*g, len(EVENTS))),
-                         **{k: Unbounded(g, dtype=torch.float32) for k in INFO_FIELDS}, shape=g)
-        groups = {GROUP: Composite(observation=spec_from_space(core.observation_space, n, B), mask=_flag(g),
-                                   info=info, shape=g)}
+        info = Composite(
+            events=_flag((*g, len(EVENTS))), **{k: Unbounded(g, dtype=torch.float32) for k in INFO_FIELDS}, shape=g
+        )
+        groups = {
+            GROUP: Composite(
+                observation=spec_from_space(core.observation_space, n, B), mask=_flag(g), info=info, shape=g
+            )
+        }
         if core.social is not None:  # vehicles zoo agents drove in the step, and their outcomes
-            groups["social"] = Composite({k: Unbounded((*B, 1), dtype=torch.float32) for k in SOCIAL_FIELDS},
-                                         shape=B)
+            groups["social"] = Composite({k: Unbounded((*B, 1), dtype=torch.float32) for k in SOCIAL_FIELDS}, shape=B)
         self.observation_spec = Composite(groups, shape=B)
-        self.action_spec = Composite({GROUP: Composite(action=spec_from_space(core.action_space, n, B),
-                                                       shape=g)}, shape=B)
-        self.reward_spec = Composite({GROUP: Composite(reward=Unbounded((*g, 1), dtype=torch.float32),
-                                                       shape=g)}, shape=B)
+        self.action_spec = Composite(
+            {GROUP: Composite(action=spec_from_space(core.action_space, n, B), shape=g)}, shape=B
+        )
+        self.reward_spec = Composite(
+            {GROUP: Composite(reward=Unbounded((*g, 1), dtype=torch.float32), shape=g)}, shape=B
+        )
         dones = ("done", "terminated", "truncated")
-        self.done_spec = Composite({**{k: _flag((*B, 1)) for k in dones},
-                                    GROUP: Composite({k: _flag((*g, 1)) for k in dones}, shape=g)}, shape=B)
+        self.done_spec = Composite(
+            {**{k: _flag((*B, 1)) for k in dones}, GROUP: Composite({k: _flag((*g, 1)) for k in dones}, shape=g)},
+            shape=B,
+        )
         self._shape = g
         self._seed: int | None = None
         slots = core.n
@@ -113,7 +121,7 @@ class DrivingTorchEnv(EnvBase):
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         action = tensordict.get((GROUP, "action"))
         a = action.detach().cpu().numpy()
-        step = self.core.step(a.reshape((self.core.n,) + a.shape[len(self._shape):]))
+        step = self.core.step(a.reshape((self.core.n,) + a.shape[len(self._shape) :]))
         if self.core.respawn:  # a slot is done on the step its ego finishes; a new ego follows
             self._return[self._terminated | self._truncated] = 0.0
             self._terminated[:] = step.terminated
@@ -154,37 +162,53 @@ class DrivingTorchEnv(EnvBase):
         if waiting.any():  # carry nothing of the ego before (finished egos keep their last values)
             fields = [np.where(waiting, 0.0, v) for v in fields[:3]] + [fields[3]]
         # copies: the core updates in place
-        info.update({k: torch.from_numpy(np.array(v, np.float32).reshape(g))
-                     for k, v in zip(INFO_FIELDS, fields, strict=True)})
+        info.update(
+            {k: torch.from_numpy(np.array(v, np.float32).reshape(g)) for k, v in zip(INFO_FIELDS, fields, strict=True)}
+        )
         agents = {
             "observation": arrays_to_tensors(step.obs, core.observation_space, keep, g),
             "mask": torch.from_numpy(step.alive.reshape(g)),
             "info": info,
-            "done": done, "terminated": term, "truncated": trunc,
+            "done": done,
+            "terminated": term,
+            "truncated": trunc,
         }
         if active is not None:  # reset output carries no reward
             agents["reward"] = torch.from_numpy(np.asarray(step.reward, np.float32).reshape(*g, 1))
         # the scene's episode is over: every ego done (with respawn: its time limit)
         over = torch.from_numpy(core.scene_over.reshape(*B, 1).copy())
         all_term = term.all(-2)
-        root = {GROUP: fast_tensordict(agents, g), "done": over, "terminated": over & all_term,
-                "truncated": over & ~all_term}
+        root = {
+            GROUP: fast_tensordict(agents, g),
+            "done": over,
+            "terminated": over & all_term,
+            "truncated": over & ~all_term,
+        }
         if core.social is not None:
             stats = core.social.stats
             last = self._social_last if active is not None else None
             keys = ("driven_steps",) + OUTCOMES
             values = [stats[k] - (last[k] if last else 0) for k in keys] if active is not None else [0] * len(keys)
             self._social_last = {k: stats[k] for k in keys}
-            root["social"] = fast_tensordict({f: torch.full((*B, 1), float(v))
-                                              for f, v in zip(SOCIAL_FIELDS, values, strict=True)}, B)
+            root["social"] = fast_tensordict(
+                {f: torch.full((*B, 1), float(v)) for f, v in zip(SOCIAL_FIELDS, values, strict=True)}, B
+            )
         out = fast_tensordict(root, B)
         self._last = out
         return out
 
 
-def make_torchrl_env(scenario="loop", *, n_agents: int = 1, action: str = "lane",
-                     observations=DEFAULT_OBSERVATIONS, seed: int | None = None, device="cpu",
-                     num_envs: int | None = None, **overrides) -> DrivingTorchEnv:
+def make_torchrl_env(
+    scenario="loop",
+    *,
+    n_agents: int = 1,
+    action: str = "lane",
+    observations=DEFAULT_OBSERVATIONS,
+    seed: int | None = None,
+    device="cpu",
+    num_envs: int | None = None,
+    **overrides,
+) -> DrivingTorchEnv:
     """The TorchRL env for `scenario`; arguments as `marl_drive.make_env`.
 
     `num_envs=K` puts K scenes in the one simulation and batches the env `(K,)` (also for
@@ -192,6 +216,13 @@ def make_torchrl_env(scenario="loop", *, n_agents: int = 1, action: str = "lane"
     building one (for its specs) is cheap; libsumo holds one simulation per process, so
     close it before starting another.
     """
-    core = make_core(scenario, n_agents=n_agents, action=action, observations=observations, seed=seed,
-                     num_envs=1 if num_envs is None else num_envs, **overrides)
+    core = make_core(
+        scenario,
+        n_agents=n_agents,
+        action=action,
+        observations=observations,
+        seed=seed,
+        num_envs=1 if num_envs is None else num_envs,
+        **overrides,
+    )
     return DrivingTorchEnv(core, device=device, batched=num_envs is not None)

@@ -3,6 +3,7 @@
 Generic on purpose: the TorchRL view builds every spec from `core.observation_space` and
 `core.action_space`, so a new observation kind or action type needs no change here.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -11,18 +12,30 @@ from gymnasium import spaces as gs
 from tensordict import TensorDict
 from torchrl.data import Binary, Bounded, Categorical, Composite, MultiCategorical, TensorSpec, Unbounded
 
-_TORCH_DTYPES = {np.dtype(k): v for k, v in {
-    "float16": torch.float16, "float32": torch.float32, "float64": torch.float64,
-    "int8": torch.int8, "int16": torch.int16, "int32": torch.int32, "int64": torch.int64,
-    "uint8": torch.uint8, "bool": torch.bool}.items()}
+_TORCH_DTYPES = {
+    np.dtype(k): v
+    for k, v in {
+        "float16": torch.float16,
+        "float32": torch.float32,
+        "float64": torch.float64,
+        "int8": torch.int8,
+        "int16": torch.int16,
+        "int32": torch.int32,
+        "int64": torch.int64,
+        "uint8": torch.uint8,
+        "bool": torch.bool,
+    }.items()
+}
 
 
 def torch_dtype(dtype) -> torch.dtype:
     try:
         return _TORCH_DTYPES[np.dtype(dtype)]
     except KeyError:
-        raise ValueError(f"numpy dtype {np.dtype(dtype)} has no TorchRL counterpart; "
-                         f"supported: {sorted(str(d) for d in _TORCH_DTYPES)}") from None
+        raise ValueError(
+            f"numpy dtype {np.dtype(dtype)} has no TorchRL counterpart; "
+            f"supported: {sorted(str(d) for d in _TORCH_DTYPES)}"
+        ) from None
 
 
 def spec_from_space(space: gs.Space, n_agents: int, batch: tuple = ()) -> TensorSpec:
@@ -51,8 +64,10 @@ def spec_from_space(space: gs.Space, n_agents: int, batch: tuple = ()) -> Tensor
         return MultiCategorical(torch.as_tensor(space.nvec), shape=batch + space.shape, dtype=torch.int64)
     if isinstance(space, gs.MultiBinary):
         return Binary(shape=batch + tuple(np.atleast_1d(space.n)), dtype=torch_dtype(space.dtype))
-    raise ValueError(f"no TorchRL spec for the gymnasium space {space!r}; supported: Box, Discrete, "
-                     "MultiDiscrete, MultiBinary and Dict of those")
+    raise ValueError(
+        f"no TorchRL spec for the gymnasium space {space!r}; supported: Box, Discrete, "
+        "MultiDiscrete, MultiBinary and Dict of those"
+    )
 
 
 def arrays_to_tensors(arrays, space: gs.Space, keep: np.ndarray | None = None, shape: tuple | None = None):

@@ -10,6 +10,7 @@ wandb offline) at the checkpoint's frame count, and the video as `eval/video` (w
 The training loop never waits for an evaluation, except at the very end for the last one
 still running; an evaluation due while the previous one still runs is skipped (and said so).
 """
+
 from __future__ import annotations
 
 import json
@@ -40,12 +41,19 @@ def evaluate_checkpoint(checkpoint: str, out_dir: str, episodes: int, seed: int,
 
             start_recording(env.core, out / "recordings")
         policy = common.eval_policy(state, env)
-        results, note = common.run_episodes(env, policy, episodes, seed=seed,
-                                            video_path=out / "episode.gif" if video else None)
+        results, note = common.run_episodes(
+            env, policy, episodes, seed=seed, video_path=out / "episode.gif" if video else None
+        )
     finally:
         env.close()
-    summary = {"iteration": state["counters"]["iterations"], "frames": state["counters"]["frames"], "seed": seed,
-               **common.summarise(results), "results": results, "video": note}
+    summary = {
+        "iteration": state["counters"]["iterations"],
+        "frames": state["counters"]["frames"],
+        "seed": seed,
+        **common.summarise(results),
+        "results": results,
+        "video": note,
+    }
     tmp = out / "eval.json.tmp"
     tmp.write_text(json.dumps(summary, indent=2))
     os.replace(tmp, out / "eval.json")
@@ -64,8 +72,11 @@ class PeriodicEval:
         """Evaluate `checkpoint` (the iteration's) in a new process, unless one still runs."""
         self.poll()
         if self._running is not None:
-            print(f"evaluation of iteration {counters.iterations} skipped: the previous one still runs",
-                  file=sys.stderr, flush=True)
+            print(
+                f"evaluation of iteration {counters.iterations} skipped: the previous one still runs",
+                file=sys.stderr,
+                flush=True,
+            )
             return
         out = self.folder / f"iter_{counters.iterations:06d}"
         out.mkdir(parents=True, exist_ok=True)
@@ -75,9 +86,12 @@ class PeriodicEval:
         except OSError:
             shutil.copyfile(checkpoint, own)
         e = self.cfg.eval
-        process = self._ctx.Process(target=evaluate_checkpoint, name=f"marl_drive-eval-{counters.iterations}",
-                                    args=(str(own), str(out), int(e.episodes), int(self.cfg.seed) + 10_000,
-                                          bool(e.video), bool(e.record)), daemon=True)
+        process = self._ctx.Process(
+            target=evaluate_checkpoint,
+            name=f"marl_drive-eval-{counters.iterations}",
+            args=(str(own), str(out), int(e.episodes), int(self.cfg.seed) + 10_000, bool(e.video), bool(e.record)),
+            daemon=True,
+        )
         process.start()
         self._running = (process, out, counters.frames)
 
@@ -94,8 +108,11 @@ class PeriodicEval:
         self._running = None
         result = out / "eval.json"
         if process.exitcode != 0 or not result.is_file():
-            print(f"evaluation in {out} failed (exit code {process.exitcode}); training goes on",
-                  file=sys.stderr, flush=True)
+            print(
+                f"evaluation in {out} failed (exit code {process.exitcode}); training goes on",
+                file=sys.stderr,
+                flush=True,
+            )
             return
         self._log(json.loads(result.read_text()), out, frames)
 

@@ -1,6 +1,7 @@
 """Evaluation rollouts: a checkpoint's deterministic policy or a baseline, driven through
 the TorchRL view, per episode and ego outcomes; an optional GIF of the first episode, drawn
 from its recording with a camera that follows the egos (`marl_drive.replay.video`)."""
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -55,16 +56,25 @@ def baseline_policy(name: str, env, seed: int | None = None):
 
     def policy(td: TensorDictBase) -> TensorDictBase:
         obs = td.get((GROUP, "observation")).to_dict()
-        obs = {k: ({kk: vv.numpy() for kk, vv in v.items()} if isinstance(v, dict) else v.numpy())
-               for k, v in obs.items()}
+        obs = {
+            k: ({kk: vv.numpy() for kk, vv in v.items()} if isinstance(v, dict) else v.numpy()) for k, v in obs.items()
+        }
         td.set((GROUP, "action"), torch.as_tensor(np.asarray(agent.act(obs)), dtype=dtype))
         return td
 
     return policy
 
 
-def run_episodes(env, policy, episodes: int, *, seed: int, video_path: Path | None = None,
-                 video_every: int = 2, video_size: tuple[int, int] = (640, 360)) -> tuple[list[dict], str | None]:
+def run_episodes(
+    env,
+    policy,
+    episodes: int,
+    *,
+    seed: int,
+    video_path: Path | None = None,
+    video_every: int = 2,
+    video_size: tuple[int, int] = (640, 360),
+) -> tuple[list[dict], str | None]:
     """Drive `episodes` episodes deterministically (episode k with seed `seed + k`); per
     episode and ego: return, outcome flags, mean speed while live, final route progress and
     route completion (progress / route length to the goal, goal missions only). Optionally
@@ -101,14 +111,30 @@ def run_episodes(env, policy, episodes: int, *, seed: int, video_path: Path | No
                     break
                 td = step_mdp(td)
             social = env.core.social_stats() if callable(getattr(env.core, "social_stats", None)) else {}
-            results.append({"episode": episode, "steps": steps, **_social_counts(social), "agents": [
-                {"agent": f"ego_{i}", "return": float(info.get("episode_return")[i]),
-                 "success": bool(flags[i, 0]) if has_goal[i] else bool(flags[i, 4]) and not bool(flags[i, 1:4].any()),
-                 "collision": bool(flags[i, 1]), "off_road": bool(flags[i, 2]),
-                 "mean_speed": float(speed_sum[i] / max(float(live_steps[i]), 1.0)),
-                 "route_progress": float(info.get("route_progress")[i]),
-                 "route_completion": (min(1.0, float(info.get("route_progress")[i]) / goal[i])
-                                      if has_goal[i] else None)} for i in range(n)]})
+            results.append(
+                {
+                    "episode": episode,
+                    "steps": steps,
+                    **_social_counts(social),
+                    "agents": [
+                        {
+                            "agent": f"ego_{i}",
+                            "return": float(info.get("episode_return")[i]),
+                            "success": bool(flags[i, 0])
+                            if has_goal[i]
+                            else bool(flags[i, 4]) and not bool(flags[i, 1:4].any()),
+                            "collision": bool(flags[i, 1]),
+                            "off_road": bool(flags[i, 2]),
+                            "mean_speed": float(speed_sum[i] / max(float(live_steps[i]), 1.0)),
+                            "route_progress": float(info.get("route_progress")[i]),
+                            "route_completion": (
+                                min(1.0, float(info.get("route_progress")[i]) / goal[i]) if has_goal[i] else None
+                            ),
+                        }
+                        for i in range(n)
+                    ],
+                }
+            )
     if capture is not None:
         video_note = write_video(capture, video_path, video_every, video_size)
     return results, video_note
@@ -135,5 +161,3 @@ SOCIAL_COUNTS = ("captured", "released", "driven_steps", "max_driven", "collisio
 def _social_counts(stats: dict) -> dict:
     """An episode's social-vehicle counts (bubbles, social agents), kept apart from the egos'."""
     return {"social": {k: int(stats[k]) for k in SOCIAL_COUNTS if k in stats}} if stats else {}
-
-

@@ -1,5 +1,6 @@
 """Evaluation statistics: rates and means per ego and overall, with bootstrap and Wilson
 confidence intervals."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -36,8 +37,14 @@ def summarise(results: list[dict], resamples: int = 2000) -> dict:
     for k in ("success", "collision", "off_road"):
         flags = [bool(a[k]) for r in results for a in r["agents"]]
         wilson[k] = wilson_interval(sum(flags), len(flags))
-    out = {"episodes": len(results), "per_agent": per_agent, "overall": overall, "ci95": ci,
-           "ci_method": CI_METHOD, "wilson95": wilson}
+    out = {
+        "episodes": len(results),
+        "per_agent": per_agent,
+        "overall": overall,
+        "ci95": ci,
+        "ci_method": CI_METHOD,
+        "wilson95": wilson,
+    }
     social = [r["social"] for r in results if "social" in r]
     if social:  # totals over the episodes; max_driven is the most at once in any episode
         out["social"] = {k: (max if k == "max_driven" else sum)(s.get(k, 0) for s in social) for k in SOCIAL_COUNTS}

@@ -4,6 +4,7 @@ The core's observation space is a Dict of kinds, some of them Dicts themselves
 (`neighbors`: features + mask). Stable-Baselines3 and RLlib's default models take either
 one flat Box or a Dict of plain leaves; these helpers give both for all slots at once.
 """
+
 from __future__ import annotations
 
 import gymnasium as gym
@@ -55,8 +56,9 @@ class Observations:
         arrays = leaf_arrays(obs)
         if self.flatten:
             n = len(next(iter(arrays.values())))
-            out = np.concatenate([np.asarray(arrays[k]).reshape(n, -1) for k in self.leaves], axis=1,
-                                 dtype=self.space.dtype)
+            out = np.concatenate(
+                [np.asarray(arrays[k]).reshape(n, -1) for k in self.leaves], axis=1, dtype=self.space.dtype
+            )
             if keep is not None:
                 out[~keep] = 0
             return out
@@ -78,4 +80,3 @@ class Observations:
         if self.flatten:
             return batch[i].copy()
         return {k: v[i].copy() for k, v in batch.items()}
-

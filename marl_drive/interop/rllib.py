@@ -11,9 +11,10 @@ Dict. `rllib_env(config)` is the env creator RLlib calls with its `env_config`; 
 env_config={...})` works. Map agents to a shared policy or one per ego with
 `policy_mapping_fn` (see the README).
 """
+
 from __future__ import annotations
 
-from typing import Mapping
+from collections.abc import Mapping
 
 import numpy as np
 from ray.rllib.env.multi_agent_env import MultiAgentEnv
@@ -32,9 +33,11 @@ class DrivingMultiAgentEnv(MultiAgentEnv):
     def __init__(self, core: DrivingCore, flatten: bool = True):
         super().__init__()
         if core.num_envs != 1 or core.respawn:
-            raise ValueError(f"rllib_env: num_envs={core.num_envs}, respawn={core.respawn}: an RLlib episode is one "
-                             "scene whose egos leave as they finish; run more scenes as RLlib env runners "
-                             "(config.env_runners(num_env_runners=k)), one SUMO each")
+            raise ValueError(
+                f"rllib_env: num_envs={core.num_envs}, respawn={core.respawn}: an RLlib episode is one "
+                "scene whose egos leave as they finish; run more scenes as RLlib env runners "
+                "(config.env_runners(num_env_runners=k)), one SUMO each"
+            )
         self.core = core
         self.observations = Observations(core.observation_space, flatten)
         self.possible_agents = [f"ego_{i}" for i in range(core.n_agents)]
@@ -60,9 +63,9 @@ class DrivingMultiAgentEnv(MultiAgentEnv):
         obs = self._per_agent(self.observations(step.obs), acted)
         names = [self.possible_agents[i] for i in acted.tolist()]
         reward, term, trunc = step.reward.tolist(), step.terminated.tolist(), step.truncated.tolist()
-        rewards = {a: reward[i] for a, i in zip(names, acted.tolist())}
-        terminateds = {a: term[i] for a, i in zip(names, acted.tolist())}
-        truncateds = {a: trunc[i] for a, i in zip(names, acted.tolist())}
+        rewards = {a: reward[i] for a, i in zip(names, acted.tolist(), strict=False)}
+        terminateds = {a: term[i] for a, i in zip(names, acted.tolist(), strict=False)}
+        truncateds = {a: trunc[i] for a, i in zip(names, acted.tolist(), strict=False)}
         self.agents = [self.possible_agents[i] for i in np.flatnonzero(step.alive).tolist()]
         over = not self.agents
         terminateds["__all__"] = over and bool(step.terminated[acted].all())
@@ -88,8 +91,14 @@ def rllib_env(config: Mapping | None = None) -> DrivingMultiAgentEnv:
     seed = config.pop("seed", None)
     if seed is not None:
         seed = int(seed) + 1000 * worker
-    core = make_core(scenario, n_agents=int(config.pop("n_agents", 1)), action=config.pop("action", "lane"),
-                     observations=tuple(config.pop("observations", DEFAULT_OBSERVATIONS)), seed=seed, **config)
+    core = make_core(
+        scenario,
+        n_agents=int(config.pop("n_agents", 1)),
+        action=config.pop("action", "lane"),
+        observations=tuple(config.pop("observations", DEFAULT_OBSERVATIONS)),
+        seed=seed,
+        **config,
+    )
     return DrivingMultiAgentEnv(core, flatten=flatten)
 
 

@@ -21,10 +21,12 @@ as one environment (parameter sharing). Per index, as SB3 expects:
   are stored by SB3 like any other (zero observation, reward 0), so prefer respawn for
   training; an index never shows its finished ego again, and never reports a done twice.
 """
+
 from __future__ import annotations
 
 import time
-from typing import Any, Sequence
+from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices
@@ -40,8 +42,10 @@ class DrivingVecEnv(VecEnv):
 
     def __init__(self, core: DrivingCore, flatten: bool = True, render_mode: str | None = None):
         if core.social is not None and core.num_envs > 1:
-            raise ValueError("sb3_vec_env: scenes with bubbles or social agents restart together, which this "
-                             "vector env does not do; use num_envs=1 with bubbles or social agents")
+            raise ValueError(
+                "sb3_vec_env: scenes with bubbles or social agents restart together, which this "
+                "vector env does not do; use num_envs=1 with bubbles or social agents"
+            )
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode={render_mode!r}: only 'rgb_array' (or None) is supported")
         self.core = core
@@ -117,8 +121,11 @@ class DrivingVecEnv(VecEnv):
             info = infos[i]
             info["terminal_observation"] = self.observations.row(final, i)
             info["TimeLimit.truncated"] = bool(trunc[i])
-            info["episode"] = {"r": float(self._return[i]), "l": int(self._length[i]),
-                               "t": round(float(now - self._start[i]), 6)}
+            info["episode"] = {
+                "r": float(self._return[i]),
+                "l": int(self._length[i]),
+                "t": round(float(now - self._start[i]), 6),
+            }
             info["events"] = step.events[i].copy()
         self._return[finished] = 0.0
         self._length[finished] = 0
@@ -135,8 +142,10 @@ class DrivingVecEnv(VecEnv):
 
     def set_attr(self, attr_name: str, value: Any, indices: VecEnvIndices = None) -> None:
         if indices is not None and len(self._get_indices(indices)) != self.num_envs:
-            raise ValueError(f"set_attr({attr_name!r}) on some indices: every index shares one simulation, so an "
-                             "attribute can only be set for all of them (indices=None)")
+            raise ValueError(
+                f"set_attr({attr_name!r}) on some indices: every index shares one simulation, so an "
+                "attribute can only be set for all of them (indices=None)"
+            )
         setattr(self, attr_name, value)
 
     def env_method(self, method_name: str, *method_args, indices: VecEnvIndices = None, **method_kwargs) -> list[Any]:
@@ -154,15 +163,33 @@ class DrivingVecEnv(VecEnv):
         return [image] * self.num_envs
 
 
-def sb3_vec_env(scenario="loop", *, n_agents: int = 1, num_envs: int = 1, action: str = "lane",
-                observations=DEFAULT_OBSERVATIONS, seed: int | None = None, respawn: bool = True,
-                flatten: bool = True, render_mode: str | None = None, **overrides) -> DrivingVecEnv:
+def sb3_vec_env(
+    scenario="loop",
+    *,
+    n_agents: int = 1,
+    num_envs: int = 1,
+    action: str = "lane",
+    observations=DEFAULT_OBSERVATIONS,
+    seed: int | None = None,
+    respawn: bool = True,
+    flatten: bool = True,
+    render_mode: str | None = None,
+    **overrides,
+) -> DrivingVecEnv:
     """A Stable-Baselines3 `VecEnv` of `num_envs` scenes x `n_agents` egos in one SUMO
     simulation (one index per ego; see `marl_drive.interop.sb3`). `flatten=True` gives each
     index one float32 Box (`gymnasium.spaces.flatten` of the Dict observation, for
     "MlpPolicy"); `flatten=False` a one-level Dict ("neighbors/features", ...) for
     "MultiInputPolicy". Other arguments as `marl_drive.make_env`. libsumo runs one
     simulation per process: close it before making another."""
-    core = make_core(scenario, n_agents=n_agents, action=action, observations=observations, seed=seed,
-                     num_envs=num_envs, respawn=respawn, **overrides)
+    core = make_core(
+        scenario,
+        n_agents=n_agents,
+        action=action,
+        observations=observations,
+        seed=seed,
+        num_envs=num_envs,
+        respawn=respawn,
+        **overrides,
+    )
     return DrivingVecEnv(core, flatten=flatten, render_mode=render_mode)

@@ -10,6 +10,7 @@ scalars, like a LossModule), or an nn.Module doing the same (its parameters are 
 with the rest). From a config: `loss.extra_terms=[{target: mypkg.mod.fn, weight: 0.1}]`
 (see `terms_from_config`).
 """
+
 from __future__ import annotations
 
 import functools
@@ -61,8 +62,10 @@ class ComposedLoss(nn.Module):
         if not self._checked:
             unknown = set(self.weights) - set(base_terms)
             if unknown:
-                raise ValueError(f"loss.weights names unknown term(s) {sorted(unknown)}; this loss's terms are "
-                                 f"{base_terms} (extra terms take their own weight)")
+                raise ValueError(
+                    f"loss.weights names unknown term(s) {sorted(unknown)}; this loss's terms are "
+                    f"{base_terms} (extra terms take their own weight)"
+                )
             self._checked = True
         for k in base_terms:
             if k in self.weights:
@@ -72,8 +75,10 @@ class ComposedLoss(nn.Module):
             if isinstance(value, TensorDictBase):
                 for k, v in value.items():
                     if k.startswith("loss"):
-                        out.set(f"loss_{term.name}_{k[len('loss_'):]}" if k != "loss" else f"loss_{term.name}",
-                                v * term.weight)
+                        out.set(
+                            f"loss_{term.name}_{k[len('loss_') :]}" if k != "loss" else f"loss_{term.name}",
+                            v * term.weight,
+                        )
             else:
                 out.set(f"loss_{term.name}", torch.as_tensor(value) * term.weight)
         return out
@@ -160,8 +165,10 @@ def terms_from_config(entries: Sequence[Mapping | TermConfig], modules: Mapping[
             entry = dict(entry)
             unknown = set(entry) - set(TermConfig.__dataclass_fields__)
             if unknown:
-                raise ValueError(f"loss.extra_terms[{i}] has unknown key(s) {sorted(unknown)}; "
-                                 f"valid: {list(TermConfig.__dataclass_fields__)}")
+                raise ValueError(
+                    f"loss.extra_terms[{i}] has unknown key(s) {sorted(unknown)}; "
+                    f"valid: {list(TermConfig.__dataclass_fields__)}"
+                )
             entry = TermConfig(**entry)
         target = resolve_target(entry.target)
         name = entry.name or entry.target.rpartition(".")[2]

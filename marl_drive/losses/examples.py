@@ -4,6 +4,7 @@
 
 It is an ordinary function of the batch; nothing in the library had to change for it.
 """
+
 from __future__ import annotations
 
 import torch
@@ -24,8 +25,9 @@ def keep_lane_bc(batch: TensorDictBase, *, modules, action: str = "keep_lane") -
     if actor is not None and hasattr(actor, "get_dist"):
         dist = actor.get_dist(batch.copy())
         if not isinstance(dist, torch.distributions.Categorical):
-            raise ValueError("keep_lane_bc needs lane (discrete) actions; this actor's distribution is "
-                             f"{type(dist).__name__}")
+            raise ValueError(
+                f"keep_lane_bc needs lane (discrete) actions; this actor's distribution is {type(dist).__name__}"
+            )
         logp = dist.logits.log_softmax(-1)[..., target]  # (..., n_agents)
     else:
         qnet = modules["qnet"]

@@ -1,4 +1,5 @@
 """Networks for the `agents` group: per-kind encoders, shared or per-ego parameters, critics."""
+
 from .encoders import Leaf, ObservationEncoder
 from .multiagent import MultiAgentNet, PerAgent
 from .policies import (
@@ -14,6 +15,19 @@ from .policies import (
     stochastic_actor,
 )
 
-__all__ = ["CategoricalSampler", "Leaf", "ModelConfig", "collection_policy", "MultiAgentNet", "ObservationEncoder",
-           "PerAgent", "epsilon_greedy", "greedy_q_policy", "is_discrete", "observation_inputs", "q_network",
-           "state_value_critic", "stochastic_actor"]
+__all__ = [
+    "CategoricalSampler",
+    "Leaf",
+    "ModelConfig",
+    "collection_policy",
+    "MultiAgentNet",
+    "ObservationEncoder",
+    "PerAgent",
+    "epsilon_greedy",
+    "greedy_q_policy",
+    "is_discrete",
+    "observation_inputs",
+    "q_network",
+    "state_value_critic",
+    "stochastic_actor",
+]

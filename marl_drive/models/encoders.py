@@ -5,6 +5,7 @@ network) are flattened, squashed with symlog (positions and route metres reach t
 hundreds) and fed to an MLP. Image leaves (H, W, C) get a small CNN each; integer images
 are scaled to [0, 1] by their spec's upper bound. Which is which comes from the spec.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -50,9 +51,14 @@ class ImageEncoder(nn.Module):
         h, w, c = leaf.shape
         self.scale = 1.0 / leaf.high if not leaf.dtype.is_floating_point else 1.0
         self.conv = nn.Sequential(
-            nn.Conv2d(c, channels, 5, stride=2, padding=2), nn.ReLU(),
-            nn.Conv2d(channels, 2 * channels, 5, stride=2, padding=2), nn.ReLU(),
-            nn.Conv2d(2 * channels, 2 * channels, 3, stride=2, padding=1), nn.ReLU(), nn.Flatten())
+            nn.Conv2d(c, channels, 5, stride=2, padding=2),
+            nn.ReLU(),
+            nn.Conv2d(channels, 2 * channels, 5, stride=2, padding=2),
+            nn.ReLU(),
+            nn.Conv2d(2 * channels, 2 * channels, 3, stride=2, padding=1),
+            nn.ReLU(),
+            nn.Flatten(),
+        )
         with torch.no_grad():
             n_flat = self.conv(torch.zeros(1, c, h, w)).shape[-1]
         self.out = nn.Sequential(nn.Linear(n_flat, n_out), nn.ReLU())

@@ -17,6 +17,7 @@ are about twice as slow, the convolutions instead run agent by agent inside the 
 `torch.vmap` over the agent axis instead (`torch.func.functional_call` with the stacked
 parameters); both read the same stacked parameters.
 """
+
 from __future__ import annotations
 
 import copy
@@ -51,8 +52,14 @@ class PerAgent(nn.Module):
     "auto": batched when every parameterised layer is a Linear or a zero-padded Conv2d.
     """
 
-    def __init__(self, make: Callable[[], nn.Module], n_agents: int, share_params: bool,
-                 event_dims: Sequence[int], method: str = "auto"):
+    def __init__(
+        self,
+        make: Callable[[], nn.Module],
+        n_agents: int,
+        share_params: bool,
+        event_dims: Sequence[int],
+        method: str = "auto",
+    ):
         super().__init__()
         if method not in ("auto", "batched", "vmap"):
             raise ValueError(f"method={method!r}: one of 'auto', 'batched', 'vmap'")
@@ -65,8 +72,10 @@ class PerAgent(nn.Module):
         nets = [make() for _ in range(n_agents)]  # each agent initialised as its own make()
         batchable = _batchable(nets[0])
         if method == "batched" and not batchable:
-            raise ValueError(f"method='batched': {type(nets[0]).__name__} has layers other than Linear and "
-                             "zero-padded Conv2d with parameters or buffers; use method='vmap'")
+            raise ValueError(
+                f"method='batched': {type(nets[0]).__name__} has layers other than Linear and "
+                "zero-padded Conv2d with parameters or buffers; use method='vmap'"
+            )
         self.method = "vmap" if method == "vmap" or not batchable else "batched"
         self.stack = _stacked(nets, batched=self.method == "batched")
         self._param_names = tuple(name for name, _ in self.stack.named_parameters())
@@ -185,11 +194,20 @@ class _StackedConv2d(nn.Conv2d):
         n, lead, (c, h, w) = self.weight.shape[0], x.shape[:-3], x.shape[-3:]
         if _grouped(self, x):  # (b, n * C, H, W) -> (b, n * out, H', W')
             bias = None if self.bias is None else self.bias.flatten()
-            y = F.conv2d(x.reshape(-1, n * c, h, w), self.weight.flatten(0, 1), bias, self.stride, self.padding,
-                         self.dilation, n * self.groups)
+            y = F.conv2d(
+                x.reshape(-1, n * c, h, w),
+                self.weight.flatten(0, 1),
+                bias,
+                self.stride,
+                self.padding,
+                self.dilation,
+                n * self.groups,
+            )
             return y.reshape(*lead, -1, *y.shape[-2:])
-        ys = [self.agent_forward(xi, *p)
-              for xi, p in zip(x.reshape(-1, n, c, h, w).unbind(1), self.per_agent(), strict=True)]
+        ys = [
+            self.agent_forward(xi, *p)
+            for xi, p in zip(x.reshape(-1, n, c, h, w).unbind(1), self.per_agent(), strict=True)
+        ]
         y = torch.stack(ys, 1)  # (b, n, out, H', W')
         return y.reshape(*lead, *y.shape[2:])
 
@@ -233,8 +251,11 @@ class _StackedConvs(nn.Sequential):
 
     @staticmethod
     def applies(module: nn.Module) -> bool:
-        return (type(module) is nn.Sequential and any(type(m) is nn.Conv2d for m in module)
-                and all(type(m) is nn.Conv2d or not [*m.parameters(), *m.buffers()] for m in module))
+        return (
+            type(module) is nn.Sequential
+            and any(type(m) is nn.Conv2d for m in module)
+            and all(type(m) is nn.Conv2d or not [*m.parameters(), *m.buffers()] for m in module)
+        )
 
 
 def _grouped(module, x: torch.Tensor) -> bool:
@@ -303,7 +324,7 @@ def _from_per_agent_layout(module: PerAgent, state_dict, prefix: str, *_) -> Non
     Anything else is left for load_state_dict to report."""
     found: dict[str, dict[int, str]] = {}
     for key in list(state_dict):
-        match = _PER_AGENT_KEY.fullmatch(key[len(prefix):]) if key.startswith(prefix) else None
+        match = _PER_AGENT_KEY.fullmatch(key[len(prefix) :]) if key.startswith(prefix) else None
         if match:
             found.setdefault(match[2], {})[int(match[1])] = key
     for name, keys in found.items():
@@ -320,17 +341,28 @@ class MultiAgentNet(nn.Module):
     method: how per-agent networks (share_params=False) run, see `PerAgent`.
     """
 
-    def __init__(self, leaves: list[Leaf], n_out: int, n_agents: int, *, share_params: bool,
-                 centralised: bool = False, hidden: int = 128, depth: int = 2, cnn_channels: int = 16,
-                 method: str = "auto"):
+    def __init__(
+        self,
+        leaves: list[Leaf],
+        n_out: int,
+        n_agents: int,
+        *,
+        share_params: bool,
+        centralised: bool = False,
+        hidden: int = 128,
+        depth: int = 2,
+        cnn_channels: int = 16,
+        method: str = "auto",
+    ):
         super().__init__()
         self.n_agents, self.centralised = n_agents, centralised
         encoder = lambda: ObservationEncoder(leaves, hidden=hidden, depth=1, cnn_channels=cnn_channels)  # noqa: E731
         n_feat = encoder().n_features
         self.encoder = PerAgent(encoder, n_agents, share_params, [len(leaf.shape) for leaf in leaves], method)
         n_head = n_feat * (1 + n_agents) if centralised else n_feat
-        self.head = PerAgent(lambda: mlp(n_head, n_out, hidden=hidden, depth=depth - 1), n_agents,
-                             share_params, [1], method)
+        self.head = PerAgent(
+            lambda: mlp(n_head, n_out, hidden=hidden, depth=depth - 1), n_agents, share_params, [1], method
+        )
 
     def forward(self, *inputs: torch.Tensor) -> torch.Tensor:
         feats = self.encoder(*inputs)  # (..., n, F)
@@ -342,5 +374,8 @@ class MultiAgentNet(nn.Module):
     def agent_state_dict(self, i: int) -> dict[str, torch.Tensor]:
         """Agent i's weights in the layout of a shared network (`encoder.net.*`, `head.net.*`),
         e.g. for a one-vehicle `MultiAgentNet(..., 1, share_params=True)` (not centralised)."""
-        return {f"{part}.net.{name}": value for part in ("encoder", "head")
-                for name, value in getattr(self, part).agent_state_dict(i).items()}
+        return {
+            f"{part}.net.{name}": value
+            for part in ("encoder", "head")
+            for name, value in getattr(self, part).agent_state_dict(i).items()
+        }

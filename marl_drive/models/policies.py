@@ -5,6 +5,7 @@ Every builder returns TensorDict modules with declared in/out keys:
 Observation kinds are never named here: the leaves come from the env's observation spec,
 so image kinds get a CNN and vector kinds an MLP wherever they appear.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -66,8 +67,16 @@ def _net(env, cfg: ModelConfig, n_out: int, *, extra_keys=(), centralised=False)
         spec = env.full_action_spec[key] if key in env.full_action_spec.keys(True) else env.full_observation_spec[key]
         keys.append(key)
         leaves.append(_leaf(spec))
-    net = MultiAgentNet(leaves, n_out, env.n_agents, share_params=cfg.share_params, centralised=centralised,
-                        hidden=cfg.hidden, depth=cfg.depth, cnn_channels=cfg.cnn_channels)
+    net = MultiAgentNet(
+        leaves,
+        n_out,
+        env.n_agents,
+        share_params=cfg.share_params,
+        centralised=centralised,
+        hidden=cfg.hidden,
+        depth=cfg.depth,
+        cnn_channels=cfg.cnn_channels,
+    )
     return net, keys
 
 
@@ -80,20 +89,33 @@ def stochastic_actor(env, cfg: ModelConfig) -> ProbabilisticActor:
     if isinstance(spec, Categorical):
         net, keys = _net(env, cfg, spec.space.n)
         module = TensorDictModule(net, in_keys=keys, out_keys=[(GROUP, "logits")])
-        return ProbabilisticActor(module, in_keys={"logits": (GROUP, "logits")}, out_keys=[ACTION],
-                                  spec=env.full_action_spec,
-                                  distribution_class=D.Categorical, return_log_prob=True,
-                                  log_prob_key=LOG_PROB)
+        return ProbabilisticActor(
+            module,
+            in_keys={"logits": (GROUP, "logits")},
+            out_keys=[ACTION],
+            spec=env.full_action_spec,
+            distribution_class=D.Categorical,
+            return_log_prob=True,
+            log_prob_key=LOG_PROB,
+        )
     n_act = spec.shape[-1]
     net, keys = _net(env, cfg, 2 * n_act)
     module = TensorDictSequential(
         TensorDictModule(net, in_keys=keys, out_keys=[(GROUP, "params")]),
-        TensorDictModule(NormalParamExtractor(), in_keys=[(GROUP, "params")],
-                         out_keys=[(GROUP, "loc"), (GROUP, "scale")]))
-    return ProbabilisticActor(module, in_keys=[(GROUP, "loc"), (GROUP, "scale")], out_keys=[ACTION],
-                              spec=env.full_action_spec, distribution_class=TanhNormal,
-                              distribution_kwargs={"low": spec.space.low[0], "high": spec.space.high[0]},
-                              return_log_prob=True, log_prob_key=LOG_PROB)
+        TensorDictModule(
+            NormalParamExtractor(), in_keys=[(GROUP, "params")], out_keys=[(GROUP, "loc"), (GROUP, "scale")]
+        ),
+    )
+    return ProbabilisticActor(
+        module,
+        in_keys=[(GROUP, "loc"), (GROUP, "scale")],
+        out_keys=[ACTION],
+        spec=env.full_action_spec,
+        distribution_class=TanhNormal,
+        distribution_kwargs={"low": spec.space.low[0], "high": spec.space.high[0]},
+        return_log_prob=True,
+        log_prob_key=LOG_PROB,
+    )
 
 
 class CategoricalSampler(TensorDictModuleBase):
@@ -130,8 +152,12 @@ class CategoricalSampler(TensorDictModuleBase):
 def collection_policy(actor):
     """What a collector should step the env with: `CategoricalSampler` for a Categorical
     `stochastic_actor`, any other policy as it is."""
-    if (isinstance(actor, ProbabilisticActor) and actor.module[-1].distribution_class is D.Categorical
-            and isinstance(actor.module[0], TensorDictModule) and len(actor.module) == 2):
+    if (
+        isinstance(actor, ProbabilisticActor)
+        and actor.module[-1].distribution_class is D.Categorical
+        and isinstance(actor.module[0], TensorDictModule)
+        and len(actor.module) == 2
+    ):
         return CategoricalSampler(actor)
     return actor
 
@@ -155,14 +181,25 @@ def q_network(env, cfg: ModelConfig) -> TensorDictModule:
 
 def greedy_q_policy(env, qnet: TensorDictModule) -> TensorDictSequential:
     """Q network + argmax: writes ("agents", "action") and ("agents", "chosen_action_value")."""
-    return TensorDictSequential(qnet, QValueModule(
-        action_value_key=(GROUP, "action_value"), out_keys=[ACTION, (GROUP, "action_value"),
-                                                             (GROUP, "chosen_action_value")],
-        action_space="categorical"))
+    return TensorDictSequential(
+        qnet,
+        QValueModule(
+            action_value_key=(GROUP, "action_value"),
+            out_keys=[ACTION, (GROUP, "action_value"), (GROUP, "chosen_action_value")],
+            action_space="categorical",
+        ),
+    )
 
 
 def epsilon_greedy(env, policy, *, eps_init: float, eps_end: float, annealing_frames: int) -> TensorDictSequential:
     """Exploration for collection; call `.step(frames)` on the EGreedyModule (the last module)."""
-    return TensorDictSequential(policy, EGreedyModule(
-        env.full_action_spec, eps_init=eps_init, eps_end=eps_end, annealing_num_steps=annealing_frames,
-        action_key=ACTION))
+    return TensorDictSequential(
+        policy,
+        EGreedyModule(
+            env.full_action_spec,
+            eps_init=eps_init,
+            eps_end=eps_end,
+            annealing_num_steps=annealing_frames,
+            action_key=ACTION,
+        ),
+    )

@@ -8,6 +8,7 @@ wait for the page). With no page attached a step does no more than the tap's wra
 and one check; a page that connects mid-episode gets the episode's start and the frames
 from then on, and keeps what it has received to scrub back through.
 """
+
 from __future__ import annotations
 
 import json
@@ -59,10 +60,21 @@ class LiveView(CoreTap):
             return
         core, k = self.core, self.scene
         static = self._static[k]
-        meta = {"format": schema.FORMAT, "version": schema.VERSION, "scenario": core.source.name, "scene": k,
-                "num_envs": core.num_envs, "n_agents": core.n_agents, "seed": core.episode_seed, "dt": core.dt,
-                "action": core.config.action, "events": list(EVENTS), "kinds": list(schema.KINDS),
-                "tls": static["_tls"], "routes": static["_routes"]}
+        meta = {
+            "format": schema.FORMAT,
+            "version": schema.VERSION,
+            "scenario": core.source.name,
+            "scene": k,
+            "num_envs": core.num_envs,
+            "n_agents": core.n_agents,
+            "seed": core.episode_seed,
+            "dt": core.dt,
+            "action": core.config.action,
+            "events": list(EVENTS),
+            "kinds": list(schema.KINDS),
+            "tls": static["_tls"],
+            "routes": static["_routes"],
+        }
         fields = {name: np.asarray(a).tolist() for name, a in static.items() if not name.startswith("_")}
         message = _sse("episode", {"meta": meta, "fields": fields})
         with self._lock:
@@ -80,11 +92,23 @@ class LiveView(CoreTap):
         time, cols, lights, ego = self._columns(out, actions)
         veh, mine = self._scene_part(self.scene, cols, ego)
         x, y, heading, length, width, _speed, kind, slot, _ids = veh
-        message = _sse("frame", {
-            "time": round(float(time), 3), "x": _round(x, 2), "y": _round(y, 2), "heading": _round(heading, 3),
-            "length": _round(length, 2), "width": _round(width, 2), "kind": kind.tolist(), "slot": slot.tolist(),
-            "tl": lights[self.scene].tolist(), "events": mine[2].astype(int).tolist(), "route": mine[9].tolist(),
-            "reward": _round(mine[1], 4)})
+        message = _sse(
+            "frame",
+            {
+                "time": round(float(time), 3),
+                "x": _round(x, 2),
+                "y": _round(y, 2),
+                "heading": _round(heading, 3),
+                "length": _round(length, 2),
+                "width": _round(width, 2),
+                "kind": kind.tolist(),
+                "slot": slot.tolist(),
+                "tl": lights[self.scene].tolist(),
+                "events": mine[2].astype(int).tolist(),
+                "route": mine[9].tolist(),
+                "reward": _round(mine[1], 4),
+            },
+        )
         with self._lock:
             self._frames.append(message)
             self._send(message)
@@ -149,8 +173,9 @@ def parse_address(view) -> tuple[str, int]:
         host, _, port = view.rpartition(":")
         if port.isdigit():
             return host.strip("[]") or "127.0.0.1", int(port)
-    raise ValueError(f"view={view!r}: give True (127.0.0.1:{DEFAULT_PORT}), a port number (0: any free one) "
-                     "or 'HOST:PORT'")
+    raise ValueError(
+        f"view={view!r}: give True (127.0.0.1:{DEFAULT_PORT}), a port number (0: any free one) or 'HOST:PORT'"
+    )
 
 
 def view(core, address=True, scene: int = 0) -> LiveView:
@@ -164,8 +189,9 @@ def view(core, address=True, scene: int = 0) -> LiveView:
     try:
         server = ViewerServer(None, host, port)
     except OSError as exc:
-        raise ValueError(f"view: cannot listen on {host}:{port}: {exc.strerror or exc}; pick another port "
-                         "(0: any free one)") from None
+        raise ValueError(
+            f"view: cannot listen on {host}:{port}: {exc.strerror or exc}; pick another port (0: any free one)"
+        ) from None
     live = LiveView(core, scene=scene)
     live.server, server.live = server, live
     start(server)

@@ -1,6 +1,7 @@
 """The static part of a recording: the road map (lane shapes and widths, junction shapes,
 traffic-light positions) read with sumolib from the scenario's network, and the scene's
 route polylines from the core's route paths. Computed once per recorder."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -45,13 +46,16 @@ def map_arrays(net, state_offset: dict[str, int]) -> dict[str, np.ndarray]:
     xmin, ymin, xmax, ymax = net.getBoundary()
     return {
         "map_bounds": np.array([xmin, ymin, xmax, ymax], np.float32),
-        "map_lane_offsets": lane_offsets, "map_lane_xy": lane_xy,
+        "map_lane_offsets": lane_offsets,
+        "map_lane_xy": lane_xy,
         "map_lane_width": np.array([lane.getWidth() for lane in lanes], np.float32),
         "map_lane_internal": np.array([lane.getEdge().getID().startswith(":") for lane in lanes], bool),
-        "map_junction_offsets": junction_offsets, "map_junction_xy": junction_xy,
+        "map_junction_offsets": junction_offsets,
+        "map_junction_xy": junction_xy,
         "map_tl_xy": np.asarray(xy, np.float32).reshape(-1, 2),
         "map_tl_heading": np.asarray(heading, np.float32),
-        "map_tl_link": np.asarray(link, np.int32), "map_tl_tls": np.asarray(tls, np.int32),
+        "map_tl_link": np.asarray(link, np.int32),
+        "map_tl_tls": np.asarray(tls, np.int32),
     }
 
 

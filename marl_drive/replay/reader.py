@@ -1,5 +1,6 @@
 """Reading recordings back: `load(path)` checks and returns every field; `summary(path)`
 reads only the metadata (the viewer's episode list)."""
+
 from __future__ import annotations
 
 import json
@@ -35,7 +36,7 @@ class Recording:
         """The vehicle columns of frame `t` (veh_* without the prefix, plus `ids`)."""
         if not 0 <= t < self.frames:
             raise IndexError(f"frame {t} is outside 0..{self.frames - 1} of {self.path}")
-        a, b = self.arrays["veh_offsets"][t:t + 2]
+        a, b = self.arrays["veh_offsets"][t : t + 2]
         out = {name[4:]: self.arrays[name][a:b] for name in schema.VEHICLE_FIELDS}
         out["ids"] = self.arrays["vehicle_ids"][out["id"]]
         return out
@@ -58,8 +59,9 @@ def _open(path: Path):
     try:
         return np.load(path, allow_pickle=False)
     except (zipfile.BadZipFile, ValueError, OSError, EOFError) as exc:
-        raise ReplayError(f"{path}: not a readable marl_drive recording (truncated or corrupt: {exc}); "
-                          "record the episode again") from None
+        raise ReplayError(
+            f"{path}: not a readable marl_drive recording (truncated or corrupt: {exc}); record the episode again"
+        ) from None
 
 
 def _meta(path: Path, data) -> dict:
@@ -68,13 +70,15 @@ def _meta(path: Path, data) -> dict:
     except KeyError:
         raise ReplayError(f"{path}: an .npz file without a 'meta' entry is not a marl_drive recording") from None
     except (zipfile.BadZipFile, ValueError, OSError, EOFError) as exc:
-        raise ReplayError(f"{path}: its metadata is unreadable (truncated or corrupt: {exc}); "
-                          "record the episode again") from None
+        raise ReplayError(
+            f"{path}: its metadata is unreadable (truncated or corrupt: {exc}); record the episode again"
+        ) from None
     if meta.get("format") != schema.FORMAT:
         raise ReplayError(f"{path}: format {meta.get('format')!r} is not {schema.FORMAT!r}")
     if meta.get("version") != schema.VERSION:
-        raise ReplayError(f"{path}: recording format version {meta.get('version')!r}; this marl_drive reads "
-                          f"version {schema.VERSION}")
+        raise ReplayError(
+            f"{path}: recording format version {meta.get('version')!r}; this marl_drive reads version {schema.VERSION}"
+        )
     return meta
 
 
@@ -97,8 +101,9 @@ def load(path) -> Recording:
         try:
             arrays = {f: data[f] for f in schema.FIELDS if f != "meta"}
         except (zipfile.BadZipFile, ValueError, OSError, EOFError) as exc:
-            raise ReplayError(f"{path}: its data are unreadable (truncated or corrupt: {exc}); "
-                              "record the episode again") from None
+            raise ReplayError(
+                f"{path}: its data are unreadable (truncated or corrupt: {exc}); record the episode again"
+            ) from None
     _check(path, meta, arrays)
     return Recording(path, meta, arrays)
 
@@ -107,18 +112,20 @@ def _check(path: Path, meta: dict, a: dict) -> None:
     T, N = a["time"].shape[0], int(meta["n_agents"])
     off = a["veh_offsets"]
     problems = []
-    if T != meta["frames"]:
+    if meta["frames"] != T:
         problems.append(f"{T} frames, the metadata says {meta['frames']}")
     if off.shape != (T + 1,) or off[0] != 0 or np.any(np.diff(off) < 0) or off[-1] != a["veh_x"].shape[0]:
         problems.append("veh_offsets do not index the vehicle rows")
     rows = a["veh_x"].shape[0]
     problems += [f"{f} has {a[f].shape[0]} rows, not {rows}" for f in schema.VEHICLE_FIELDS if a[f].shape[0] != rows]
-    problems += [f"{f} has shape {a[f].shape}, not ({T}, {N}, ...)" for f in schema.EGO_FIELDS
-                 if a[f].shape[:2] != (T, N)]
+    problems += [
+        f"{f} has shape {a[f].shape}, not ({T}, {N}, ...)" for f in schema.EGO_FIELDS if a[f].shape[:2] != (T, N)
+    ]
     if rows and (a["veh_id"].min() < 0 or a["veh_id"].max() >= len(a["vehicle_ids"])):
         problems.append("veh_id points outside vehicle_ids")
-    if a["tl_state"].shape != (T, a["tl_state"].shape[1]) or (a["map_tl_link"].size and
-                                                            a["map_tl_link"].max() >= a["tl_state"].shape[1]):
+    if a["tl_state"].shape != (T, a["tl_state"].shape[1]) or (
+        a["map_tl_link"].size and a["map_tl_link"].max() >= a["tl_state"].shape[1]
+    ):
         problems.append("traffic-light links point outside tl_state")
     if problems:
         raise ReplayError(f"{path}: inconsistent recording: {'; '.join(problems)}")

@@ -11,6 +11,7 @@ per scene with several); an episode is finished when its scene's episode is over
 writer thread beside the env stacks it and writes its file, so the step does not wait for
 compression. `close()` (or `flush()`) waits for the writes; `written` lists the files.
 """
+
 from __future__ import annotations
 
 import json
@@ -83,19 +84,28 @@ class EpisodeTap(CoreTap):
             "time": np.asarray(ep.time, np.float32),
             "tl_state": np.stack(ep.tl) if ep.tl else np.zeros((T, 0), np.uint8),
             "vehicle_ids": np.array([self._names[g] for g in used.tolist()], dtype=str),
-            **{name: c.astype(np.float32) for name, c in zip(schema.VEHICLE_FIELDS[:6], cols[:6])},
-            "veh_kind": cols[6].astype(np.int8), "veh_slot": cols[7].astype(np.int16),
+            **{name: c.astype(np.float32) for name, c in zip(schema.VEHICLE_FIELDS[:6], cols[:6], strict=False)},
+            "veh_kind": cols[6].astype(np.int8),
+            "veh_slot": cols[7].astype(np.int16),
             "veh_id": local_id.astype(np.int32),
             "ego_action": action,
-            **{name: a.astype(np.float32) if a.dtype.kind == "f" else
-               (a.astype(np.int16) if a.dtype.kind == "i" else a.astype(bool))
-               for name, a in zip(schema.EGO_FIELDS[1:], ego)},
+            **{
+                name: a.astype(np.float32)
+                if a.dtype.kind == "f"
+                else (a.astype(np.int16) if a.dtype.kind == "i" else a.astype(bool))
+                for name, a in zip(schema.EGO_FIELDS[1:], ego, strict=False)
+            },
             **{k: v for k, v in static.items() if not k.startswith("_")},
         }
         if self.core.scenes.prefixes[ep.scene]:  # vehicle ids in the scene's own names
             p = len(self.core.scenes.prefixes[ep.scene])
-            arrays["vehicle_ids"] = np.array([v[p:] if v.startswith(self.core.scenes.prefixes[ep.scene]) else v
-                                              for v in arrays["vehicle_ids"].tolist()], dtype=str)
+            arrays["vehicle_ids"] = np.array(
+                [
+                    v[p:] if v.startswith(self.core.scenes.prefixes[ep.scene]) else v
+                    for v in arrays["vehicle_ids"].tolist()
+                ],
+                dtype=str,
+            )
         arrays["meta"] = np.array(json.dumps(self._meta(ep, arrays, ended, static)))
         return arrays
 
@@ -103,26 +113,48 @@ class EpisodeTap(CoreTap):
         core = self.core
         events, done = arrays["ego_events"], arrays["ego_terminated"] | arrays["ego_truncated"]
         finishes = []
-        for t, i in zip(*np.nonzero(done)):
+        for t, i in zip(*np.nonzero(done), strict=False):
             counted = core.terminating if arrays["ego_terminated"][t, i] else TRUNCATING
             names = [EVENTS[e] for e in np.flatnonzero(events[t, i] & counted)]
             finishes.append({"slot": int(i), "step": int(t), "outcome": names[0] if names else "done"})
         egos = []
         for i in range(ep.n_agents):
             mine = [f for f in finishes if f["slot"] == i]
-            egos.append({"slot": i, "id": f"ego_{i}", "outcome": mine[-1]["outcome"] if mine else schema.UNFINISHED,
-                         "finished_step": mine[-1]["step"] if mine else None,
-                         "return": round(float(arrays["ego_reward"][:, i].sum()), 4),
-                         "route_progress": round(float(arrays["ego_progress"][-1, i]), 2)})
+            egos.append(
+                {
+                    "slot": i,
+                    "id": f"ego_{i}",
+                    "outcome": mine[-1]["outcome"] if mine else schema.UNFINISHED,
+                    "finished_step": mine[-1]["step"] if mine else None,
+                    "return": round(float(arrays["ego_reward"][:, i].sum()), 4),
+                    "route_progress": round(float(arrays["ego_progress"][-1, i]), 2),
+                }
+            )
         outcome: dict = {}
         for e in egos:
             outcome[e["outcome"]] = outcome.get(e["outcome"], 0) + 1
-        return {"format": schema.FORMAT, "version": schema.VERSION, "scenario": core.source.name,
-                "scene": ep.scene, "num_envs": core.num_envs, "n_agents": ep.n_agents, "seed": ep.seed,
-                "dt": core.dt, "action": core.config.action, "events": list(EVENTS), "kinds": list(schema.KINDS),
-                "frames": len(ep.time), "steps": len(ep.time) - 1, "ended": ended, "egos": egos,
-                "finishes": finishes, "outcome": outcome, "tls": static["_tls"], "routes": static["_routes"],
-                "created": time.strftime("%Y-%m-%dT%H:%M:%S")}
+        return {
+            "format": schema.FORMAT,
+            "version": schema.VERSION,
+            "scenario": core.source.name,
+            "scene": ep.scene,
+            "num_envs": core.num_envs,
+            "n_agents": ep.n_agents,
+            "seed": ep.seed,
+            "dt": core.dt,
+            "action": core.config.action,
+            "events": list(EVENTS),
+            "kinds": list(schema.KINDS),
+            "frames": len(ep.time),
+            "steps": len(ep.time) - 1,
+            "ended": ended,
+            "egos": egos,
+            "finishes": finishes,
+            "outcome": outcome,
+            "tls": static["_tls"],
+            "routes": static["_routes"],
+            "created": time.strftime("%Y-%m-%dT%H:%M:%S"),
+        }
 
 
 class Capture(EpisodeTap):
@@ -155,8 +187,9 @@ class Recorder(EpisodeTap):
     def __init__(self, core, folder: str | os.PathLike):
         folder = Path(folder)
         if folder.exists() and not folder.is_dir():
-            raise ValueError(f"record={str(folder)!r} is a file; give a folder to write the episodes into "
-                             "(it is created if missing)")
+            raise ValueError(
+                f"record={str(folder)!r} is a file; give a folder to write the episodes into (it is created if missing)"
+            )
         folder.mkdir(parents=True, exist_ok=True)
         self.folder = folder
         self.written: list[Path] = []

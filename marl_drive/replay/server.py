@@ -14,6 +14,7 @@ answers 404. A bundle is b"MDRP", a little-endian uint32 header length, a UTF-8 
 spaces to a multiple of 8 bytes with the 8 before it), then each array's bytes (offsets
 from the end of the header, 8-byte aligned), so the page reads them as typed arrays.
 """
+
 from __future__ import annotations
 
 import json
@@ -28,16 +29,22 @@ import numpy as np
 from . import schema
 from .reader import ReplayError, load, summary
 
-STATIC_TYPES = {".html": "text/html; charset=utf-8", ".js": "text/javascript; charset=utf-8",
-                ".css": "text/css; charset=utf-8"}
+STATIC_TYPES = {
+    ".html": "text/html; charset=utf-8",
+    ".js": "text/javascript; charset=utf-8",
+    ".css": "text/css; charset=utf-8",
+}
 _JS_DTYPES = {"float32": "float32", "int32": "int32", "int16": "int16", "int8": "int8", "uint8": "uint8"}
 
 
 def static_files() -> dict[str, bytes]:
     """The viewer's own files, read from the installed package."""
     folder = resources.files("marl_drive.replay") / "static"
-    return {item.name: item.read_bytes() for item in folder.iterdir()
-            if item.is_file() and Path(item.name).suffix in STATIC_TYPES}
+    return {
+        item.name: item.read_bytes()
+        for item in folder.iterdir()
+        if item.is_file() and Path(item.name).suffix in STATIC_TYPES
+    }
 
 
 class Library:
@@ -47,8 +54,10 @@ class Library:
     def __init__(self, target):
         target = Path(target)
         if not target.exists():
-            raise FileNotFoundError(f"{target}: no such recording file or folder (record episodes with "
-                                    "record=DIR, or marl-drive run --record DIR)")
+            raise FileNotFoundError(
+                f"{target}: no such recording file or folder (record episodes with "
+                "record=DIR, or marl-drive run --record DIR)"
+            )
         if target.is_file() and target.suffix != schema.SUFFIX:
             raise ValueError(f"{target}: not a recording ({schema.SUFFIX}); give a recording or a folder of them")
         self.target = target
@@ -57,8 +66,11 @@ class Library:
     def names(self) -> list[str]:
         if self.target.is_file():
             return [self.target.name]
-        return sorted(p.name for p in self.target.iterdir()
-                      if p.suffix == schema.SUFFIX and not p.name.startswith(".") and p.is_file())
+        return sorted(
+            p.name
+            for p in self.target.iterdir()
+            if p.suffix == schema.SUFFIX and not p.name.startswith(".") and p.is_file()
+        )
 
     def path(self, name: str) -> Path | None:
         """The file of a listed recording, or None (any other name)."""
@@ -76,10 +88,17 @@ class Library:
             if cached is None or cached[0] != key:
                 try:
                     m = summary(path)
-                    entry = {"name": name, "scenario": m["scenario"], "scene": m["scene"], "seed": m["seed"],
-                             "steps": m["steps"], "n_agents": m["n_agents"], "outcome": m["outcome"],
-                             "egos": [{"slot": e["slot"], "outcome": e["outcome"]} for e in m["egos"]],
-                             "ended": m["ended"]}
+                    entry = {
+                        "name": name,
+                        "scenario": m["scenario"],
+                        "scene": m["scene"],
+                        "seed": m["seed"],
+                        "steps": m["steps"],
+                        "n_agents": m["n_agents"],
+                        "outcome": m["outcome"],
+                        "egos": [{"slot": e["slot"], "outcome": e["outcome"]} for e in m["egos"]],
+                        "ended": m["ended"],
+                    }
                 except ReplayError as exc:
                     entry = {"name": name, "error": str(exc)}
                 cached = self._summaries[name] = (key, entry)
@@ -153,15 +172,16 @@ class ViewerHandler(BaseHTTPRequestHandler):
         if path in ("/", "/index.html"):
             return self._send(200, static["index.html"], STATIC_TYPES[".html"])
         if path.startswith("/static/"):
-            name = path[len("/static/"):]
+            name = path[len("/static/") :]
             if name in static and name != "index.html":
                 return self._send(200, static[name], STATIC_TYPES[Path(name).suffix])
             return self._not_found()
         if path == "/api/episodes":
-            return self._json(200, {"episodes": library.listing() if library else [],
-                                    "live": self.server.live is not None})
+            return self._json(
+                200, {"episodes": library.listing() if library else [], "live": self.server.live is not None}
+            )
         if path.startswith("/api/episode/") and library is not None:
-            name = unquote(path[len("/api/episode/"):])
+            name = unquote(path[len("/api/episode/") :])
             file = library.path(name) if "/" not in name and "\\" not in name else None
             if file is None:
                 return self._not_found()

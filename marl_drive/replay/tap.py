@@ -8,6 +8,7 @@ core without a tap is untouched and pays nothing. Several taps stack (each wraps
 one before left). Subclasses say what happens when scene episodes start (`_started`), at
 each frame (`_frame`, which calls `_columns`), when they end (`_ended`) and at close.
 """
+
 from __future__ import annotations
 
 from itertools import repeat
@@ -121,11 +122,18 @@ class CoreTap:
         self._tl_width = int(starts[-1])
         self._all_tls = [t for tls in self._tls for t in tls]
         self._no_action = np.full((core.n, 1), np.nan, np.float32)
-        base = map_arrays(net, dict(zip(own_ids, starts[:-1].tolist())))
+        base = map_arrays(net, dict(zip(own_ids, starts[:-1].tolist(), strict=False)))
         N, pitch = core.n_agents, core.scenes.pitch
         routes = [[list(m.route) for m in core.source.missions]] * core.num_envs
-        return [{**base, **route_arrays(core.paths, np.arange(k * N, (k + 1) * N), k * pitch if k else 0.0),
-                 "_tls": own_ids, "_routes": routes[k]} for k in range(core.num_envs)]
+        return [
+            {
+                **base,
+                **route_arrays(core.paths, np.arange(k * N, (k + 1) * N), k * pitch if k else 0.0),
+                "_tls": own_ids,
+                "_routes": routes[k],
+            }
+            for k in range(core.num_envs)
+        ]
 
     def _vehicle_columns(self, table):
         """(kind, ego slot, id index) of every table row: worked out again only when the
@@ -181,8 +189,18 @@ class CoreTap:
         acts = self._no_action if actions is None else np.array(actions, np.float32).reshape(core.n, -1)
         # the step's arrays are its own; the ego state and missions change in place: copies
         e = core.ego
-        ego = (acts, out.reward, out.events, out.active, out.alive, out.terminated, out.truncated,
-               e.progress.astype(np.float32), e.speed.astype(np.float32), core.path_of.copy())
+        ego = (
+            acts,
+            out.reward,
+            out.events,
+            out.active,
+            out.alive,
+            out.terminated,
+            out.truncated,
+            e.progress.astype(np.float32),
+            e.speed.astype(np.float32),
+            core.path_of.copy(),
+        )
         return core.sim.time(), cols, lights, ego
 
     def _scene_part(self, k: int, cols, ego):
@@ -193,5 +211,7 @@ class CoreTap:
         a, b = self._bounds[k], self._bounds[k + 1]
         veh = tuple(c[a:b] for c in cols)
         lo, N = k * core.n_agents, core.n_agents
-        return ((veh[0] - k * core.scenes.pitch,) + veh[1:],
-                tuple(v[lo:lo + N] for v in ego[:-1]) + (ego[-1][lo:lo + N] - lo,))
+        return (
+            (veh[0] - k * core.scenes.pitch,) + veh[1:],
+            tuple(v[lo : lo + N] for v in ego[:-1]) + (ego[-1][lo : lo + N] - lo,),
+        )

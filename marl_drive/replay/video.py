@@ -7,6 +7,7 @@ traffic lights. The camera fits the egos still in the simulation (their bounding
 readable on a long road (a merge is 1.2 km wide: fitting it into 400 pixels made cars dots);
 it moves smoothly from frame to frame. `write(frames, path, fps)` writes a .gif or .mp4.
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -18,12 +19,23 @@ from . import schema
 
 KIND_RGB = ((70, 130, 255), (230, 40, 40), (170, 80, 220), (230, 200, 40))  # as in the viewer page
 GROUND, ROAD, MARKING = (30, 30, 30), (95, 95, 95), (200, 200, 200)
-SIGNAL_RGB = {"r": (224, 0, 0), "R": (224, 0, 0), "y": (240, 208, 0), "Y": (240, 208, 0), "g": (0, 160, 0),
-              "G": (0, 224, 0), "s": (255, 128, 0), "u": (255, 128, 0), "o": (128, 128, 128), "O": (128, 128, 128)}
+SIGNAL_RGB = {
+    "r": (224, 0, 0),
+    "R": (224, 0, 0),
+    "y": (240, 208, 0),
+    "Y": (240, 208, 0),
+    "g": (0, 160, 0),
+    "G": (0, 224, 0),
+    "s": (255, 128, 0),
+    "u": (255, 128, 0),
+    "o": (128, 128, 128),
+    "O": (128, 128, 128),
+}
 
 
-def _cameras(rec, frames: list[int], size: tuple[int, int], min_px_per_m: float, margin: float,
-             smoothing: float) -> list[tuple[float, float, float]]:
+def _cameras(
+    rec, frames: list[int], size: tuple[int, int], min_px_per_m: float, margin: float, smoothing: float
+) -> list[tuple[float, float, float]]:
     """(centre x, centre y, pixels per metre) of each frame: the egos' box, smoothed."""
     W, H = size
     x0, y0, x1, y1 = (float(v) for v in rec["map_bounds"])
@@ -40,35 +52,45 @@ def _cameras(rec, frames: list[int], size: tuple[int, int], min_px_per_m: float,
             target = ((bx0 + bx1) / 2, (by0 + by1) / 2, min(scale, 4 * min_px_per_m))
         else:  # no ego left: stay where the camera was (or show the map)
             target = cam or ((x0 + x1) / 2, (y0 + y1) / 2, max(fit_map, 0.5))
-        cam = target if cam is None else tuple(c + (1 - smoothing) * (g - c) for c, g in zip(cam, target))
+        cam = target if cam is None else tuple(c + (1 - smoothing) * (g - c) for c, g in zip(cam, target, strict=False))
         out.append(cam)
     return out
 
 
-def render(rec, size: tuple[int, int] = (640, 360), every: int = 1, min_px_per_m: float = 4.0,
-           margin: float = 20.0, smoothing: float = 0.8) -> list[np.ndarray]:
+def render(
+    rec,
+    size: tuple[int, int] = (640, 360),
+    every: int = 1,
+    min_px_per_m: float = 4.0,
+    margin: float = 20.0,
+    smoothing: float = 0.8,
+) -> list[np.ndarray]:
     """(H, W, 3) uint8 images of frames 0, every, 2 * every, ... of `rec` (see the module docstring)."""
     W, H = size
     frames = list(range(0, rec.frames, max(1, int(every))))
     lane_off, lane_xy, lane_w = rec["map_lane_offsets"], rec["map_lane_xy"], rec["map_lane_width"]
     internal = rec["map_lane_internal"]
     j_off, j_xy = rec["map_junction_offsets"], rec["map_junction_xy"]
-    lanes = [lane_xy[lane_off[i]:lane_off[i + 1]] for i in range(len(lane_w))]
+    lanes = [lane_xy[lane_off[i] : lane_off[i + 1]] for i in range(len(lane_w))]
     lane_box = np.array([[p[:, 0].min(), p[:, 1].min(), p[:, 0].max(), p[:, 1].max()] for p in lanes]).reshape(-1, 4)
     corners = np.array([0.5 + 0.5j, -0.5 + 0.5j, -0.5 - 0.5j, 0.5 - 0.5j])
     images = []
-    for t, (cx, cy, s) in zip(frames, _cameras(rec, frames, size, min_px_per_m, margin, smoothing)):
+    for t, (cx, cy, s) in zip(frames, _cameras(rec, frames, size, min_px_per_m, margin, smoothing), strict=False):
         img = Image.new("RGB", (W, H), GROUND)
         draw = ImageDraw.Draw(img)
 
-        def px(xy):
+        def px(xy, cx=cx, cy=cy, s=s):  # this frame's camera
             return [(W / 2 + (x - cx) * s, H / 2 - (y - cy) * s) for x, y in xy]
 
         half_w, half_h = W / (2 * s), H / (2 * s)
-        seen = ((lane_box[:, 2] >= cx - half_w - 10) & (lane_box[:, 0] <= cx + half_w + 10)
-                & (lane_box[:, 3] >= cy - half_h - 10) & (lane_box[:, 1] <= cy + half_h + 10))
+        seen = (
+            (lane_box[:, 2] >= cx - half_w - 10)
+            & (lane_box[:, 0] <= cx + half_w + 10)
+            & (lane_box[:, 3] >= cy - half_h - 10)
+            & (lane_box[:, 1] <= cy + half_h + 10)
+        )
         for j in range(len(j_off) - 1):
-            shape = j_xy[j_off[j]:j_off[j + 1]]
+            shape = j_xy[j_off[j] : j_off[j + 1]]
             if len(shape) >= 3:
                 draw.polygon(px(shape), fill=ROAD)
         for i in np.flatnonzero(seen).tolist():
@@ -81,8 +103,8 @@ def render(rec, size: tuple[int, int] = (640, 360), every: int = 1, min_px_per_m
             for side in (0.5, -0.5):
                 draw.line(px(p + side * lane_w[i] * n), fill=MARKING, width=1)
         states = rec["tl_state"][t]
-        for (x, y), link in zip(rec["map_tl_xy"], rec["map_tl_link"]):
-            (u, v), = px([(x, y)])
+        for (x, y), link in zip(rec["map_tl_xy"], rec["map_tl_link"], strict=False):
+            ((u, v),) = px([(x, y)])
             r = max(2.0, 0.7 * s)
             draw.ellipse((u - r, v - r, u + r, v + r), fill=SIGNAL_RGB.get(chr(states[link]), (128, 128, 128)))
         a, b = rec["veh_offsets"][t], rec["veh_offsets"][t + 1]
@@ -96,7 +118,7 @@ def render(rec, size: tuple[int, int] = (640, 360), every: int = 1, min_px_per_m
         for r in range(b - a):
             draw.polygon(px(np.column_stack((boxes[r].real, boxes[r].imag))), fill=KIND_RGB[int(kind[r]) % 4])
         for r in np.flatnonzero(kind == schema.EGO).tolist():
-            (x, y), = px([(z[r].real, z[r].imag)])
+            ((x, y),) = px([(z[r].real, z[r].imag)])
             label, top = str(int(slot[r])), y - max(length[r], width[r]) * s / 2 - 12  # above the box
             draw.text((x - 2, top + 1), label, fill=(0, 0, 0))
             draw.text((x - 3, top), label, fill=(255, 255, 255))
@@ -131,8 +153,9 @@ def write(frames: list[np.ndarray], path, fps: float) -> Path:
 
             iio.imwrite(path, np.stack(frames), fps=fps)
         except (ImportError, ValueError, RuntimeError) as exc:
-            raise ValueError(f"writing {path} needs imageio with ffmpeg (pip install 'imageio[ffmpeg]'); or write "
-                             f"a .gif ({exc})") from None
+            raise ValueError(
+                f"writing {path} needs imageio with ffmpeg (pip install 'imageio[ffmpeg]'); or write a .gif ({exc})"
+            ) from None
     else:
         raise ValueError(f"{path}: give a .gif or .mp4 file name")
     return path

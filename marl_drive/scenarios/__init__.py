@@ -9,6 +9,7 @@
 `build` checks everything (name or path, parameters, missions) before any simulation
 starts and raises `ScenarioError` naming the bad value and the valid choices.
 """
+
 from __future__ import annotations
 
 import copy
@@ -26,8 +27,18 @@ from .params import resolve
 from .placement import check_missions, to_missions
 from .spec import EGO_TYPE, BuiltScenario, Mission, ScenarioInfo
 
-__all__ = ["names", "info", "build", "scenario_params", "Mission", "BuiltScenario",
-           "ScenarioInfo", "EGO_TYPE", "ScenarioError", "MAX_AGENTS"]
+__all__ = [
+    "names",
+    "info",
+    "build",
+    "scenario_params",
+    "Mission",
+    "BuiltScenario",
+    "ScenarioInfo",
+    "EGO_TYPE",
+    "ScenarioError",
+    "MAX_AGENTS",
+]
 
 
 def names() -> list[str]:
@@ -42,9 +53,11 @@ def _is_path(scenario: str | Path) -> bool:
 def info(name: str) -> ScenarioInfo:
     """Description and default parameters of a built-in scenario."""
     if not isinstance(name, str) or name not in BUILTINS:
-        raise ScenarioError(f"unknown scenario {name!r}; built-in scenarios: "
-                            f"{', '.join(names())}; build() also accepts a path to a SUMO "
-                            ".net.xml or .sumocfg file")
+        raise ScenarioError(
+            f"unknown scenario {name!r}; built-in scenarios: "
+            f"{', '.join(names())}; build() also accepts a path to a SUMO "
+            ".net.xml or .sumocfg file"
+        )
     return BUILTINS[name]
 
 
@@ -58,8 +71,9 @@ def scenario_params(scenario: str | Path) -> dict[str, Any]:
     return copy.deepcopy(dict(info(str(scenario)).defaults))
 
 
-def build(scenario: str | Path, n_agents: int, *, seed: int | None = None, n_social: int = 0,
-          **params: Any) -> BuiltScenario:
+def build(
+    scenario: str | Path, n_agents: int, *, seed: int | None = None, n_social: int = 0, **params: Any
+) -> BuiltScenario:
     """Build `scenario` for `n_agents` egos (1..MAX_AGENTS): network, route files and one mission each.
 
     `scenario` is a built-in name (see `names()`) or a path to a `.net.xml` / `.sumocfg`.
@@ -69,17 +83,17 @@ def build(scenario: str | Path, n_agents: int, *, seed: int | None = None, n_soc
     agents drive (`BuiltScenario.social_missions`): the `social_missions` parameter, or the
     scenario's templates placed after the egos'.
     """
-    if not isinstance(n_agents, numbers.Integral) or isinstance(n_agents, bool) \
-            or not 1 <= n_agents <= MAX_AGENTS:
+    if not isinstance(n_agents, numbers.Integral) or isinstance(n_agents, bool) or not 1 <= n_agents <= MAX_AGENTS:
         raise ScenarioError(f"n_agents must be an int from 1 to {MAX_AGENTS}, got {n_agents!r}")
-    if not isinstance(n_social, numbers.Integral) or isinstance(n_social, bool) \
-            or not 0 <= n_social <= MAX_SOCIAL:
+    if not isinstance(n_social, numbers.Integral) or isinstance(n_social, bool) or not 0 <= n_social <= MAX_SOCIAL:
         raise ScenarioError(f"n_social must be an int from 0 to {MAX_SOCIAL}, got {n_social!r}")
     if seed is not None and (not isinstance(seed, numbers.Integral) or isinstance(seed, bool)):
         raise ScenarioError(f"seed must be an int or None, got {seed!r}")
     if not isinstance(scenario, (str, Path)):
-        raise ScenarioError(f"scenario must be a built-in name ({', '.join(names())}) or a path "
-                            f"to a .net.xml/.sumocfg, got {type(scenario).__name__} {scenario!r}")
+        raise ScenarioError(
+            f"scenario must be a built-in name ({', '.join(names())}) or a path "
+            f"to a .net.xml/.sumocfg, got {type(scenario).__name__} {scenario!r}"
+        )
     if _is_path(scenario):
         path = resolve_path(scenario)
         name, resolved = str(path), resolve(str(path), CUSTOM_DEFAULTS, params)
@@ -95,14 +109,18 @@ def build(scenario: str | Path, n_agents: int, *, seed: int | None = None, n_soc
         built = builder(resolved, n_agents, seed)
         given = to_missions(resolved["social_missions"])
         if len(given) < n_social:
-            raise ScenarioError(f"{len(given)} social_missions given for {n_social} social vehicles; give at "
-                                f"least {n_social}, or social_missions=None for the scenario's templates")
-        every = check_missions(read_net(built.net_file), [*built.missions, *given[:n_social]],
-                               n_agents + n_social, resolved["ego_type"])
+            raise ScenarioError(
+                f"{len(given)} social_missions given for {n_social} social vehicles; give at "
+                f"least {n_social}, or social_missions=None for the scenario's templates"
+            )
+        every = check_missions(
+            read_net(built.net_file), [*built.missions, *given[:n_social]], n_agents + n_social, resolved["ego_type"]
+        )
         return dataclasses.replace(built, social_missions=every[n_agents:])
     if resolved["missions"] is not None:
-        raise ScenarioError(f"scenario {name!r}: missions= is given for the egos, so the {n_social} social "
-                            "vehicles need social_missions= too (a list of missions, one each)")
+        raise ScenarioError(
+            f"scenario {name!r}: missions= is given for the egos, so the {n_social} social "
+            "vehicles need social_missions= too (a list of missions, one each)"
+        )
     built = builder(resolved, n_agents + n_social, seed)  # the first n_agents are the egos' own
-    return dataclasses.replace(built, missions=built.missions[:n_agents],
-                               social_missions=built.missions[n_agents:])
+    return dataclasses.replace(built, missions=built.missions[:n_agents], social_missions=built.missions[n_agents:])

@@ -1,4 +1,5 @@
 """Tiny helpers to write SUMO XML deterministically (same inputs -> same bytes)."""
+
 from __future__ import annotations
 
 from collections.abc import Iterable, Mapping
@@ -15,8 +16,7 @@ def fmt(value: Any) -> str:
     return str(value)
 
 
-def element(tag: str, attrs: Mapping[str, Any], children: Iterable[str] = (),
-            indent: int = 1) -> str:
+def element(tag: str, attrs: Mapping[str, Any], children: Iterable[str] = (), indent: int = 1) -> str:
     """One XML element on its own line(s); `children` are already-formatted lines."""
     pad = "    " * indent
     text = " ".join(f"{k}={quoteattr(fmt(v))}" for k, v in attrs.items() if v is not None)

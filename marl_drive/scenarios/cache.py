@@ -6,6 +6,7 @@ version, so a changed parameter gives a new folder and an unchanged one is reuse
 build into a temporary name and `os.replace` it into place, so parallel processes may race
 to build the same thing: one wins, the others use its result.
 """
+
 from __future__ import annotations
 
 import functools
@@ -24,13 +25,15 @@ import sumolib
 from .errors import ScenarioError
 
 NETCONVERT_OPTIONS = (
-    "--offset.disable-normalization", "true",  # keep our coordinates as written
-    "--no-turnarounds", "true",  # no U-turn connections at the ends of the roads
-    "--no-internal-links", "false",  # keep junction-internal lanes (smooth turns)
+    "--offset.disable-normalization",
+    "true",  # keep our coordinates as written
+    "--no-turnarounds",
+    "true",  # no U-turn connections at the ends of the roads
+    "--no-internal-links",
+    "false",  # keep junction-internal lanes (smooth turns)
 )
 NET_FILE = "net.net.xml"
-INPUT_FILES = {"nodes": "nodes.nod.xml", "edges": "edges.edg.xml",
-               "connections": "connections.con.xml"}
+INPUT_FILES = {"nodes": "nodes.nod.xml", "edges": "edges.edg.xml", "connections": "connections.con.xml"}
 INPUT_FLAGS = {"nodes": "-n", "edges": "-e", "connections": "-x"}
 
 netconvert_runs = 0
@@ -77,8 +80,9 @@ def build_net(name: str, inputs: dict[str, str]) -> Path:
         netconvert_runs += 1
         done = subprocess.run(cmd, cwd=tmp, capture_output=True, text=True)
         if done.returncode != 0 or not (tmp / NET_FILE).is_file():
-            raise ScenarioError(f"netconvert failed building scenario {name!r} "
-                                f"(exit {done.returncode}):\n{done.stderr.strip()}")
+            raise ScenarioError(
+                f"netconvert failed building scenario {name!r} (exit {done.returncode}):\n{done.stderr.strip()}"
+            )
         publish(tmp, final, NET_FILE)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
@@ -120,6 +124,8 @@ def read_net(path: Path) -> sumolib.net.Net:
         st = os.stat(path)
         return _read_net(str(path), st.st_mtime_ns, st.st_size)
     except Exception as exc:  # sumolib raises whatever its XML parser raises
-        raise ScenarioError(f"sumolib cannot read the network {str(path)!r}: "
-                            f"{type(exc).__name__}: {exc}; give a SUMO .net.xml "
-                            "(build one with netconvert)") from exc
+        raise ScenarioError(
+            f"sumolib cannot read the network {str(path)!r}: "
+            f"{type(exc).__name__}: {exc}; give a SUMO .net.xml "
+            "(build one with netconvert)"
+        ) from exc

@@ -10,6 +10,7 @@ their random draw uses a fixed seed; SUMO's `--seed` randomises the traffic itse
 A user's own route files are not rewritten: vehicles in them that depart at time 0 may be
 placed before the egos are (see the timing rule in `traffic.py`).
 """
+
 from __future__ import annotations
 
 import xml.etree.ElementTree as ET
@@ -42,12 +43,14 @@ def resolve_path(scenario: str | Path) -> Path:
     path = Path(scenario).expanduser()
     if not path.name.endswith(EXTENSIONS):
         from .builtin import BUILTINS
-        raise ScenarioError(f"scenario path {str(scenario)!r} has the wrong extension: expected a "
-                            f"SUMO network (.net.xml) or configuration (.sumocfg); built-in "
-                            f"scenarios: {', '.join(sorted(BUILTINS))}")
+
+        raise ScenarioError(
+            f"scenario path {str(scenario)!r} has the wrong extension: expected a "
+            f"SUMO network (.net.xml) or configuration (.sumocfg); built-in "
+            f"scenarios: {', '.join(sorted(BUILTINS))}"
+        )
     if not path.is_file():
-        raise ScenarioError(f"scenario file {str(path)!r} does not exist (looked in {Path.cwd()} "
-                            "for a relative path)")
+        raise ScenarioError(f"scenario file {str(path)!r} does not exist (looked in {Path.cwd()} for a relative path)")
     return path.resolve()
 
 
@@ -64,14 +67,15 @@ def _read_sumocfg(path: Path) -> tuple[Path, list[Path], list[Path]]:
         paths = [(path.parent / n).resolve() for n in names]
         for p in paths:
             if not p.is_file():
-                raise ScenarioError(f"{str(path)!r} names {option} {str(p)!r}, "
-                                    "which does not exist")
+                raise ScenarioError(f"{str(path)!r} names {option} {str(p)!r}, which does not exist")
         return paths
 
     nets = files("net-file")
     if len(nets) != 1:
-        raise ScenarioError(f"{str(path)!r} must name exactly one net-file "
-                            f"(<input><net-file value=\"x.net.xml\"/></input>), found {len(nets)}")
+        raise ScenarioError(
+            f"{str(path)!r} must name exactly one net-file "
+            f'(<input><net-file value="x.net.xml"/></input>), found {len(nets)}'
+        )
     return nets[0], files("route-files"), files("additional-files")
 
 
@@ -80,8 +84,7 @@ def _allowed_classes(edge) -> set:
     return {c for lane in edge.getLanes() for c in lane.getPermissions()}
 
 
-def _route(net: sumolib.net.Net, start, end, vclass: str,
-           min_length: float) -> tuple[str, ...] | None:
+def _route(net: sumolib.net.Net, start, end, vclass: str, min_length: float) -> tuple[str, ...] | None:
     """Shortest drivable path start -> end if it is at least `min_length` metres long."""
     if start == end:
         return None
@@ -91,8 +94,7 @@ def _route(net: sumolib.net.Net, start, end, vclass: str,
     return tuple(e.getID() for e in path)
 
 
-def _random_missions(net, drivable: Sequence, n_agents: int, params: dict,
-                     seed: int | None) -> tuple[Mission, ...]:
+def _random_missions(net, drivable: Sequence, n_agents: int, params: dict, seed: int | None) -> tuple[Mission, ...]:
     ego_type = params["ego_type"]
     vclass, length = ego_vclass(ego_type), float(ego_type.get("length", 5.0))
     rng = np.random.default_rng(seed)
@@ -110,15 +112,19 @@ def _random_missions(net, drivable: Sequence, n_agents: int, params: dict,
             slot = slots.find(route[0], lanes, pos)
             if slot is not None:
                 last = net.getEdge(route[-1]).getLength()
-                missions.append(Mission(route=route, start_lane=slot[0], start_pos=slot[1],
-                                        goal_pos=round(max(last - 5.0, last / 2), 2)))
+                missions.append(
+                    Mission(
+                        route=route, start_lane=slot[0], start_pos=slot[1], goal_pos=round(max(last - 5.0, last / 2), 2)
+                    )
+                )
                 break
         else:
             raise ScenarioError(
                 f"found no free drivable route of at least {params['min_route_length']} m for "
                 f"ego_{i} in {TRIES_PER_ROUTE} tries (the network has {len(drivable)} edges open "
                 f"to {vclass} vehicles); lower min_route_length, use fewer agents, or give "
-                "missions=")
+                "missions="
+            )
     return tuple(missions)
 
 
@@ -136,9 +142,11 @@ def _background_routes(net, drivable: Sequence, params: dict) -> tuple[dict, dic
         if route is not None and route not in found:
             found.append(route)
     if not found:
-        raise ScenarioError(f"found no drivable route of at least {params['min_route_length']} m "
-                            f"for background traffic among {len(drivable)} passenger edges; lower "
-                            "min_route_length or give a .sumocfg with route files")
+        raise ScenarioError(
+            f"found no drivable route of at least {params['min_route_length']} m "
+            f"for background traffic among {len(drivable)} passenger edges; lower "
+            "min_route_length or give a .sumocfg with route files"
+        )
     routes = {f"random_{i}": BackgroundRoute(r) for i, r in enumerate(found)}
     entries = {rid: params["flow_rate"] for rid in routes}
     covered = {r[0] for r in found}
@@ -161,27 +169,40 @@ def build_custom(path: Path, params: dict, n_agents: int, seed: int | None) -> B
         net_file, route_files, additional = _read_sumocfg(path)
     net = read_net(net_file)
     vclass = ego_vclass(params["ego_type"])
-    drivable = [e for e in net.getEdges(withInternal=False)
-                if e.getFunction() == "" and e.allows(vclass)]
+    drivable = [e for e in net.getEdges(withInternal=False) if e.getFunction() == "" and e.allows(vclass)]
     if not drivable:
         classes = sorted({c for e in net.getEdges(withInternal=False) for c in _allowed_classes(e)} - {vclass})
-        hint = (f", or make the egos a class the network allows with ego_type={{'vClass': ...}} "
-                f"(its edges allow: {', '.join(classes[:8])})") if classes else ""
-        raise ScenarioError(f"network {str(net_file)!r} has no drivable edges (none allows "
-                            f"{vclass} vehicles); give a road network for cars{hint}")
+        hint = (
+            (
+                f", or make the egos a class the network allows with ego_type={{'vClass': ...}} "
+                f"(its edges allow: {', '.join(classes[:8])})"
+            )
+            if classes
+            else ""
+        )
+        raise ScenarioError(
+            f"network {str(net_file)!r} has no drivable edges (none allows "
+            f"{vclass} vehicles); give a road network for cars{hint}"
+        )
     if params["missions"] is not None:
         missions = choose_missions(net, params, n_agents, ())
     else:
         missions = _random_missions(net, drivable, n_agents, params, seed)
     folder = cache_dir() / "custom"
     if route_files:
-        route_files = [write_cached(folder, "vtypes", ".rou.xml", vtypes_file(params["ego_type"])),
-                       *route_files]
+        route_files = [write_cached(folder, "vtypes", ".rou.xml", vtypes_file(params["ego_type"])), *route_files]
     else:
         routes, entries = _background_routes(net, drivable, params)
         route_files = [write_background(folder, net, params, routes, entries)]
     sumo_args = ("--additional-files", ",".join(map(str, additional))) if additional else ()
-    return BuiltScenario(name=path.name, net_file=Path(net_file), route_files=tuple(route_files),
-                         missions=missions, step_length=params["step_length"],
-                         episode_steps=params["episode_steps"],
-                         action_repeat=params["action_repeat"], sumo_args=sumo_args, params=params)
+    return BuiltScenario(
+        name=path.name,
+        net_file=Path(net_file),
+        route_files=tuple(route_files),
+        missions=missions,
+        step_length=params["step_length"],
+        episode_steps=params["episode_steps"],
+        action_repeat=params["action_repeat"],
+        sumo_args=sumo_args,
+        params=params,
+    )

@@ -4,6 +4,7 @@ Every parameter has a default; its type is the default's type (`missions` is Non
 list). `resolve` rejects unknown names and wrong types with a ScenarioError that lists the
 valid names, so a typo never becomes a silent default.
 """
+
 from __future__ import annotations
 
 import copy
@@ -16,14 +17,40 @@ from .errors import ScenarioError
 from .spec import EGO_TYPE
 
 DEFAULT_VEHICLE_TYPES = {
-    "car": {"probability": 0.9, "vClass": "passenger", "length": 4.5, "width": 1.8,
-            "accel": 2.6, "decel": 4.5, "sigma": 0.5, "speedFactor": "normc(1,0.1,0.2,2)"},
-    "van": {"probability": 0.1, "vClass": "passenger", "length": 6.0, "width": 2.0,
-            "accel": 2.0, "decel": 4.0, "sigma": 0.5, "speedFactor": "normc(0.9,0.1,0.2,2)"},
+    "car": {
+        "probability": 0.9,
+        "vClass": "passenger",
+        "length": 4.5,
+        "width": 1.8,
+        "accel": 2.6,
+        "decel": 4.5,
+        "sigma": 0.5,
+        "speedFactor": "normc(1,0.1,0.2,2)",
+    },
+    "van": {
+        "probability": 0.1,
+        "vClass": "passenger",
+        "length": 6.0,
+        "width": 2.0,
+        "accel": 2.0,
+        "decel": 4.0,
+        "sigma": 0.5,
+        "speedFactor": "normc(0.9,0.1,0.2,2)",
+    },
 }
-DEFAULT_EGO_TYPE = {"vClass": "passenger", "length": 5.0, "width": 1.8, "minGap": 2.5,
-                    "accel": 3.0, "decel": 6.0, "emergencyDecel": 9.0, "sigma": 0.0,
-                    "speedFactor": 1.0, "speedDev": 0.0, "color": "1,0.2,0.2"}
+DEFAULT_EGO_TYPE = {
+    "vClass": "passenger",
+    "length": 5.0,
+    "width": 1.8,
+    "minGap": 2.5,
+    "accel": 3.0,
+    "decel": 6.0,
+    "emergencyDecel": 9.0,
+    "sigma": 0.0,
+    "speedFactor": 1.0,
+    "speedDev": 0.0,
+    "color": "1,0.2,0.2",
+}
 
 
 def common_defaults(*, density: float, flow_rate: float, episode_steps: int) -> dict[str, Any]:
@@ -75,24 +102,29 @@ def _type_name(default: Any) -> str:
     return {bool: "a bool", int: "an int", str: "a string"}.get(type(default), "a dict")
 
 
-def resolve(scenario: str, defaults: Mapping[str, Any],
-            overrides: Mapping[str, Any]) -> dict[str, Any]:
+def resolve(scenario: str, defaults: Mapping[str, Any], overrides: Mapping[str, Any]) -> dict[str, Any]:
     """`defaults` updated with `overrides`, after checking their names, types and ranges."""
     unknown = sorted(set(overrides) - set(defaults))
     if unknown:
-        raise ScenarioError(f"unknown parameter(s) {', '.join(map(repr, unknown))} for scenario "
-                            f"{scenario!r}; valid parameters: {', '.join(sorted(defaults))}")
+        raise ScenarioError(
+            f"unknown parameter(s) {', '.join(map(repr, unknown))} for scenario "
+            f"{scenario!r}; valid parameters: {', '.join(sorted(defaults))}"
+        )
     params = copy.deepcopy(dict(defaults))
     for name, value in overrides.items():
         default = defaults[name]
         if not _type_ok(default, value):
-            raise ScenarioError(f"parameter {name!r} of scenario {scenario!r} must be "
-                                f"{_type_name(default)} (default {default!r}), got "
-                                f"{type(value).__name__} {value!r}")
+            raise ScenarioError(
+                f"parameter {name!r} of scenario {scenario!r} must be "
+                f"{_type_name(default)} (default {default!r}), got "
+                f"{type(value).__name__} {value!r}"
+            )
         if isinstance(default, float):
             if not math.isfinite(value):
-                raise ScenarioError(f"parameter {name!r} of scenario {scenario!r} must be a finite "
-                                    f"number (default {default!r}), got {value!r}")
+                raise ScenarioError(
+                    f"parameter {name!r} of scenario {scenario!r} must be a finite "
+                    f"number (default {default!r}), got {value!r}"
+                )
             value = float(value)
         elif isinstance(default, int) and not isinstance(default, bool):
             value = int(value)
@@ -105,14 +137,12 @@ def resolve(scenario: str, defaults: Mapping[str, Any],
     return params
 
 
-def check_range(scenario: str, params: Mapping[str, Any], name: str, low: float,
-                high: float | None = None) -> None:
+def check_range(scenario: str, params: Mapping[str, Any], name: str, low: float, high: float | None = None) -> None:
     """Raise unless low <= params[name] (<= high)."""
     value = params[name]
     if not value >= low or (high is not None and not value <= high):  # NaN fails both
         valid = f">= {low}" if high is None else f"between {low} and {high}"
-        raise ScenarioError(f"parameter {name!r} of scenario {scenario!r} must be {valid}, "
-                            f"got {value!r}")
+        raise ScenarioError(f"parameter {name!r} of scenario {scenario!r} must be {valid}, got {value!r}")
 
 
 def _finite(value: Any) -> bool:
@@ -122,19 +152,26 @@ def _finite(value: Any) -> bool:
 
 def _check_vtype(scenario: str, where: str, attrs: Any) -> None:
     if not isinstance(attrs, Mapping):
-        raise ScenarioError(f"{where} of scenario {scenario!r} must be a dict of SUMO vType "
-                            f"attributes, got {type(attrs).__name__} {attrs!r}")
+        raise ScenarioError(
+            f"{where} of scenario {scenario!r} must be a dict of SUMO vType "
+            f"attributes, got {type(attrs).__name__} {attrs!r}"
+        )
     for key, value in attrs.items():
         if key == "id" or not isinstance(key, str):
-            raise ScenarioError(f"{where} of scenario {scenario!r}: attribute {key!r} is not "
-                                "allowed (ids come from the dict keys / EGO_TYPE)")
+            raise ScenarioError(
+                f"{where} of scenario {scenario!r}: attribute {key!r} is not "
+                "allowed (ids come from the dict keys / EGO_TYPE)"
+            )
         if not isinstance(value, (str, bool)) and not _finite(value):
-            raise ScenarioError(f"{where} attribute {key!r} of scenario {scenario!r} must be a "
-                                f"string or finite number, got {type(value).__name__} {value!r}")
+            raise ScenarioError(
+                f"{where} attribute {key!r} of scenario {scenario!r} must be a "
+                f"string or finite number, got {type(value).__name__} {value!r}"
+            )
     for key in ("length", "minGap"):
         if key in attrs and not _finite(attrs[key]):
-            raise ScenarioError(f"{where} attribute {key!r} of scenario {scenario!r} must be a "
-                                f"number (metres), got {attrs[key]!r}")
+            raise ScenarioError(
+                f"{where} attribute {key!r} of scenario {scenario!r} must be a number (metres), got {attrs[key]!r}"
+            )
 
 
 def _check_common(scenario: str, params: dict[str, Any]) -> None:
@@ -145,15 +182,20 @@ def _check_common(scenario: str, params: dict[str, Any]) -> None:
     check_range(scenario, params, "action_repeat", 1)
     types = params["vehicle_types"]
     if not types:
-        raise ScenarioError(f"parameter 'vehicle_types' of scenario {scenario!r} needs at least "
-                            "one type, e.g. {'car': {'probability': 1.0, 'length': 4.5}}")
+        raise ScenarioError(
+            f"parameter 'vehicle_types' of scenario {scenario!r} needs at least "
+            "one type, e.g. {'car': {'probability': 1.0, 'length': 4.5}}"
+        )
     for name, attrs in types.items():
         if not isinstance(name, str) or not name or name == EGO_TYPE:
-            raise ScenarioError(f"vehicle_types of scenario {scenario!r}: bad type name {name!r} "
-                                f"(a non-empty string other than {EGO_TYPE!r})")
+            raise ScenarioError(
+                f"vehicle_types of scenario {scenario!r}: bad type name {name!r} "
+                f"(a non-empty string other than {EGO_TYPE!r})"
+            )
         _check_vtype(scenario, f"vehicle_types[{name!r}]", attrs)
         prob = attrs.get("probability", 1.0)
         if not _finite(prob) or not prob > 0:
-            raise ScenarioError(f"vehicle_types[{name!r}]['probability'] of scenario "
-                                f"{scenario!r} must be a number > 0, got {prob!r}")
+            raise ScenarioError(
+                f"vehicle_types[{name!r}]['probability'] of scenario {scenario!r} must be a number > 0, got {prob!r}"
+            )
     _check_vtype(scenario, "ego_type", params["ego_type"])

@@ -23,6 +23,7 @@ Everything lands under `cache.cache_dir() / "scenes"`, in a folder named by a ha
 source network's content, K, the gap and the SUMO version; the rewritten route files are
 content-hashed files in that folder.
 """
+
 from __future__ import annotations
 
 import copy
@@ -99,10 +100,11 @@ def scene_of(vehicle_or_edge_id: str, prefixes: Sequence[str]) -> int:
     if len(prefixes) == 1 and prefixes[0] == "":
         return 0
     m = _PREFIX_RE.match(vehicle_or_edge_id)
-    if m is None or int(m.group(1)) >= len(prefixes) \
-            or prefixes[int(m.group(1))] != f"s{m.group(1)}_":
-        raise ValueError(f"{vehicle_or_edge_id!r} has no scene prefix among "
-                         f"{', '.join(prefixes[:3])}{', ...' if len(prefixes) > 3 else ''}")
+    if m is None or int(m.group(1)) >= len(prefixes) or prefixes[int(m.group(1))] != f"s{m.group(1)}_":
+        raise ValueError(
+            f"{vehicle_or_edge_id!r} has no scene prefix among "
+            f"{', '.join(prefixes[:3])}{', ...' if len(prefixes) > 3 else ''}"
+        )
     return int(m.group(1))
 
 
@@ -117,7 +119,10 @@ NET_RULES = {
     "edge": {"id": ID, "from": ID, "to": ID, "bidi": ID, "crossingEdges": ID, "shape": SHAPE},
     "lane": {"id": ID, "shape": SHAPE, "outlineShape": SHAPE},
     "neigh": {"lane": ID},
-    "stopOffset": {}, "param": {}, "request": {}, "phase": {},
+    "stopOffset": {},
+    "param": {},
+    "request": {},
+    "phase": {},
     "tlLogic": {"id": ID},
     "junction": {"id": ID, "incLanes": ID, "intLanes": ID, "x": X, "shape": SHAPE},
     "connection": {"from": ID, "to": ID, "via": ID, "tl": ID, "shape": SHAPE},
@@ -125,45 +130,74 @@ NET_RULES = {
     "prohibition": {"prohibitor": ARROW, "prohibited": ARROW},
     "roundabout": {"nodes": ID, "edges": ID},
     "taz": {"id": ID, "edges": ID, "shape": SHAPE, "center": SHAPE},
-    "tazSource": {"id": ID}, "tazSink": {"id": ID},
+    "tazSource": {"id": ID},
+    "tazSink": {"id": ID},
 }
 NET_ONCE = {"type", "param"}  # top-level elements shared by all scenes (edge types)
 
-_DEMAND = {"id": ID, "route": ID, "from": ID, "to": ID, "via": ID, "fromJunction": ID,
-           "toJunction": ID, "viaJunctions": ID, "fromTaz": ID, "toTaz": ID,
-           "fromXY": SHAPE, "toXY": SHAPE, "viaXY": SHAPE,
-           "fromLonLat": GEO, "toLonLat": GEO, "viaLonLat": GEO}
+_DEMAND = {
+    "id": ID,
+    "route": ID,
+    "from": ID,
+    "to": ID,
+    "via": ID,
+    "fromJunction": ID,
+    "toJunction": ID,
+    "viaJunctions": ID,
+    "fromTaz": ID,
+    "toTaz": ID,
+    "fromXY": SHAPE,
+    "toXY": SHAPE,
+    "viaXY": SHAPE,
+    "fromLonLat": GEO,
+    "toLonLat": GEO,
+    "viaLonLat": GEO,
+}
 _STOP_PLACES = ("busStop", "trainStop", "containerStop", "chargingStation", "parkingArea")
 ROUTE_RULES = {
     "route": {"id": ID, "refId": ID, "edges": ID},
     "routeDistribution": {"id": ID, "routes": ID},
-    "vehicle": _DEMAND, "trip": _DEMAND, "flow": _DEMAND,
+    "vehicle": _DEMAND,
+    "trip": _DEMAND,
+    "flow": _DEMAND,
     "stop": {"lane": ID, "edge": ID, "split": ID, "join": ID, **{p: ID for p in _STOP_PLACES}},
     "param": {},
 }
 ADDITIONAL_RULES = {
     **ROUTE_RULES,
-    "tlLogic": {"id": ID}, "phase": {},
-    "WAUT": {"id": ID}, "wautSwitch": {}, "wautJunction": {"wautID": ID, "junctionID": ID},
+    "tlLogic": {"id": ID},
+    "phase": {},
+    "WAUT": {"id": ID},
+    "wautSwitch": {},
+    "wautJunction": {"wautID": ID, "junctionID": ID},
     **{p: {"id": ID, "lane": ID} for p in _STOP_PLACES},
-    "access": {"lane": ID}, "space": {"x": X},
-    **{d: {"id": ID, "lane": ID, "file": PATH}
-       for d in ("inductionLoop", "e1Detector", "instantInductionLoop")},
-    **{d: {"id": ID, "lane": ID, "lanes": ID, "tl": ID, "to": ID, "file": PATH}
-       for d in ("laneAreaDetector", "e2Detector")},
+    "access": {"lane": ID},
+    "space": {"x": X},
+    **{d: {"id": ID, "lane": ID, "file": PATH} for d in ("inductionLoop", "e1Detector", "instantInductionLoop")},
+    **{
+        d: {"id": ID, "lane": ID, "lanes": ID, "tl": ID, "to": ID, "file": PATH}
+        for d in ("laneAreaDetector", "e2Detector")
+    },
     **{d: {"id": ID, "file": PATH} for d in ("entryExitDetector", "e3Detector")},
-    "detEntry": {"lane": ID}, "detExit": {"lane": ID},
+    "detEntry": {"lane": ID},
+    "detExit": {"lane": ID},
     "routeProbe": {"id": ID, "edge": ID, "file": PATH},
     "vaporizer": {"id": ID},
     "calibrator": {"id": ID, "edge": ID, "lane": ID, "routeProbe": ID, "output": PATH},
     "rerouter": {"id": ID, "edges": ID, "pos": SHAPE, "file": PATH},
-    "interval": {}, "closingReroute": {"id": ID}, "closingLaneReroute": {"id": ID},
-    "destProbReroute": {"id": ID}, "routeProbReroute": {"id": ID},
+    "interval": {},
+    "closingReroute": {"id": ID},
+    "closingLaneReroute": {"id": ID},
+    "destProbReroute": {"id": ID},
+    "routeProbReroute": {"id": ID},
     "parkingAreaReroute": {"id": ID},
-    "variableSpeedSign": {"id": ID, "lanes": ID}, "step": {},
+    "variableSpeedSign": {"id": ID, "lanes": ID},
+    "step": {},
     "poly": {"id": ID, "shape": SHAPE, "imgFile": PATH, "geo": GEO},
     "poi": {"id": ID, "lane": ID, "x": X, "lon": GEO, "lat": GEO, "imgFile": PATH},
-    "taz": NET_RULES["taz"], "tazSource": {"id": ID}, "tazSink": {"id": ID},
+    "taz": NET_RULES["taz"],
+    "tazSource": {"id": ID},
+    "tazSink": {"id": ID},
 }
 # shared by every scene, written once: vehicle types and network-wide outputs
 DEMAND_ONCE = {"vType", "vTypeDistribution"}
@@ -217,16 +251,20 @@ class _Scene:
         if kind == PATH:
             return _absolute(value, self.base)
         if kind == GEO and value not in ("", "0", "false", "False"):
-            raise ScenarioError(f"{self.source}: <{tag} {name}=...> gives geo-coordinates, which "
-                                "cannot be shifted into scenes; give x,y coordinates, or use "
-                                "this scenario with num_envs=1")
+            raise ScenarioError(
+                f"{self.source}: <{tag} {name}=...> gives geo-coordinates, which "
+                "cannot be shifted into scenes; give x,y coordinates, or use "
+                "this scenario with num_envs=1"
+            )
         return value
 
     def element(self, el: ET.Element) -> ET.Element:
         if el.tag not in self.rules:
-            raise ScenarioError(f"{self.source}: element <{el.tag}> cannot be replicated into "
-                                "scenes (its ids and references are not known here); this "
-                                "scenario works with num_envs=1")
+            raise ScenarioError(
+                f"{self.source}: element <{el.tag}> cannot be replicated into "
+                "scenes (its ids and references are not known here); this "
+                "scenario works with num_envs=1"
+            )
         out = ET.Element(el.tag, {k: self.attribute(el.tag, k, v) for k, v in el.attrib.items()})
         out.extend(self.element(child) for child in el)
         return out
@@ -260,6 +298,7 @@ def _document(root_tag: str, attrs: dict, children: Iterable[ET.Element]) -> str
 
 # ----------------------------------------------------------------------------- the network
 
+
 def _x_extent(root: ET.Element) -> tuple[float, float]:
     """Smallest and largest x of the network: its convBoundary and every shape in it."""
     xs = []
@@ -280,8 +319,7 @@ def _x_extent(root: ET.Element) -> tuple[float, float]:
 
 def _merged_net(root: ET.Element, count: int, pitch: int, source: Path) -> str:
     """The network text holding `count` copies of `root`, scene k shifted by k * pitch."""
-    scenes = [_Scene(scene_prefix(k), Decimal(k * pitch), NET_RULES, source, source.parent)
-              for k in range(count)]
+    scenes = [_Scene(scene_prefix(k), Decimal(k * pitch), NET_RULES, source, source.parent) for k in range(count)]
     children: list[ET.Element] = []
     for el in root:
         if el.tag == "location":
@@ -330,27 +368,40 @@ def _stat_key(path: Path) -> tuple[str, int, int]:
 def _check_loads(net: Path, folder: Path) -> None:
     """Let SUMO load the merged network once: a clear error now rather than at env start."""
     env = {**os.environ, "SUMO_HOME": str(Path(sumo_binary("sumo")).parent.parent)}
-    done = subprocess.run([sumo_binary("sumo"), "-n", str(net), "--end", "0", "--no-step-log",
-                           "true", "--no-warnings", "true"], cwd=folder, capture_output=True,
-                          text=True, env=env)
+    done = subprocess.run(
+        [sumo_binary("sumo"), "-n", str(net), "--end", "0", "--no-step-log", "true", "--no-warnings", "true"],
+        cwd=folder,
+        capture_output=True,
+        text=True,
+        env=env,
+    )
     if done.returncode != 0:
-        raise ScenarioError(f"SUMO cannot load the replicated network {str(net)!r} "
-                            f"(exit {done.returncode}):\n{done.stderr.strip()}")
+        raise ScenarioError(
+            f"SUMO cannot load the replicated network {str(net)!r} (exit {done.returncode}):\n{done.stderr.strip()}"
+        )
 
 
 def _build_net(source: Path, name: str, count: int, gap: float) -> tuple[Path, dict]:
     """The cached merged network for `count` scenes and its facts (pitch, origin, tls)."""
     global net_builds
-    key = hashlib.sha256(json.dumps([_file_digest(*_stat_key(source)), count, gap,
-                                     sumo_version(), FORMAT_VERSION]).encode()).hexdigest()[:20]
+    key = hashlib.sha256(
+        json.dumps([_file_digest(*_stat_key(source)), count, gap, sumo_version(), FORMAT_VERSION]).encode()
+    ).hexdigest()[:20]
     stem = re.sub(r"[^A-Za-z0-9_.-]", "_", name)[:40]
     final = cache_dir() / "scenes" / f"{stem}-x{count}-{key}"
     if (final / NET_FILE).is_file() and (final / META_FILE).is_file():
         return final / NET_FILE, json.loads((final / META_FILE).read_text())
     xmin, xmax, tls = _net_facts(*_stat_key(source))
     pitch = math.ceil(xmax - xmin + gap)  # whole metres: shifted coordinates stay exact
-    meta = {"pitch": pitch, "origin_x": xmin, "width": xmax - xmin, "tls": list(tls),
-            "source": str(source), "count": count, "gap": gap}
+    meta = {
+        "pitch": pitch,
+        "origin_x": xmin,
+        "width": xmax - xmin,
+        "tls": list(tls),
+        "source": str(source),
+        "count": count,
+        "gap": gap,
+    }
     final.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{stem}-", dir=final.parent))
     try:
@@ -365,6 +416,7 @@ def _build_net(source: Path, name: str, count: int, gap: float) -> tuple[Path, d
 
 
 # ------------------------------------------------------------------ route and additional files
+
 
 def _is_time(value: str | None) -> bool:
     if value is None:
@@ -385,8 +437,10 @@ def _hoist_inline_routes(root: ET.Element, taken: set, source: Path) -> bool:
         if vehicle.tag != "vehicle" or not inline:
             continue
         if vehicle.get("route") or len(inline) > 1:
-            raise ScenarioError(f"{source}: vehicle {vehicle.get('id')!r} has a route attribute "
-                                "and a <route> child, or several <route> children")
+            raise ScenarioError(
+                f"{source}: vehicle {vehicle.get('id')!r} has a route attribute "
+                "and a <route> child, or several <route> children"
+            )
         route, rid = inline[0], f"{vehicle.get('id')}__route"
         while rid in taken:
             rid += "_"
@@ -403,8 +457,9 @@ def _hoist_inline_routes(root: ET.Element, taken: set, source: Path) -> bool:
     return moved
 
 
-def _demand(root: ET.Element, scenes: Sequence[_Scene], once: set,
-            source: Path) -> tuple[list[ET.Element], list[list[ET.Element]]]:
+def _demand(
+    root: ET.Element, scenes: Sequence[_Scene], once: set, source: Path
+) -> tuple[list[ET.Element], list[list[ET.Element]]]:
     """Rewritten top-level elements (source order; each one's K copies together, so the
     departures stay sorted) and, per scene, its <vehicle> elements."""
     out: list[ET.Element] = []
@@ -420,8 +475,10 @@ def _demand(root: ET.Element, scenes: Sequence[_Scene], once: set,
             out.append(shared)
             continue
         if el.tag in ("person", "personFlow", "container", "containerFlow"):
-            raise ScenarioError(f"{source}: <{el.tag}> elements (persons, containers) cannot be "
-                                "replicated into scenes; this scenario works with num_envs=1")
+            raise ScenarioError(
+                f"{source}: <{el.tag}> elements (persons, containers) cannot be "
+                "replicated into scenes; this scenario works with num_envs=1"
+            )
         for k, scene in enumerate(scenes):
             copy_ = scene.element(el)
             if copy_.tag == "vehicle":
@@ -434,29 +491,40 @@ def _initial(vehicle: ET.Element) -> dict | None:
     """vehicle.add's arguments for a <vehicle> with a fixed departure and a route id."""
     if not vehicle.get("route") or not _is_time(vehicle.get("depart")):
         return None
-    return {"id": vehicle.get("id"), "route": vehicle.get("route"),
-            "type": vehicle.get("type", "DEFAULT_VEHTYPE"),
-            "departLane": vehicle.get("departLane", "first"),
-            "departPos": vehicle.get("departPos", "base"),
-            "departSpeed": vehicle.get("departSpeed", "0"),
-            "depart": vehicle.get("depart"),
-            # stops on a lane, kept so that a lone scene reset brings them back
-            "stops": [dict(stop.attrib) for stop in vehicle.findall("stop") if stop.get("lane")]}
+    return {
+        "id": vehicle.get("id"),
+        "route": vehicle.get("route"),
+        "type": vehicle.get("type", "DEFAULT_VEHTYPE"),
+        "departLane": vehicle.get("departLane", "first"),
+        "departPos": vehicle.get("departPos", "base"),
+        "departSpeed": vehicle.get("departSpeed", "0"),
+        "depart": vehicle.get("depart"),
+        # stops on a lane, kept so that a lone scene reset brings them back
+        "stops": [dict(stop.attrib) for stop in vehicle.findall("stop") if stop.get("lane")],
+    }
 
 
 def _defined_ids(roots: Iterable[ET.Element]) -> set:
     return {el.get("id") for root in roots for el in root.iter() if el.get("id")}
 
 
-def _rewrite_files(paths: Sequence[Path], prefixes: Sequence[str], pitch: int, rules: dict,
-                   folder: Path, suffix: str, once: set, force: bool
-                   ) -> tuple[list[Path], list[list[dict]]]:
+def _rewrite_files(
+    paths: Sequence[Path],
+    prefixes: Sequence[str],
+    pitch: int,
+    rules: dict,
+    folder: Path,
+    suffix: str,
+    once: set,
+    force: bool,
+) -> tuple[list[Path], list[list[dict]]]:
     """Rewrite each file for all scenes into `folder` (content-hashed names); per scene the
     initial vehicles. With `force=False` (one scene, no prefix) a file is only rewritten
     when it holds vehicles with inline routes; otherwise its path is kept."""
     paths = [Path(p) for p in paths]
-    key = json.dumps([[str(p), _file_digest(*_stat_key(p))] for p in paths] + [
-        list(prefixes), pitch, suffix, force, FORMAT_VERSION])
+    key = json.dumps(
+        [[str(p), _file_digest(*_stat_key(p))] for p in paths] + [list(prefixes), pitch, suffix, force, FORMAT_VERSION]
+    )
     manifest = folder / f"files-{hashlib.sha256(key.encode()).hexdigest()[:20]}.json"
     if manifest.is_file():  # rewritten before: the files and the vehicles they hold
         done = json.loads(manifest.read_text())
@@ -472,16 +540,22 @@ def _rewrite_files(paths: Sequence[Path], prefixes: Sequence[str], pitch: int, r
     return files, initial
 
 
-def _rewrite(paths: Sequence[Path], prefixes: Sequence[str], pitch: int, rules: dict,
-             folder: Path, suffix: str, once: set, force: bool
-             ) -> tuple[list[Path], list[list[dict]]]:
+def _rewrite(
+    paths: Sequence[Path],
+    prefixes: Sequence[str],
+    pitch: int,
+    rules: dict,
+    folder: Path,
+    suffix: str,
+    once: set,
+    force: bool,
+) -> tuple[list[Path], list[list[dict]]]:
     roots = [_parse(p) for p in paths]
     taken = _defined_ids(roots)
     files: list[Path] = []
     initial: list[list[dict]] = [[] for _ in prefixes]
     for path, root in zip(paths, roots, strict=True):
-        scenes = [_Scene(p, Decimal(k * pitch), rules, path, path.parent)
-                  for k, p in enumerate(prefixes)]
+        scenes = [_Scene(p, Decimal(k * pitch), rules, path, path.parent) for k, p in enumerate(prefixes)]
         moved = _hoist_inline_routes(root, taken, path)
         children, vehicles = _demand(root, scenes, once, path)
         for k, vs in enumerate(vehicles):
@@ -507,6 +581,7 @@ def _additional_files(sumo_args: Sequence[str]) -> tuple[int | None, list[Path]]
 
 # --------------------------------------------------------------------------------- replicate
 
+
 def replicate(built: BuiltScenario, count: int, gap: float = 300.0) -> Scenes:
     """K = `count` scenes of `built` in one network, `gap` metres apart along x.
 
@@ -526,38 +601,63 @@ def replicate(built: BuiltScenario, count: int, gap: float = 300.0) -> Scenes:
     if count == 1:
         xmin, xmax, tls = _net_facts(*_stat_key(source))
         try:
-            routes, initial = _rewrite_files(built.route_files, ("",), 0, ROUTE_RULES,
-                                             cache_dir() / "scenes" / "single", ".rou.xml",
-                                             DEMAND_ONCE, force=False)
+            routes, initial = _rewrite_files(
+                built.route_files,
+                ("",),
+                0,
+                ROUTE_RULES,
+                cache_dir() / "scenes" / "single",
+                ".rou.xml",
+                DEMAND_ONCE,
+                force=False,
+            )
         except ScenarioError:  # what cannot be copied into scenes still runs as one scene, as
             # given; a lone reset of it then re-adds no route-file vehicles (reset() reloads them)
             routes, initial = list(built.route_files), [[]]
         if routes != list(built.route_files):
             built = dataclasses.replace(built, route_files=tuple(routes))
-        return Scenes(built=built, count=1, prefixes=("",),
-                      pitch=float(math.ceil(xmax - xmin + gap)), origin_x=xmin,
-                      initial_vehicles=(tuple(initial[0]),), tls=(tls,), width=xmax - xmin)
+        return Scenes(
+            built=built,
+            count=1,
+            prefixes=("",),
+            pitch=float(math.ceil(xmax - xmin + gap)),
+            origin_x=xmin,
+            initial_vehicles=(tuple(initial[0]),),
+            tls=(tls,),
+            width=xmax - xmin,
+        )
     net, meta = _build_net(source, built.name, count, float(gap))
     pitch, folder = meta["pitch"], net.parent
     prefixes = tuple(scene_prefix(k) for k in range(count))
-    routes, initial = _rewrite_files(built.route_files, prefixes, pitch, ROUTE_RULES, folder,
-                                     ".rou.xml", DEMAND_ONCE, force=True)
+    routes, initial = _rewrite_files(
+        built.route_files, prefixes, pitch, ROUTE_RULES, folder, ".rou.xml", DEMAND_ONCE, force=True
+    )
     sumo_args = tuple(built.sumo_args)
     if additional and arg_at is not None:
-        adds, more = _rewrite_files(additional, prefixes, pitch, ADDITIONAL_RULES, folder,
-                                    ".add.xml", ADDITIONAL_ONCE, force=True)
+        adds, more = _rewrite_files(
+            additional, prefixes, pitch, ADDITIONAL_RULES, folder, ".add.xml", ADDITIONAL_ONCE, force=True
+        )
         initial = [a + b for a, b in zip(initial, more, strict=True)]
-        sumo_args = (*sumo_args[:arg_at], ",".join(map(str, adds)), *sumo_args[arg_at + 1:])
+        sumo_args = (*sumo_args[:arg_at], ",".join(map(str, adds)), *sumo_args[arg_at + 1 :])
 
     def shifted(missions) -> tuple:
-        return tuple(dataclasses.replace(m, route=tuple(p + e for e in m.route))
-                     for p in prefixes for m in missions)
+        return tuple(dataclasses.replace(m, route=tuple(p + e for e in m.route)) for p in prefixes for m in missions)
 
-    merged = dataclasses.replace(built, net_file=net, route_files=tuple(routes),
-                                 missions=shifted(built.missions),
-                                 social_missions=shifted(built.social_missions),
-                                 sumo_args=sumo_args)
-    return Scenes(built=merged, count=count, prefixes=prefixes, pitch=float(pitch),
-                  origin_x=meta["origin_x"], initial_vehicles=tuple(map(tuple, initial)),
-                  tls=tuple(tuple(p + t for t in meta["tls"]) for p in prefixes),
-                  width=meta["width"])
+    merged = dataclasses.replace(
+        built,
+        net_file=net,
+        route_files=tuple(routes),
+        missions=shifted(built.missions),
+        social_missions=shifted(built.social_missions),
+        sumo_args=sumo_args,
+    )
+    return Scenes(
+        built=merged,
+        count=count,
+        prefixes=prefixes,
+        pitch=float(pitch),
+        origin_x=meta["origin_x"],
+        initial_vehicles=tuple(map(tuple, initial)),
+        tls=tuple(tuple(p + t for t in meta["tls"]) for p in prefixes),
+        width=meta["width"],
+    )

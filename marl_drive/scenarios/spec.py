@@ -5,6 +5,7 @@ given number of egos (`marl_drive.scenarios.build`) writes SUMO inputs, runs net
 once per distinct network (cached by content hash) and returns a `BuiltScenario`, the only
 thing the simulation core reads.
 """
+
 from __future__ import annotations
 
 from collections.abc import Callable, Mapping

@@ -7,6 +7,7 @@ initial vehicle appears (`departLane="random"`, `departPos="random_free"`).
 Timing rule: the core adds the egos at time 0 and steps once, so every background vehicle
 departs at `step_length` or later and `random_free` placement sees the egos.
 """
+
 from __future__ import annotations
 
 import math
@@ -31,13 +32,14 @@ class BackgroundRoute:
     repeat: int = 0
 
 
-def vtype_lines(ego_type: Mapping[str, Any],
-                vehicle_types: Mapping[str, Mapping[str, Any]] | None) -> list[str]:
+def vtype_lines(ego_type: Mapping[str, Any], vehicle_types: Mapping[str, Mapping[str, Any]] | None) -> list[str]:
     """The EGO_TYPE vType and (if given) the background vTypeDistribution."""
     lines = [element("vType", {"id": EGO_TYPE, **ego_type})]
     if vehicle_types:
-        members = [element("vType", {"id": name, "probability": 1.0, **attrs}, indent=2)
-                   for name, attrs in vehicle_types.items()]
+        members = [
+            element("vType", {"id": name, "probability": 1.0, **attrs}, indent=2)
+            for name, attrs in vehicle_types.items()
+        ]
         lines.append(element("vTypeDistribution", {"id": BACKGROUND_TYPE}, members))
     return lines
 
@@ -64,9 +66,15 @@ def population(lane_lengths: Mapping[str, float], density: float) -> dict[str, i
     return counts
 
 
-def route_file(*, ego_type: Mapping[str, Any], vehicle_types: Mapping[str, Mapping[str, Any]],
-               routes: Mapping[str, BackgroundRoute], entries: Mapping[str, float],
-               counts: Mapping[str, int], step_length: float) -> str:
+def route_file(
+    *,
+    ego_type: Mapping[str, Any],
+    vehicle_types: Mapping[str, Mapping[str, Any]],
+    routes: Mapping[str, BackgroundRoute],
+    entries: Mapping[str, float],
+    counts: Mapping[str, int],
+    step_length: float,
+) -> str:
     """The whole background route file.
 
     `routes`: route id -> route. `entries`: route id -> vehicles/hour entering on it.
@@ -76,23 +84,42 @@ def route_file(*, ego_type: Mapping[str, Any], vehicle_types: Mapping[str, Mappi
     depart = math.ceil(step_length * 1000 - 1e-6) / 1000  # SUMO keeps times in ms
     lines = vtype_lines(ego_type, vehicle_types)
     for rid, r in routes.items():
-        lines.append(element("route", {"id": rid, "edges": " ".join(r.edges),
-                                       "repeat": r.repeat or None}))
+        lines.append(element("route", {"id": rid, "edges": " ".join(r.edges), "repeat": r.repeat or None}))
     starting: dict[str, list[str]] = {}
     for rid, r in routes.items():
         starting.setdefault(r.edges[0], []).append(rid)
     for edge, n in counts.items():
         for k in range(n):
-            lines.append(element("vehicle", {
-                "id": f"bg_{edge}_{k}", "type": BACKGROUND_TYPE,
-                "route": starting[edge][k % len(starting[edge])], "depart": depart,
-                "departLane": "random", "departPos": "random_free", "departSpeed": "max"}))
+            lines.append(
+                element(
+                    "vehicle",
+                    {
+                        "id": f"bg_{edge}_{k}",
+                        "type": BACKGROUND_TYPE,
+                        "route": starting[edge][k % len(starting[edge])],
+                        "depart": depart,
+                        "departLane": "random",
+                        "departPos": "random_free",
+                        "departSpeed": "max",
+                    },
+                )
+            )
     for rid, rate in entries.items():
         if rate > 0:
-            lines.append(element("flow", {
-                "id": f"flow_{rid}", "type": BACKGROUND_TYPE, "route": rid, "begin": depart,
-                "period": f"exp({rate / 3600.0:.6g})", "departLane": "best",
-                "departSpeed": "max"}))
+            lines.append(
+                element(
+                    "flow",
+                    {
+                        "id": f"flow_{rid}",
+                        "type": BACKGROUND_TYPE,
+                        "route": rid,
+                        "begin": depart,
+                        "period": f"exp({rate / 3600.0:.6g})",
+                        "departLane": "best",
+                        "departSpeed": "max",
+                    },
+                )
+            )
     return document("routes", lines)
 
 
@@ -105,8 +132,9 @@ def lane_lengths(net, edges: Sequence[str], vclass: str = "passenger") -> dict[s
     return out
 
 
-def write_background(folder: Path, net, params: Mapping[str, Any],
-                     routes: Mapping[str, BackgroundRoute], entries: Mapping[str, float]) -> Path:
+def write_background(
+    folder: Path, net, params: Mapping[str, Any], routes: Mapping[str, BackgroundRoute], entries: Mapping[str, float]
+) -> Path:
     """Write (cached by content) the background route file for these params; return its path.
 
     The initial population covers the edges that some route starts on, `params["density"]`
@@ -114,7 +142,12 @@ def write_background(folder: Path, net, params: Mapping[str, Any],
     """
     starts = list(dict.fromkeys(r.edges[0] for r in routes.values()))
     counts = population(lane_lengths(net, starts), params["density"])
-    text = route_file(ego_type=params["ego_type"], vehicle_types=params["vehicle_types"],
-                      routes=routes, entries=entries, counts=counts,
-                      step_length=params["step_length"])
+    text = route_file(
+        ego_type=params["ego_type"],
+        vehicle_types=params["vehicle_types"],
+        routes=routes,
+        entries=entries,
+        counts=counts,
+        step_length=params["step_length"],
+    )
     return write_cached(folder, "background", ".rou.xml", text)

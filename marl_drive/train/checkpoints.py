@@ -1,5 +1,6 @@
 """Checkpoints (atomic, the last few kept), resuming a run, and the batch loop that saves
 what it has when collection fails."""
+
 from __future__ import annotations
 
 import os
@@ -19,8 +20,14 @@ def save_checkpoint(run: Run, state: dict, counters: Counters) -> Path:
     folder = run.dir / "checkpoints"
     folder.mkdir(exist_ok=True)
     path = folder / f"iter_{counters.iterations:06d}.pt"
-    payload = {**state, "counters": asdict(counters), "config": to_dict(run.cfg), "algo": run.cfg.algo.name,
-               "torch_rng": torch.get_rng_state(), "format": 1}
+    payload = {
+        **state,
+        "counters": asdict(counters),
+        "config": to_dict(run.cfg),
+        "algo": run.cfg.algo.name,
+        "torch_rng": torch.get_rng_state(),
+        "format": 1,
+    }
     tmp = path.with_suffix(".pt.tmp")
     torch.save(payload, tmp)
     os.replace(tmp, path)
@@ -55,11 +62,19 @@ def batches(collector, run: Run, counters: Counters, state):
             if run.saved_iteration != counters.iterations:
                 try:
                     path = save_checkpoint(run, state(), counters)
-                    print(f"collection failed ({type(exc).__name__}); iterations up to {counters.iterations} "
-                          f"are saved in {path}; go on with resume={run.dir}", file=sys.stderr, flush=True)
+                    print(
+                        f"collection failed ({type(exc).__name__}); iterations up to {counters.iterations} "
+                        f"are saved in {path}; go on with resume={run.dir}",
+                        file=sys.stderr,
+                        flush=True,
+                    )
                 except Exception as save_error:  # the collection error is the one to see
-                    print(f"collection failed ({type(exc).__name__}) and saving the iterations since the last "
-                          f"checkpoint failed too: {save_error!r}", file=sys.stderr, flush=True)
+                    print(
+                        f"collection failed ({type(exc).__name__}) and saving the iterations since the last "
+                        f"checkpoint failed too: {save_error!r}",
+                        file=sys.stderr,
+                        flush=True,
+                    )
             raise
         yield batch
 
@@ -94,8 +109,14 @@ def check_resume_matches(cfg: DictConfig, state: dict) -> None:
     """A resumed run must build the same networks: same algorithm, agents, spaces, model."""
     saved = state["config"]
     current = to_dict(cfg)
-    keys = [("algo", "name"), ("env", "n_agents"), ("env", "action"), ("env", "observations"),
-            ("model", None), ("scenario", "name")]
+    keys = [
+        ("algo", "name"),
+        ("env", "n_agents"),
+        ("env", "action"),
+        ("env", "observations"),
+        ("model", None),
+        ("scenario", "name"),
+    ]
     for section, key in keys:
         a = saved[section] if key is None else saved[section][key]
         b = current[section] if key is None else current[section][key]
@@ -146,8 +167,11 @@ def start_or_resume(cfg: DictConfig, lr: float, **modules) -> Counters:
         state = load_checkpoint(cfg.resume)
         check_resume_matches(cfg, state)
         restore(state, counters, lr=lr, **modules)
-        print(f"resumed from {state['path']}: iteration {counters.iterations}, {counters.frames} frames",
-              file=sys.stderr, flush=True)
+        print(
+            f"resumed from {state['path']}: iteration {counters.iterations}, {counters.frames} frames",
+            file=sys.stderr,
+            flush=True,
+        )
     return counters
 
 
@@ -167,5 +191,3 @@ def end_iteration(run: Run, cfg: DictConfig, counters: Counters, state) -> bool:
             evaluator.start(path, counters)
         evaluator.poll(wait=done)  # logs a finished evaluation; at the end waits for the last one
     return done
-
-

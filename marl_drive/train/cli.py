@@ -1,9 +1,10 @@
 """`marl-drive train ...` and `marl-drive eval ...` (key=value arguments).
 
-    marl-drive train algo=ppo scenario=merge env.n_agents=4 collector.total_frames=200000
-    marl-drive eval checkpoint=runs/ppo-merge-.../checkpoints episodes=10
-    marl-drive eval policy=sumo scenario=merge env.n_agents=4 episodes=10 seeds=[0,1,2]
+marl-drive train algo=ppo scenario=merge env.n_agents=4 collector.total_frames=200000
+marl-drive eval checkpoint=runs/ppo-merge-.../checkpoints episodes=10
+marl-drive eval policy=sumo scenario=merge env.n_agents=4 episodes=10 seeds=[0,1,2]
 """
+
 from __future__ import annotations
 
 import json
@@ -72,17 +73,21 @@ def train_help(argv=(), algo: str | None = None) -> str:
     chosen = algo or next((a.split("=", 1)[1] for a in argv if a.split("=", 1)[0] == "algo"), None)
     cfg = compose(argv, algo=algo)
     prog = "marl-drive train" if algo is None else f"python -m marl_drive.train.{algo}"
-    out = [f"usage: {prog} [key=value ...]" + ("   (or: python -m marl_drive.train.{dqn,ppo,sac} [key=value ...])"
-                                              if algo is None else ""),
-           "",
-           ("Train egos with DQN, PPO / MAPPO or SAC" if algo is None else f"Train egos with {algo.upper()}")
-           + " on SUMO scenarios (TorchRL). Each argument is a Hydra override of",
-           f"{C.CONFIG_DIR / 'train.yaml'}: GROUP=PRESET picks a preset file, KEY=VALUE sets one key. Every section is",
-           "checked against its schema (marl_drive/train/config.py): an unknown key, a wrong type or a bad value is an",
-           "error (exit 2) before any simulation starts. The run folder (run_dir) gets config.yaml, provenance.json,",
-           "checkpoints/, csv/ and wandb/ (offline); progress goes to stderr.", "",
-           f"Presets of your own: --config-dir DIR (or ${C.CONFIG_DIR_ENV}=DIR) adds DIR/GROUP/NAME.yaml files.", "",
-           "config groups (GROUP=PRESET, a file in marl_drive/configs/GROUP/ or a config folder of yours):"]
+    out = [
+        f"usage: {prog} [key=value ...]"
+        + ("   (or: python -m marl_drive.train.{dqn,ppo,sac} [key=value ...])" if algo is None else ""),
+        "",
+        ("Train egos with DQN, PPO / MAPPO or SAC" if algo is None else f"Train egos with {algo.upper()}")
+        + " on SUMO scenarios (TorchRL). Each argument is a Hydra override of",
+        f"{C.CONFIG_DIR / 'train.yaml'}: GROUP=PRESET picks a preset file, KEY=VALUE sets one key. Every section is",
+        "checked against its schema (marl_drive/train/config.py): an unknown key, a wrong type or a bad value is an",
+        "error (exit 2) before any simulation starts. The run folder (run_dir) gets config.yaml, provenance.json,",
+        "checkpoints/, csv/ and wandb/ (offline); progress goes to stderr.",
+        "",
+        f"Presets of your own: --config-dir DIR (or ${C.CONFIG_DIR_ENV}=DIR) adds DIR/GROUP/NAME.yaml files.",
+        "",
+        "config groups (GROUP=PRESET, a file in marl_drive/configs/GROUP/ or a config folder of yours):",
+    ]
     defaults = {}
     for item in OmegaConf.load(C.CONFIG_DIR / "train.yaml").defaults:
         if isinstance(item, DictConfig):
@@ -148,6 +153,7 @@ def train(argv=(), algo: str | None = None) -> int:
 @dataclass
 class EvalConfig:
     """`marl-drive eval` arguments (key=value)."""
+
     checkpoint: str | None = None  # a checkpoint file or a run folder (its latest checkpoint)
     policy: str | None = None  # or a baseline (random, keep_lane, sumo) or zoo agent name
     episodes: int = 5  # per seed
@@ -174,16 +180,21 @@ def _eval_config(argv) -> EvalConfig:
         else:
             env_args.append(arg)
     try:
-        cfg = OmegaConf.merge(OmegaConf.structured(EvalConfig),
-                              OmegaConf.from_dotlist([f"{k}={v}" for k, v in items.items()]))
+        cfg = OmegaConf.merge(
+            OmegaConf.structured(EvalConfig), OmegaConf.from_dotlist([f"{k}={v}" for k, v in items.items()])
+        )
     except OmegaConfBaseException as exc:
         raise ConfigError(f"bad eval arguments: {str(exc).splitlines()[0]}") from None
     if (cfg.checkpoint is None) == (cfg.policy is None):
-        raise ConfigError("give checkpoint=PATH (a .pt file or a run folder) or policy=NAME (random, keep_lane, "
-                          "sumo or a zoo agent), one of them")
+        raise ConfigError(
+            "give checkpoint=PATH (a .pt file or a run folder) or policy=NAME (random, keep_lane, "
+            "sumo or a zoo agent), one of them"
+        )
     if cfg.checkpoint is not None and env_args:
-        raise ConfigError(f"unknown eval argument(s) {env_args}: a checkpoint brings its own scenario and env; "
-                          f"valid: {list(_EVAL_KEYS)}")
+        raise ConfigError(
+            f"unknown eval argument(s) {env_args}: a checkpoint brings its own scenario and env; "
+            f"valid: {list(_EVAL_KEYS)}"
+        )
     if cfg.episodes < 1:
         raise ConfigError(f"episodes={cfg.episodes}: must be at least 1")
     if cfg.seeds is not None and (len(cfg.seeds) == 0 or cfg.seed is not None):
@@ -224,8 +235,9 @@ def evaluate_checkpoint(args: EvalConfig) -> dict:
     seeds = args.seeds or [args.seed if args.seed is not None else default_seed]
     run_dir.mkdir(parents=True, exist_ok=True)
 
-    def episodes(policy_name: str | None, video_path: Path | None,
-                 record: bool = False) -> tuple[list[dict], str | None]:
+    def episodes(
+        policy_name: str | None, video_path: Path | None, record: bool = False
+    ) -> tuple[list[dict], str | None]:
         env = common.spec_env(cfg)
         if record:
             from ..replay import record as start_recording
@@ -238,8 +250,9 @@ def evaluate_checkpoint(args: EvalConfig) -> dict:
             else:
                 policy = common.eval_policy(state, env)
             for k, (seed, first) in enumerate(zip(seeds, _episode_seeds(seeds), strict=True)):
-                got, note = common.run_episodes(env, policy, args.episodes, seed=first,
-                                                video_path=video_path if k == 0 else None)
+                got, note = common.run_episodes(
+                    env, policy, args.episodes, seed=first, video_path=video_path if k == 0 else None
+                )
                 video = video or note
                 results += [{**r, "seed": int(seed), "episode_seed": first + r["episode"]} for r in got]
         finally:
@@ -248,13 +261,27 @@ def evaluate_checkpoint(args: EvalConfig) -> dict:
 
     results, video = episodes(args.policy, run_dir / "eval_episode.gif" if args.video else None, record=args.record)
     if state is None:
-        head = {"policy": args.policy, "scenario": str(cfg.scenario.name), "n_agents": int(cfg.env.n_agents),
-                "action": str(cfg.env.action)}
+        head = {
+            "policy": args.policy,
+            "scenario": str(cfg.scenario.name),
+            "n_agents": int(cfg.env.n_agents),
+            "action": str(cfg.env.action),
+        }
     else:
-        head = {"checkpoint": state["path"], "algo": state["algo"], "frames": state["counters"]["frames"],
-                "scenario": str(cfg.scenario.name), "n_agents": int(cfg.env.n_agents)}
-    summary = {**head, "seeds": [int(s) for s in seeds], **common.summarise(results), "results": results,
-               "video": video}
+        head = {
+            "checkpoint": state["path"],
+            "algo": state["algo"],
+            "frames": state["counters"]["frames"],
+            "scenario": str(cfg.scenario.name),
+            "n_agents": int(cfg.env.n_agents),
+        }
+    summary = {
+        **head,
+        "seeds": [int(s) for s in seeds],
+        **common.summarise(results),
+        "results": results,
+        "video": video,
+    }
     if args.baselines:  # the same episodes (seeds) under each baseline, for the comparison table
         summary["baselines"] = {}
         for name in args.baselines:
@@ -287,27 +314,29 @@ def eval_help() -> str:
     from ..policies import POLICIES
     from .config import schema_help
 
-    return "\n".join([
-        "usage: marl-drive eval checkpoint=PATH [key=value ...]",
-        "       marl-drive eval policy=NAME [key=value ...]",
-        "                       [training overrides: scenario=... env.n_agents=... ...]",
-        "",
-        "Evaluate a trained checkpoint, or a baseline policy or zoo agent, on deterministic episodes: per ego",
-        "and overall success, collision and off-road rates, mean speed, route progress and completion, return,",
-        "with 95% bootstrap confidence intervals over episodes. Writes eval.json (and a GIF of the first",
-        "episode); exit 2 on bad arguments, before any simulation starts.",
-        "",
-        "keys (EvalConfig in marl_drive/train/cli.py):",
-        *schema_help(EvalConfig, skip={"env_args"}),
-        "",
-        "A checkpoint brings its own scenario and env. With policy=NAME every other key=value is a training-",
-        "config override choosing them (scenario=merge env.n_agents=4 env.action=continuous ...; see",
-        "marl-drive train --help).",
-        f"policies: {', '.join(POLICIES)}, or a zoo agent name (marl-drive zoo list)",
-        "",
-        "examples:",
-        *(f"  {e}" for e in EVAL_EXAMPLES),
-    ])
+    return "\n".join(
+        [
+            "usage: marl-drive eval checkpoint=PATH [key=value ...]",
+            "       marl-drive eval policy=NAME [key=value ...]",
+            "                       [training overrides: scenario=... env.n_agents=... ...]",
+            "",
+            "Evaluate a trained checkpoint, or a baseline policy or zoo agent, on deterministic episodes: per ego",
+            "and overall success, collision and off-road rates, mean speed, route progress and completion, return,",
+            "with 95% bootstrap confidence intervals over episodes. Writes eval.json (and a GIF of the first",
+            "episode); exit 2 on bad arguments, before any simulation starts.",
+            "",
+            "keys (EvalConfig in marl_drive/train/cli.py):",
+            *schema_help(EvalConfig, skip={"env_args"}),
+            "",
+            "A checkpoint brings its own scenario and env. With policy=NAME every other key=value is a training-",
+            "config override choosing them (scenario=merge env.n_agents=4 env.action=continuous ...; see",
+            "marl-drive train --help).",
+            f"policies: {', '.join(POLICIES)}, or a zoo agent name (marl-drive zoo list)",
+            "",
+            "examples:",
+            *(f"  {e}" for e in EVAL_EXAMPLES),
+        ]
+    )
 
 
 def evaluate(argv=()) -> int:
@@ -326,15 +355,21 @@ def evaluate(argv=()) -> int:
         what = f"policy {summary['policy']}"
     else:
         what = f"{summary['algo']} checkpoint {summary['checkpoint']} ({summary['frames']} frames)"
-    print(f"{what} on {summary['scenario']} with {summary['n_agents']} egos: {summary['episodes']} episodes, "
-          f"seeds {summary['seeds']}")
-    print(f"{'agent':>8} {'success':>8} {'collision':>9} {'off_road':>8} {'speed m/s':>9} {'progress m':>10} "
-          f"{'completion':>10} {'return':>8}")
+    print(
+        f"{what} on {summary['scenario']} with {summary['n_agents']} egos: {summary['episodes']} episodes, "
+        f"seeds {summary['seeds']}"
+    )
+    print(
+        f"{'agent':>8} {'success':>8} {'collision':>9} {'off_road':>8} {'speed m/s':>9} {'progress m':>10} "
+        f"{'completion':>10} {'return':>8}"
+    )
     for name, row in [*summary["per_agent"].items(), ("all", summary["overall"])]:
-        print(f"{name:>8} {_fmt(row['success'], '>8.2f')} {_fmt(row['collision'], '>9.2f')} "
-              f"{_fmt(row['off_road'], '>8.2f')} {_fmt(row['mean_speed'], '>9.2f')} "
-              f"{_fmt(row['route_progress'], '>10.1f')} {_fmt(row['route_completion'], '>10.2f')} "
-              f"{_fmt(row['return'], '>8.2f')}")
+        print(
+            f"{name:>8} {_fmt(row['success'], '>8.2f')} {_fmt(row['collision'], '>9.2f')} "
+            f"{_fmt(row['off_road'], '>8.2f')} {_fmt(row['mean_speed'], '>9.2f')} "
+            f"{_fmt(row['route_progress'], '>10.1f')} {_fmt(row['route_completion'], '>10.2f')} "
+            f"{_fmt(row['return'], '>8.2f')}"
+        )
     print(f"95% confidence intervals ({summary['ci_method']}):")
     for key, value in summary["overall"].items():
         lo_hi = summary["ci95"][key]
@@ -343,8 +378,10 @@ def evaluate(argv=()) -> int:
         extra = f"  Wilson over ego-episodes [{wilson[0]:.3f}, {wilson[1]:.3f}]" if wilson else ""
         print(f"  {key:>16} {_fmt(value, '.3f'):>9} {ci}{extra}")
     if "social" in summary:
-        print("social vehicles (bubbles, social agents; not egos), totals: "
-              + ", ".join(f"{k} {v}" for k, v in summary["social"].items()))
+        print(
+            "social vehicles (bubbles, social agents; not egos), totals: "
+            + ", ".join(f"{k} {v}" for k, v in summary["social"].items())
+        )
     if "baselines" in summary:
         print_comparison(summary)
     print(summary["video"] or "no video requested")
@@ -369,5 +406,7 @@ def print_comparison(summary: dict) -> None:
 
     for label, row in rows:
         o = row["overall"]
-        print(f"{label:<18} {rate(row, 'success'):>20} {rate(row, 'collision'):>20} {_fmt(o['off_road'], '>8.2f')} "
-              f"{_fmt(o['mean_speed'], '>9.2f')} {_fmt(o['return'], '>8.2f')}")
+        print(
+            f"{label:<18} {rate(row, 'success'):>20} {rate(row, 'collision'):>20} {_fmt(o['off_road'], '>8.2f')} "
+            f"{_fmt(o['mean_speed'], '>9.2f')} {_fmt(o['return'], '>8.2f')}"
+        )

@@ -3,6 +3,7 @@ rest of their plumbing lives by concern (and is re-exported here for existing ca
 the run folder and loggers in `run`, checkpoints and resuming in `checkpoints`, batch
 metrics in `metrics`, collection in `marl_drive.collectors`, evaluation in `marl_drive.eval`.
 """
+
 from __future__ import annotations
 
 import functools
@@ -39,11 +40,41 @@ from .metrics import count_batch, episode_metrics, episodes_ended
 from .run import PACKAGES, Counters, Run, git_revision, package_versions, start_run
 
 MASK = (GROUP, "mask")
-__all__ = ["CI_METHOD", "METRICS", "MASK", "PACKAGES", "SOCIAL_COUNTS", "Counters", "Run", "baseline_policy", "batches",
-           "check_resume_matches", "count_batch", "end_iteration", "env_factory", "episode_metrics", "episodes_ended",
-           "eval_policy", "find_checkpoint", "git_revision", "load_checkpoint", "load_module_state", "model_config",
-           "package_versions", "replay_buffer", "restore", "run_episodes", "save_checkpoint", "setup_torch",
-           "spec_env", "start_or_resume", "start_run", "summarise", "wilson_interval", "worker_envs"]
+__all__ = [
+    "CI_METHOD",
+    "METRICS",
+    "MASK",
+    "PACKAGES",
+    "SOCIAL_COUNTS",
+    "Counters",
+    "Run",
+    "baseline_policy",
+    "batches",
+    "check_resume_matches",
+    "count_batch",
+    "end_iteration",
+    "env_factory",
+    "episode_metrics",
+    "episodes_ended",
+    "eval_policy",
+    "find_checkpoint",
+    "git_revision",
+    "load_checkpoint",
+    "load_module_state",
+    "model_config",
+    "package_versions",
+    "replay_buffer",
+    "restore",
+    "run_episodes",
+    "save_checkpoint",
+    "setup_torch",
+    "spec_env",
+    "start_or_resume",
+    "start_run",
+    "summarise",
+    "wilson_interval",
+    "worker_envs",
+]
 
 
 def setup_torch(cfg: DictConfig) -> None:
@@ -59,14 +90,26 @@ def env_factory(cfg: DictConfig, worker: int = 0, seed_offset: int = 0, scenes: 
     if cfg.env.get("factory"):  # a user's PettingZoo env (marl_drive.envs.from_pettingzoo)
         from ..envs.pettingzoo_env import make_factory_env
 
-        return functools.partial(make_factory_env, str(cfg.env.factory), seed=seed, device=cfg.device,
-                                 kwargs=OmegaConf.to_container(cfg.env.factory_kwargs))
+        return functools.partial(
+            make_factory_env,
+            str(cfg.env.factory),
+            seed=seed,
+            device=cfg.device,
+            kwargs=OmegaConf.to_container(cfg.env.factory_kwargs),
+        )
     overrides = {**OmegaConf.to_container(cfg.scenario.params), **OmegaConf.to_container(cfg.env.overrides)}
     if scenes and cfg.env.get("num_envs", 1) > 1:
         overrides["num_envs"] = int(cfg.env.num_envs)
-    return functools.partial(make_torchrl_env, cfg.scenario.name, n_agents=cfg.env.n_agents,
-                             action=cfg.env.action, observations=tuple(cfg.env.observations),
-                             seed=seed, device=cfg.device, **overrides)
+    return functools.partial(
+        make_torchrl_env,
+        cfg.scenario.name,
+        n_agents=cfg.env.n_agents,
+        action=cfg.env.action,
+        observations=tuple(cfg.env.observations),
+        seed=seed,
+        device=cfg.device,
+        **overrides,
+    )
 
 
 def spec_env(cfg: DictConfig):
@@ -80,17 +123,22 @@ def spec_env(cfg: DictConfig):
         raise ConfigError(f"bad environment settings: {exc}") from None
     if env.n_agents != cfg.env.n_agents:  # a user's env.factory env brings its own agents
         env.close()
-        raise ConfigError(f"env.n_agents={cfg.env.n_agents}, but env.factory={cfg.env.factory} makes an env of "
-                          f"{env.n_agents} agents: set env.n_agents={env.n_agents}")
+        raise ConfigError(
+            f"env.n_agents={cfg.env.n_agents}, but env.factory={cfg.env.factory} makes an env of "
+            f"{env.n_agents} agents: set env.n_agents={env.n_agents}"
+        )
     return env
 
 
 def model_config(cfg: DictConfig, centralised_critic: bool = False) -> ModelConfig:
     m = cfg.model
-    return ModelConfig(share_params=m.share_params, centralised_critic=centralised_critic, hidden=m.hidden,
-                       depth=m.depth, cnn_channels=m.cnn_channels)
-
-
+    return ModelConfig(
+        share_params=m.share_params,
+        centralised_critic=centralised_critic,
+        hidden=m.hidden,
+        depth=m.depth,
+        cnn_channels=m.cnn_channels,
+    )
 
 
 def worker_envs(cfg: DictConfig):

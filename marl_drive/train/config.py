@@ -9,6 +9,7 @@ error naming it. `compose(argv)` turns `key=value` overrides into a validated co
 what `marl-drive train`, the `python -m marl_drive.train.<algo>` scripts and Python callers
 all use.
 """
+
 from __future__ import annotations
 
 import ast
@@ -44,6 +45,7 @@ CONFIG_DIR_ENV = "MARL_DRIVE_CONFIG_DIR"
 @dataclass
 class ScenarioConfig:
     """The road network and its traffic."""
+
     name: str = "loop"  # a built-in scenario or a path to a .net.xml / .sumocfg
     params: dict[str, Any] = field(default_factory=dict)  # scenario parameters, e.g. {density: 20}
 
@@ -51,20 +53,23 @@ class ScenarioConfig:
 @dataclass
 class EnvConfig:
     """The driving environment the egos learn in."""
+
     n_agents: int = 1  # egos (learning agents) per scene
     num_envs: int = 1  # scenes in each worker's simulation (> 1: the env is batched (num_envs,))
     action: str = "lane"  # lane (discrete lane changes), continuous or actuator_dynamic (acceleration, steering)
     observations: list[str] = field(  # from ego, neighbors, waypoints, events, occupancy_grid, drivable_area,
         #                                     top_down_rgb
-        default_factory=lambda: ["ego", "neighbors", "waypoints", "events"])
+        default_factory=lambda: ["ego", "neighbors", "waypoints", "events"]
+    )
     overrides: dict[str, Any] = field(default_factory=dict)  # marl_drive.envs.EnvConfig settings, e.g. {safety: "off"}
-    factory: Optional[str] = None  # "pkg.mod:make_env": train on any PettingZoo ParallelEnv it returns, not a scenario
+    factory: str | None = None  # "pkg.mod:make_env": train on any PettingZoo ParallelEnv it returns, not a scenario
     factory_kwargs: dict[str, Any] = field(default_factory=dict)  # keyword arguments of env.factory
 
 
 @dataclass
 class ModelConfig:
     """The networks: MLPs over the vector observations, CNNs for image ones."""
+
     share_params: bool = True  # one network for every ego (false: a network per ego)
     hidden: int = 128  # units per hidden layer
     depth: int = 2  # hidden layers
@@ -74,6 +79,7 @@ class ModelConfig:
 @dataclass
 class CollectorConfig:
     """Collection of experience: how much, in which processes."""
+
     total_frames: int = 100_000  # env steps (each holds n_agents agent-steps)
     frames_per_batch: int = 1_000  # env steps collected per training iteration
     workers: int = 1  # local: k worker processes (one SUMO each); ray: k actors
@@ -88,6 +94,7 @@ class CollectorConfig:
 @dataclass
 class RayConfig:
     """Collection on Ray (`collector.backend=ray`): one actor per `collector.workers`."""
+
     address: str | None = None  # null: start a local Ray instance; HOST:PORT: join that cluster
     num_cpus: int | None = None  # CPUs of the local instance (null: all); ignored with an address
     num_cpus_per_worker: float = 1.0  # CPUs each collection actor reserves
@@ -100,6 +107,7 @@ class RayConfig:
 @dataclass
 class BufferConfig:
     """Where the off-policy replay buffer lives: with the learner, or in a Ray actor."""
+
     backend: str = "local"  # local or ray
     num_cpus: float = 0.0  # CPUs reserved for the buffer actor (ray)
 
@@ -107,6 +115,7 @@ class BufferConfig:
 @dataclass
 class LoggerConfig:
     """Metrics and progress: wandb (offline) and CSV under run_dir; progress on stderr."""
+
     wandb: bool = True  # offline: <run_dir>/wandb/offline-run-*, `wandb sync` uploads later
     csv: bool = True  # <run_dir>/csv/scalars/<metric>.csv (step = frames, value)
     project: str = "marl_drive"  # the wandb project
@@ -116,6 +125,7 @@ class LoggerConfig:
 @dataclass
 class TrainEvalConfig:
     """Evaluation during training, in a separate process beside it (marl_drive/eval/periodic.py)."""
+
     every: int = 0  # iterations between evaluations of the current checkpoint; 0: none
     episodes: int = 2  # deterministic episodes per evaluation
     video: bool = True  # a GIF of the first episode: <run_dir>/eval/iter_N/episode.gif and wandb eval/video
@@ -125,6 +135,7 @@ class TrainEvalConfig:
 @dataclass
 class LossConfig:
     """The algorithm's loss: reweighted terms and terms of your own (marl_drive.losses)."""
+
     weights: dict[str, float] = field(default_factory=dict)  # factors of the algorithm's terms: {loss_entropy: 2.0}
     extra_terms: list[Any] = field(default_factory=list)  # [{target: pkg.mod.fn, weight: 0.1, kwargs: {}}]
 
@@ -132,6 +143,7 @@ class LossConfig:
 @dataclass
 class AlgoBase:
     """Keys every algorithm has."""
+
     name: str = "?"  # the algorithm (set by the algo= preset)
     gamma: float = 0.99  # discount factor
     lr: float = 3e-4  # Adam learning rate
@@ -141,6 +153,7 @@ class AlgoBase:
 @dataclass
 class DQNConfig(AlgoBase):
     """Double DQN (lane actions only)."""
+
     name: str = "dqn"
     lr: float = 5e-4
     buffer_size: int = 50_000  # transitions; each holds every ego's observation twice
@@ -158,6 +171,7 @@ class DQNConfig(AlgoBase):
 @dataclass
 class PPOConfig(AlgoBase):
     """Clipped PPO with GAE: IPPO, or MAPPO with a centralised critic."""
+
     name: str = "ppo"
     lmbda: float = 0.95  # GAE lambda
     clip_epsilon: float = 0.2  # the clipped objective's ratio bound
@@ -172,6 +186,7 @@ class PPOConfig(AlgoBase):
 @dataclass
 class SACConfig(AlgoBase):
     """SAC (continuous) or discrete SAC (lane actions): twin Q, learned alpha."""
+
     name: str = "sac"
     buffer_size: int = 50_000  # transitions in the replay buffer
     batch_size: int = 256  # transitions per update
@@ -185,6 +200,7 @@ class SACConfig(AlgoBase):
 @dataclass
 class TrainConfig:
     """The training run as a whole (top-level keys)."""
+
     algo: Any = None  # the algorithm's section: a preset of configs/algo (algo=dqn, ppo, mappo, sac)
     scenario: ScenarioConfig = field(default_factory=ScenarioConfig)
     env: EnvConfig = field(default_factory=EnvConfig)
@@ -224,27 +240,36 @@ def user_config_dirs(config_dirs=()) -> list[Path]:
     shadow."""
     given = [(str(d), "config_dirs") for d in config_dirs]
     given += [(d, f"${CONFIG_DIR_ENV}") for d in os.environ.get(CONFIG_DIR_ENV, "").split(os.pathsep) if d]
-    seen = {group: {name: CONFIG_DIR / group / f"{name}.yaml" for name in _presets(CONFIG_DIR, group)}
-            for group in GROUPS}
+    seen = {
+        group: {name: CONFIG_DIR / group / f"{name}.yaml" for name in _presets(CONFIG_DIR, group)} for group in GROUPS
+    }
     out: list[Path] = []
     for raw, source in given:
         path = Path(raw).expanduser().resolve()
         if path == CONFIG_DIR.resolve() or path in out:
             continue
         if not path.is_dir():
-            raise ConfigError(f"config folder {raw!r} (from {source}) is not a folder; give one that holds presets "
-                              f"as GROUP/NAME.yaml, GROUP one of {list(GROUPS)}")
+            raise ConfigError(
+                f"config folder {raw!r} (from {source}) is not a folder; give one that holds presets "
+                f"as GROUP/NAME.yaml, GROUP one of {list(GROUPS)}"
+            )
         if (path / "train.yaml").exists():
-            raise ConfigError(f"{path / 'train.yaml'}: a config folder adds presets (GROUP/NAME.yaml), it cannot "
-                              "replace the primary config; set top-level keys as key=value overrides instead")
+            raise ConfigError(
+                f"{path / 'train.yaml'}: a config folder adds presets (GROUP/NAME.yaml), it cannot "
+                "replace the primary config; set top-level keys as key=value overrides instead"
+            )
         if not any((path / group).is_dir() for group in GROUPS):
-            raise ConfigError(f"config folder {path} (from {source}) has none of the group folders "
-                              f"{[g + '/' for g in GROUPS]}; put presets in them, e.g. {path}/scenario/NAME.yaml")
+            raise ConfigError(
+                f"config folder {path} (from {source}) has none of the group folders "
+                f"{[g + '/' for g in GROUPS]}; put presets in them, e.g. {path}/scenario/NAME.yaml"
+            )
         for group in GROUPS:
             for name in _presets(path, group):
                 if name in seen[group]:
-                    raise ConfigError(f"{path / group / (name + '.yaml')} has the name of the preset "
-                                      f"{seen[group][name]} ({group}={name}); rename yours")
+                    raise ConfigError(
+                        f"{path / group / (name + '.yaml')} has the name of the preset "
+                        f"{seen[group][name]} ({group}={name}); rename yours"
+                    )
                 seen[group][name] = path / group / f"{name}.yaml"
         out.append(path)
     return out
@@ -304,8 +329,10 @@ def compose(overrides=(), *, algo: str | None = None, config_dirs=()) -> DictCon
             where = f"; your presets go in a config folder as {key}/NAME.yaml (--config-dir DIR or ${CONFIG_DIR_ENV})"
             raise ConfigError(f"unknown {what} {value!r}; choose one of {sorted(_options(key, dirs))}{hint}{where}")
     if not (CONFIG_DIR / "train.yaml").is_file():
-        raise ConfigError(f"the built-in presets {CONFIG_DIR} are missing: this marl_drive install is broken; "
-                          "reinstall it (pip install --force-reinstall marl_drive)")
+        raise ConfigError(
+            f"the built-in presets {CONFIG_DIR} are missing: this marl_drive install is broken; "
+            "reinstall it (pip install --force-reinstall marl_drive)"
+        )
     if dirs:
         overrides.append("hydra.searchpath=[" + ",".join(f'"file://{d.as_posix()}"' for d in dirs) + "]")
     try:
@@ -323,8 +350,10 @@ def compose(overrides=(), *, algo: str | None = None, config_dirs=()) -> DictCon
     _validate(cfg)
     check(cfg)
     if algo is not None and cfg.algo.name != algo:
-        raise ConfigError(f"this script trains {algo}, but algo selects {cfg.algo.name}; "
-                          "drop the algo= override or use `marl-drive train`")
+        raise ConfigError(
+            f"this script trains {algo}, but algo selects {cfg.algo.name}; "
+            "drop the algo= override or use `marl-drive train`"
+        )
     return cfg
 
 
@@ -373,13 +402,16 @@ def check(cfg: DictConfig) -> None:
         if c[key] < 1:
             raise ConfigError(f"collector.{key}={c[key]}: must be at least 1")
     if c.frames_per_batch % c.workers:
-        raise ConfigError(f"collector.frames_per_batch={c.frames_per_batch} must be a multiple of "
-                          f"collector.workers={c.workers}")
+        raise ConfigError(
+            f"collector.frames_per_batch={c.frames_per_batch} must be a multiple of collector.workers={c.workers}"
+        )
     if cfg.env.num_envs < 1:
         raise ConfigError(f"env.num_envs={cfg.env.num_envs}: must be at least 1")
     if c.frames_per_batch % (c.workers * cfg.env.num_envs):
-        raise ConfigError(f"collector.frames_per_batch={c.frames_per_batch} must be a multiple of collector.workers x "
-                          f"env.num_envs = {c.workers * cfg.env.num_envs} (a frame is one step of one scene)")
+        raise ConfigError(
+            f"collector.frames_per_batch={c.frames_per_batch} must be a multiple of collector.workers x "
+            f"env.num_envs = {c.workers * cfg.env.num_envs} (a frame is one step of one scene)"
+        )
     if c.backend not in BACKENDS:
         raise ConfigError(f"collector.backend={c.backend!r}; choose one of {list(BACKENDS)}")
     if cfg.buffer.backend not in BACKENDS:
@@ -387,33 +419,44 @@ def check(cfg: DictConfig) -> None:
     if cfg.buffer.backend == "ray" and a.name == "ppo":
         raise ConfigError("buffer.backend=ray: PPO keeps no replay buffer; use it with algo=dqn or algo=sac")
     if not c.sync and (c.backend != "local" or (c.workers == 1 and not c.isolate)):
-        raise ConfigError("collector.sync=false needs worker processes that collect while the learner updates: "
-                          "collector.backend=local with collector.isolate=true or collector.workers>1")
+        raise ConfigError(
+            "collector.sync=false needs worker processes that collect while the learner updates: "
+            "collector.backend=local with collector.isolate=true or collector.workers>1"
+        )
     if c.max_worker_restarts < 0:
         raise ConfigError(f"collector.max_worker_restarts={c.max_worker_restarts}: must be 0 or more")
     if cfg.eval.every < 0 or cfg.eval.episodes < 1:
-        raise ConfigError(f"eval.every={cfg.eval.every}, eval.episodes={cfg.eval.episodes}: every must be 0 (no "
-                          "evaluation) or more, episodes at least 1")
+        raise ConfigError(
+            f"eval.every={cfg.eval.every}, eval.episodes={cfg.eval.episodes}: every must be 0 (no "
+            "evaluation) or more, episodes at least 1"
+        )
     r = cfg.ray
     if r.envs_per_worker < 1:
         raise ConfigError(f"ray.envs_per_worker={r.envs_per_worker}: must be at least 1")
     if r.num_cpus_per_worker < 0 or r.num_gpus_per_worker < 0:
-        raise ConfigError(f"ray.num_cpus_per_worker={r.num_cpus_per_worker}, ray.num_gpus_per_worker="
-                          f"{r.num_gpus_per_worker}: must not be negative")
+        raise ConfigError(
+            f"ray.num_cpus_per_worker={r.num_cpus_per_worker}, ray.num_gpus_per_worker="
+            f"{r.num_gpus_per_worker}: must not be negative"
+        )
     if r.start_timeout_s is not None and r.start_timeout_s <= 0:
-        raise ConfigError(f"ray.start_timeout_s={r.start_timeout_s}: must be positive, or null to wait "
-                          "until the cluster has room")
+        raise ConfigError(
+            f"ray.start_timeout_s={r.start_timeout_s}: must be positive, or null to wait until the cluster has room"
+        )
     if c.backend == "ray" and c.frames_per_batch % (c.workers * r.envs_per_worker):
-        raise ConfigError(f"collector.frames_per_batch={c.frames_per_batch} must be a multiple of collector.workers x "
-                          f"ray.envs_per_worker = {c.workers * r.envs_per_worker}")
+        raise ConfigError(
+            f"collector.frames_per_batch={c.frames_per_batch} must be a multiple of collector.workers x "
+            f"ray.envs_per_worker = {c.workers * r.envs_per_worker}"
+        )
     if "ray" in (c.backend, cfg.buffer.backend):
         from ..collectors.ray import require_ray
 
         require_ray(f"collector.backend={c.backend}, buffer.backend={cfg.buffer.backend}")
     check_factory(cfg)
     if a.name == "dqn" and cfg.env.action != "lane" and not cfg.env.get("factory"):
-        raise ConfigError(f"DQN needs discrete lane actions, but env.action={cfg.env.action!r}; "
-                          "use env.action=lane, or algo=ppo / algo=sac for continuous actions")
+        raise ConfigError(
+            f"DQN needs discrete lane actions, but env.action={cfg.env.action!r}; "
+            "use env.action=lane, or algo=ppo / algo=sac for continuous actions"
+        )
     if cfg.checkpoint_every < 1:
         raise ConfigError(f"checkpoint_every={cfg.checkpoint_every}: must be at least 1")
     check_loss(cfg)
@@ -427,11 +470,15 @@ def check_factory(cfg: DictConfig) -> None:
             raise ConfigError("env.factory_kwargs is set but env.factory is not: give env.factory=pkg.mod:make_env")
         return
     if cfg.env.num_envs != 1:
-        raise ConfigError(f"env.num_envs={cfg.env.num_envs} with env.factory={factory}: scenes are for marl_drive's "
-                          "own scenarios; run more copies of your env with collector.workers=k")
+        raise ConfigError(
+            f"env.num_envs={cfg.env.num_envs} with env.factory={factory}: scenes are for marl_drive's "
+            "own scenarios; run more copies of your env with collector.workers=k"
+        )
     if cfg.env.overrides or cfg.scenario.params:
-        raise ConfigError(f"env.overrides / scenario.params with env.factory={factory}: they set marl_drive's own env; "
-                          "pass your env's arguments as env.factory_kwargs.<name>=value")
+        raise ConfigError(
+            f"env.overrides / scenario.params with env.factory={factory}: they set marl_drive's own env; "
+            "pass your env's arguments as env.factory_kwargs.<name>=value"
+        )
 
 
 def loss_terms(algo: DictConfig | Any) -> list[str]:
@@ -455,10 +502,15 @@ def check_loss(cfg: DictConfig) -> None:
     valid = loss_terms(cfg.algo)
     unknown = sorted(set(cfg.loss.weights) - set(valid))
     if unknown:
-        hint = (" (algo.entropy_coeff=0: no entropy bonus)" if cfg.algo.name == "ppo" and "loss_entropy" in unknown
-                and cfg.algo.entropy_coeff <= 0 else "")
-        raise ConfigError(f"loss.weights names unknown term(s) {unknown} for algo={cfg.algo.name}; valid: {valid}"
-                          f"{hint} (loss.extra_terms take their own weight)")
+        hint = (
+            " (algo.entropy_coeff=0: no entropy bonus)"
+            if cfg.algo.name == "ppo" and "loss_entropy" in unknown and cfg.algo.entropy_coeff <= 0
+            else ""
+        )
+        raise ConfigError(
+            f"loss.weights names unknown term(s) {unknown} for algo={cfg.algo.name}; valid: {valid}"
+            f"{hint} (loss.extra_terms take their own weight)"
+        )
     if not cfg.loss.extra_terms:
         return
     from ..losses.composition import TermConfig, resolve_target  # imports torchrl: only when needed
@@ -502,8 +554,11 @@ def _field_comments(klass) -> dict[str, str]:
         source = textwrap.dedent(inspect.getsource(klass))
     except (OSError, TypeError):
         return {}
-    comments = {tok.start[0]: tok.string for tok in tokenize.generate_tokens(io.StringIO(source).readline)
-                if tok.type == tokenize.COMMENT}
+    comments = {
+        tok.start[0]: tok.string
+        for tok in tokenize.generate_tokens(io.StringIO(source).readline)
+        if tok.type == tokenize.COMMENT
+    }
     lines = source.splitlines()
     body = ast.parse(source).body[0].body
     fields = [n for n in body if isinstance(n, ast.AnnAssign) and isinstance(n.target, ast.Name)]

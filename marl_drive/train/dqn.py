@@ -4,6 +4,7 @@ target copy every `algo.target_update_interval` updates. Shared or per-ego Q net
 
     python -m marl_drive.train.dqn scenario=merge env.n_agents=4 collector.total_frames=100000
 """
+
 from __future__ import annotations
 
 import sys
@@ -28,12 +29,13 @@ def main(cfg: DictConfig) -> dict:
     env = common.spec_env(cfg)
     if not isinstance(action_spec(env), Categorical):  # (a user's env.factory env may have any actions)
         env.close()
-        raise ConfigError(f"DQN needs discrete actions, but the env's actions are {type(action_spec(env)).__name__}; "
-                          "use algo=ppo or algo=sac")
+        raise ConfigError(
+            f"DQN needs discrete actions, but the env's actions are {type(action_spec(env)).__name__}; "
+            "use algo=ppo or algo=sac"
+        )
     qnet = q_network(env, common.model_config(cfg))
     greedy = greedy_q_policy(env, qnet)
-    explore = epsilon_greedy(env, greedy, eps_init=a.eps_init, eps_end=a.eps_end,
-                             annealing_frames=a.eps_anneal_frames)
+    explore = epsilon_greedy(env, greedy, eps_init=a.eps_init, eps_end=a.eps_end, annealing_frames=a.eps_anneal_frames)
     spec = action_spec(env)
     env.close()
 
@@ -48,10 +50,12 @@ def main(cfg: DictConfig) -> dict:
     counters = common.start_or_resume(cfg, lr=a.lr, loss=loss, optim=optim, buffer=buffer)
 
     def checkpoint_state() -> dict:  # what each checkpoint holds
-        return {"loss": loss.state_dict(),
-                "optim": optim.state_dict(),
-                "buffer": buffer.state_dict(),
-                "networks": {"qnet": qnet.state_dict()}}
+        return {
+            "loss": loss.state_dict(),
+            "optim": optim.state_dict(),
+            "buffer": buffer.state_dict(),
+            "networks": {"qnet": qnet.state_dict()},
+        }
 
     # 3. collection: random actions for the warm-up, then epsilon-greedy
     collector = make_collector(cfg, common.worker_envs(cfg), explore, counters, init_random_frames=a.warmup_frames)

@@ -1,4 +1,5 @@
 """Training metrics of a collected batch, and the counting of frames and episodes."""
+
 from __future__ import annotations
 
 from tensordict import TensorDictBase
@@ -46,5 +47,3 @@ def episode_metrics(batch: TensorDictBase) -> dict:
         for name in ("collision", "off_road", "reached_goal", "lost"):
             out[f"social_{name}"] = int(social.get(name).sum())
     return out
-
-

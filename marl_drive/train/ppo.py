@@ -3,6 +3,7 @@ centralised one (MAPPO, `algo=mappo`); shared or per-ego networks (`model.share_
 
     python -m marl_drive.train.ppo scenario=merge env.n_agents=4 collector.total_frames=100000
 """
+
 from __future__ import annotations
 
 import sys
@@ -30,8 +31,15 @@ def main(cfg: DictConfig) -> dict:
     env.close()
 
     # 2. loss: clipped PPO + entropy bonus + value loss, plus any user terms; finished egos masked
-    base = ppo_loss(actor, critic, gamma=a.gamma, lmbda=a.lmbda, clip_epsilon=a.clip_epsilon,
-                    entropy_coeff=a.entropy_coeff, critic_coeff=a.critic_coeff)
+    base = ppo_loss(
+        actor,
+        critic,
+        gamma=a.gamma,
+        lmbda=a.lmbda,
+        clip_epsilon=a.clip_epsilon,
+        entropy_coeff=a.entropy_coeff,
+        critic_coeff=a.critic_coeff,
+    )
     extra = terms_from_config(cfg.loss.extra_terms, {"actor": actor, "critic": critic, "loss": base})
     loss = ComposedLoss(base, cfg.loss.weights, extra)
     optim = Optimisers.for_loss(loss, {}, lr=a.lr, max_grad_norm=a.max_grad_norm)  # one Adam
@@ -39,9 +47,7 @@ def main(cfg: DictConfig) -> dict:
     counters = common.start_or_resume(cfg, lr=a.lr, loss=loss, optim=optim)
 
     def checkpoint_state() -> dict:  # what each checkpoint holds
-        return {"loss": loss.state_dict(),
-                "optim": optim.state_dict(),
-                "networks": {"actor": actor.state_dict()}}
+        return {"loss": loss.state_dict(), "optim": optim.state_dict(), "networks": {"actor": actor.state_dict()}}
 
     # 3. on-policy collection with the current actor
     collector = make_collector(cfg, common.worker_envs(cfg), collection_policy(actor), counters)
@@ -53,8 +59,9 @@ def main(cfg: DictConfig) -> dict:
 
             # 4. advantages with GAE, per ego; normalised over the egos that were live
             with torch.no_grad():
-                base.value_estimator(batch, params=base.critic_network_params,
-                                     target_params=base.target_critic_network_params)
+                base.value_estimator(
+                    batch, params=base.critic_network_params, target_params=base.target_critic_network_params
+                )
             if a.normalize_advantage:
                 adv, live = batch.get(ADVANTAGE), batch.get(common.MASK).unsqueeze(-1)
                 if live.sum() > 1:
@@ -72,8 +79,10 @@ def main(cfg: DictConfig) -> dict:
             collector.update_policy_weights_()
 
             # 6. log and checkpoint
-            metrics = {**common.episode_metrics(batch), **{k: float(v.detach()) for k, v in out.items()
-                                                           if k.startswith("loss")}}
+            metrics = {
+                **common.episode_metrics(batch),
+                **{k: float(v.detach()) for k, v in out.items() if k.startswith("loss")},
+            }
             run.log(metrics, counters)
             if common.end_iteration(run, cfg, counters, checkpoint_state):
                 break

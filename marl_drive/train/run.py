@@ -1,4 +1,5 @@
 """A training run's folder: counters, loggers (wandb offline, CSV), progress, provenance."""
+
 from __future__ import annotations
 
 import json
@@ -17,8 +18,21 @@ from omegaconf import DictConfig, OmegaConf
 
 from .config import to_dict
 
-PACKAGES = ("marl_drive", "torch", "torchrl", "tensordict", "numpy", "gymnasium", "pettingzoo", "libsumo",
-            "eclipse-sumo", "hydra-core", "omegaconf", "wandb", "numba")
+PACKAGES = (
+    "marl_drive",
+    "torch",
+    "torchrl",
+    "tensordict",
+    "numpy",
+    "gymnasium",
+    "pettingzoo",
+    "libsumo",
+    "eclipse-sumo",
+    "hydra-core",
+    "omegaconf",
+    "wandb",
+    "numba",
+)
 
 
 @dataclass
@@ -48,15 +62,25 @@ class Run:
         if cfg.logger.progress_bar:
             from tqdm import tqdm
 
-            self.bar = tqdm(total=total_frames, initial=initial_frames, unit="frames", dynamic_ncols=True,
-                            desc=f"{cfg.algo.name} {env_name(cfg)}")
+            self.bar = tqdm(
+                total=total_frames,
+                initial=initial_frames,
+                unit="frames",
+                dynamic_ncols=True,
+                desc=f"{cfg.algo.name} {env_name(cfg)}",
+            )
 
     def log(self, metrics: dict, counters: Counters) -> None:
         fps = (counters.frames - self.frames0) / max(time.perf_counter() - self.t0, 1e-9)
-        metrics = {**metrics, "fps": fps, "agent_fps": fps * self.cfg.env.n_agents,
-                   "frames": counters.frames, "updates": counters.updates,
-                   "worker_restarts": counters.worker_restarts,
-                   "elapsed_s": time.perf_counter() - self.t0}
+        metrics = {
+            **metrics,
+            "fps": fps,
+            "agent_fps": fps * self.cfg.env.n_agents,
+            "frames": counters.frames,
+            "updates": counters.updates,
+            "worker_restarts": counters.worker_restarts,
+            "elapsed_s": time.perf_counter() - self.t0,
+        }
         for logger in self.loggers:
             for key, value in metrics.items():
                 if value is not None and np.isfinite(value):
@@ -75,10 +99,14 @@ class Run:
         if self.last_line is not None and not last and now - self.last_line < PROGRESS_EVERY_S:
             return
         self.last_line = now
-        print(f"{self.cfg.algo.name} {env_name(self.cfg)}: {counters.frames}/{self.total_frames} frames "
-              f"({100 * counters.frames / max(self.total_frames, 1):.0f}%), iteration {counters.iterations}, "
-              f"{fps:.0f} fps, return {'-' if ret is None else f'{ret:.2f}'}, episodes {counters.episodes}, "
-              f"updates {counters.updates}, {now - self.t0:.0f} s", file=sys.stderr, flush=True)
+        print(
+            f"{self.cfg.algo.name} {env_name(self.cfg)}: {counters.frames}/{self.total_frames} frames "
+            f"({100 * counters.frames / max(self.total_frames, 1):.0f}%), iteration {counters.iterations}, "
+            f"{fps:.0f} fps, return {'-' if ret is None else f'{ret:.2f}'}, episodes {counters.episodes}, "
+            f"updates {counters.updates}, {now - self.t0:.0f} s",
+            file=sys.stderr,
+            flush=True,
+        )
 
     def close(self) -> None:
         if self.bar is not None:
@@ -105,8 +133,15 @@ def start_run(cfg: DictConfig, initial_frames: int = 0) -> Run:
     if cfg.resume:
         tidy_for_resume(directory, initial_frames)
     (directory / "config.yaml").write_text(OmegaConf.to_yaml(cfg, resolve=True))
-    provenance = {"marl_drive": installation(), "git": git_revision(), "packages": package_versions(), "python": sys.version.split()[0],
-                  "platform": platform.platform(), "argv": sys.argv, "started": time.strftime("%Y-%m-%dT%H:%M:%S")}
+    provenance = {
+        "marl_drive": installation(),
+        "git": git_revision(),
+        "packages": package_versions(),
+        "python": sys.version.split()[0],
+        "platform": platform.platform(),
+        "argv": sys.argv,
+        "started": time.strftime("%Y-%m-%dT%H:%M:%S"),
+    }
     (directory / "provenance.json").write_text(json.dumps(provenance, indent=2))
     loggers = []
     config = {**to_dict(cfg), "provenance": provenance}
@@ -119,8 +154,16 @@ def start_run(cfg: DictConfig, initial_frames: int = 0) -> Run:
         from torchrl.record.loggers.wandb import WandbLogger
 
         # resume="allow" (WandbLogger's default) with the saved id: a resumed run continues the same wandb run
-        loggers.append(WandbLogger(exp_name=directory.name, offline=True, save_dir=str(directory),
-                                   project=cfg.logger.project, config=config, id=wandb_run_id(cfg, directory)))
+        loggers.append(
+            WandbLogger(
+                exp_name=directory.name,
+                offline=True,
+                save_dir=str(directory),
+                project=cfg.logger.project,
+                config=config,
+                id=wandb_run_id(cfg, directory),
+            )
+        )
     return Run(cfg, directory, loggers, cfg.collector.total_frames, initial_frames)
 
 
@@ -173,13 +216,19 @@ def git_revision() -> dict:
     if not (src / "pyproject.toml").is_file():
         return {"revision": None, "dirty": None}
     try:
-        top = subprocess.run(["git", "rev-parse", "--show-toplevel"], cwd=src, capture_output=True, text=True,
-                             timeout=10)
+        top = subprocess.run(
+            ["git", "rev-parse", "--show-toplevel"], cwd=src, capture_output=True, text=True, timeout=10
+        )
         if top.returncode != 0 or Path(top.stdout.strip()).resolve() != src:
             return {"revision": None, "dirty": None}
         rev = subprocess.run(["git", "rev-parse", "HEAD"], cwd=src, capture_output=True, text=True, timeout=10)
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=src,
-                               capture_output=True, text=True, timeout=10)
+        dirty = subprocess.run(
+            ["git", "status", "--porcelain", "--untracked-files=no"],
+            cwd=src,
+            capture_output=True,
+            text=True,
+            timeout=10,
+        )
         if rev.returncode == 0:
             return {"revision": rev.stdout.strip(), "dirty": bool(dirty.stdout.strip())}
     except (OSError, subprocess.SubprocessError):
@@ -216,5 +265,3 @@ def package_versions() -> dict:
         except metadata.PackageNotFoundError:
             out[name] = None
     return out
-
-

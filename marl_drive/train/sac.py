@@ -3,6 +3,7 @@
 
     python -m marl_drive.train.sac env.action=continuous scenario=merge collector.total_frames=100000
 """
+
 from __future__ import annotations
 
 import sys
@@ -49,14 +50,17 @@ def main(cfg: DictConfig) -> dict:
     counters = common.start_or_resume(cfg, lr=a.lr, loss=loss, optim=optim, buffer=buffer)
 
     def checkpoint_state() -> dict:  # what each checkpoint holds
-        return {"loss": loss.state_dict(),
-                "optim": optim.state_dict(),
-                "buffer": buffer.state_dict(),
-                "networks": {"actor": actor.state_dict()}}
+        return {
+            "loss": loss.state_dict(),
+            "optim": optim.state_dict(),
+            "buffer": buffer.state_dict(),
+            "networks": {"actor": actor.state_dict()},
+        }
 
     # 3. collection: random actions for the warm-up, then the stochastic actor
-    collector = make_collector(cfg, common.worker_envs(cfg), collection_policy(actor), counters,
-                               init_random_frames=a.warmup_frames)
+    collector = make_collector(
+        cfg, common.worker_envs(cfg), collection_policy(actor), counters, init_random_frames=a.warmup_frames
+    )
     run = common.start_run(cfg, counters.frames)
     metrics = {}
     try:

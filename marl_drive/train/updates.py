@@ -5,6 +5,7 @@ SAC's actor, critic and temperature each get their own optimiser (TorchRL's SAC 
 that clipping the critic's large early gradients does not shrink the actor's step, and the
 temperature's single parameter is never clipped together with a network.
 """
+
 from __future__ import annotations
 
 from collections.abc import Iterable, Mapping
@@ -36,8 +37,13 @@ class Optimisers:
     the parts' states); a checkpoint saved with a single optimiser over the same parameters
     loads too (its per-parameter state is split among the parts)."""
 
-    def __init__(self, groups: Mapping[str, list[nn.Parameter]], lr: float, max_grad_norm: float,
-                 order: list[nn.Parameter] | None = None):
+    def __init__(
+        self,
+        groups: Mapping[str, list[nn.Parameter]],
+        lr: float,
+        max_grad_norm: float,
+        order: list[nn.Parameter] | None = None,
+    ):
         self.groups = dict(groups)
         self.optims = {name: torch.optim.Adam(params, lr=lr) for name, params in self.groups.items()}
         self.max_grad_norm = max_grad_norm
@@ -45,8 +51,9 @@ class Optimisers:
         self.order = order if order is not None else [p for params in self.groups.values() for p in params]
 
     @classmethod
-    def for_loss(cls, loss: nn.Module, prefixes: Mapping[str, str | Iterable[str]], lr: float,
-                 max_grad_norm: float) -> Optimisers:
+    def for_loss(
+        cls, loss: nn.Module, prefixes: Mapping[str, str | Iterable[str]], lr: float, max_grad_norm: float
+    ) -> Optimisers:
         """One optimiser per part of `loss` (see `parts`)."""
         return cls(parts(loss, prefixes), lr, max_grad_norm, order=list(loss.parameters()))
 
@@ -72,8 +79,10 @@ class Optimisers:
         if "parts" in state:
             missing = set(self.optims) ^ set(state["parts"])
             if missing:
-                raise ValueError(f"the checkpoint's optimisers are for the parts {sorted(state['parts'])}, this "
-                                 f"run has {sorted(self.optims)}: resume with the same algorithm and loss terms")
+                raise ValueError(
+                    f"the checkpoint's optimisers are for the parts {sorted(state['parts'])}, this "
+                    f"run has {sorted(self.optims)}: resume with the same algorithm and loss terms"
+                )
             for name, opt in self.optims.items():
                 _check_layout(name, state["parts"][name], self.groups[name])
                 opt.load_state_dict(state["parts"][name])
@@ -81,32 +90,40 @@ class Optimisers:
         # one optimiser over every parameter (`order`): each parameter's state goes to its part
         old = state["state"]
         if len(state["param_groups"]) != 1 or len(state["param_groups"][0]["params"]) != len(self.order):
-            raise ValueError("the checkpoint's optimiser does not match this run's parameters; resume with the "
-                             "same algorithm, model and loss terms")
+            raise ValueError(
+                "the checkpoint's optimiser does not match this run's parameters; resume with the "
+                "same algorithm, model and loss terms"
+            )
         index = {id(p): i for i, p in enumerate(self.order)}
         for name, opt in self.optims.items():
             old_ids = [index[id(p)] for p in self.groups[name]]
             group = {**state["param_groups"][0], "params": list(range(len(old_ids)))}
-            opt.load_state_dict({"state": {i: old[j] for i, j in enumerate(old_ids) if j in old},
-                                 "param_groups": [group]})
+            opt.load_state_dict(
+                {"state": {i: old[j] for i, j in enumerate(old_ids) if j in old}, "param_groups": [group]}
+            )
 
 
-LAYOUT_HINT = ("resume with the same algorithm, model and loss terms. A checkpoint from before per-ego networks were "
-               "stacked into one (model.share_params=false) has one optimiser entry per ego's layer: its networks "
-               "load for evaluation and the zoo, but its optimiser state does not convert; train a new run")
+LAYOUT_HINT = (
+    "resume with the same algorithm, model and loss terms. A checkpoint from before per-ego networks were "
+    "stacked into one (model.share_params=false) has one optimiser entry per ego's layer: its networks "
+    "load for evaluation and the zoo, but its optimiser state does not convert; train a new run"
+)
 
 
 def _check_layout(name: str, saved: dict, params: list[nn.Parameter]) -> None:
     """The saved Adam state of part `name` fits these parameters, or a ValueError that says why not."""
     ids = [i for g in saved["param_groups"] for i in g["params"]]
     if len(ids) != len(params):
-        raise ValueError(f"the checkpoint's {name!r} optimiser holds {len(ids)} parameters, this run's "
-                         f"{len(params)}: {LAYOUT_HINT}")
+        raise ValueError(
+            f"the checkpoint's {name!r} optimiser holds {len(ids)} parameters, this run's {len(params)}: {LAYOUT_HINT}"
+        )
     for i, p in zip(ids, params, strict=True):
         moment = saved["state"].get(i, {}).get("exp_avg")
         if moment is not None and moment.shape != p.shape:
-            raise ValueError(f"the checkpoint's {name!r} optimiser has a parameter of shape {tuple(moment.shape)} "
-                             f"where this run's is {tuple(p.shape)}: {LAYOUT_HINT}")
+            raise ValueError(
+                f"the checkpoint's {name!r} optimiser has a parameter of shape {tuple(moment.shape)} "
+                f"where this run's is {tuple(p.shape)}: {LAYOUT_HINT}"
+            )
 
 
 def replay_updates(loss, optimisers: Optimisers, buffer, target, n: int, counters):

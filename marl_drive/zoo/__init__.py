@@ -7,8 +7,21 @@
 `@register(...)`, agents of installed packages (entry point group `marl_drive.zoo`) and
 frozen trained agents in the zoo folder (`marl-drive zoo add CHECKPOINT NAME`).
 """
+
 from .agent import EnvInterface, ZooAgent, batch_size, core_of, stack_observations
 from .registry import ENTRY_POINT_GROUP, AgentSpec, info, make, names, register, zoo_dir
 
-__all__ = ["ENTRY_POINT_GROUP", "AgentSpec", "EnvInterface", "ZooAgent", "batch_size", "core_of", "info", "make",
-           "names", "register", "stack_observations", "zoo_dir"]
+__all__ = [
+    "ENTRY_POINT_GROUP",
+    "AgentSpec",
+    "EnvInterface",
+    "ZooAgent",
+    "batch_size",
+    "core_of",
+    "info",
+    "make",
+    "names",
+    "register",
+    "stack_observations",
+    "zoo_dir",
+]

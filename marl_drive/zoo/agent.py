@@ -13,6 +13,7 @@ Attributes: `name` ("keep_lane-v0"), `action` (the action type it emits here), `
 (every type it can emit), `observations` (the kinds `act` reads for `action`) and
 `sumo_driven` (True: leave the vehicle to SUMO's own models instead of applying actions).
 """
+
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
@@ -51,8 +52,10 @@ def core_of(env):
             return core
     if hasattr(env, "config") and hasattr(env, "controller"):
         return env
-    raise ValueError(f"env={env!r} is not a marl_drive environment; give one made by marl_drive.make_env, "
-                     "gymnasium.make('marl_drive/Driving-v0'), marl_drive.make_torchrl_env, or its core")
+    raise ValueError(
+        f"env={env!r} is not a marl_drive environment; give one made by marl_drive.make_env, "
+        "gymnasium.make('marl_drive/Driving-v0'), marl_drive.make_torchrl_env, or its core"
+    )
 
 
 def interface_of(env, **overrides) -> tuple[str, EnvInterface]:
@@ -66,8 +69,10 @@ def make_interface(base: EnvInterface | None = None, overrides: Mapping | None =
     overrides = dict(overrides or {})
     unknown = sorted(set(overrides) - set(INTERFACE_FIELDS))
     if unknown:
-        raise ValueError(f"unknown agent interface setting(s) {unknown}; valid: {list(INTERFACE_FIELDS)} "
-                         "(or env= a marl_drive env to read them from)")
+        raise ValueError(
+            f"unknown agent interface setting(s) {unknown}; valid: {list(INTERFACE_FIELDS)} "
+            "(or env= a marl_drive env to read them from)"
+        )
     if overrides.get("observations") is not None:
         kinds = overrides["observations"]
         overrides["observations"] = (kinds,) if isinstance(kinds, str) else tuple(kinds)
@@ -110,5 +115,9 @@ def batch_size(obs: Mapping) -> int:
 def stack_observations(per_vehicle: Sequence[Mapping]) -> dict:
     """Per-vehicle observation dicts -> one batch dict, kind -> (k, ...) arrays (nested dicts kept)."""
     first = per_vehicle[0]
-    return {key: stack_observations([o[key] for o in per_vehicle]) if isinstance(first[key], Mapping)
-            else np.stack([o[key] for o in per_vehicle]) for key in first}
+    return {
+        key: stack_observations([o[key] for o in per_vehicle])
+        if isinstance(first[key], Mapping)
+        else np.stack([o[key] for o in per_vehicle])
+        for key in first
+    }

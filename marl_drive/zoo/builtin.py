@@ -1,5 +1,6 @@
 """The built-in zoo agents: random-v0, keep_lane-v0, sumo-v0. Each `act` is one vectorised
 pass over the batch of vehicles."""
+
 from __future__ import annotations
 
 from collections.abc import Mapping
@@ -18,8 +19,12 @@ _CURRENT = WAYPOINT_LANES.index("current")
 _FOLLOW_OBS = {"lane": (), "continuous": ("ego", "waypoints"), "actuator_dynamic": ("ego", "waypoints")}
 
 
-@register("random-v0", actions=ACTION_TYPES, observations=(),
-          description="uniform random actions from the action space, seeded by reset(seed)")
+@register(
+    "random-v0",
+    actions=ACTION_TYPES,
+    observations=(),
+    description="uniform random actions from the action space, seeded by reset(seed)",
+)
 class RandomAgent(ZooAgent):
     def __init__(self, action: str, interface: EnvInterface):
         super().__init__(action, interface)
@@ -39,9 +44,13 @@ class RandomAgent(ZooAgent):
         return self.rng.uniform(low, high, size=(k, len(low))).astype(np.float32)
 
 
-@register("keep_lane-v0", actions=ACTION_TYPES, observations=_FOLLOW_OBS,
-          description="lane: keep_lane; continuous / actuator_dynamic: pure pursuit on the current "
-                      "lane's waypoints at 80% of the lowest speed limit ahead, slower before bends")
+@register(
+    "keep_lane-v0",
+    actions=ACTION_TYPES,
+    observations=_FOLLOW_OBS,
+    description="lane: keep_lane; continuous / actuator_dynamic: pure pursuit on the current "
+    "lane's waypoints at 80% of the lowest speed limit ahead, slower before bends",
+)
 class KeepLaneAgent(ZooAgent):
     lookahead_min = 4.0  # metres; the pursuit point is max(lookahead_min, lookahead_time * speed) ahead
     lookahead_time = 0.8  # seconds
@@ -74,8 +83,7 @@ class KeepLaneAgent(ZooAgent):
         r2 = np.where(has_target, tx * tx + ty * ty, 1.0)
         steer = np.where(has_target, np.arctan(2.0 * self.interface.wheelbase * ty / r2), 0.0)  # pure pursuit
         # slow down before slower lanes ahead, and before bends
-        limit = np.minimum(ego[:, _E["speed_limit"]],
-                           np.where(ahead, wp[..., _W["speed_limit"]], np.inf).min(axis=1))
+        limit = np.minimum(ego[:, _E["speed_limit"]], np.where(ahead, wp[..., _W["speed_limit"]], np.inf).min(axis=1))
         gap = np.minimum(self.speed_fraction * limit, self._bend_speed(wp, waypoints["mask"][:, _CURRENT])) - speed
         out = np.empty((len(ego), 3), np.float32)
         out[:, 0] = np.clip(self.gain * gap, 0.0, 1.0)  # throttle
@@ -86,7 +94,6 @@ class KeepLaneAgent(ZooAgent):
         else:  # steering rate towards the pursuit angle within one step
             out[:, 2] = np.clip((steer - ego[:, _E["steering"]]) / i.dt, -i.max_steering_rate, i.max_steering_rate)
         return out
-
 
     def _bend_speed(self, wp: np.ndarray, mask) -> np.ndarray:
         """(k,) the highest speed now from which each vehicle can slow (at `bend_decel`) to
@@ -99,12 +106,16 @@ class KeepLaneAgent(ZooAgent):
         curvature = np.where(pair, turn / step, 0.0)
         bend = np.sqrt(self.lateral_accel / np.maximum(curvature, 1e-6))
         ahead = np.maximum(np.hypot(x[:, :-1], y[:, :-1]) * np.sign(x[:, :-1]), 0.0)  # metres to the bend
-        return np.sqrt(bend ** 2 + 2.0 * self.bend_decel * ahead).min(axis=1, initial=np.inf)
+        return np.sqrt(bend**2 + 2.0 * self.bend_decel * ahead).min(axis=1, initial=np.inf)
 
 
-@register("sumo-v0", actions=ACTION_TYPES, observations=_FOLLOW_OBS,
-          description="left to SUMO's own driver models (sumo_driven); act() gives keep_lane, "
-                      "and keep_lane-v0's lane following where steering must be given")
+@register(
+    "sumo-v0",
+    actions=ACTION_TYPES,
+    observations=_FOLLOW_OBS,
+    description="left to SUMO's own driver models (sumo_driven); act() gives keep_lane, "
+    "and keep_lane-v0's lane following where steering must be given",
+)
 class SumoAgent(KeepLaneAgent):
     """A vehicle SUMO keeps driving. A bubble that meets `sumo_driven` leaves the vehicle to
     SUMO and never applies actions; where something must be applied (an ego under lane

@@ -1,9 +1,10 @@
 """`marl-drive zoo ...`: the social agent zoo from the shell.
 
-  marl-drive zoo list                          every agent: action types, observations, description
-  marl-drive zoo add CHECKPOINT NAME [--agent ego_i] [--description TEXT] [--force]
-                                               freeze a trained checkpoint as the agent NAME
+marl-drive zoo list                          every agent: action types, observations, description
+marl-drive zoo add CHECKPOINT NAME [--agent ego_i] [--description TEXT] [--force]
+                                             freeze a trained checkpoint as the agent NAME
 """
+
 from __future__ import annotations
 
 import argparse
@@ -44,16 +45,19 @@ def _cmd_add(args) -> int:
     path = freeze(args.checkpoint, args.name, agent=args.agent, description=args.description, force=args.force)
     payload = load_payload(path)
     src = payload["source"]
-    print(f"added {args.name}: {payload['action']} actions from {src['algo']} ({src['frames']} frames"
-          f"{', ' + src['agent'] if src['agent'] else ''}); reads {describe_inputs(payload)}")
+    print(
+        f"added {args.name}: {payload['action']} actions from {src['algo']} ({src['frames']} frames"
+        f"{', ' + src['agent'] if src['agent'] else ''}); reads {describe_inputs(payload)}"
+    )
     print(f"written: {path}")
     return 0
 
 
 def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
-    parser = argparse.ArgumentParser(prog="marl-drive zoo", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        prog="marl-drive zoo", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     sub = parser.add_subparsers(dest="command", required=True)
     sub.add_parser("list", help="list every zoo agent").set_defaults(fn=_cmd_list)
     add = sub.add_parser("add", help="freeze a trained checkpoint as a zoo agent")

@@ -12,6 +12,7 @@ a zoo file cannot run code).
 Actions are the deterministic ones `marl-drive eval` takes: argmax of the logits or of the
 Q values for lane actions, the TanhNormal's deterministic sample for continuous ones.
 """
+
 from __future__ import annotations
 
 import os
@@ -32,8 +33,9 @@ POLICY_KINDS = ("categorical", "greedy_q", "tanh_normal")
 
 
 # -- writing ---------------------------------------------------------------------------
-def freeze(checkpoint, name: str, *, agent: str | None = None, description: str | None = None,
-           folder=None, force: bool = False) -> Path:
+def freeze(
+    checkpoint, name: str, *, agent: str | None = None, description: str | None = None, folder=None, force: bool = False
+) -> Path:
     """Write the zoo agent `name` from a marl_drive training checkpoint (a .pt file or a run
     folder: its latest); returns the file. `agent` ("ego_1") picks the network of one ego
     when the checkpoint has one per ego."""
@@ -61,8 +63,10 @@ def freeze(checkpoint, name: str, *, agent: str | None = None, description: str 
     except Exception as exc:  # not a torch file at all
         raise ValueError(f"{checkpoint} is not a marl_drive checkpoint ({type(exc).__name__}: {exc})") from exc
     if "networks" not in state or "algo" not in state:
-        raise ValueError(f"{state['path']} holds no policy networks (keys {sorted(state)}); give a checkpoint "
-                         "written by marl-drive train")
+        raise ValueError(
+            f"{state['path']} holds no policy networks (keys {sorted(state)}); give a checkpoint "
+            "written by marl-drive train"
+        )
     cfg = state["config"]
     env = common.spec_env(_omega(cfg))  # specs only: SUMO does not start
     try:
@@ -76,12 +80,15 @@ def freeze(checkpoint, name: str, *, agent: str | None = None, description: str 
         env.close()
     nets = [m for m in policy.modules() if isinstance(m, MultiAgentNet)]
     if len(nets) != 1:
-        raise ValueError(f"{state['path']}: expected one policy network in the {state['algo']} policy, "
-                         f"found {len(nets)}")
+        raise ValueError(
+            f"{state['path']}: expected one policy network in the {state['algo']} policy, found {len(nets)}"
+        )
     net = nets[0]
     if net.centralised:
-        raise ValueError(f"{state['path']}: a centralised policy reads every ego's observation; a zoo agent "
-                         "drives each vehicle from its own")
+        raise ValueError(
+            f"{state['path']}: a centralised policy reads every ego's observation; a zoo agent "
+            "drives each vehicle from its own"
+        )
     weights = _one_vehicle_weights(net, agent, n_agents, state["path"])
     low = high = None
     if state["algo"] == "dqn":
@@ -95,23 +102,44 @@ def freeze(checkpoint, name: str, *, agent: str | None = None, description: str 
     payload = {
         "format": FORMAT,
         "name": name,
-        "description": description or (f"{state['algo']} on {cfg['scenario']['name']}, "
-                                       f"{state['counters']['frames']} frames ({Path(state['path']).name})"),
+        "description": description
+        or (
+            f"{state['algo']} on {cfg['scenario']['name']}, "
+            f"{state['counters']['frames']} frames ({Path(state['path']).name})"
+        ),
         "action": cfg["env"]["action"],
-        "inputs": [{"key": list(k[2:]), "shape": list(leaf.shape), "dtype": str(leaf.dtype).removeprefix("torch."),
-                    "high": float(leaf.high)} for k, leaf in zip(keys, leaves, strict=True)],
+        "inputs": [
+            {
+                "key": list(k[2:]),
+                "shape": list(leaf.shape),
+                "dtype": str(leaf.dtype).removeprefix("torch."),
+                "high": float(leaf.high),
+            }
+            for k, leaf in zip(keys, leaves, strict=True)
+        ],
         "policy": kind,
         # nn.Module's __getattr__ types submodules as Tensor | Module; both are Sequentials
         "n_out": int((net.head.net if net.head.share_params else net.head.nets[0])[-1].out_features),  # type: ignore[index]
-        "model": {"hidden": int(model["hidden"]), "depth": int(model["depth"]),
-                  "cnn_channels": int(model["cnn_channels"])},
-        "action_low": low, "action_high": high,
-        "trained_in": {k: float(getattr(trained_in, k)) for k in ("dt", "wheelbase", "max_steering",
-                                                                   "max_steering_rate")},
+        "model": {
+            "hidden": int(model["hidden"]),
+            "depth": int(model["depth"]),
+            "cnn_channels": int(model["cnn_channels"]),
+        },
+        "action_low": low,
+        "action_high": high,
+        "trained_in": {
+            k: float(getattr(trained_in, k)) for k in ("dt", "wheelbase", "max_steering", "max_steering_rate")
+        },
         "weights": {k: v.detach().cpu().clone() for k, v in weights.items()},
-        "source": {"checkpoint": str(state["path"]), "algo": state["algo"],
-                   "frames": int(state["counters"]["frames"]), "scenario": str(cfg["scenario"]["name"]),
-                   "n_agents": int(n_agents), "agent": agent, "git": _git_revision(state["path"])},
+        "source": {
+            "checkpoint": str(state["path"]),
+            "algo": state["algo"],
+            "frames": int(state["counters"]["frames"]),
+            "scenario": str(cfg["scenario"]["name"]),
+            "n_agents": int(n_agents),
+            "agent": agent,
+            "git": _git_revision(state["path"]),
+        },
     }
     FrozenAgent(payload, payload["action"], EnvInterface())  # the file must load before it is written
     folder.mkdir(parents=True, exist_ok=True)
@@ -146,8 +174,10 @@ def _one_vehicle_weights(net, agent: str | None, n_agents: int, where: str) -> d
     if net.encoder.share_params:
         return net.state_dict()
     if agent is None:
-        raise ValueError(f"{where} has one network per ego (model.share_params=false); choose one with "
-                         f"--agent (agent=), one of {valid}")
+        raise ValueError(
+            f"{where} has one network per ego (model.share_params=false); choose one with "
+            f"--agent (agent=), one of {valid}"
+        )
     return net.agent_state_dict(valid.index(agent))  # the stacked weights' slice of that ego
 
 
@@ -161,8 +191,10 @@ def _load(path: str, mtime_ns: int) -> dict:
     except Exception as exc:
         raise ValueError(f"{path} is not a readable zoo agent file ({type(exc).__name__}: {exc})") from exc
     if not isinstance(payload, dict) or payload.get("format") != FORMAT:
-        raise ValueError(f"{path} is not a frozen zoo agent (expected format {FORMAT!r}); "
-                         "write one with marl-drive zoo add CHECKPOINT NAME")
+        raise ValueError(
+            f"{path} is not a frozen zoo agent (expected format {FORMAT!r}); "
+            "write one with marl-drive zoo add CHECKPOINT NAME"
+        )
     return payload
 
 
@@ -175,9 +207,14 @@ def frozen_spec(path) -> AgentSpec:
     payload = load_payload(path)
     name = Path(path).stem
     kinds = tuple(sorted({i["key"][0] for i in payload["inputs"]}, key=OBSERVATION_KINDS.index))
-    return AgentSpec(name, (payload["action"],), {payload["action"]: kinds}, payload["description"],
-                     lambda action, interface: FrozenAgent(payload, action, interface, name=name),
-                     f"file {path}")
+    return AgentSpec(
+        name,
+        (payload["action"],),
+        {payload["action"]: kinds},
+        payload["description"],
+        lambda action, interface: FrozenAgent(payload, action, interface, name=name),
+        f"file {path}",
+    )
 
 
 class FrozenAgent(ZooAgent):
@@ -194,8 +231,15 @@ class FrozenAgent(ZooAgent):
         self.inputs = [(tuple(i["key"]), tuple(i["shape"]), np.dtype(i["dtype"])) for i in payload["inputs"]]
         leaves = [Leaf(tuple(i["shape"]), getattr(torch, i["dtype"]), float(i["high"])) for i in payload["inputs"]]
         m = payload["model"]
-        self.net = MultiAgentNet(leaves, int(payload["n_out"]), 1, share_params=True, hidden=m["hidden"],
-                                 depth=m["depth"], cnn_channels=m["cnn_channels"])
+        self.net = MultiAgentNet(
+            leaves,
+            int(payload["n_out"]),
+            1,
+            share_params=True,
+            hidden=m["hidden"],
+            depth=m["depth"],
+            cnn_channels=m["cnn_channels"],
+        )
         self.net.load_state_dict(payload["weights"])
         self.net.eval()
         self.kind = payload["policy"]
@@ -210,8 +254,10 @@ class FrozenAgent(ZooAgent):
         if self.action == "actuator_dynamic":
             rate = float(self.payload["action_high"][2])
             if not np.isclose(rate, interface.max_steering_rate, rtol=1e-6):
-                raise ValueError(f"zoo agent {self.name!r} was trained with max_steering_rate={rate}; this env "
-                                 f"has {interface.max_steering_rate}: set max_steering_rate={rate}")
+                raise ValueError(
+                    f"zoo agent {self.name!r} was trained with max_steering_rate={rate}; this env "
+                    f"has {interface.max_steering_rate}: set max_steering_rate={rate}"
+                )
         space = interface.observation_space
         if space is None:
             return
@@ -222,8 +268,10 @@ class FrozenAgent(ZooAgent):
                 if sub is None:
                     break
             if sub is not None and tuple(sub.shape) != shape:
-                raise ValueError(f"zoo agent {self.name!r} reads {'/'.join(key)} of shape {shape}; this env gives "
-                                 f"{tuple(sub.shape)} (check the neighbors= / waypoints= / image size settings)")
+                raise ValueError(
+                    f"zoo agent {self.name!r} reads {'/'.join(key)} of shape {shape}; this env gives "
+                    f"{tuple(sub.shape)} (check the neighbors= / waypoints= / image size settings)"
+                )
 
     def act(self, obs: Mapping) -> np.ndarray:
         import torch
@@ -237,12 +285,16 @@ class FrozenAgent(ZooAgent):
                 for part in key:
                     value = value[part]
             except (KeyError, TypeError):
-                raise ValueError(f"zoo agent {self.name!r} reads the observation {'/'.join(key)}, which obs "
-                                 f"lacks (it has {sorted(obs)})") from None
+                raise ValueError(
+                    f"zoo agent {self.name!r} reads the observation {'/'.join(key)}, which obs "
+                    f"lacks (it has {sorted(obs)})"
+                ) from None
             value = np.asarray(value)
             if value.shape != (k,) + shape:
-                raise ValueError(f"zoo agent {self.name!r}: observation {'/'.join(key)} has shape {value.shape}, "
-                                 f"expected {(k,) + shape} (k vehicles)")
+                raise ValueError(
+                    f"zoo agent {self.name!r}: observation {'/'.join(key)} has shape {value.shape}, "
+                    f"expected {(k,) + shape} (k vehicles)"
+                )
             tensors.append(torch.from_numpy(np.ascontiguousarray(value, dtype=dtype)))
         with torch.no_grad():
             out = self.net(*tensors)  # (k, n_out)
@@ -260,4 +312,3 @@ class FrozenAgent(ZooAgent):
 
 def describe_inputs(payload: Mapping) -> str:
     return ", ".join(f"{'/'.join(i['key'])} {tuple(i['shape'])}" for i in payload["inputs"])
-

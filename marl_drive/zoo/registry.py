@@ -12,6 +12,7 @@ Agents come from four places, looked up in this order:
 A factory is called as `factory(action=..., interface=EnvInterface)` and returns an agent
 (see `marl_drive.zoo.agent`).
 """
+
 from __future__ import annotations
 
 import difflib
@@ -58,8 +59,9 @@ def zoo_dir() -> Path:
 def check_name(name: str, where: str = "agent name") -> str:
     if not isinstance(name, str) or not NAME_PATTERN.match(name):
         base = name.rsplit("-v", 1)[0] if isinstance(name, str) else name
-        raise ValueError(f"{where} {name!r} has no version: zoo names end in -vN, e.g. {base}-v0 "
-                         "(letters, digits, '_', '.', '-')")
+        raise ValueError(
+            f"{where} {name!r} has no version: zoo names end in -vN, e.g. {base}-v0 (letters, digits, '_', '.', '-')"
+        )
     return name
 
 
@@ -71,8 +73,10 @@ def _observations_per_action(observations, actions: tuple[str, ...], name: str) 
     extra = sorted(set(observations) - set(actions))
     missing = [a for a in actions if a not in observations]
     if extra or missing:
-        raise ValueError(f"register({name!r}): observations per action type must name exactly its actions "
-                         f"{list(actions)}; extra {extra}, missing {missing}")
+        raise ValueError(
+            f"register({name!r}): observations per action type must name exactly its actions "
+            f"{list(actions)}; extra {extra}, missing {missing}"
+        )
     out = {}
     for action in actions:
         kinds = observations[action]
@@ -89,13 +93,18 @@ def _spec(name, actions, observations, description, factory, source) -> AgentSpe
     actions = (actions,) if isinstance(actions, str) else tuple(actions)
     bad = [a for a in actions if a not in ACTION_TYPES]
     if bad or not actions:
-        raise ValueError(f"register({name!r}): actions={list(actions)}: unknown action type(s) {bad}; "
-                         f"give one or more of {list(ACTION_TYPES)}")
+        raise ValueError(
+            f"register({name!r}): actions={list(actions)}: unknown action type(s) {bad}; "
+            f"give one or more of {list(ACTION_TYPES)}"
+        )
     if not callable(factory):
-        raise ValueError(f"register({name!r}): {factory!r} is not callable; decorate a factory "
-                         "function(action, interface) or an agent class")
-    return AgentSpec(name, actions, _observations_per_action(observations, actions, name), str(description),
-                     factory, source)
+        raise ValueError(
+            f"register({name!r}): {factory!r} is not callable; decorate a factory "
+            "function(action, interface) or an agent class"
+        )
+    return AgentSpec(
+        name, actions, _observations_per_action(observations, actions, name), str(description), factory, source
+    )
 
 
 def register(name: str, *, actions: Sequence[str], observations=(), description: str = ""):
@@ -112,8 +121,10 @@ def register(name: str, *, actions: Sequence[str], observations=(), description:
         spec = _spec(name, actions, observations, description, factory, source)
         old = _SPECS.get(name)
         if old is not None and _qualname(old.factory) != _qualname(factory):
-            raise ValueError(f"zoo agent {name!r} is already registered ({old.source}: {_qualname(old.factory)}); "
-                             f"give yours another name or version, e.g. {_next_version(name)!r}")
+            raise ValueError(
+                f"zoo agent {name!r} is already registered ({old.source}: {_qualname(old.factory)}); "
+                f"give yours another name or version, e.g. {_next_version(name)!r}"
+            )
         _SPECS[name] = spec  # the same factory again (a re-imported module): replaced
         return factory
 
@@ -148,8 +159,10 @@ def names() -> list[str]:
         if NAME_PATTERN.match(name):
             found.add(name)
         else:
-            warnings.warn(f"entry point {name!r} in group {ENTRY_POINT_GROUP!r} is not a versioned zoo "
-                          "name (name-vN); ignored", stacklevel=2)
+            warnings.warn(
+                f"entry point {name!r} in group {ENTRY_POINT_GROUP!r} is not a versioned zoo name (name-vN); ignored",
+                stacklevel=2,
+            )
     return sorted(found | set(_zoo_files()))
 
 
@@ -175,12 +188,16 @@ def info(name: str) -> AgentSpec:
         try:
             loaded = entry.load()
         except Exception as exc:
-            raise ValueError(f"zoo agent {name!r}: loading entry point {entry.value!r} "
-                             f"(group {ENTRY_POINT_GROUP!r}) failed: {type(exc).__name__}: {exc}") from exc
+            raise ValueError(
+                f"zoo agent {name!r}: loading entry point {entry.value!r} "
+                f"(group {ENTRY_POINT_GROUP!r}) failed: {type(exc).__name__}: {exc}"
+            ) from exc
         if name not in _SPECS:
-            raise ValueError(f"zoo agent {name!r}: entry point {entry.value!r} loaded {loaded!r}, which did not "
-                             f"register {name!r}; decorate its factory with "
-                             f"@marl_drive.zoo.register({name!r}, actions=..., observations=...)")
+            raise ValueError(
+                f"zoo agent {name!r}: entry point {entry.value!r} loaded {loaded!r}, which did not "
+                f"register {name!r}; decorate its factory with "
+                f"@marl_drive.zoo.register({name!r}, actions=..., observations=...)"
+            )
         spec = _SPECS[name]
         _SPECS[name] = AgentSpec(**{**spec.__dict__, "source": f"entry point {entry.value}"})
         return _SPECS[name]
@@ -192,8 +209,10 @@ def info(name: str) -> AgentSpec:
     known = names()
     close = difflib.get_close_matches(name, known, n=3, cutoff=0.6)
     hint = f" (did you mean {' or '.join(map(repr, close))}?)" if close else ""
-    raise ValueError(f"unknown zoo agent {name!r}{hint}; registered: {known} (frozen agents in {zoo_dir()}; "
-                     f"installed packages add theirs through the entry point group {ENTRY_POINT_GROUP!r})")
+    raise ValueError(
+        f"unknown zoo agent {name!r}{hint}; registered: {known} (frozen agents in {zoo_dir()}; "
+        f"installed packages add theirs through the entry point group {ENTRY_POINT_GROUP!r})"
+    )
 
 
 def make(name: str, *, action: str | None = None, env=None, **interface):
@@ -219,16 +238,24 @@ def make(name: str, *, action: str | None = None, env=None, **interface):
     if iface.observations is not None:
         missing = [k for k in needed if k not in iface.observations]
         if missing:
-            raise ValueError(f"zoo agent {spec.name!r} with {action!r} actions reads the observations "
-                             f"{list(needed)}; the env lacks {missing} (it has {list(iface.observations)}): "
-                             f"add them to observations=")
+            raise ValueError(
+                f"zoo agent {spec.name!r} with {action!r} actions reads the observations "
+                f"{list(needed)}; the env lacks {missing} (it has {list(iface.observations)}): "
+                f"add them to observations="
+            )
     agent = spec.factory(action=action, interface=iface)
     if not callable(getattr(agent, "act", None)):
-        raise ValueError(f"zoo agent {spec.name!r}: its factory {_qualname(spec.factory)} returned {agent!r}, "
-                         "which has no act(obs) method")
+        raise ValueError(
+            f"zoo agent {spec.name!r}: its factory {_qualname(spec.factory)} returned {agent!r}, "
+            "which has no act(obs) method"
+        )
     # the registration is the truth about what the agent is; missing optional parts get defaults
-    attributes: dict[str, object] = {"name": spec.name, "action": action, "actions": spec.actions,
-                                     "observations": needed}
+    attributes: dict[str, object] = {
+        "name": spec.name,
+        "action": action,
+        "actions": spec.actions,
+        "observations": needed,
+    }
     if getattr(agent, "sumo_driven", None) is None:
         attributes["sumo_driven"] = False
     if not callable(getattr(agent, "reset", None)):
@@ -237,8 +264,10 @@ def make(name: str, *, action: str | None = None, env=None, **interface):
         for attr, value in attributes.items():
             setattr(agent, attr, value)
     except AttributeError as exc:
-        raise ValueError(f"zoo agent {spec.name!r}: cannot set {attr!r} on {agent!r} ({exc}); let the "
-                         "agent's attributes be set, or subclass marl_drive.zoo.ZooAgent") from exc
+        raise ValueError(
+            f"zoo agent {spec.name!r}: cannot set {attr!r} on {agent!r} ({exc}); let the "
+            "agent's attributes be set, or subclass marl_drive.zoo.ZooAgent"
+        ) from exc
     return agent
 
 

@@ -1,4 +1,5 @@
 """The array core: one SUMO simulation, N egos, (n_agents, ...) arrays in and out."""
+
 from .actions import LANE_ACTIONS
 from .core import CoreStep, DrivingCore
 from .events import EVENTS
@@ -6,5 +7,15 @@ from .observations import EGO_FIELDS, NEIGHBOR_FIELDS, WAYPOINT_FIELDS, WAYPOINT
 from .rewards import StepContext
 from .sim import SimulationError
 
-__all__ = ["CoreStep", "DrivingCore", "EVENTS", "EGO_FIELDS", "LANE_ACTIONS", "NEIGHBOR_FIELDS",
-           "SimulationError", "StepContext", "WAYPOINT_FIELDS", "WAYPOINT_LANES"]
+__all__ = [
+    "CoreStep",
+    "DrivingCore",
+    "EVENTS",
+    "EGO_FIELDS",
+    "LANE_ACTIONS",
+    "NEIGHBOR_FIELDS",
+    "SimulationError",
+    "StepContext",
+    "WAYPOINT_FIELDS",
+    "WAYPOINT_LANES",
+]

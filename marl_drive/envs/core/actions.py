@@ -10,6 +10,7 @@ commands are sent only when the target changes, so steady driving costs no SUMO 
 the ego, which is placed in SUMO each step (moveToXY), so background traffic sees it. It
 can leave its lane and the road.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -40,9 +41,14 @@ def agent_interface(config, built, observations, observation_space) -> dict:
     """What a zoo agent needs to know about an env with `config` on `built` (the fields of
     `zoo.EnvInterface`): seconds per env step, the bicycle model's wheelbase and steering
     limits, and the observation kinds served with their space."""
-    return {"dt": float(built.step_length * built.action_repeat), "wheelbase": wheelbase_of(config, built),
-            "max_steering": float(config.max_steering), "max_steering_rate": float(config.max_steering_rate),
-            "observations": tuple(observations), "observation_space": observation_space}
+    return {
+        "dt": float(built.step_length * built.action_repeat),
+        "wheelbase": wheelbase_of(config, built),
+        "max_steering": float(config.max_steering),
+        "max_steering_rate": float(config.max_steering_rate),
+        "observations": tuple(observations),
+        "observation_space": observation_space,
+    }
 
 
 def check_box_actions(actions, active: np.ndarray, agent_names, space: gs.Space) -> np.ndarray:
@@ -54,16 +60,20 @@ def check_box_actions(actions, active: np.ndarray, agent_names, space: gs.Space)
         raise TypeError(f"continuous actions are checked against a Box space, got {space}")
     a = np.asarray(actions)
     if a.shape != active.shape + space.shape or a.dtype.kind not in "iuf":
-        raise ValueError(f"expected an array of shape {active.shape + space.shape} (one {space} action "
-                         f"per agent slot), got {a.dtype} {a.shape}")
+        raise ValueError(
+            f"expected an array of shape {active.shape + space.shape} (one {space} action "
+            f"per agent slot), got {a.dtype} {a.shape}"
+        )
     a = a.astype(np.float64)
     ok = np.isfinite(a).all(axis=1) & (a >= space.low).all(axis=1) & (a <= space.high).all(axis=1)
     bad = np.flatnonzero(active & ~ok)
     if bad.size:
         i = int(bad[0])
-        raise ValueError(f"action {a[i].tolist()} for agent {agent_names[i]!r} is not in {space} "
-                         f"({', '.join(CONTINUOUS_FIELDS)} within low={space.low.tolist()} "
-                         f"high={space.high.tolist()}, no NaN)")
+        raise ValueError(
+            f"action {a[i].tolist()} for agent {agent_names[i]!r} is not in {space} "
+            f"({', '.join(CONTINUOUS_FIELDS)} within low={space.low.tolist()} "
+            f"high={space.high.tolist()}, no NaN)"
+        )
     return a
 
 
@@ -83,14 +93,18 @@ def check_lane_actions(actions: np.ndarray, active: np.ndarray, agent_names) -> 
         ok = np.isfinite(a) & (a == np.round(a))
     else:
         first = int(np.flatnonzero(active)[0]) if active.any() else 0
-        raise ValueError(f"action {a[first]!r} for agent {agent_names[first]!r} is not in Discrete(4) "
-                         f"(one of {LANE_ACTIONS} as 0..3)")
+        raise ValueError(
+            f"action {a[first]!r} for agent {agent_names[first]!r} is not in Discrete(4) "
+            f"(one of {LANE_ACTIONS} as 0..3)"
+        )
     ok &= (a >= 0) & (a < len(LANE_ACTIONS))
     bad = np.flatnonzero(active & ~ok)
     if bad.size:
         i = int(bad[0])
-        raise ValueError(f"action {a[i]!r} for agent {agent_names[i]!r} is not in Discrete(4) "
-                         f"(integers 0..3: {', '.join(f'{k}={n}' for k, n in enumerate(LANE_ACTIONS))})")
+        raise ValueError(
+            f"action {a[i]!r} for agent {agent_names[i]!r} is not in Discrete(4) "
+            f"(integers 0..3: {', '.join(f'{k}={n}' for k, n in enumerate(LANE_ACTIONS))})"
+        )
     return np.where(active, a, KEEP_LANE).astype(np.int64)
 
 
@@ -108,12 +122,12 @@ class LaneController:
         """Forget the speed commands sent (of `slots`, a bool mask or indices; default all)."""
         self.commanded[slice(None) if slots is None else slots] = np.nan
 
-    def apply(self, actions: np.ndarray, active: np.ndarray, speed: np.ndarray,
-              speed_limit: np.ndarray) -> np.ndarray:
+    def apply(self, actions: np.ndarray, active: np.ndarray, speed: np.ndarray, speed_limit: np.ndarray) -> np.ndarray:
         """Send the commands; returns (n,) bool of egos SUMO refused a command for."""
         failed = np.zeros(len(self.ids), bool)
-        slots, targets, changers, directions = lane_commands(actions, active, speed, speed_limit,
-                                                             self.delta, self.commanded)
+        slots, targets, changers, directions = lane_commands(
+            actions, active, speed, speed_limit, self.delta, self.commanded
+        )
         for i, target in zip(slots.tolist(), targets.tolist(), strict=True):
             try:
                 self.sim.set_speed(self.ids[i], target)
@@ -134,8 +148,21 @@ class DynamicsController:
     it, so its reported position equals ours after each step.
     """
 
-    def __init__(self, sim, ego_ids, *, steering_is_rate: bool, wheelbase, max_steering,
-                 max_steering_rate, accel, decel, max_speed, length, step_length):
+    def __init__(
+        self,
+        sim,
+        ego_ids,
+        *,
+        steering_is_rate: bool,
+        wheelbase,
+        max_steering,
+        max_steering_rate,
+        accel,
+        decel,
+        max_speed,
+        length,
+        step_length,
+    ):
         n = len(ego_ids)
         self.sim, self.ids, self.rate = sim, list(ego_ids), steering_is_rate
         full = lambda v: np.broadcast_to(np.asarray(v, float), (n,)).copy()  # noqa: E731
@@ -161,9 +188,24 @@ class DynamicsController:
 
     def apply(self, actions: np.ndarray, active: np.ndarray) -> np.ndarray:
         """Integrate one SUMO step and place the egos; returns (n,) bool of refused commands."""
-        bicycle_step(active, actions[:, 0], actions[:, 1], actions[:, 2], self.rate, self.z, self.heading,
-                     self.speed, self.steer, self.wheelbase, self.max_steer, self.max_rate, self.accel,
-                     self.decel, self.max_speed, self.dt)
+        bicycle_step(
+            active,
+            actions[:, 0],
+            actions[:, 1],
+            actions[:, 2],
+            self.rate,
+            self.z,
+            self.heading,
+            self.speed,
+            self.steer,
+            self.wheelbase,
+            self.max_steer,
+            self.max_rate,
+            self.accel,
+            self.decel,
+            self.max_speed,
+            self.dt,
+        )
         front = self.z + self.half_length * np.exp(1j * self.heading)  # SUMO places the front bumper
         angle = 90.0 - np.degrees(self.heading)
         failed = np.zeros(len(self.ids), bool)
@@ -181,9 +223,16 @@ def make_controller(sim, ids, config, built, dt: float):
     if config.action in DYNAMIC_ACTIONS:
         ego_type = ego_vtype(built)
         return DynamicsController(
-            sim, ids, steering_is_rate=config.action == "actuator_dynamic",
-            wheelbase=wheelbase_of(config, built), max_steering=config.max_steering,
-            max_steering_rate=config.max_steering_rate, accel=float(ego_type["accel"]),
-            decel=float(ego_type["decel"]), max_speed=float(ego_type.get("maxSpeed", DEFAULT_MAX_SPEED)),
-            length=float(ego_type["length"]), step_length=built.step_length)
+            sim,
+            ids,
+            steering_is_rate=config.action == "actuator_dynamic",
+            wheelbase=wheelbase_of(config, built),
+            max_steering=config.max_steering,
+            max_steering_rate=config.max_steering_rate,
+            accel=float(ego_type["accel"]),
+            decel=float(ego_type["decel"]),
+            max_speed=float(ego_type.get("maxSpeed", DEFAULT_MAX_SPEED)),
+            length=float(ego_type["length"]),
+            step_length=built.step_length,
+        )
     return LaneController(sim, ids, config.slow_down_delta, max(config.lane_change_duration, dt))

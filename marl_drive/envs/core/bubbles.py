@@ -2,6 +2,7 @@
 vehicles a bubble may take (by vType). Zones are circles (centre, radius), polygons (radius
 0, vertices; the airlock measured as distance to the edges) and circles that move with an
 ego (centre in the ego's frame); `kernels.zones` tests every vehicle against every zone."""
+
 from __future__ import annotations
 
 import numpy as np

@@ -4,6 +4,7 @@
 (n_agents, ...) arrays. It knows nothing of PettingZoo, Gymnasium or TorchRL; the views in
 `marl_drive.envs` wrap it.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -45,8 +46,12 @@ _INSERT_TRIES = 20  # SUMO steps to wait for all egos to be inserted at reset
 
 def scene_gap(config) -> float:
     """Metres of empty ground between two scenes: more than anything an ego observes reaches."""
-    reach = max(config.neighbor_radius, config.occupancy_size * config.occupancy_resolution,
-                config.rgb_size * config.rgb_resolution, config.waypoints * config.waypoint_spacing)
+    reach = max(
+        config.neighbor_radius,
+        config.occupancy_size * config.occupancy_resolution,
+        config.rgb_size * config.rgb_resolution,
+        config.waypoints * config.waypoint_spacing,
+    )
     return max(300.0, 4.0 * reach)
 
 
@@ -79,16 +84,24 @@ class DrivingCore:
     `marl_drive.envs.make_core` makes them; the core never imports the zoo.
     """
 
-    def __init__(self, built: BuiltScenario, config: EnvConfig, scenes: Scenes | None = None,
-                 social_agents: Mapping[str, SocialAgent] | None = None):
+    def __init__(
+        self,
+        built: BuiltScenario,
+        config: EnvConfig,
+        scenes: Scenes | None = None,
+        social_agents: Mapping[str, SocialAgent] | None = None,
+    ):
         if len(built.missions) != config.n_agents:
-            raise ValueError(f"scenario {built.name!r} gave {len(built.missions)} missions "
-                             f"for {config.n_agents} agents")
+            raise ValueError(
+                f"scenario {built.name!r} gave {len(built.missions)} missions for {config.n_agents} agents"
+            )
         has_social = bool(config.bubbles or config.social_agents)
         if has_social and social_agents is None:
-            raise ValueError("this config has bubbles or social agents, but no zoo agents were handed to "
-                             "DrivingCore: build the core with marl_drive.envs.make_core(...), which makes "
-                             "them (or pass social_agents={zoo name: agent})")
+            raise ValueError(
+                "this config has bubbles or social agents, but no zoo agents were handed to "
+                "DrivingCore: build the core with marl_drive.envs.make_core(...), which makes "
+                "them (or pass social_agents={zoo name: agent})"
+            )
         if scenes is None:
             scenes = replicate(built, config.num_envs, scene_gap(config))
         self.source, self.scenes = built, scenes
@@ -109,18 +122,22 @@ class DrivingCore:
         self._edge_len = np.zeros((rows, longest))
         for a, (off, elen) in enumerate(zip(self.paths.offsets, self.paths.edge_length, strict=True)):
             self._offsets[a, : len(off)] = off
-            self._offsets[a, len(off):] = off[-1]
+            self._offsets[a, len(off) :] = off[-1]
             self._edge_len[a, : len(elen)] = elen
-        self._path_goal = np.array([
-            self.paths.offsets[a][-2] + m.goal_pos if m.goal_pos is not None else self.paths.length[a]
-            for a, m in enumerate(built.missions)])
+        self._path_goal = np.array(
+            [
+                self.paths.offsets[a][-2] + m.goal_pos if m.goal_pos is not None else self.paths.length[a]
+                for a, m in enumerate(built.missions)
+            ]
+        )
         self._path_has_goal = np.array([m.goal_pos is not None for m in built.missions])
         self.path_of = np.arange(self.n)  # the mission (path row) each slot drives now
         self.goal_progress = self._path_goal.copy()
         self.has_goal = self._path_has_goal.copy()
         self.scene_dx = scenes.pitch * self.scene  # x shift of each slot's scene
-        self.observation_space = obs_lib.spaces(config.observations, config.neighbors, config.waypoints,
-                                                config.occupancy_size, config.rgb_size)
+        self.observation_space = obs_lib.spaces(
+            config.observations, config.neighbors, config.waypoints, config.occupancy_size, config.rgb_size
+        )
         self.action_space = action_space(config.action, config.max_steering_rate)
         self.dynamic = config.action in DYNAMIC_ACTIONS  # egos moved by our bicycle model
         self.terminating = terminating_mask(config.done_on)
@@ -139,8 +156,10 @@ class DrivingCore:
         self._spawn_failures = np.zeros(self.n, np.int64)  # respawns of each slot SUMO could not insert
         # a scene reset adds back the vehicles that start an episode (departing in its first
         # second); later departures of the route files keep SUMO's clock, shared by the scenes
-        self._initial = [[v for v in vehicles if float(v.get("depart", 0.0)) <= _INITIAL_DEPART]
-                         for vehicles in scenes.initial_vehicles]
+        self._initial = [
+            [v for v in vehicles if float(v.get("depart", 0.0)) <= _INITIAL_DEPART]
+            for vehicles in scenes.initial_vehicles
+        ]
         self.ego = EgoState.zeros(self.n)
         self.alive = np.zeros(self.n, bool)
         self.pending = np.zeros(self.n, bool)  # added to SUMO, waiting to be inserted
@@ -165,17 +184,37 @@ class DrivingCore:
     def _make_raster(self) -> MapRaster:
         c = self.config
         net = RoadMap(self.source.net_file).net if self.num_envs > 1 else self.map.net
-        return MapRaster(net, c.map_resolution, marking_width=max(0.15, c.rgb_resolution),
-                         pitch=self.scenes.pitch if self.num_envs > 1 else np.inf)
+        return MapRaster(
+            net,
+            c.map_resolution,
+            marking_width=max(0.15, c.rgb_resolution),
+            pitch=self.scenes.pitch if self.num_envs > 1 else np.inf,
+        )
 
     def _sumo_args(self) -> list[str]:
         b, c = self.built, self.config
-        args = ["-n", str(b.net_file), "-r", ",".join(str(p) for p in b.route_files),
-                "--step-length", repr(b.step_length), "--no-step-log", "true",
-                "--no-warnings", "true", "--duration-log.disable", "true",
-                "--collision.action", "warn", "--collision.mingap-factor", "0",
-                "--collision.check-junctions", "true",
-                "--time-to-teleport", repr(float(c.time_to_teleport))]
+        args = [
+            "-n",
+            str(b.net_file),
+            "-r",
+            ",".join(str(p) for p in b.route_files),
+            "--step-length",
+            repr(b.step_length),
+            "--no-step-log",
+            "true",
+            "--no-warnings",
+            "true",
+            "--duration-log.disable",
+            "true",
+            "--collision.action",
+            "warn",
+            "--collision.mingap-factor",
+            "0",
+            "--collision.check-junctions",
+            "true",
+            "--time-to-teleport",
+            repr(float(c.time_to_teleport)),
+        ]
         if c.lane_change_duration > 0:
             args += ["--lanechange.duration", repr(float(c.lane_change_duration))]
         return args + list(b.sumo_args) + list(c.sumo_args)
@@ -214,7 +253,8 @@ class DrivingCore:
             raise SimulationError(
                 f"SUMO could not insert {missing} in scenario {self.built.name!r} within "
                 f"{_INSERT_TRIES} steps: their start positions are blocked; check the missions' "
-                "start_lane/start_pos")
+                "start_lane/start_pos"
+            )
         self.ego = EgoState.zeros(self.n)
         self.alive = np.ones(self.n, bool)
         self.scene_steps[:] = 0
@@ -230,8 +270,15 @@ class DrivingCore:
             self.social.start(table)
         events = np.zeros((self.n, len(EVENTS)), bool)
         zeros = np.zeros(self.n, bool)
-        return CoreStep(self._observe(table, events), np.zeros(self.n, np.float32), zeros, zeros.copy(),
-                        events, zeros.copy(), self.alive.copy())
+        return CoreStep(
+            self._observe(table, events),
+            np.zeros(self.n, np.float32),
+            zeros,
+            zeros.copy(),
+            events,
+            zeros.copy(),
+            self.alive.copy(),
+        )
 
     def reset_scenes(self, scenes) -> CoreStep:
         """Restart the episodes of `scenes` (indices, or a (num_envs,) bool mask) alone: their
@@ -246,8 +293,9 @@ class DrivingCore:
         if scenes.size and (scenes.min() < 0 or scenes.max() >= self.num_envs):
             raise ValueError(f"reset_scenes: scene indices must be in 0..{self.num_envs - 1}, got {scenes.tolist()}")
         if self.social and scenes.size:
-            raise NotImplementedError("resetting one scene alone is not supported with bubbles or social agents; "
-                                      "call reset()")
+            raise NotImplementedError(
+                "resetting one scene alone is not supported with bubbles or social agents; call reset()"
+            )
         for k in scenes.tolist():
             self.sim.remove_vehicles(self.sim.scene_vehicles(self.scenes.prefixes[k]))
             self.sim.restart_lights(self.scenes.tls[k])
@@ -273,8 +321,15 @@ class DrivingCore:
         self._live = np.flatnonzero(self.ego.row >= 0)
         events = np.zeros((self.n, len(EVENTS)), bool)
         zeros = np.zeros(self.n, bool)
-        return CoreStep(self._observe(table, events), np.zeros(self.n, np.float32), zeros, zeros.copy(),
-                        events, zeros.copy(), self.alive.copy())
+        return CoreStep(
+            self._observe(table, events),
+            np.zeros(self.n, np.float32),
+            zeros,
+            zeros.copy(),
+            events,
+            zeros.copy(),
+            self.alive.copy(),
+        )
 
     def _add_ego(self, s: int, pos=None, speed=None) -> None:
         """Add slot s's ego to SUMO on its mission (inserted at the next step), at the
@@ -285,8 +340,16 @@ class DrivingCore:
         own_modes = (0, 0) if self.dynamic else self.config.sumo_modes  # we move dynamic egos ourselves
         speed_mode, lc_mode = SUMO_DRIVER_MODES if self.sumo_driven[s] else own_modes
         try:
-            self.sim.add_vehicle(self.agent_ids[s], m.route, type_id=EGO_TYPE, lane=m.start_lane, pos=m.start_pos,
-                                 speed=m.start_speed, speed_mode=speed_mode, lane_change_mode=lc_mode)
+            self.sim.add_vehicle(
+                self.agent_ids[s],
+                m.route,
+                type_id=EGO_TYPE,
+                lane=m.start_lane,
+                pos=m.start_pos,
+                speed=m.start_speed,
+                speed_mode=speed_mode,
+                lane_change_mode=lc_mode,
+            )
         except TraCIException as exc:
             raise SimulationError(f"could not add {self.agent_ids[s]} with mission {m}: {exc}") from exc
         self.pending[s] = True
@@ -328,11 +391,32 @@ class DrivingCore:
         reward = np.empty(n, np.float32)
         terminated, truncated = np.empty(n, bool), np.empty(n, bool)
         alive = self.alive  # updated in place: egos that finished leave
-        finished = kernels.settle(active, present, collided, self._flag(report.arrived), lost, time_up, self.scene,
-                                  self.terminating, TRUNCATING, self.reward.event_weights, self.reward.progress_weight,
-                                  self.paths.length, self.path_of, e.speed, self.dt, e.progress, prev_progress,
-                                  e.distance_to_goal,
-                                  ev, delta, reward, terminated, truncated, alive)
+        finished = kernels.settle(
+            active,
+            present,
+            collided,
+            self._flag(report.arrived),
+            lost,
+            time_up,
+            self.scene,
+            self.terminating,
+            TRUNCATING,
+            self.reward.event_weights,
+            self.reward.progress_weight,
+            self.paths.length,
+            self.path_of,
+            e.speed,
+            self.dt,
+            e.progress,
+            prev_progress,
+            e.distance_to_goal,
+            ev,
+            delta,
+            reward,
+            terminated,
+            truncated,
+            alive,
+        )
         if self.reward.user_terms:
             ctx = StepContext(e, table, ev, delta, active, acts, self.dt)
             reward = self.reward.add_user_terms(ctx, reward)
@@ -402,7 +486,8 @@ class DrivingCore:
             raise SimulationError(
                 f"SUMO could not insert {ids} in scenario {self.built.name!r} within {_INSERT_TRIES} "
                 "steps after a scene reset: their start positions are blocked; check the missions' "
-                "start_lane/start_pos")
+                "start_lane/start_pos"
+            )
         self.sim.remove_vehicles(ids)
         self.pending &= ~stuck
         self.waiting |= stuck
@@ -438,8 +523,9 @@ class DrivingCore:
         (False: the env's own modes and controller again). Live egos change at once."""
         mask = np.asarray(mask, bool)
         if mask.shape != (self.n,):
-            raise ValueError(f"set_sumo_driven: expected a ({self.n},) bool mask (one per ego slot), "
-                             f"got shape {mask.shape}")
+            raise ValueError(
+                f"set_sumo_driven: expected a ({self.n},) bool mask (one per ego slot), got shape {mask.shape}"
+            )
         changed = mask != self.sumo_driven
         self.sumo_driven = mask.copy()
         if not self.sim.running:
@@ -475,12 +561,22 @@ class DrivingCore:
             prefix = self.scenes.prefixes[scene]
             keep = np.fromiter((v.startswith(prefix) for v in table.ids), bool, len(table.ids))
             ids = tuple(v for v, k in zip(table.ids, keep, strict=True) if k)
-            table = VehicleTable(ids, {v: i for i, v in enumerate(ids)}, table.z[keep] - scene * self.scenes.pitch,
-                                 table.u[keep], table.heading[keep], table.speed[keep], table.length[keep],
-                                 table.width[keep])
+            table = VehicleTable(
+                ids,
+                {v: i for i, v in enumerate(ids)},
+                table.z[keep] - scene * self.scenes.pitch,
+                table.u[keep],
+                table.heading[keep],
+                table.speed[keep],
+                table.length[keep],
+                table.width[keep],
+            )
         N = self.n_agents
-        egos = {v[len(self.scenes.prefixes[scene]):]: table.row[v]
-                for v in self.agent_ids[scene * N:(scene + 1) * N] if v in table.row}
+        egos = {
+            v[len(self.scenes.prefixes[scene]) :]: table.row[v]
+            for v in self.agent_ids[scene * N : (scene + 1) * N]
+            if v in table.row
+        }
         return render_scene(self.raster, table, egos, max_size)
 
     def close(self) -> None:
@@ -506,8 +602,9 @@ class DrivingCore:
             report.update(self.sim.step(1))
         return acts, failed, report
 
-    def _free_ego_update(self, table: VehicleTable, present: np.ndarray, prev_speed: np.ndarray,
-                         events: np.ndarray) -> np.ndarray:
+    def _free_ego_update(
+        self, table: VehicleTable, present: np.ndarray, prev_speed: np.ndarray, events: np.ndarray
+    ) -> np.ndarray:
         """Collisions (oriented boxes) and off-road (map raster) of egos we move ourselves,
         and the state SUMO does not know; returns the (n,) collision flags."""
         live, e = self._live, self.ego
@@ -555,15 +652,43 @@ class DrivingCore:
             moved = live[given[live]]
             if moved.size:
                 project_fronts(p, table, rows, moved, self.path_of, e.progress)
-        update_state(e, live, rows, table, r, m, p, self._offsets, self._edge_len, self.path_of, self.goal_progress,
-                     self.has_goal, self._anchor_z, self._anchor_t, dt=self.dt, now=self.sim.time(),
-                     init=self._init, given=given, config=self.config, events=events)
+        update_state(
+            e,
+            live,
+            rows,
+            table,
+            r,
+            m,
+            p,
+            self._offsets,
+            self._edge_len,
+            self.path_of,
+            self.goal_progress,
+            self.has_goal,
+            self._anchor_z,
+            self._anchor_t,
+            dt=self.dt,
+            now=self.sim.time(),
+            init=self._init,
+            given=given,
+            config=self.config,
+            events=events,
+        )
         self._live = live
         return present
 
     def _observe(self, table: VehicleTable, events: np.ndarray) -> dict:
-        obs = obs_lib.observe(self.config.observations, self.config, self.ego, self._live, table, events,
-                              self.paths, self.raster, self.path_of)
+        obs = obs_lib.observe(
+            self.config.observations,
+            self.config,
+            self.ego,
+            self._live,
+            table,
+            events,
+            self.paths,
+            self.raster,
+            self.path_of,
+        )
         if self.num_envs > 1 and "ego" in obs:  # x in the scene's own coordinates
             obs["ego"][:, 0] -= self.scene_dx
         return obs

@@ -4,6 +4,7 @@
 a vehicle vanishing after an error): the episode of that ego is cut short, so it is a
 truncation, like the time limit.
 """
+
 from __future__ import annotations
 
 from collections.abc import Mapping
@@ -28,4 +29,3 @@ def done_masks(events: np.ndarray, terminating: np.ndarray) -> tuple[np.ndarray,
     terminated = (events & terminating).any(axis=1)
     truncated = (events & TRUNCATING).any(axis=1) & ~terminated
     return terminated, truncated
-

@@ -5,6 +5,7 @@ than in arithmetic, and a neighbour or waypoint query needs dozens of them. Thes
 do the same work in one compiled call each (numba, cached on disk after the first run).
 They are plain loops over egos and vehicles, fed and returning numpy arrays.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -98,14 +99,57 @@ def waypoints(points, n_points, spacing, ego_z, ego_u, tracks, progress, live, p
 
 
 @njit(cache=True, nogil=True)
-def update_egos(live, path_of, rows, t_z, t_u, t_heading, t_speed, t_length,
-                lane_row, lane_index_in, lane_pos, lateral_in, route_index, accel_in,
-                lane_speed, lane_internal, lane_edge, lane_junction_offset, lane_chain_length,
-                on_route, offsets, edge_len, track_of,
-                goal_progress, has_goal, points, n_points, spacing, dt, init, now, given_progress,
-                not_moving_distance, not_moving_seconds,
-                z, u, heading, speed, accel, yaw_rate, lane_index, tracks, lateral, speed_limit,
-                progress, distance_to_goal, anchor_z, anchor_t, events):
+def update_egos(
+    live,
+    path_of,
+    rows,
+    t_z,
+    t_u,
+    t_heading,
+    t_speed,
+    t_length,
+    lane_row,
+    lane_index_in,
+    lane_pos,
+    lateral_in,
+    route_index,
+    accel_in,
+    lane_speed,
+    lane_internal,
+    lane_edge,
+    lane_junction_offset,
+    lane_chain_length,
+    on_route,
+    offsets,
+    edge_len,
+    track_of,
+    goal_progress,
+    has_goal,
+    points,
+    n_points,
+    spacing,
+    dt,
+    init,
+    now,
+    given_progress,
+    not_moving_distance,
+    not_moving_seconds,
+    z,
+    u,
+    heading,
+    speed,
+    accel,
+    yaw_rate,
+    lane_index,
+    tracks,
+    lateral,
+    speed_limit,
+    progress,
+    distance_to_goal,
+    anchor_z,
+    anchor_t,
+    events,
+):
     """Update the state of the egos present in SUMO (slots `live`; SUMO readings in the
     same order) and flag their geometric events: off_road, off_route, wrong_way,
     not_moving and reached_goal (by route progress). `init` and `given_progress` are per
@@ -171,9 +215,32 @@ def update_egos(live, path_of, rows, t_z, t_u, t_heading, t_speed, t_length,
 
 
 @njit(cache=True, nogil=True)
-def settle(active, present, collided, arrived, lost, time_up, scene, terminating, truncating, event_weights,
-           progress_weight, path_length, path_of, speed, dt, progress, prev_progress, distance_to_goal,
-           events, delta, reward, terminated, truncated, alive):
+def settle(
+    active,
+    present,
+    collided,
+    arrived,
+    lost,
+    time_up,
+    scene,
+    terminating,
+    truncating,
+    event_weights,
+    progress_weight,
+    path_length,
+    path_of,
+    speed,
+    dt,
+    progress,
+    prev_progress,
+    distance_to_goal,
+    events,
+    delta,
+    reward,
+    terminated,
+    truncated,
+    alive,
+):
     """The end of a step in one pass over the slots: the events SUMO reported (collided,
     arrived: the metres driven in the step, at the last speed, up to the route's end; lost:
     gone without either, or `lost` set; the scene's time limit), the built-in reward (event
@@ -248,8 +315,9 @@ def lane_commands(actions, active, speed, speed_limit, slow_down_delta, commande
 
 
 @njit(cache=True, nogil=True)
-def ego_features(z, heading, speed, accel, yaw_rate, lane_index, lateral, speed_limit, progress,
-                 distance_to_goal, steering, out):
+def ego_features(
+    z, heading, speed, accel, yaw_rate, lane_index, lateral, speed_limit, progress, distance_to_goal, steering, out
+):
     """out (n, 12): the `ego` observation rows (see observations.EGO_FIELDS)."""
     for a in range(z.size):
         out[a, 0] = z[a].real
@@ -267,8 +335,24 @@ def ego_features(z, heading, speed, accel, yaw_rate, lane_index, lateral, speed_
 
 
 @njit(cache=True, nogil=True)
-def bicycle_step(active, throttle, brake, steer_cmd, steer_is_rate, z, heading, speed, steer,
-                 wheelbase, max_steer, max_steer_rate, accel, decel, max_speed, dt):
+def bicycle_step(
+    active,
+    throttle,
+    brake,
+    steer_cmd,
+    steer_is_rate,
+    z,
+    heading,
+    speed,
+    steer,
+    wheelbase,
+    max_steer,
+    max_steer_rate,
+    accel,
+    decel,
+    max_speed,
+    dt,
+):
     """Advance the kinematic bicycle model of the active egos by dt (state arrays in place).
 
     The reference point is the box centre, half-way between the axles; steer_cmd is a
@@ -342,8 +426,7 @@ def box_collisions(live, ego_row, z, u, length, width, hit):
             lim = 0.5 * (reach + length[j]) + 0.5 * (width[r] + width[j])
             if d.real * d.real + d.imag * d.imag > lim * lim:
                 continue
-            if not _separated(z[r], u[r], 0.5 * length[r], 0.5 * width[r],
-                              z[j], u[j], 0.5 * length[j], 0.5 * width[j]):
+            if not _separated(z[r], u[r], 0.5 * length[r], 0.5 * width[r], z[j], u[j], 0.5 * length[j], 0.5 * width[j]):
                 hit[a] = True
                 break
 
@@ -390,8 +473,7 @@ def _paint_box(img, colour, cz, cu, hl, hw, ez, eu_conj, res, size):
 
 
 @njit(cache=True, nogil=True)
-def occupancy(codes, origin, map_res, pitch, ego_z, ego_u, ego_row, live, z, u, length, width,
-              res, occ, drivable):
+def occupancy(codes, origin, map_res, pitch, ego_z, ego_u, ego_row, live, z, u, length, width, res, occ, drivable):
     """Ego-centred, ego-aligned grids (ego heading up): vehicles occ (n, S, S, 1) and
     drivable area (n, S, S, 1), cells of `res` metres."""
     size = occ.shape[1]
@@ -409,13 +491,34 @@ def occupancy(codes, origin, map_res, pitch, ego_z, ego_u, ego_row, live, z, u, 
         for k in range(z.size):
             if abs(z[k] - ego_z[a]) > reach:
                 continue
-            _paint_box(occ[a], one, z[k], u[k], 0.5 * length[k], 0.5 * width[k], ego_z[a], eu_conj,
-                       res, size)
+            _paint_box(occ[a], one, z[k], u[k], 0.5 * length[k], 0.5 * width[k], ego_z[a], eu_conj, res, size)
 
 
 @njit(cache=True, nogil=True)
-def top_down(palette, codes, origin, map_res, pitch, ego_z, ego_u, ego_row, live, z, u, length, width,
-             is_ego, points, n_points, spacing, tracks, progress, path_of, res, img):
+def top_down(
+    palette,
+    codes,
+    origin,
+    map_res,
+    pitch,
+    ego_z,
+    ego_u,
+    ego_row,
+    live,
+    z,
+    u,
+    length,
+    width,
+    is_ego,
+    points,
+    n_points,
+    spacing,
+    tracks,
+    progress,
+    path_of,
+    res,
+    img,
+):
     """Ego-centred, ego-aligned RGB images (n, S, S, 3): map, the ego's route, vehicles.
 
     palette rows: 0 off-road, 1 road, 2 lane marking, 3 route, 4 this ego, 5 other egos,
@@ -456,8 +559,7 @@ def top_down(palette, codes, origin, map_res, pitch, ego_z, ego_u, ego_row, live
             if abs(z[k] - ego_z[a]) > reach:
                 continue
             colour = palette[4] if k == ego_row[a] else (palette[5] if is_ego[k] else palette[6])
-            _paint_box(img[a], colour, z[k], u[k], 0.5 * length[k], 0.5 * width[k], ego_z[a], eu_conj,
-                       res, size)
+            _paint_box(img[a], colour, z[k], u[k], 0.5 * length[k], 0.5 * width[k], ego_z[a], eu_conj, res, size)
 
 
 @njit(cache=True, nogil=True)

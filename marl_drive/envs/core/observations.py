@@ -4,6 +4,7 @@ Every builder returns arrays with a leading `n_agents` axis; `spaces()` gives th
 gymnasium spaces for one agent. Relative quantities are in the ego's frame (x forward,
 y to the left).
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -45,28 +46,44 @@ class EgoState:
     @classmethod
     def zeros(cls, n: int) -> EgoState:
         z = lambda: np.zeros(n)  # noqa: E731
-        return cls(np.zeros(n, complex), np.ones(n, complex), z(), z(), z(), z(), np.zeros(n, np.int64),
-                   z(), z(), z(), z(), np.full(n, -1, np.int64), z(),
-                   np.tile(np.array([-1, 0, -1]), (n, 1)))
+        return cls(
+            np.zeros(n, complex),
+            np.ones(n, complex),
+            z(),
+            z(),
+            z(),
+            z(),
+            np.zeros(n, np.int64),
+            z(),
+            z(),
+            z(),
+            z(),
+            np.full(n, -1, np.int64),
+            z(),
+            np.tile(np.array([-1, 0, -1]), (n, 1)),
+        )
 
     @property
     def xy(self) -> np.ndarray:
         return np.column_stack((self.z.real, self.z.imag))
 
 
-def spaces(kinds, n_neighbors: int, n_waypoints: int, occupancy_size: int = 64,
-           rgb_size: int = 64) -> gs.Dict:
+def spaces(kinds, n_neighbors: int, n_waypoints: int, occupancy_size: int = 64, rgb_size: int = 64) -> gs.Dict:
     """The observation space of one agent for the selected observation kinds."""
     inf = np.float32(np.inf)
     box = lambda *shape: gs.Box(-inf, inf, shape, np.float32)  # noqa: E731
     grid = lambda: gs.Box(0, 1, (occupancy_size, occupancy_size, 1), np.uint8)  # noqa: E731
     table = {
         "ego": lambda: box(len(EGO_FIELDS)),
-        "neighbors": lambda: gs.Dict({"features": box(n_neighbors, len(NEIGHBOR_FIELDS)),
-                                      "mask": gs.MultiBinary(n_neighbors)}),
-        "waypoints": lambda: gs.Dict({
-            "features": box(len(WAYPOINT_LANES), n_waypoints, len(WAYPOINT_FIELDS)),
-            "mask": gs.MultiBinary((len(WAYPOINT_LANES), n_waypoints))}),
+        "neighbors": lambda: gs.Dict(
+            {"features": box(n_neighbors, len(NEIGHBOR_FIELDS)), "mask": gs.MultiBinary(n_neighbors)}
+        ),
+        "waypoints": lambda: gs.Dict(
+            {
+                "features": box(len(WAYPOINT_LANES), n_waypoints, len(WAYPOINT_FIELDS)),
+                "mask": gs.MultiBinary((len(WAYPOINT_LANES), n_waypoints)),
+            }
+        ),
         "events": lambda: gs.MultiBinary(len(EVENTS)),
         "occupancy_grid": grid,
         "drivable_area": grid,
@@ -78,13 +95,24 @@ def spaces(kinds, n_neighbors: int, n_waypoints: int, occupancy_size: int = 64,
 def ego_features(ego: EgoState) -> np.ndarray:
     """(n, len(EGO_FIELDS)) float32."""
     out = np.empty((len(ego.z), len(EGO_FIELDS)), np.float32)
-    kernels.ego_features(ego.z, ego.heading, ego.speed, ego.accel, ego.yaw_rate, ego.lane_index,
-                         ego.lateral, ego.speed_limit, ego.progress, ego.distance_to_goal, ego.steering, out)
+    kernels.ego_features(
+        ego.z,
+        ego.heading,
+        ego.speed,
+        ego.accel,
+        ego.yaw_rate,
+        ego.lane_index,
+        ego.lateral,
+        ego.speed_limit,
+        ego.progress,
+        ego.distance_to_goal,
+        ego.steering,
+        out,
+    )
     return out
 
 
-def neighbor_features(ego: EgoState, live: np.ndarray, table, k: int,
-                      radius: float) -> tuple[np.ndarray, np.ndarray]:
+def neighbor_features(ego: EgoState, live: np.ndarray, table, k: int, radius: float) -> tuple[np.ndarray, np.ndarray]:
     """K nearest vehicles within `radius` of each live ego: features (n, K, 6), mask (n, K).
 
     `live` holds the slots of the egos present in the table; other slots stay zero.
@@ -93,13 +121,27 @@ def neighbor_features(ego: EgoState, live: np.ndarray, table, k: int,
     feats = np.zeros((n, k, len(NEIGHBOR_FIELDS)), np.float32)
     mask = np.zeros((n, k), np.int8)
     if live.size and len(table.z) > 1:
-        kernels.neighbors(ego.z, ego.u, ego.row, live, table.z, table.u, table.speed, table.length,
-                          table.width, k, radius, feats, mask)
+        kernels.neighbors(
+            ego.z,
+            ego.u,
+            ego.row,
+            live,
+            table.z,
+            table.u,
+            table.speed,
+            table.length,
+            table.width,
+            k,
+            radius,
+            feats,
+            mask,
+        )
     return feats, mask
 
 
-def waypoint_features(paths: RoutePaths, ego: EgoState, live: np.ndarray, n_waypoints: int,
-                      path_of: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+def waypoint_features(
+    paths: RoutePaths, ego: EgoState, live: np.ndarray, n_waypoints: int, path_of: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """Next L points on the left, current and right lane paths: (n, 3, L, 5), mask (n, 3, L).
 
     `path_of[a]` is the row of slot a's route in `paths` (default: row a)."""
@@ -108,26 +150,61 @@ def waypoint_features(paths: RoutePaths, ego: EgoState, live: np.ndarray, n_wayp
     feats = np.zeros((n, len(WAYPOINT_LANES), n_waypoints, len(WAYPOINT_FIELDS)), np.float32)
     mask = np.zeros((n, len(WAYPOINT_LANES), n_waypoints), np.int8)
     if live.size:
-        kernels.waypoints(paths.points, paths.n_points, paths.spacing, ego.z, ego.u, ego.tracks,
-                          ego.progress, live, path_of, feats, mask)
+        kernels.waypoints(
+            paths.points,
+            paths.n_points,
+            paths.spacing,
+            ego.z,
+            ego.u,
+            ego.tracks,
+            ego.progress,
+            live,
+            path_of,
+            feats,
+            mask,
+        )
     return feats, mask
 
 
-def grid_features(raster, ego: EgoState, live: np.ndarray, table, size: int,
-                  resolution: float) -> tuple[np.ndarray, np.ndarray]:
+def grid_features(
+    raster, ego: EgoState, live: np.ndarray, table, size: int, resolution: float
+) -> tuple[np.ndarray, np.ndarray]:
     """Ego-centred, ego-aligned (heading up) vehicle occupancy and drivable area grids,
     each (n, size, size, 1) uint8 in {0, 1}."""
     n = len(ego.z)
     occ = np.zeros((n, size, size, 1), np.uint8)
     drivable = np.zeros((n, size, size, 1), np.uint8)
     if live.size:
-        kernels.occupancy(raster.codes, raster.origin, raster.resolution, raster.pitch, ego.z, ego.u, ego.row, live,
-                          table.z, table.u, table.length, table.width, resolution, occ, drivable)
+        kernels.occupancy(
+            raster.codes,
+            raster.origin,
+            raster.resolution,
+            raster.pitch,
+            ego.z,
+            ego.u,
+            ego.row,
+            live,
+            table.z,
+            table.u,
+            table.length,
+            table.width,
+            resolution,
+            occ,
+            drivable,
+        )
     return occ, drivable
 
 
-def top_down_rgb(raster, paths: RoutePaths, ego: EgoState, live: np.ndarray, table, size: int,
-                 resolution: float, path_of: np.ndarray | None = None) -> np.ndarray:
+def top_down_rgb(
+    raster,
+    paths: RoutePaths,
+    ego: EgoState,
+    live: np.ndarray,
+    table,
+    size: int,
+    resolution: float,
+    path_of: np.ndarray | None = None,
+) -> np.ndarray:
     """Ego-centred, ego-aligned (heading up) images (n, size, size, 3) uint8: road, lane
     markings, the ego's route, the ego, other egos and background vehicles."""
     from .raster import PALETTE
@@ -137,14 +214,44 @@ def top_down_rgb(raster, paths: RoutePaths, ego: EgoState, live: np.ndarray, tab
     if live.size:
         is_ego = np.zeros(len(table.z), np.bool_)
         is_ego[ego.row[live]] = True
-        kernels.top_down(PALETTE, raster.codes, raster.origin, raster.resolution, raster.pitch, ego.z, ego.u, ego.row,
-                         live, table.z, table.u, table.length, table.width, is_ego, paths.points,
-                         paths.n_points, paths.spacing, ego.tracks, ego.progress, path_of, resolution, img)
+        kernels.top_down(
+            PALETTE,
+            raster.codes,
+            raster.origin,
+            raster.resolution,
+            raster.pitch,
+            ego.z,
+            ego.u,
+            ego.row,
+            live,
+            table.z,
+            table.u,
+            table.length,
+            table.width,
+            is_ego,
+            paths.points,
+            paths.n_points,
+            paths.spacing,
+            ego.tracks,
+            ego.progress,
+            path_of,
+            resolution,
+            img,
+        )
     return img
 
 
-def observe(kinds, config, ego: EgoState, live: np.ndarray, table, events: np.ndarray, paths,
-            raster, path_of: np.ndarray | None = None) -> dict:
+def observe(
+    kinds,
+    config,
+    ego: EgoState,
+    live: np.ndarray,
+    table,
+    events: np.ndarray,
+    paths,
+    raster,
+    path_of: np.ndarray | None = None,
+) -> dict:
     """Every observation in `kinds` for the slots of `ego` (the egos, or the vehicles social
     agents drive): `config` gives the sizes (an EnvConfig), `paths` the route paths with
     `path_of` the row of each slot's route (default: row a for slot a)."""
@@ -164,10 +271,10 @@ def observe(kinds, config, ego: EgoState, live: np.ndarray, table, events: np.nd
         elif kind in ("occupancy_grid", "drivable_area"):
             if "occupancy_grid" not in out:  # one pass makes both
                 out["occupancy_grid"], out["drivable_area"] = grid_features(
-                    raster, ego, live, table, c.occupancy_size, c.occupancy_resolution)
+                    raster, ego, live, table, c.occupancy_size, c.occupancy_resolution
+                )
         elif kind == "top_down_rgb":
-            out["top_down_rgb"] = top_down_rgb(raster, paths, ego, live, table, c.rgb_size, c.rgb_resolution,
-                                               path_of)
+            out["top_down_rgb"] = top_down_rgb(raster, paths, ego, live, table, c.rgb_size, c.rgb_resolution, path_of)
     for kind in set(out) - set(kinds):  # the grid asked for without its pair
         del out[kind]
     return out

@@ -3,6 +3,7 @@
 Ego-centred grids and images sample this raster instead of drawing lanes every step.
 Drawn with Pillow: lanes as thick polylines, junctions as polygons, lane edges as lines.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -11,15 +12,18 @@ from PIL import Image, ImageDraw
 OFF_ROAD, ROAD, MARKING = 0, 1, 2
 
 # colours of the top-down images: map codes, then route and vehicles
-PALETTE = np.array([
-    (30, 30, 30),  # off road
-    (95, 95, 95),  # road surface
-    (235, 235, 235),  # lane marking
-    (60, 180, 75),  # the ego's route
-    (230, 40, 40),  # the ego itself
-    (255, 165, 0),  # other egos
-    (70, 130, 255),  # background vehicles
-], np.uint8)
+PALETTE = np.array(
+    [
+        (30, 30, 30),  # off road
+        (95, 95, 95),  # road surface
+        (235, 235, 235),  # lane marking
+        (60, 180, 75),  # the ego's route
+        (230, 40, 40),  # the ego itself
+        (255, 165, 0),  # other egos
+        (70, 130, 255),  # background vehicles
+    ],
+    np.uint8,
+)
 ROUTE, THIS_EGO, OTHER_EGO, BACKGROUND = 3, 4, 5, 6
 
 
@@ -40,8 +44,15 @@ class MapRaster:
     the raster, or thin markings alias into dots.
     """
 
-    def __init__(self, net, resolution: float = 0.25, max_pixels: int = 8192, margin: float = 30.0,
-                 marking_width: float = 0.15, pitch: float = np.inf):
+    def __init__(
+        self,
+        net,
+        resolution: float = 0.25,
+        max_pixels: int = 8192,
+        margin: float = 30.0,
+        marking_width: float = 0.15,
+        pitch: float = np.inf,
+    ):
         # scenes: copies of `net` every `pitch` metres along x share this raster (lookups
         # take x modulo pitch); inf for one scene
         self.pitch = float(pitch)
@@ -78,8 +89,9 @@ class MapRaster:
             img = Image.fromarray(self.rgb())
             scale = min(1.0, max_size / max(img.size))
             if scale < 1.0:
-                img = img.resize((max(int(img.width * scale), 1), max(int(img.height * scale), 1)),
-                                 Image.Resampling.BILINEAR)
+                img = img.resize(
+                    (max(int(img.width * scale), 1), max(int(img.height * scale), 1)), Image.Resampling.BILINEAR
+                )
             self._scene = cached = (max_size, img, scale)
         return cached[1].copy(), cached[2]
 
@@ -89,8 +101,9 @@ class MapRaster:
 
     def to_pixels(self, xy: np.ndarray) -> np.ndarray:
         """World (k, 2) metres -> (k, 2) pixel (col, row) coordinates."""
-        return np.column_stack(((xy[:, 0] - self.origin.real) / self.resolution,
-                                (self.origin.imag - xy[:, 1]) / self.resolution))
+        return np.column_stack(
+            ((xy[:, 0] - self.origin.real) / self.resolution, (self.origin.imag - xy[:, 1]) / self.resolution)
+        )
 
 
 def render_scene(raster: MapRaster, table, ego_rows: dict, max_size: int = 800) -> np.ndarray:
@@ -102,8 +115,9 @@ def render_scene(raster: MapRaster, table, ego_rows: dict, max_size: int = 800) 
     ego_of_row = {row: vid for vid, row in ego_rows.items()}
     # box corners of every vehicle: centre +- half length along u +- half width across
     corners = np.array([0.5 + 0.5j, -0.5 + 0.5j, -0.5 - 0.5j, 0.5 - 0.5j])
-    boxes = table.z[:, None] + table.u[:, None] * (table.length[:, None] * corners.real
-                                                   + 1j * table.width[:, None] * corners.imag)
+    boxes = table.z[:, None] + table.u[:, None] * (
+        table.length[:, None] * corners.real + 1j * table.width[:, None] * corners.imag
+    )
     px_per_m = scale / raster.resolution
     for row in range(len(table.z)):
         pts = raster.to_pixels(np.column_stack((boxes[row].real, boxes[row].imag))) * scale

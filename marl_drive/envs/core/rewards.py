@@ -4,6 +4,7 @@ Built-in terms: `progress` (route metres gained this step), `collision`, `off_ro
 `goal` (1.0 on the step the event happens). A user adds a term as a function of the
 `StepContext` (see `EnvConfig.reward_terms`) without editing the library.
 """
+
 from __future__ import annotations
 
 from collections.abc import Callable, Mapping
@@ -57,8 +58,9 @@ class Reward:
         for name, fn, weight in self.user_terms:
             value = np.asarray(fn(ctx), dtype=float)
             if value.shape not in ((n,), ()):
-                raise ValueError(f"reward term {name!r} returned shape {value.shape}; expected ({n},), "
-                                 "one value per agent")
+                raise ValueError(
+                    f"reward term {name!r} returned shape {value.shape}; expected ({n},), one value per agent"
+                )
             total = total + weight * value
             if not np.isfinite(total).all():
                 raise ValueError(f"reward term {name!r} returned a value that is not finite: {value}")

@@ -12,6 +12,7 @@ where a vehicle that keeps its lane goes. Every lane of every route edge lies on
 centreline, junction lanes included, is resampled at a fixed spacing, so waypoints,
 progress and lane headings become array lookups.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -108,8 +109,9 @@ class RoadMap:
             elen = np.array([e.getLength() for e in edges])
             gaps = np.zeros(len(edges))
             for i in range(len(edges) - 1):
-                gaps[i] = min(sum(lane.getLength() for lane in self._chain(c))
-                              for c in self._connections(edges[i], edges[i + 1]))
+                gaps[i] = min(
+                    sum(lane.getLength() for lane in self._chain(c)) for c in self._connections(edges[i], edges[i + 1])
+                )
             off = np.concatenate(([0.0], np.cumsum(elen + gaps)))
             offsets.append(off)
             lengths.append(elen)
@@ -123,15 +125,16 @@ class RoadMap:
             for k in range(n_tracks):
                 p = paths[min(k, len(paths) - 1)]  # spare tracks repeat the last one
                 points[a, k, : p.shape[0]] = p
-                points[a, k, p.shape[0]:] = p[-1]  # pad with the last point
+                points[a, k, p.shape[0] :] = p[-1]  # pad with the last point
         track_of = np.full((len(routes), max(len(r) for r in routes), self.max_lanes), -1, np.int64)
         for a, t in enumerate(tracks_of):
             track_of[a, : t.shape[0], : t.shape[1]] = t
         on_route = np.zeros((len(routes), len(self.edge_row) + 1), bool)
         for a, route in enumerate(routes):
             on_route[a, [self.edge_row[e] for e in route]] = True
-        return RoutePaths(spacing, points, track_of, n_points, offsets, lengths,
-                          np.array([o[-1] for o in offsets]), on_route)
+        return RoutePaths(
+            spacing, points, track_of, n_points, offsets, lengths, np.array([o[-1] for o in offsets]), on_route
+        )
 
     def _tracks(self, edges) -> tuple[list, np.ndarray]:
         """Tracks along a route: lists of (edge index, lane, connection to the next edge)."""
@@ -254,11 +257,11 @@ class RouteLibrary:
             own_tracks, own_points = p.points.shape[1:3]
             self.points[a, :own_tracks, :own_points] = p.points[0]
             self.points[a, own_tracks:, :own_points] = p.points[0, -1]  # spare tracks repeat the last
-            self.points[a, :, own_points:] = self.points[a, :, own_points - 1: own_points]
+            self.points[a, :, own_points:] = self.points[a, :, own_points - 1 : own_points]
             self.track_of[a, : p.track_of.shape[1], : p.track_of.shape[2]] = p.track_of[0]
             off = p.offsets[0]
             self.offsets[a, : len(off)] = off
-            self.offsets[a, len(off):] = off[-1]
+            self.offsets[a, len(off) :] = off[-1]
             self.edge_len[a, : len(p.edge_length[0])] = p.edge_length[0]
         self.n_points = np.array([p.n_points[0] for p in parts], np.int64)
         self.length = np.array([p.length[0] for p in parts])

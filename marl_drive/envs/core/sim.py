@@ -5,6 +5,7 @@ so a `Sim` claims the process while it is open and a second one raises a clear e
 Reads use plain libsumo getters mapped over the id list (cheaper than subscriptions in
 libsumo) and are converted with `np.fromiter`.
 """
+
 from __future__ import annotations
 
 import functools
@@ -115,7 +116,10 @@ class Sim:
         self._route_ids: dict[tuple, str] = {}  # ego routes added to this simulation
         # the compiled functions behind libsumo's Python wrappers: same results, less overhead
         self._get_pos, self._get_angle, self._get_speed = (
-            _libsumo.vehicle_getPosition, _libsumo.vehicle_getAngle, _libsumo.vehicle_getSpeed)
+            _libsumo.vehicle_getPosition,
+            _libsumo.vehicle_getAngle,
+            _libsumo.vehicle_getSpeed,
+        )
 
     # -- lifecycle -------------------------------------------------------------------
     def reset(self, seed: int) -> None:
@@ -189,8 +193,7 @@ class Sim:
     # -- reading ---------------------------------------------------------------------
     def _fatal(self, exc: Exception, doing: str):
         self.close()
-        raise SimulationError(f"SUMO failed while {doing}: {exc}; call reset() to start a new "
-                              "simulation") from exc
+        raise SimulationError(f"SUMO failed while {doing}: {exc}; call reset() to start a new simulation") from exc
 
     @_fatal_while("reading vehicles")
     def read_table(self) -> VehicleTable:
@@ -233,15 +236,32 @@ class Sim:
 
     # -- ego commands ----------------------------------------------------------------
     @_fatal_while("adding {vid}")
-    def add_vehicle(self, vid: str, route: Iterable[str], *, type_id: str, lane: int,
-                    pos: float, speed: float, speed_mode: int, lane_change_mode: int) -> None:
+    def add_vehicle(
+        self,
+        vid: str,
+        route: Iterable[str],
+        *,
+        type_id: str,
+        lane: int,
+        pos: float,
+        speed: float,
+        speed_mode: int,
+        lane_change_mode: int,
+    ) -> None:
         route = list(route)
         route_id = self._route_ids.get(tuple(route))
         if route_id is None:  # each distinct route is added once per simulation
             route_id = self._route_ids[tuple(route)] = f"{vid}__route{len(self._route_ids)}"
             libsumo.route.add(route_id, route)
-        libsumo.vehicle.add(vid, route_id, typeID=type_id, depart="now", departLane=str(lane),
-                            departPos=str(pos), departSpeed=str(speed))
+        libsumo.vehicle.add(
+            vid,
+            route_id,
+            typeID=type_id,
+            depart="now",
+            departLane=str(lane),
+            departPos=str(pos),
+            departSpeed=str(speed),
+        )
         libsumo.vehicle.setSpeedMode(vid, speed_mode)
         libsumo.vehicle.setLaneChangeMode(vid, lane_change_mode)
 
@@ -330,15 +350,25 @@ class Sim:
         """Insert a background vehicle now: `entry` has id, route (a loaded route id), type,
         and optionally departLane, departPos, departSpeed as SUMO strings."""
         try:
-            libsumo.vehicle.add(entry["id"], entry["route"], typeID=entry.get("type", "DEFAULT_VEHTYPE"),
-                                depart="now", departLane=str(entry.get("departLane", "first")),
-                                departPos=str(entry.get("departPos", "base")),
-                                departSpeed=str(entry.get("departSpeed", "0")))
+            libsumo.vehicle.add(
+                entry["id"],
+                entry["route"],
+                typeID=entry.get("type", "DEFAULT_VEHTYPE"),
+                depart="now",
+                departLane=str(entry.get("departLane", "first")),
+                departPos=str(entry.get("departPos", "base")),
+                departSpeed=str(entry.get("departSpeed", "0")),
+            )
             for stop in entry.get("stops", ()):
                 edge, _, lane = stop["lane"].rpartition("_")
-                libsumo.vehicle.setStop(entry["id"], edge, pos=float(stop.get("endPos", 1.0)),
-                                        laneIndex=int(lane), duration=float(stop.get("duration", -1)),
-                                        until=float(stop.get("until", -1)))
+                libsumo.vehicle.setStop(
+                    entry["id"],
+                    edge,
+                    pos=float(stop.get("endPos", 1.0)),
+                    laneIndex=int(lane),
+                    duration=float(stop.get("duration", -1)),
+                    until=float(stop.get("until", -1)),
+                )
         except TraCIException:
             pass  # a vehicle SUMO refuses (e.g. an unknown route) is skipped, as SUMO would
 

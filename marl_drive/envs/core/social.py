@@ -16,6 +16,7 @@ states (capture, take over, hand back) are in `social_capture`, the zone geometr
 `bubbles`, the routes in `social_routes`, outcomes and counts in `social_outcomes`. The zoo
 agents are handed in (`make_core` makes them): the core never imports the zoo.
 """
+
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
@@ -111,15 +112,18 @@ class SocialFleet(BubbleTransitions):
         names = list(dict.fromkeys(block_names))
         missing = [name for name in names if name not in agents]
         if missing:
-            raise ValueError(f"social_agents has no agent for the zoo name(s) {missing} of the config's bubbles / "
-                             f"social_agents (it has {sorted(agents)}); marl_drive.envs.make_core makes them")
+            raise ValueError(
+                f"social_agents has no agent for the zoo name(s) {missing} of the config's bubbles / "
+                f"social_agents (it has {sorted(agents)}); marl_drive.envs.make_core makes them"
+            )
         self.agents = [agents[name] for name in names]
         self.agent_of = np.zeros(self.n, np.int64)
         for (a, b), name in zip(self.block, block_names, strict=True):
             self.agent_of[a:b] = names.index(name)
         self.agent_slots = [np.flatnonzero(self.agent_of == k) for k in range(len(names))]
-        self.sumo_driven = np.array([bool(a.sumo_driven) for a in self.agents])[self.agent_of] \
-            if self.n else np.zeros(0, bool)
+        self.sumo_driven = (
+            np.array([bool(a.sumo_driven) for a in self.agents])[self.agent_of] if self.n else np.zeros(0, bool)
+        )
         kinds = {k for a in self.agents for k in a.observations} or {"ego"}
         self.kinds = [k for k in OBSERVATION_KINDS if k in kinds]
 
@@ -147,8 +151,16 @@ class SocialFleet(BubbleTransitions):
         for s, (vid, m) in zip(self.placed_slots.tolist(), self.placed, strict=True):
             modes = SUMO_DRIVER_MODES if self.sumo_driven[s] else self.own_modes
             try:
-                self.sim.add_vehicle(vid, m.route, type_id=EGO_TYPE, lane=m.start_lane, pos=m.start_pos,
-                                     speed=m.start_speed, speed_mode=modes[0], lane_change_mode=modes[1])
+                self.sim.add_vehicle(
+                    vid,
+                    m.route,
+                    type_id=EGO_TYPE,
+                    lane=m.start_lane,
+                    pos=m.start_pos,
+                    speed=m.start_speed,
+                    speed_mode=modes[0],
+                    lane_change_mode=modes[1],
+                )
             except TraCIException as exc:
                 raise SimulationError(f"could not add social vehicle {vid} with mission {m}: {exc}") from exc
         return [vid for vid, _ in self.placed]
@@ -218,8 +230,9 @@ class SocialFleet(BubbleTransitions):
         slots = np.flatnonzero(self.state != FREE)
         if not slots.size:
             return
-        left, teleported = outcomes.sumo_outcomes(self.ids, slots, rows, self.state == DRIVEN, report,
-                                                  self.dynamic, ev, self.stats)
+        left, teleported = outcomes.sumo_outcomes(
+            self.ids, slots, rows, self.state == DRIVEN, report, self.dynamic, ev, self.stats
+        )
         for s, jumped in zip(left.tolist(), teleported.tolist(), strict=True):
             gone[self.ids[s]] = outcomes.event_names(ev[s])
             if jumped and self.state[s] == DRIVEN and rows[s] >= 0:
@@ -259,9 +272,28 @@ class SocialFleet(BubbleTransitions):
             moved = live[given[live]]
             if moved.size:
                 project_fronts(p, table, rows, moved, self.path_of, e.progress)
-        update_state(e, live, rows, table, r, self.core.map, p, p.offsets, p.edge_len, self.path_of,
-                     self.goal_progress, self.has_goal, self.anchor_z, self.anchor_t, dt=self.core.dt,
-                     now=self.sim.time(), init=init, given=given, config=self.config, events=ev)
+        update_state(
+            e,
+            live,
+            rows,
+            table,
+            r,
+            self.core.map,
+            p,
+            p.offsets,
+            p.edge_len,
+            self.path_of,
+            self.goal_progress,
+            self.has_goal,
+            self.anchor_z,
+            self.anchor_t,
+            dt=self.core.dt,
+            now=self.sim.time(),
+            init=init,
+            given=given,
+            config=self.config,
+            events=ev,
+        )
         self.fresh[live] = False
         if self.dynamic:
             by_sumo = np.zeros(self.n, bool)  # SUMO drives these: the bicycle state follows it
@@ -275,8 +307,9 @@ class SocialFleet(BubbleTransitions):
         live = np.flatnonzero((self.state != FREE) & (self.ego.row >= 0))
         if not live.size:
             return
-        obs = obs_lib.observe(self.kinds, self.config, self.ego, live, table, ev, self.library, self.core.raster,
-                              self.path_of)
+        obs = obs_lib.observe(
+            self.kinds, self.config, self.ego, live, table, ev, self.library, self.core.raster, self.path_of
+        )
         for k, agent in enumerate(self.agents):
             slots = self.agent_slots[k]
             slots = slots[(self.state[slots] != FREE) & (self.ego.row[slots] >= 0)]

@@ -11,6 +11,7 @@
 arrays (ids, state, owner, block, path_of, saved_*, cooldown) and its `bubbles`, `routes`,
 `controller` and `stats`, all set up in `SocialFleet.__init__`.
 """
+
 from __future__ import annotations
 
 from typing import TYPE_CHECKING, Any
@@ -136,8 +137,9 @@ class BubbleTransitions:
         """SUMO drives the vehicle again, on its route; False: not possible yet (retry)."""
         vid = self.ids[s]
         if not self.sumo_driven[s]:
-            restored = not self.dynamic or self.routes.restore(vid, self.saved_route[s], self.path_of[s],
-                                                               self.ego.progress[s])
+            restored = not self.dynamic or self.routes.restore(
+                vid, self.saved_route[s], self.path_of[s], self.ego.progress[s]
+            )
             if not (restored or force):
                 return False  # on a junction or off its route: keep driving it a little longer
             try:

@@ -5,6 +5,7 @@ and our own tests for the vehicles we move (collisions, off-road) become events 
 fleet's slots, in an (n, len(EVENTS)) array like the egos'; they never enter the egos'
 arrays. Only driven vehicles' outcomes are counted.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -43,8 +44,16 @@ def flags(ids: list, slots: np.ndarray, vehicle_ids: set) -> np.ndarray:
     return out
 
 
-def sumo_outcomes(ids: list, slots: np.ndarray, rows: np.ndarray, is_driven: np.ndarray, report: StepReport,
-                  dynamic: bool, ev: np.ndarray, stats: dict) -> tuple[np.ndarray, np.ndarray]:
+def sumo_outcomes(
+    ids: list,
+    slots: np.ndarray,
+    rows: np.ndarray,
+    is_driven: np.ndarray,
+    report: StepReport,
+    dynamic: bool,
+    ev: np.ndarray,
+    stats: dict,
+) -> tuple[np.ndarray, np.ndarray]:
     """SUMO's reports on the tracked `slots` (`rows`: (n,) table rows, -1 where gone) into
     `ev`: arrivals (reached_goal), teleports and vanished vehicles (lost) and, for lane
     actions, SUMO's collisions; counts those of the `is_driven` (n,) slots. Returns the slots whose
@@ -63,8 +72,16 @@ def sumo_outcomes(ids: list, slots: np.ndarray, rows: np.ndarray, is_driven: np.
     return slots[left], teleported[left]
 
 
-def own_outcomes(driven: np.ndarray, own: np.ndarray | None, has_goal: np.ndarray, ego: EgoState,
-                 table: VehicleTable, raster, ev: np.ndarray, stats: dict) -> np.ndarray:
+def own_outcomes(
+    driven: np.ndarray,
+    own: np.ndarray | None,
+    has_goal: np.ndarray,
+    ego: EgoState,
+    table: VehicleTable,
+    raster,
+    ev: np.ndarray,
+    stats: dict,
+) -> np.ndarray:
     """Outcomes of the `driven` slots: collisions and off-road of `own` (the slots we move;
     None: SUMO drives or places none of them) from our own tests, into `ev`; counts them.
     Returns (n,) bool: the driven vehicles that crashed, left the road or reached their goal."""
@@ -90,6 +107,10 @@ def events_by_vehicle(ids: list, ev: np.ndarray) -> dict[str, list[str]]:
 def summary(stats: dict, vehicles: dict[str, str], last_events: dict) -> dict:
     """The episode's counts, the vehicles held now (id -> "observed" | "driven") and the last
     step's events by vehicle."""
-    return {**stats, "observed": sum(x == "observed" for x in vehicles.values()),
-            "driven": sum(x == "driven" for x in vehicles.values()), "vehicles": vehicles,
-            "events": dict(last_events)}
+    return {
+        **stats,
+        "observed": sum(x == "observed" for x in vehicles.values()),
+        "driven": sum(x == "driven" for x in vehicles.values()),
+        "vehicles": vehicles,
+        "events": dict(last_events),
+    }

@@ -1,6 +1,7 @@
 """Routes of the social fleet's vehicles: the route paths they are tracked on (the placed
 vehicles' routes first, then each distinct route of a captured vehicle, added when it is
 met) and, when a vehicle we moved is handed back, what is left of the route it came with."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -44,7 +45,7 @@ class FleetRoutes:
         junction, or off that route)."""
         route, index = self.sim.route(vid)
         rest = route[index:]
-        if len(rest) <= len(saved) and rest == saved[len(saved) - len(rest):]:
+        if len(rest) <= len(saved) and rest == saved[len(saved) - len(rest) :]:
             return True  # still the tail of the route it came with
         road = self.sim.road(vid)
         # where our progress puts it on the saved route (the route may pass an edge more than once)
@@ -53,7 +54,7 @@ class FleetRoutes:
         if not at:
             return False
         try:
-            self.sim.set_route(vid, saved[at[0]:])
+            self.sim.set_route(vid, saved[at[0] :])
         except TraCIException:
             return False
         return True
