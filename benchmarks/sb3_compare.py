@@ -91,7 +91,9 @@ VERSIONS = (
     "numpy",
     "libsumo",
 )
-SETUPS = ("marl_drive", "sb3", "sb3_supersuit")
+SETUPS = ("marl_drive", "marl_drive_async", "sb3", "sb3_supersuit")
+# marl_drive_async: the same PPO with its collector in a worker process that collects the next batch while
+# the learner updates (collector.isolate=true, collector.sync=false): two processes, which the CPU time counts
 
 
 def require_sb3():
@@ -107,7 +109,7 @@ def require_sb3():
 
 
 # -- the shared configuration -------------------------------------------------------------
-def make_config(args, run_dir: str | None = None):
+def make_config(args, run_dir: str | None = None, extra: tuple[str, ...] = ()):
     """marl_drive's training config for this comparison; SB3 reads its settings from it too."""
     from marl_drive.train import compose
 
@@ -138,7 +140,7 @@ def make_config(args, run_dir: str | None = None):
     over += [f"env.overrides.{kv}" for kv in args.env or ()]
     if run_dir:
         over.append(f"run_dir={run_dir}")
-    return compose(over)
+    return compose([*over, *extra])
 
 
 def _is_config(scenario: str) -> bool:
@@ -390,9 +392,9 @@ def train_marl_drive(cfg) -> dict:
     from marl_drive.train import train_from_config
 
     n = int(cfg.env.n_agents)
-    t0, c0 = time.perf_counter(), time.process_time()
-    result = train_from_config(cfg)
-    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+    t0, c0, k0 = time.perf_counter(), time.process_time(), _children_cpu()
+    result = train_from_config(cfg)  # its worker processes (if any) have ended when it returns
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0 + _children_cpu() - k0
     rows = list(csv.reader((Path(cfg.run_dir) / "csv" / "scalars" / "elapsed_s.csv").read_text().splitlines()))
     marks = [(int(r[0]) * n, float(r[1])) for r in rows]  # (agent-steps, s) at the end of each iteration
     frames = int(result["counters"].frames)
@@ -404,6 +406,14 @@ def train_marl_drive(cfg) -> dict:
         "steady_agent_steps_per_s": _steady(marks),
         "run_dir": str(cfg.run_dir),
     }
+
+
+def _children_cpu() -> float:
+    """User + system seconds of this process' ended child processes (collection workers)."""
+    import resource
+
+    r = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return r.ru_utime + r.ru_stime
 
 
 def _steady(marks: list[tuple[int, float]]) -> float | None:
@@ -443,8 +453,9 @@ def run_setup(setup: str, args, work: Path) -> dict:
     """Train `setup` (one of SETUPS) and evaluate it; one row of the table."""
     from marl_drive.train import common
 
-    cfg = make_config(args, run_dir=str(work / f"{setup}-run"))
-    if setup == "marl_drive":
+    extra = ("collector.isolate=true", "collector.sync=false") if setup == "marl_drive_async" else ()
+    cfg = make_config(args, run_dir=str(work / f"{setup}-run"), extra=extra)
+    if setup in ("marl_drive", "marl_drive_async"):
         row = train_marl_drive(cfg)
         state = common.load_checkpoint(row["run_dir"])
         summary = evaluate(cfg, lambda env: common.eval_policy(state, env), args)
@@ -489,7 +500,7 @@ def compare(args, *, isolate: bool = True) -> dict:
     rows = []
     with tempfile.TemporaryDirectory(prefix="sb3_compare-") as tmp:
         work = Path(tmp)
-        for setup in SETUPS:
+        for setup in args.setups:
             print(f"training {setup} ...", file=sys.stderr, flush=True)
             if isolate:
                 out = work / f"{setup}.json"
@@ -628,6 +639,7 @@ def parse_args(argv=None):
         help="an environment setting or scenario parameter for both (env.overrides), e.g. "
         "--env safety=off --env episode_steps=300; repeatable",
     )
+    parser.add_argument("--setups", nargs="+", choices=SETUPS, default=list(SETUPS), help="which setups to run")
     parser.add_argument("--out", default=str(DEFAULT_OUT))
     parser.add_argument("--setup", choices=SETUPS, help=argparse.SUPPRESS)  # internal: run one setup
     parser.add_argument("--setup-out", help=argparse.SUPPRESS)
