@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import importlib
 from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 import torch
@@ -69,7 +70,7 @@ class PettingZooTorchEnv(EnvBase):
         self.agent_ids = list(env.possible_agents)
         n = self.n_agents = len(self.agent_ids)
         self._dict_obs = isinstance(obs_space, gs.Dict)
-        self._obs_space = obs_space if self._dict_obs else gs.Dict({OBS_KEY: obs_space})
+        self._obs_space = obs_space if isinstance(obs_space, gs.Dict) else gs.Dict({OBS_KEY: obs_space})
         self._act_space = act_space
         g = (n,)
         info = Composite(episode_return=Unbounded(g, dtype=torch.float32), shape=g)
@@ -162,12 +163,13 @@ class PettingZooTorchEnv(EnvBase):
 
 def _stack(space: gs.Dict, values: list[dict], rows: list[int], n: int) -> dict:
     """Per-agent observations (nested dicts as `space`) -> tensors (n, ...), zeros where absent."""
-    out = {}
+    out: dict[str, Any] = {}
     for key, sub in space.spaces.items():
         if isinstance(sub, gs.Dict):
             out[key] = _stack(sub, [v[key] for v in values], rows, n)
             continue
         shape = tuple(np.atleast_1d(sub.n)) if isinstance(sub, gs.MultiBinary) else sub.shape
+        assert shape is not None, f"observation {key!r} is {sub}: a space without a fixed shape"
         a = np.zeros((n, *shape), sub.dtype)
         for i, v in zip(rows, values, strict=False):
             a[i] = v[key]

@@ -13,9 +13,9 @@ import numpy as np
 SEPARATOR = "/"  # "neighbors/features": a leaf of a nested kind (torch module names forbid ".")
 
 
-def leaves(space: gym.spaces.Dict, prefix: str = "") -> dict[str, gym.Space]:
+def leaves(space: gym.spaces.Dict, prefix: str = "") -> dict[str, gym.spaces.Box | gym.spaces.MultiBinary]:
     """The leaf spaces of a nested Dict, in the order `gymnasium.spaces.flatten` visits them."""
-    out = {}
+    out: dict[str, gym.spaces.Box | gym.spaces.MultiBinary] = {}
     for key, sub in space.spaces.items():
         name = f"{prefix}{key}"
         if isinstance(sub, gym.spaces.Dict):
@@ -47,10 +47,13 @@ class Observations:
         self.source = space
         self.leaves = leaves(space)
         self.flatten = bool(flatten)
+        self.space: gym.spaces.Box | gym.spaces.Dict
         if self.flatten:
-            self.space = gym.spaces.flatten_space(space)
+            flat = gym.spaces.flatten_space(space)
+            assert isinstance(flat, gym.spaces.Box)  # a Dict of Box and MultiBinary leaves flattens to one Box
+            self.space = flat
         else:
-            self.space = gym.spaces.Dict(self.leaves)
+            self.space = gym.spaces.Dict(dict(self.leaves))
 
     def __call__(self, obs: dict, keep: np.ndarray | None = None):
         arrays = leaf_arrays(obs)
@@ -62,18 +65,19 @@ class Observations:
             if keep is not None:
                 out[~keep] = 0
             return out
-        out = {}
+        per_leaf = {}
         for k, s in self.leaves.items():
             a = np.array(arrays[k], dtype=s.dtype)  # a copy: the core updates its arrays in place
             if keep is not None:
                 a[~keep] = 0
-            out[k] = a
-        return out
+            per_leaf[k] = a
+        return per_leaf
 
     def zeros(self, n: int):
-        if self.flatten:
+        if isinstance(self.space, gym.spaces.Box):  # flatten
             return np.zeros((n, *self.space.shape), self.space.dtype)
-        return {k: np.zeros((n, *s.shape), s.dtype) for k, s in self.space.spaces.items()}
+        # the keys in the Dict space's (sorted) order; its spaces are the leaves themselves
+        return {k: np.zeros((n, *self.leaves[k].shape), self.leaves[k].dtype) for k in self.space.spaces}
 
     def row(self, batch, i: int):
         """Slot i's observation (a copy), as one index of the vector env holds it."""

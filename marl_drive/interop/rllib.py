@@ -52,9 +52,11 @@ class DrivingMultiAgentEnv(MultiAgentEnv):
         obs = self.observations(step.obs)
         return self._per_agent(obs, np.flatnonzero(step.alive)), {a: {} for a in self.agents}
 
-    def step(self, action_dict: Mapping[str, object]):
+    # RLlib types the argument dict[AgentID, Any] (AgentID = Hashable); this env's agent ids are str
+    def step(self, action_dict: Mapping[str, object]):  # type: ignore[override]
         core = self.core
         shape = core.action_space.shape
+        assert shape is not None  # a Box or a Discrete action space
         actions = np.zeros((core.n,) + shape, np.int64 if self._discrete else np.float32)
         for a, v in action_dict.items():
             actions[int(a[4:])] = v  # "ego_3" -> slot 3; actions of finished egos are not asked for

@@ -138,10 +138,10 @@ class DrivingVecEnv(VecEnv):
     def get_attr(self, attr_name: str, indices: VecEnvIndices = None) -> list[Any]:
         """Every index shares this one env: its attribute (or the core's), once per index."""
         value = getattr(self, attr_name) if hasattr(self, attr_name) else getattr(self.core, attr_name)
-        return [value] * len(self._get_indices(indices))
+        return [value] * len(list(self._get_indices(indices)))
 
     def set_attr(self, attr_name: str, value: Any, indices: VecEnvIndices = None) -> None:
-        if indices is not None and len(self._get_indices(indices)) != self.num_envs:
+        if indices is not None and len(list(self._get_indices(indices))) != self.num_envs:
             raise ValueError(
                 f"set_attr({attr_name!r}) on some indices: every index shares one simulation, so an "
                 "attribute can only be set for all of them (indices=None)"
@@ -152,11 +152,11 @@ class DrivingVecEnv(VecEnv):
         """Call the shared env's (or the core's) method once; its result for each index asked."""
         target = self if hasattr(self, method_name) else self.core
         result = getattr(target, method_name)(*method_args, **method_kwargs)
-        return [result] * len(self._get_indices(indices))
+        return [result] * len(list(self._get_indices(indices)))
 
     def env_is_wrapped(self, wrapper_class, indices: VecEnvIndices = None) -> list[bool]:
         """No index is a gymnasium env with wrappers (episode statistics come in `infos`)."""
-        return [False] * len(self._get_indices(indices))
+        return [False] * len(list(self._get_indices(indices)))
 
     def get_images(self) -> Sequence[np.ndarray | None]:
         image = self.core.render() if self.render_mode == "rgb_array" else None

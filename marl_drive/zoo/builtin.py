@@ -38,7 +38,7 @@ class RandomAgent(ZooAgent):
     def act(self, obs: Mapping) -> np.ndarray:
         k = batch_size(obs)
         if isinstance(self.space, gs.Discrete):  # lane actions
-            return self.rng.integers(self.space.n, size=k)
+            return self.rng.integers(int(self.space.n), size=k)
         assert isinstance(self.space, gs.Box)
         low, high = self.space.low.astype(np.float64), self.space.high.astype(np.float64)
         return self.rng.uniform(low, high, size=(k, len(low))).astype(np.float32)

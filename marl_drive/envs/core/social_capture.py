@@ -74,8 +74,8 @@ class BubbleTransitions:
         # vehicles held: drive the ones that entered, hand back the ones that left
         held = np.flatnonzero((self.state != FREE) & (self.owner >= 0) & (rows >= 0))
         if held.size:
-            b, r = self.owner[held], rows[held]
-            ins, outs = inner[b, r], outer[b, r]
+            own, r = self.owner[held], rows[held]
+            ins, outs = inner[own, r], outer[own, r]
             st = self.state[held]
             for s in held[(st == OBSERVED) & ins].tolist():
                 self._take_over(s)
