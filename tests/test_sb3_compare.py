@@ -1,5 +1,6 @@
-"""benchmarks/sb3_compare.py at a tiny budget: every setup (marl_drive, SB3 on sb3_vec_env, SB3
-through SuperSuit) trains, is evaluated and gives a row.
+"""benchmarks/sb3_compare.py at a tiny budget: every setup (marl_drive in the learner and with an
+asynchronous worker, SB3 on sb3_vec_env, SB3 through SuperSuit) trains, is evaluated and gives
+a row.
 
 Skipped unless stable_baselines3 and supersuit are installed (they are not marl_drive
 dependencies; see the header of benchmarks/sb3_compare.py for the install).
@@ -93,7 +94,7 @@ def test_tiny_comparison_gives_every_row(sb3_compare, tmp_path):
     )
     report = sb3_compare.compare(args, isolate=False)
     rows = {r["setup"]: r for r in report["results"]}
-    assert set(rows) == {"marl_drive", "sb3", "sb3_supersuit"}
+    assert set(rows) == {"marl_drive", "marl_drive_async", "sb3", "sb3_supersuit"}
     assert report["budget"] == {"env_steps": 120, "agent_steps": 240}
     for r in rows.values():
         assert r["env_steps"] == 120 and r["agent_steps"] == 240  # the same agent-step budget
@@ -101,7 +102,7 @@ def test_tiny_comparison_gives_every_row(sb3_compare, tmp_path):
         for key in ("success", "collision", "off_road"):
             assert 0.0 <= r[key] <= 1.0
         assert np.isfinite(r["return"])
-    for setup in ("sb3", "sb3_supersuit"):
+    for setup in ("marl_drive_async", "sb3", "sb3_supersuit"):
         assert rows[setup]["episode_seeds"] == rows["marl_drive"]["episode_seeds"]  # the same evaluation
     text = sb3_compare.table(report)
     assert all(setup in text for setup in rows)
