@@ -14,6 +14,7 @@ from marl_drive.envs import LANE_ACTIONS  # noqa: E402
 from marl_drive.interop import rllib_env  # noqa: E402
 
 ENV = {"scenario": "loop", "n_agents": 2, "seed": 0, "episode_steps": 100}
+ITERATIONS = 8  # of 400 agent-steps: per-ego policies see half the data each
 
 
 def random_return(episodes: int = 4) -> float:
@@ -112,11 +113,11 @@ def test_rllib_ppo_trains_on_it(local_ray, shared):
     random = random_return()
     policies = {"shared"} if shared else {"ego_0", "ego_1"}
     mapping = (lambda agent_id, episode, **kw: "shared") if shared else (lambda agent_id, episode, **kw: agent_id)
-    results = train_ppo(policies, mapping, iterations=4)
+    results = train_ppo(policies, mapping, iterations=ITERATIONS)
     assert set(results[-1]["learners"]) == policies | {"__all_modules__"}  # every policy was trained
     ret = results[-1]["env_runners"]["episode_return_mean"]
     print(
-        f"RLlib PPO ({'shared' if shared else 'per ego'}), 4 iterations: episode return {ret:.1f} "
+        f"RLlib PPO ({'shared' if shared else 'per ego'}), {ITERATIONS} iterations: episode return {ret:.1f} "
         f"vs random {random:.1f}"
     )
     assert ret > random + max(30.0, 0.25 * abs(random)), (ret, random)
