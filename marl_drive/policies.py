@@ -45,13 +45,20 @@ class ZooPolicy:
         return dict(zip(agents, actions, strict=True))
 
 
+def is_known(name: str) -> bool:
+    """Whether `name` is a baseline (POLICIES), a registered zoo agent or a zoo file/module
+    reference ("...:..."), i.e. a name `make_policy` accepts."""
+    zoo_name = ZOO_NAMES.get(name, name)
+    return name in POLICIES or ":" in zoo_name or zoo_name in zoo.names()
+
+
 def make_policy(name: str, env, seed: int | None = None) -> ZooPolicy:
     """A policy for the PettingZoo `env` (its action type decides the actions): a baseline
     name from POLICIES or any zoo agent name; `seed` seeds the agent (reset(seed)). A
     `sumo_driven` agent hands all of the env's egos to SUMO (and any other agent takes
     them back)."""
     zoo_name = ZOO_NAMES.get(name, name)
-    if name not in POLICIES and ":" not in zoo_name and zoo_name not in zoo.names():
+    if not is_known(name):
         close = difflib.get_close_matches(name, [*POLICIES, *zoo.names()], n=1)
         hint = f"did you mean {close[0]!r}? " if close else ""
         raise ValueError(

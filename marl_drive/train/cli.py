@@ -200,11 +200,11 @@ def _eval_config(argv) -> EvalConfig:
     if cfg.seeds is not None and (len(cfg.seeds) == 0 or cfg.seed is not None):
         raise ConfigError(f"seeds={cfg.seeds}: give a non-empty list, and not together with seed=")
     if cfg.baselines is not None:
-        from ..policies import POLICIES
+        from ..policies import POLICIES, is_known
         from ..zoo import names as zoo_names
 
         known = [*POLICIES, *zoo_names()]
-        unknown = [b for b in cfg.baselines if b not in known and ":" not in b]
+        unknown = [b for b in cfg.baselines if not is_known(b)]
         if unknown:
             raise ConfigError(f"baselines={list(cfg.baselines)}: unknown {unknown}; choose from {known}")
     args = OmegaConf.to_object(cfg)
