@@ -418,7 +418,9 @@ def check(cfg: DictConfig) -> None:
         raise ConfigError(f"buffer.backend={cfg.buffer.backend!r}; choose one of {list(BACKENDS)}")
     if cfg.buffer.backend == "ray" and a.name == "ppo":
         raise ConfigError("buffer.backend=ray: PPO keeps no replay buffer; use it with algo=dqn or algo=sac")
-    if not c.sync and (c.backend != "local" or (c.workers == 1 and not c.isolate)):
+    if not c.sync:
+        from ..collectors import collects_in_learner
+    if not c.sync and (c.backend != "local" or collects_in_learner(cfg)):
         raise ConfigError(
             "collector.sync=false needs worker processes that collect while the learner updates: "
             "collector.backend=local with collector.isolate=true or collector.workers>1"
