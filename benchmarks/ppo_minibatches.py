@@ -47,11 +47,9 @@ def main() -> int:
     from torchrl.data import LazyTensorStorage, SamplerWithoutReplacement, TensorDictReplayBuffer
 
     import marl_drive
-    from marl_drive.losses import ComposedLoss, ppo_loss
-    from marl_drive.models import state_value_critic, stochastic_actor
     from marl_drive.train import common
     from marl_drive.train.config import compose
-    from marl_drive.train.updates import Optimisers
+    from marl_drive.train.ppo import networks_and_loss
 
     cfg = compose(
         [
@@ -64,22 +62,7 @@ def main() -> int:
         algo="ppo",
     )
     common.setup_torch(cfg)
-    a = cfg.algo
-    spec = common.spec_env(cfg)
-    model = common.model_config(cfg, centralised_critic=a.centralised_critic)
-    actor, critic = stochastic_actor(spec, model), state_value_critic(spec, model)
-    spec.close()
-    base = ppo_loss(
-        actor,
-        critic,
-        gamma=a.gamma,
-        lmbda=a.lmbda,
-        clip_epsilon=a.clip_epsilon,
-        entropy_coeff=a.entropy_coeff,
-        critic_coeff=a.critic_coeff,
-    )
-    loss = ComposedLoss(base)
-    optim = Optimisers.for_loss(loss, {}, lr=a.lr, max_grad_norm=a.max_grad_norm)
+    actor, base, _, loss, optim = networks_and_loss(cfg)  # what marl_drive.train.ppo trains with
 
     env = marl_drive.make_torchrl_env(args.scenario, n_agents=args.agents, num_envs=args.num_envs, seed=0)
     try:

@@ -20,10 +20,11 @@ from .updates import Optimisers
 ADVANTAGE = ("agents", "advantage")
 
 
-def main(cfg: DictConfig) -> dict:
+def networks_and_loss(cfg: DictConfig):
+    """Steps 1 and 2 of `main`: the actor and critic for the env's specs, PPO's loss with the
+    config's weights and extra terms, and its optimiser -> (actor, base loss, extra terms,
+    composed loss, optimisers)."""
     a = cfg.algo
-    common.setup_torch(cfg)
-
     # 1. environment specs (no SUMO yet) -> actor pi(a|o) and critic V(o) per ego
     env = common.spec_env(cfg)
     model = common.model_config(cfg, centralised_critic=a.centralised_critic)
@@ -43,6 +44,15 @@ def main(cfg: DictConfig) -> dict:
     extra = terms_from_config(cfg.loss.extra_terms, {"actor": actor, "critic": critic, "loss": base})
     loss = ComposedLoss(base, cfg.loss.weights, extra)
     optim = Optimisers.for_loss(loss, {}, lr=a.lr, max_grad_norm=a.max_grad_norm)  # one Adam
+    return actor, base, extra, loss, optim
+
+
+def main(cfg: DictConfig) -> dict:
+    a = cfg.algo
+    common.setup_torch(cfg)
+
+    # 1-2. networks, loss and optimiser
+    actor, base, extra, loss, optim = networks_and_loss(cfg)
 
     counters = common.start_or_resume(cfg, lr=a.lr, loss=loss, optim=optim)
 
