@@ -4,11 +4,12 @@
 #               checkpoint beside the random, keep_lane and sumo baselines on the same episodes
 #   make test   create .venv, install marl_drive with test extras, run the test suite
 #   make lint   the checks CI runs before the tests: ruff lint, ruff format check, mypy
+#   make docs   build the documentation site into site/ (warnings are errors); docs-serve: preview it
 PYTHON ?= python3
 VENV ?= .venv
 PY := $(VENV)/bin/python
 
-.PHONY: setup run test lint bench
+.PHONY: setup run test lint bench docs docs-serve
 
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -35,3 +36,9 @@ lint: setup
 
 bench: setup
 	$(PY) benchmarks/env_throughput.py
+
+docs: setup
+	NO_MKDOCS_2_WARNING=1 $(VENV)/bin/mkdocs build --strict
+
+docs-serve: setup
+	NO_MKDOCS_2_WARNING=1 $(VENV)/bin/mkdocs serve
