@@ -4,12 +4,13 @@
 #               checkpoint beside the random, keep_lane and sumo baselines on the same episodes
 #   make test   create .venv, install marl_drive with test extras, run the test suite
 #   make lint   the checks CI runs before the tests: ruff lint, ruff format check, mypy
+#   make min-versions  the fast suite in a fresh venv with every requirement at its lower bound
 #   make docs   build the documentation site into site/ (warnings are errors); docs-serve: preview it
 PYTHON ?= python3
 VENV ?= .venv
 PY := $(VENV)/bin/python
 
-.PHONY: setup run test lint bench docs docs-serve
+.PHONY: setup run test lint bench docs docs-serve min-versions
 
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -42,3 +43,6 @@ docs: setup
 
 docs-serve: setup
 	NO_MKDOCS_2_WARNING=1 $(VENV)/bin/mkdocs serve
+
+min-versions:
+	bash .ci/min_versions.sh

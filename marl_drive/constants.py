@@ -31,7 +31,7 @@ def action_space(action: str, max_steering_rate: float = MAX_STEERING_RATE) -> g
 
 
 # -- observations ------------------------------------------------------------------------
-VECTOR_KINDS = ("ego", "neighbors", "waypoints", "events")
+VECTOR_KINDS = ("ego", "neighbors", "waypoints", "events", "signals")
 IMAGE_KINDS = ("occupancy_grid", "drivable_area", "top_down_rgb")  # drawn from the map raster
 OBSERVATION_KINDS = VECTOR_KINDS + IMAGE_KINDS  # every valid kind
 DEFAULT_OBSERVATIONS = VECTOR_KINDS
@@ -53,6 +53,12 @@ EGO_FIELDS = (
 NEIGHBOR_FIELDS = ("rel_x", "rel_y", "rel_heading", "speed", "length", "width")
 WAYPOINT_FIELDS = ("rel_x", "rel_y", "rel_heading", "lane_width", "speed_limit")
 WAYPOINT_LANES = ("left", "current", "right")  # lane offsets +1, 0, -1
+# the next traffic light on the ego's route (within EnvConfig.signal_range, else all zero):
+# present 1, distance in metres to its stop line, and its state for the ego's lane as one-hot
+# red (SUMO's r, R, u, s: stop), yellow (y, Y) or green (g, G); a light that is off is present
+# with no colour
+SIGNAL_FIELDS = ("present", "distance", "red", "yellow", "green")
+SIGNAL_COLOURS = {"r": 2, "R": 2, "u": 2, "s": 2, "y": 3, "Y": 3, "g": 4, "G": 4}  # state char -> field
 
 # -- events ------------------------------------------------------------------------------
 EVENTS = (

@@ -93,6 +93,7 @@ class EnvConfig:
     neighbors: int = 8  # K nearest vehicles observed
     neighbor_radius: float = 50.0  # metres
     waypoints: int = 12  # L waypoints per lane path
+    signal_range: float = 100.0  # metres: the next traffic light is observed (`signals`) within this distance
     waypoint_spacing: float = 3.0  # metres between waypoints
     occupancy_size: int = 64  # cells per side of occupancy_grid and drivable_area
     occupancy_resolution: float = 0.5  # metres per cell
@@ -212,6 +213,7 @@ class EnvConfig:
         for name in (
             "waypoint_spacing",
             "neighbor_radius",
+            "signal_range",
             "occupancy_resolution",
             "rgb_resolution",
             "map_resolution",

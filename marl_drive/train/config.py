@@ -57,9 +57,9 @@ class EnvConfig:
     n_agents: int = 1  # egos (learning agents) per scene
     num_envs: int = 1  # scenes in each worker's simulation (> 1: the env is batched (num_envs,))
     action: str = "lane"  # lane (discrete lane changes), continuous or actuator_dynamic (acceleration, steering)
-    observations: list[str] = field(  # from ego, neighbors, waypoints, events, occupancy_grid, drivable_area,
-        #                                     top_down_rgb
-        default_factory=lambda: ["ego", "neighbors", "waypoints", "events"]
+    observations: list[str] = field(  # from ego, neighbors, waypoints, events, signals, occupancy_grid,
+        #                                     drivable_area, top_down_rgb
+        default_factory=lambda: ["ego", "neighbors", "waypoints", "events", "signals"]
     )
     overrides: dict[str, Any] = field(default_factory=dict)  # marl_drive.envs.EnvConfig settings, e.g. {safety: "off"}
     factory: str | None = None  # "pkg.mod:make_env": train on any PettingZoo ParallelEnv it returns, not a scenario

@@ -3,7 +3,7 @@
 from .actions import LANE_ACTIONS
 from .core import CoreStep, DrivingCore
 from .events import EVENTS
-from .observations import EGO_FIELDS, NEIGHBOR_FIELDS, WAYPOINT_FIELDS, WAYPOINT_LANES
+from .observations import EGO_FIELDS, NEIGHBOR_FIELDS, SIGNAL_FIELDS, WAYPOINT_FIELDS, WAYPOINT_LANES
 from .rewards import StepContext
 from .sim import SimulationError
 
@@ -14,6 +14,7 @@ __all__ = [
     "EGO_FIELDS",
     "LANE_ACTIONS",
     "NEIGHBOR_FIELDS",
+    "SIGNAL_FIELDS",
     "SimulationError",
     "StepContext",
     "WAYPOINT_FIELDS",

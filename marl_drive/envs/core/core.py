@@ -135,6 +135,8 @@ class DrivingCore:
         self.goal_progress = self._path_goal.copy()
         self.has_goal = self._path_has_goal.copy()
         self.scene_dx = scenes.pitch * self.scene  # x shift of each slot's scene
+        # the next traffic light is read from SUMO only when observed
+        self._signal_range = config.signal_range if "signals" in config.observations else None
         self.observation_space = obs_lib.spaces(
             config.observations, config.neighbors, config.waypoints, config.occupancy_size, config.rgb_size
         )
@@ -645,7 +647,7 @@ class DrivingCore:
             live = np.flatnonzero(present)
             ids = [self.agent_ids[i] for i in live]
             e.row[:] = np.where(present, rows, -1)
-        r = self.sim.read_egos(ids, m.lane_row)
+        r = self.sim.read_egos(ids, m.lane_row, self._signal_range)
         given = self._given
         if self.dynamic and live.size:  # SUMO may remap a free ego's route: project
             given[:] = ~self._init

@@ -13,7 +13,15 @@ import numpy as np
 from gymnasium import spaces as gs
 
 # the layouts live in marl_drive.constants (the zoo reads them there); re-exported here
-from ...constants import EGO_FIELDS, EVENTS, IMAGE_KINDS, NEIGHBOR_FIELDS, WAYPOINT_FIELDS, WAYPOINT_LANES  # noqa: F401
+from ...constants import (  # noqa: F401
+    EGO_FIELDS,
+    EVENTS,
+    IMAGE_KINDS,
+    NEIGHBOR_FIELDS,
+    SIGNAL_FIELDS,
+    WAYPOINT_FIELDS,
+    WAYPOINT_LANES,
+)
 from . import kernels
 from .roadmap import RoutePaths
 
@@ -42,6 +50,7 @@ class EgoState:
     row: np.ndarray  # int: row in the vehicle table, -1 when not in SUMO
     steering: np.ndarray  # front-wheel angle, radians (0 for SUMO-driven egos)
     tracks: np.ndarray  # (n, 3) int: route tracks left of, at and right of the ego, -1 none
+    signal: np.ndarray  # (n, len(SIGNAL_FIELDS)) float32: the next traffic light (read only when observed)
 
     @classmethod
     def zeros(cls, n: int) -> EgoState:
@@ -61,6 +70,7 @@ class EgoState:
             np.full(n, -1, np.int64),
             z(),
             np.tile(np.array([-1, 0, -1]), (n, 1)),
+            np.zeros((n, len(SIGNAL_FIELDS)), np.float32),
         )
 
     @property
@@ -85,6 +95,7 @@ def spaces(kinds, n_neighbors: int, n_waypoints: int, occupancy_size: int = 64, 
             }
         ),
         "events": lambda: gs.MultiBinary(len(EVENTS)),
+        "signals": lambda: box(len(SIGNAL_FIELDS)),
         "occupancy_grid": grid,
         "drivable_area": grid,
         "top_down_rgb": lambda: gs.Box(0, 255, (rgb_size, rgb_size, 3), np.uint8),
@@ -268,6 +279,8 @@ def observe(
             out["waypoints"] = {"features": f, "mask": m}
         elif kind == "events":
             out["events"] = events.astype(np.int8)
+        elif kind == "signals":
+            out["signals"] = ego.signal.copy()
         elif kind in ("occupancy_grid", "drivable_area"):
             if "occupancy_grid" not in out:  # one pass makes both
                 out["occupancy_grid"], out["drivable_area"] = grid_features(

@@ -20,6 +20,7 @@ import libsumo
 import numpy as np
 from libsumo import _libsumo
 
+from ...constants import SIGNAL_COLOURS, SIGNAL_FIELDS
 from ...scenarios.cache import sumo_binary
 from .kernels import vehicle_frames
 
@@ -86,6 +87,7 @@ class EgoReadings:
     lateral: np.ndarray  # (k,) lateral offset from the lane centre, metres (left +)
     route_index: np.ndarray  # (k,)
     accel: np.ndarray  # (k,) m/s^2
+    signals: np.ndarray | None = None  # (k, len(SIGNAL_FIELDS)) the next traffic light, when asked for
 
 
 @dataclass
@@ -220,8 +222,9 @@ class Sim:
         return VehicleTable(ids, self._rows, z, u, heading, speed, lw[:, 0], lw[:, 1], self._vt)
 
     @_fatal_while("reading the egos")
-    def read_egos(self, ids: list[str], lane_row: dict) -> EgoReadings:
-        """Ego-only readings; `lane_row` maps lane ids to map rows (-1 for no lane)."""
+    def read_egos(self, ids: list[str], lane_row: dict, signal_range: float | None = None) -> EgoReadings:
+        """Ego-only readings; `lane_row` maps lane ids to map rows (-1 for no lane); with a
+        `signal_range`, also the next traffic light within it (the `signals` observation)."""
         v = _libsumo
         k = len(ids)
         return EgoReadings(
@@ -232,7 +235,25 @@ class Sim:
             lateral=np.fromiter(map(v.vehicle_getLateralLanePosition, ids), float, k),
             route_index=np.fromiter(map(v.vehicle_getRouteIndex, ids), np.int64, k),
             accel=np.fromiter(map(v.vehicle_getAcceleration, ids), float, k),
+            signals=None if signal_range is None else self.next_signals(ids, signal_range),
         )
+
+    def next_signals(self, ids: Sequence[str], signal_range: float) -> np.ndarray:
+        """(k, len(SIGNAL_FIELDS)): the next traffic light ahead on each vehicle's route
+        within `signal_range` metres (all zero when there is none). libsumo answers one
+        vehicle at a time (getNextTLS has no batched form), so this is one call per vehicle."""
+        out = np.zeros((len(ids), len(SIGNAL_FIELDS)), np.float32)
+        get = _libsumo.vehicle_getNextTLS
+        for i, vid in enumerate(ids):
+            for _tls, _link, distance, state in get(vid):
+                if distance <= signal_range:
+                    out[i, 0] = 1.0
+                    out[i, 1] = distance
+                    column = SIGNAL_COLOURS.get(state)
+                    if column is not None:
+                        out[i, column] = 1.0
+                break  # the nearest one only
+        return out
 
     # -- ego commands ----------------------------------------------------------------
     @_fatal_while("adding {vid}")

@@ -264,7 +264,11 @@ class SocialFleet(BubbleTransitions):
         e.row[live] = rows[live]
         if not live.size:
             return
-        r = self.sim.read_egos([self.ids[s] for s in live.tolist()], self.core.map.lane_row)
+        r = self.sim.read_egos(
+            [self.ids[s] for s in live.tolist()],
+            self.core.map.lane_row,
+            self.config.signal_range if "signals" in self.kinds else None,
+        )
         init = self.fresh.copy()
         given = np.zeros(self.n, bool)
         if self.dynamic:  # vehicles we move: progress from their position (SUMO may remap routes)

@@ -105,6 +105,8 @@ def update_state(
         anchor_t,
         events,
     )
+    if r.signals is not None:
+        e.signal[live] = r.signals
 
 
 def collisions_and_off_road(
