@@ -51,6 +51,7 @@ class ScalingConfig:
 
 
 def parse(argv) -> ScalingConfig:
+    """The study's `key=value` arguments, validated (a ConfigError says what is wrong)."""
     items = []
     for arg in argv:
         if "=" not in arg:
@@ -75,6 +76,7 @@ def cell_name(n: int, shared: bool, seed: int) -> str:
 
 
 def cells(cfg: ScalingConfig) -> list[dict]:
+    """Every cell of the grid, N x parameters x seed, in the order the sweep runs them."""
     return [
         {"n_agents": int(n), "share_params": bool(s), "seed": int(seed), "name": cell_name(int(n), bool(s), int(seed))}
         for n in cfg.n_agents
@@ -98,6 +100,8 @@ def eval_seed(cfg: ScalingConfig, seed: int) -> int:
 
 
 def training_overrides(cfg: ScalingConfig, cell: dict, run_dir: Path) -> list[str]:
+    """The training overrides of one cell: its N, parameters and seed, the frame budget,
+    checkpoints for `eval_points`, collection in the cell's process, then `train_args`."""
     fpb = max(16, min(1000, cfg.frames // 4))  # a few iterations even on tiny budgets
     iterations = -(-cfg.frames // fpb)
     every = checkpoint_every(iterations, cfg.eval_points)
@@ -333,6 +337,8 @@ def _points(results: list[dict]) -> str:
 
 
 def write_report(cfg: ScalingConfig, root: Path) -> Path:
+    """report.md, results.csv, eval_curves.csv, results.json and the PNG plots of the cells
+    done in `root`; returns the report's path."""
     import matplotlib
 
     matplotlib.use("Agg")

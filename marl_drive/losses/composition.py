@@ -27,6 +27,9 @@ from torch import nn
 
 @dataclass
 class Term:
+    """An extra loss term: `fn(batch)` gives a scalar (or a TensorDict of "loss*" scalars),
+    multiplied by `weight` and returned as `loss_<name>`."""
+
     name: str
     fn: Callable[[TensorDictBase], Any]
     weight: float = 1.0
@@ -45,6 +48,10 @@ class TermConfig:
 
 
 class ComposedLoss(nn.Module):
+    """A loss module `base` (a TorchRL loss) with its "loss*" terms multiplied by `weights`
+    (term name -> factor) and the `extra` terms added; `total(out)` sums every "loss*" entry.
+    Extra terms that are nn.Modules are registered, so their parameters train with the rest."""
+
     def __init__(self, base: nn.Module, weights: Mapping[str, float] | None = None, extra: Sequence[Term] = ()):
         super().__init__()
         self.base = base

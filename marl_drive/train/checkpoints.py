@@ -97,6 +97,8 @@ def find_checkpoint(path) -> Path:
 
 
 def load_checkpoint(path) -> dict:
+    """The contents of a checkpoint (a file, or a run folder: its latest), with its `path`
+    added; a ValueError if the file is not a marl_drive checkpoint."""
     p = find_checkpoint(path)
     state = torch.load(p, map_location="cpu", weights_only=False)
     if not isinstance(state, dict) or state.get("format") != 1:

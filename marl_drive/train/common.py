@@ -131,6 +131,7 @@ def spec_env(cfg: DictConfig):
 
 
 def model_config(cfg: DictConfig, centralised_critic: bool = False) -> ModelConfig:
+    """The networks' settings (`marl_drive.models.ModelConfig`) from the config's `model`."""
     m = cfg.model
     return ModelConfig(
         share_params=m.share_params,

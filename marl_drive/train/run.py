@@ -37,6 +37,8 @@ PACKAGES = (
 
 @dataclass
 class Counters:
+    """A run's progress: saved in every checkpoint, restored by `resume`."""
+
     frames: int = 0  # env steps collected (each holds n_agents agent-steps)
     iterations: int = 0
     updates: int = 0  # optimiser steps
