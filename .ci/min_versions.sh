@@ -13,7 +13,7 @@ VENV="${MIN_VENV:-$(mktemp -d /tmp/marl_drive-min.XXXXXX)}"
 "$VENV/bin/python" .ci/lower_bounds.py > "$VENV/constraints.txt"
 "$VENV/bin/python" -m pip install --quiet "torch==2.13.0"
 "$VENV/bin/python" -m pip install --quiet -c "$VENV/constraints.txt" -e ".[test]"
-"$VENV/bin/python" -m pip freeze > "$VENV/freeze.txt"
+"$VENV/bin/python" -m pip freeze --all > "$VENV/freeze.txt"
 "$VENV/bin/python" - "$VENV" <<'PY'  # show that the pins took: each constrained package's installed version
 import sys
 from pathlib import Path
