@@ -9,7 +9,7 @@ Dict observation, what RLlib's default models take) or, with `flatten=False`, a 
 Dict. `rllib_env(config)` is the env creator RLlib calls with its `env_config`; the name
 `"marl_drive"` is registered with Ray Tune on import (and by `register()`), so `PPOConfig().environment("marl_drive",
 env_config={...})` works. Map agents to a shared policy or one per ego with
-`policy_mapping_fn` (see the README).
+`policy_mapping_fn` (see docs/interop.md).
 """
 
 from __future__ import annotations
