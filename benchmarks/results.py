@@ -1,12 +1,13 @@
-"""The README's results table: PPO, DQN and SAC trained on loop, merge and intersection
-(4 egos, shared parameters), evaluated beside the random, keep_lane and sumo baselines.
+"""The results table (results/table.md, docs/results.md): PPO, DQN and SAC trained on loop,
+merge and intersection (4 egos, shared parameters), evaluated beside the random, keep_lane
+and sumo baselines.
 
     python benchmarks/results.py train            # every run not yet trained (two at a time)
     python benchmarks/results.py train ppo-merge  # one run
     python benchmarks/results.py ship             # slim checkpoints -> results/checkpoints/
     python benchmarks/results.py table            # evaluate and write results/table.{md,json}
 
-`table` evaluates the shipped checkpoints in `results/checkpoints/` (what the README's table
+`table` evaluates the shipped checkpoints in `results/checkpoints/` (what the table
 comes from) with `marl-drive eval`, so anyone can reproduce it without training:
 
     marl-drive eval checkpoint=results/checkpoints/ppo-merge.pt episodes=5 seeds=[0,1,2]
@@ -36,7 +37,7 @@ RUNS_DIR = OUT / "runs"  # full run folders (gitignored); checkpoints/ holds the
 ALGOS = ("ppo", "dqn", "sac")
 SCENARIOS = ("merge", "loop", "intersection")
 BASELINES = ("sumo", "keep_lane", "random")
-# env steps per run (x 4 egos = agent-steps): the budgets of the README's table
+# env steps per run (x 4 egos = agent-steps): the budgets of the results table
 FRAMES = {"ppo-merge": 150_000, "ppo-loop": 100_000, "ppo-intersection": 300_000, "sac-intersection": 200_000}
 DEFAULT_FRAMES = 40_000
 EVAL = ["episodes=5", "seeds=[0,1,2]", "video=false"]

@@ -1,4 +1,4 @@
-"""The shipped checkpoints behind the README's results table reproduce their evaluation."""
+"""The shipped checkpoints behind the results table (docs/results.md) reproduce their evaluation."""
 
 from __future__ import annotations
 
