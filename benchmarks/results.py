@@ -1,22 +1,22 @@
-"""The results table (results/table.md, docs/results.md): PPO, DQN and SAC trained on loop,
-merge and intersection (4 egos, shared parameters), evaluated beside the random, keep_lane
+"""The results table (results/table.md, docs/results.md): PPO, DQN and SAC trained on merge,
+loop, intersection and roundabout (4 egos, shared parameters, 8 scenes per simulation), three
+training seeds per row, each seed evaluated on the same 20 episodes as the random, keep_lane
 and sumo baselines.
 
-    python benchmarks/results.py train            # every run not yet trained (two at a time)
-    python benchmarks/results.py train ppo-merge  # one run
-    python benchmarks/results.py ship             # slim checkpoints -> results/checkpoints/
-    python benchmarks/results.py table            # evaluate and write results/table.{md,json}
+    python benchmarks/results.py train                 # every run not yet trained (two at a time)
+    python benchmarks/results.py train ppo-merge       # the three seeds of one row
+    python benchmarks/results.py train ppo-merge-s1    # one run
+    python benchmarks/results.py ship                  # slim checkpoints -> results/checkpoints/
+    python benchmarks/results.py table                 # evaluate and write results/table.{md,json}
 
-`table` evaluates the shipped checkpoints in `results/checkpoints/` (what the table
-comes from) with `marl-drive eval`, so anyone can reproduce it without training:
+`table` evaluates the shipped checkpoints in `results/checkpoints/` with `marl-drive eval`, so
+anyone can reproduce a row without training:
 
-    marl-drive eval checkpoint=results/checkpoints/ppo-merge.pt episodes=5 seeds=[0,1,2]
+    marl-drive eval checkpoint=results/checkpoints/ppo-merge-s0.pt episodes=20 seeds=[0]
 
-Training uses the recipe below: the default configs plus a larger collision / off-road
-penalty (-100 instead of -20), one collection worker per run so that two runs share a
-2-core machine. Wall time is the run's own `elapsed_s` (its last CSV row), measured with
-two runs sharing the machine. Each run's budget is in FRAMES (40k where not named);
-`--frames` gives every run it trains another one.
+Training uses the library's defaults plus RECIPE. Wall time is the run's own `elapsed_s` (its
+last CSV row), with as many runs sharing the machine as `--parallel` says (two on the
+2-core developer machine). Each row's budget is in FRAMES (env steps of one scene).
 """
 
 from __future__ import annotations
@@ -25,6 +25,7 @@ import argparse
 import csv
 import json
 import os
+import statistics
 import subprocess
 import sys
 import time
@@ -35,55 +36,72 @@ ROOT = Path(__file__).resolve().parents[1]
 OUT = ROOT / "results"
 RUNS_DIR = OUT / "runs"  # full run folders (gitignored); checkpoints/ holds the shipped slim ones
 ALGOS = ("ppo", "dqn", "sac")
-SCENARIOS = ("merge", "loop", "intersection")
+SCENARIOS = ("merge", "loop", "intersection", "roundabout")
+SEEDS = (0, 1, 2)
 BASELINES = ("sumo", "keep_lane", "random")
-# env steps per run (x 4 egos = agent-steps): the budgets of the results table
-FRAMES = {"ppo-merge": 150_000, "ppo-loop": 100_000, "ppo-intersection": 300_000, "sac-intersection": 200_000}
-DEFAULT_FRAMES = 40_000
-EVAL = ["episodes=5", "seeds=[0,1,2]", "video=false"]
+# env steps per run (x 4 egos = agent-steps)
+DEFAULT_FRAMES = {"ppo": 200_000, "dqn": 40_000, "sac": 40_000}
+FRAMES: dict[str, int] = {}  # per row, where it differs from DEFAULT_FRAMES
+EVAL_EPISODES = 20
+EVAL = [f"episodes={EVAL_EPISODES}", "seeds=[0]", "video=false"]  # the same 20 episodes for every policy
 RECIPE = [
     "env.n_agents=4",
+    "env.num_envs=8",
     "model.share_params=true",
-    "seed=0",
     "logger.progress_bar=false",
-    "++env.overrides.reward_weights={progress:1.0,collision:-100.0,off_road:-100.0,goal:20.0}",
+    "logger.wandb=false",
 ]
 
 
-def names(selection) -> list[str]:
-    every = [f"{a}-{s}" for s in SCENARIOS for a in ALGOS]
-    for name in selection:
-        if name not in every:
-            raise SystemExit(f"unknown run {name!r}; choose from {every}")
-    return list(selection) or every
+def rows() -> list[str]:
+    return [f"{a}-{s}" for s in SCENARIOS for a in ALGOS]
+
+
+def runs_of(selection) -> list[str]:
+    """Run names (`ppo-merge-s0`) for rows (`ppo-merge`: every seed) or runs."""
+    every = [f"{r}-s{seed}" for r in rows() for seed in SEEDS]
+    out = []
+    for name in selection or rows():
+        if name in every:
+            out.append(name)
+        elif name in rows():
+            out += [f"{name}-s{seed}" for seed in SEEDS]
+        else:
+            raise SystemExit(f"unknown row or run {name!r}; rows: {rows()}, runs: ROW-s{{{','.join(map(str, SEEDS))}}}")
+    return out
+
+
+def budget(run: str) -> int:
+    row = run.rsplit("-s", 1)[0]
+    return FRAMES.get(row, DEFAULT_FRAMES[row.split("-")[0]])
 
 
 def marl_drive(*args) -> list[str]:
     return [sys.executable, "-m", "marl_drive.cli", *args]
 
 
-def train_command(name: str, frames: int) -> list[str]:
-    algo, scenario = name.split("-", 1)
+def train_command(run: str, frames: int) -> list[str]:
+    row, seed = run.rsplit("-s", 1)
+    algo, scenario = row.split("-", 1)
     return marl_drive(
         "train",
         f"algo={algo}",
         f"scenario={scenario}",
+        f"seed={seed}",
         f"collector.total_frames={frames}",
-        f"run_dir={(RUNS_DIR / name).relative_to(ROOT)}",
+        f"run_dir={(RUNS_DIR / run).relative_to(ROOT)}",
         *RECIPE,
     )
 
 
-def logged(run: Path, key: str, frames: int | None = None) -> float | None:
-    """The value of `key` in the run's CSV log at `frames` (default: its last row)."""
+def logged(run: Path, key: str) -> float | None:
+    """The last value of `key` in the run's CSV log."""
     files = sorted(run.glob(f"csv/**/{key}.csv"))
     if not files:
         return None
     with open(files[0]) as f:
-        rows = [(float(r[0]), float(r[-1])) for r in csv.reader(f) if r]
-    if frames is not None:
-        rows = [r for r in rows if r[0] <= frames]
-    return rows[-1][1] if rows else None
+        values = [float(r[-1]) for r in csv.reader(f) if r]
+    return values[-1] if values else None
 
 
 def training_seconds(run: Path, frames: int) -> float | None:
@@ -93,9 +111,9 @@ def training_seconds(run: Path, frames: int) -> float | None:
     if not files:
         return None
     with open(files[0]) as f:
-        rows = [(float(r[0]), float(r[-1])) for r in csv.reader(f) if r]
+        points = [(float(r[0]), float(r[-1])) for r in csv.reader(f) if r]
     total, last = 0.0, 0.0
-    for frame, t in rows:
+    for frame, t in points:
         if frame > frames:
             break
         if t < last:  # a new segment
@@ -104,39 +122,39 @@ def training_seconds(run: Path, frames: int) -> float | None:
     return total + last
 
 
-def train_one(name: str, frames: int) -> dict:
-    run = RUNS_DIR / name
+def train_one(run_name: str, frames: int) -> dict:
+    run = RUNS_DIR / run_name
     done = run / "train.json"
     if done.is_file():
-        print(f"{name}: trained already ({done})")
+        print(f"{run_name}: trained already ({done})")
         return json.loads(done.read_text())
-    cmd = train_command(name, frames)
+    cmd = train_command(run_name, frames)
     if (run / "checkpoints" / "latest").is_file():
         cmd.append(f"resume={run}")
     run.mkdir(parents=True, exist_ok=True)
-    print(f"{name}: {' '.join(cmd[2:])}", flush=True)
+    print(f"{run_name}: {' '.join(cmd[2:])}", flush=True)
     t0 = time.perf_counter()
     with open(run / "train.log", "a") as log:
         rc = subprocess.call(cmd, stdout=log, stderr=subprocess.STDOUT, cwd=ROOT)
     if rc != 0:
-        raise SystemExit(f"{name}: training failed (exit {rc}); see {run / 'train.log'}")
+        raise SystemExit(f"{run_name}: training failed (exit {rc}); see {run / 'train.log'}")
     done_frames = int(logged(run, "frames") or 0)
     info = {
-        "run": name,
+        "run": run_name,
         "frames": done_frames,
         "wall_s": training_seconds(run, done_frames),
         "process_s": time.perf_counter() - t0,
         "command": " ".join(cmd[2:]),
     }
     done.write_text(json.dumps(info, indent=2))
-    print(f"{name}: {info['frames']} frames in {info['wall_s']:.0f} s", flush=True)
+    print(f"{run_name}: {info['frames']} frames in {info['wall_s']:.0f} s", flush=True)
     return info
 
 
 def train(args) -> None:
-    todo = names(args.runs)
+    todo = runs_of(args.runs)
     with ThreadPoolExecutor(args.parallel) as pool:
-        list(pool.map(lambda n: train_one(n, args.frames or FRAMES.get(n, DEFAULT_FRAMES)), todo))
+        list(pool.map(lambda n: train_one(n, args.frames or budget(n)), todo))
 
 
 def ship(args) -> None:
@@ -144,11 +162,11 @@ def ship(args) -> None:
     import torch
 
     sys.path.insert(0, str(ROOT))
-    from marl_drive.train.common import load_checkpoint
+    from marl_drive.train.checkpoints import load_checkpoint
 
     folder = OUT / "checkpoints"
     folder.mkdir(parents=True, exist_ok=True)
-    for name in names(args.runs):
+    for name in runs_of(args.runs):
         run = RUNS_DIR / name
         if not (run / "checkpoints").is_dir():
             print(f"{name}: not trained, skipped")
@@ -175,50 +193,86 @@ def evaluate(args: list[str], out: Path, newer_than: Path | None = None) -> dict
     return json.loads(out.read_text())
 
 
-def row(label: str, summary: dict, frames="-", wall="-") -> tuple[str, dict]:
-    o, ci = summary["overall"], summary["ci95"]
+def _spread(values: list[float]) -> str:
+    return f"{statistics.fmean(values):.2f} ({min(values):.2f}-{max(values):.2f})"
 
-    def rate(k):
-        lo, hi = ci[k] if ci[k] else (o[k], o[k])
-        return f"{o[k]:.2f} [{lo:.2f}, {hi:.2f}]"
 
-    line = f"| {label} | {frames} | {wall} | {rate('success')} | {rate('collision')} | {o['mean_speed']:.1f} |"
-    return line, {"label": label, "frames": frames, "wall": wall, **{k: o[k] for k in o}, "ci95": ci}
+def baseline_row(name: str, summary: dict) -> tuple[str, dict]:
+    o, w = summary["overall"], summary["wilson95"]
+    rate = lambda k: f"{o[k]:.2f} [{w[k][0]:.2f}, {w[k][1]:.2f}]"  # noqa: E731
+    line = f"| `{name}` baseline | - | - | - | {rate('success')} | {rate('collision')} | {o['mean_speed']:.1f} |"
+    return line, {"policy": name, "success": o["success"], "collision": o["collision"], "mean_speed": o["mean_speed"]}
+
+
+def trained_row(algo: str, seeds: list[dict]) -> tuple[str, dict]:
+    """One row from each seed's evaluation and training record: mean over seeds with the
+    lowest and highest seed in brackets."""
+    success = [s["eval"]["overall"]["success"] for s in seeds]
+    collision = [s["eval"]["overall"]["collision"] for s in seeds]
+    speed = statistics.fmean(s["eval"]["overall"]["mean_speed"] for s in seeds)
+    frames = {s["train"]["frames"] for s in seeds}
+    walls = [s["train"]["wall_s"] for s in seeds if s["train"].get("wall_s")]
+    wall = f"{statistics.fmean(walls) / 60:.1f} min" if walls else "-"
+    frames_text = ", ".join(f"{f:,}" for f in sorted(frames))
+    line = (
+        f"| {algo.upper()} | {len(seeds)} | {frames_text} | {wall} | {_spread(success)} | {_spread(collision)} "
+        f"| {speed:.1f} |"
+    )
+    data = {
+        "policy": algo,
+        "seeds": [s["train"]["run"] for s in seeds],
+        "frames": sorted(frames),
+        "wall_s": walls,
+        "success": success,
+        "collision": collision,
+        "success_mean": statistics.fmean(success),
+        "collision_mean": statistics.fmean(collision),
+        "mean_speed": speed,
+    }
+    return line, data
 
 
 def table(args) -> None:
+    import torch
+
     evals = OUT / "eval"
     evals.mkdir(parents=True, exist_ok=True)
-    lines, data = [], {}
+    lines: list[str] = []
+    data: dict[str, list[dict]] = {}
     for scenario in SCENARIOS:
         lines += [
-            f"**{scenario}** (4 egos; success and collision rate with 95 % bootstrap intervals over 15 episodes)",
+            f"**{scenario}** (4 egos, {EVAL_EPISODES} evaluation episodes per policy and seed)",
             "",
-            "| policy | frames | wall time | success | collision | mean speed m/s |",
-            "|---|---|---|---|---|---|",
+            "| policy | seeds | frames | wall time | success | collision | mean speed m/s |",
+            "|---|---|---|---|---|---|---|",
         ]
         data[scenario] = []
         for base in BASELINES:
             s = evaluate(
                 [f"policy={base}", f"scenario={scenario}", "env.n_agents=4"], evals / f"{base}-{scenario}.json"
             )
-            line, d = row(f"`{base}` baseline", s)
+            line, d = baseline_row(base, s)
             lines.append(line)
             data[scenario].append(d)
         for algo in ALGOS:
-            ckpt = OUT / "checkpoints" / f"{algo}-{scenario}.pt"
-            if not ckpt.is_file():
-                lines.append(f"| {algo.upper()} | not trained | | | | |")
+            seeds = []
+            for seed in SEEDS:
+                ckpt = OUT / "checkpoints" / f"{algo}-{scenario}-s{seed}.pt"
+                if ckpt.is_file():
+                    ev = evaluate([f"checkpoint={ckpt.relative_to(ROOT)}"], evals / f"{ckpt.stem}.json", ckpt)
+                    info = torch.load(ckpt, map_location="cpu", weights_only=False)["train"]
+                    seeds.append({"eval": ev, "train": info})
+            if not seeds:
+                lines.append(f"| {algo.upper()} | not trained | | | | | |")
                 continue
-            s = evaluate([f"checkpoint={ckpt.relative_to(ROOT)}"], evals / f"{algo}-{scenario}.json", newer_than=ckpt)
-            import torch
-
-            info = torch.load(ckpt, map_location="cpu", weights_only=False)["train"]
-            wall = f"{info['wall_s'] / 60:.1f} min" if info.get("wall_s") else "-"
-            line, d = row(f"{algo.upper()} (trained)", s, f"{info['frames']:,}", wall)
+            line, d = trained_row(algo, seeds)
             lines.append(line)
             data[scenario].append(d)
         lines.append("")
+    lines.append(
+        "Trained rows: mean over the training seeds, the lowest and highest seed in brackets. Baselines: "
+        "rate over ego-episodes with its 95 % Wilson interval."
+    )
     text = "\n".join(lines)
     (OUT / "table.md").write_text(text + "\n")
     (OUT / "table.json").write_text(json.dumps(data, indent=2))
@@ -231,7 +285,7 @@ def main(argv=None) -> None:
     sub = parser.add_subparsers(dest="cmd", required=True)
     for name, fn in (("train", train), ("ship", ship), ("table", table)):
         p = sub.add_parser(name)
-        p.add_argument("runs", nargs="*", help="e.g. ppo-merge; default: every run")
+        p.add_argument("runs", nargs="*", help="rows (ppo-merge: every seed) or runs (ppo-merge-s1); default: all")
         p.set_defaults(fn=fn)
     sub.choices["train"].add_argument(
         "--frames", type=int, default=None, help="budget of every run trained (default: the table's, see FRAMES)"

@@ -34,7 +34,8 @@ def action_space(action: str, max_steering_rate: float = MAX_STEERING_RATE) -> g
 VECTOR_KINDS = ("ego", "neighbors", "waypoints", "events", "signals")
 IMAGE_KINDS = ("occupancy_grid", "drivable_area", "top_down_rgb")  # drawn from the map raster
 OBSERVATION_KINDS = VECTOR_KINDS + IMAGE_KINDS  # every valid kind
-DEFAULT_OBSERVATIONS = VECTOR_KINDS
+# signals is opt-in: on intersection it made DQN learn worse at 40k and 100k frames (one seed each)
+DEFAULT_OBSERVATIONS = ("ego", "neighbors", "waypoints", "events")
 
 EGO_FIELDS = (
     "x",

@@ -164,7 +164,10 @@ def test_the_metadata_is_complete(dists):
     assert meta.get_payload().startswith("# marl_drive")  # the README
     assert meta["License-Expression"] == "MIT" and meta["License-File"] == "LICENSE"
     assert meta["Requires-Python"] and len(meta.get_all("Classifier")) >= 5
-    assert {"ray", "compare", "test"} <= set(meta.get_all("Provides-Extra"))
+    assert {"ray", "sb3", "rllib", "compare", "docs", "test"} <= set(meta.get_all("Provides-Extra"))
+    urls = dict(u.split(", ", 1) for u in meta.get_all("Project-URL"))
+    assert {"Homepage", "Documentation", "Repository", "Issues"} <= set(urls), urls
+    assert all(u.startswith("https://") for u in urls.values())
     requires = meta.get_all("Requires-Dist")
     assert any(r.startswith("torch<2.14,>=2.13") for r in requires) and any('extra == "ray"' in r for r in requires)
     with tarfile.open(sdist) as archive:

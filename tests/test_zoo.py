@@ -396,7 +396,7 @@ def test_zoo_add_freezes_the_policy_of_a_checkpoint(trained, zoo_folder, capsys,
         policy = common.eval_policy(state, env)
         frozen = zoo.make(name, env=env)  # reads its interface from the TorchRL view too
         assert frozen.action == state["config"]["env"]["action"]
-        assert frozen.observations == ("ego", "neighbors", "waypoints", "events", "signals")  # the training default
+        assert frozen.observations == ("ego", "neighbors", "waypoints", "events")  # the training default
         slots = slice(None) if agent is None else slice(1, 2)  # a per-ego network: its own ego
         td = env.reset()
         with torch.no_grad(), set_interaction_type(ExplorationType.DETERMINISTIC):
@@ -493,7 +493,7 @@ def test_a_frozen_agent_drives_bubble_vehicles_with_its_own_actions(trained, zoo
         if not calls or not driven.size:
             continue
         obs, out = calls[-1]
-        assert set(obs) == {"ego", "neighbors", "waypoints", "events", "signals"}
+        assert set(obs) == {"ego", "neighbors", "waypoints", "events"}
         np.testing.assert_array_equal(source_actions(obs), out)
         # the batch was every vehicle the bubble holds; the driven ones get these actions next
         slots = fleet.agent_slots[0]

@@ -59,7 +59,7 @@ class EnvConfig:
     action: str = "lane"  # lane (discrete lane changes), continuous or actuator_dynamic (acceleration, steering)
     observations: list[str] = field(  # from ego, neighbors, waypoints, events, signals, occupancy_grid,
         #                                     drivable_area, top_down_rgb
-        default_factory=lambda: ["ego", "neighbors", "waypoints", "events", "signals"]
+        default_factory=lambda: ["ego", "neighbors", "waypoints", "events"]
     )
     overrides: dict[str, Any] = field(default_factory=dict)  # marl_drive.envs.EnvConfig settings, e.g. {safety: "off"}
     factory: str | None = None  # "pkg.mod:make_env": train on any PettingZoo ParallelEnv it returns, not a scenario
