@@ -6,10 +6,11 @@
 Each cell (N egos x shared / per-ego parameters x seed) runs in its own subprocess (one
 SUMO per process; a crash loses only that cell) and writes study/<name>/cells/<cell>.json:
 env agent-steps/s (random actions, no learning), training frames/s, peak RSS, wall time,
-the training episode metrics per iteration (the learning curve) and an evaluation of the
-final checkpoint. A cell whose JSON exists is done: a rerun skips it (resume); a cell without
-one (failed, timed out, interrupted) starts again from an empty run folder. At the end
-study/<name>/report.md gathers the cells into tables and PNG plots, with results.csv.
+the training episode metrics per iteration (the learning curve) and evaluations of up to
+`eval_points` checkpoints along the run (the last one included). A cell whose JSON exists
+is done: a rerun skips it (resume); a cell without one (failed, timed out, interrupted)
+starts again from an empty run folder. At the end study/<name>/report.md gathers the cells
+into tables and PNG plots, with results.csv.
 """
 
 from __future__ import annotations

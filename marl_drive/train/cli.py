@@ -38,7 +38,8 @@ TRAIN_EXAMPLES = (
     "collector.frames_per_batch=4000",
     "marl-drive train algo=ppo 'loss.weights={loss_entropy: 2.0}' "
     "'loss.extra_terms=[{target: marl_drive.losses.examples.keep_lane_bc, weight: 0.1}]'",
-    "marl-drive train resume=runs/ppo-merge-20250101-120000 collector.total_frames=400000",
+    "marl-drive train algo=ppo scenario=merge env.n_agents=4 run_dir=runs/ppo-merge resume=runs/ppo-merge "
+    "collector.total_frames=400000   (resume: the same overrides again, a larger budget)",
     "marl-drive train algo=dqn scenario=merge algo.lr=1e-3 --help   (the defaults under these overrides)",
 )
 
