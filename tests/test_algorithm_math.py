@@ -601,3 +601,26 @@ def test_discrete_sac_alpha_moves_toward_the_target_entropy_over_live_egos(live,
     # d loss_alpha / d log_alpha = mean over live egos of (entropy - target entropy), exactly
     assert grad == pytest.approx(mean_live - target_entropy, rel=1e-4, abs=1e-6)
     assert (after > before) == grows and after != before, (live, before, after)
+
+
+@pytest.mark.parametrize("logits, grows", [(PEAKED, True), (UNIFORM, False)], ids=["peaked", "uniform"])
+def test_discrete_sac_holds_a_chosen_target_entropy(logits, grows):
+    """algo.target_entropy: the temperature moves toward that entropy, not TorchRL's 0.98 ln 4."""
+    env = spec_env("lane")
+    torch.manual_seed(0)
+    actor = stochastic_actor(env, ModelConfig(hidden=16, share_params=False))
+    set_actor_output(actor, [logits, logits])
+    loss = sac_loss(actor, q_of_x(4), action_spec(env), gamma=GAMMA, target_entropy=0.5)
+    assert float(loss.target_entropy) == pytest.approx(0.5)
+    grad, out, before, after = alpha_step(loss, sac_batch(env))
+    assert grad == pytest.approx(entropy_of_logits(logits) - 0.5, rel=1e-4, abs=1e-6)
+    assert (after > before) == grows and after != before
+
+
+def test_target_entropy_is_checked_against_the_lane_actions():
+    from marl_drive.train.config import ConfigError, compose
+
+    assert compose(["algo=sac", "algo.target_entropy=0.4"]).algo.target_entropy == 0.4
+    with pytest.raises(ConfigError, match="ln\\(4\\)"):
+        compose(["algo=sac", "algo.target_entropy=1.5"])
+    assert compose(["algo=sac", "env.action=continuous", "algo.target_entropy=-1.5"]).algo.target_entropy == -1.5

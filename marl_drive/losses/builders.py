@@ -75,10 +75,23 @@ def ppo_loss(
     return loss
 
 
-def sac_loss(actor, qnet, action_spec, *, gamma: float = 0.99, alpha_init: float = 1.0, num_qvalue_nets: int = 2):
+def sac_loss(
+    actor,
+    qnet,
+    action_spec,
+    *,
+    gamma: float = 0.99,
+    alpha_init: float = 1.0,
+    num_qvalue_nets: int = 2,
+    target_entropy: float | None = None,
+):
     """SAC (continuous actions, Q(o, a)) or discrete SAC (lane actions, Q(o, .)), twin Q,
-    learned alpha; pair it with `target_updater(loss, "soft", tau=...)`."""
+    learned alpha; pair it with `target_updater(loss, "soft", tau=...)`. `target_entropy`
+    (nats) is what the temperature holds the policy's entropy at; None: -(action dims) for
+    continuous actions, TorchRL's 0.98 ln(n) for n discrete ones."""
     common = dict(num_qvalue_nets=num_qvalue_nets, alpha_init=alpha_init, delay_qvalue=True)
+    if target_entropy is not None:
+        common["target_entropy"] = float(target_entropy)
     if isinstance(action_spec, Categorical):
         loss = DiscreteSACLoss(actor, qnet, action_space=action_spec, num_actions=action_spec.space.n, **common)
         loss.set_keys(
@@ -88,7 +101,8 @@ def sac_loss(actor, qnet, action_spec, *, gamma: float = 0.99, alpha_init: float
             **_ENV_KEYS,
         )
     else:
-        loss = SACLoss(actor, qnet, action_spec=action_spec, target_entropy=-float(action_spec.shape[-1]), **common)
+        common.setdefault("target_entropy", -float(action_spec.shape[-1]))
+        loss = SACLoss(actor, qnet, action_spec=action_spec, **common)
         loss.set_keys(
             state_action_value=(GROUP, "state_action_value"),
             action=(GROUP, "action"),

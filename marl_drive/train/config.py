@@ -16,6 +16,7 @@ import ast
 import dataclasses
 import inspect
 import io
+import math
 import os
 import textwrap
 import tokenize
@@ -194,6 +195,9 @@ class SACConfig(AlgoBase):
     warmup_frames: int = 500  # random actions before learning starts
     tau: float = 0.005  # soft target update rate
     alpha_init: float = 1.0  # initial entropy temperature (learned)
+    # the policy entropy (nats) the temperature is tuned to hold; null: -(action dims) for
+    # continuous actions, 0.98 ln(4) = 1.36 for lane actions (TorchRL's "auto", near uniform)
+    target_entropy: float | None = None
     centralised_critic: bool = False  # the critics see every ego's observation
 
 
@@ -418,6 +422,13 @@ def check(cfg: DictConfig) -> None:
         raise ConfigError(f"buffer.backend={cfg.buffer.backend!r}; choose one of {list(BACKENDS)}")
     if cfg.buffer.backend == "ray" and a.name == "ppo":
         raise ConfigError("buffer.backend=ray: PPO keeps no replay buffer; use it with algo=dqn or algo=sac")
+    if a.name == "sac" and a.get("target_entropy") is not None and cfg.env.get("action", "lane") == "lane":
+        top = math.log(4)  # four lane actions: a uniform policy's entropy
+        if not 0.0 <= a.target_entropy < top:
+            raise ConfigError(
+                f"algo.target_entropy={a.target_entropy}: with lane actions it must be from 0 to below "
+                f"ln(4) = {top:.3f} nats (a policy's entropy cannot exceed a uniform one's)"
+            )
     if not c.sync:
         from ..collectors import collects_in_learner
     if not c.sync and (c.backend != "local" or collects_in_learner(cfg)):

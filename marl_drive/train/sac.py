@@ -39,7 +39,7 @@ def main(cfg: DictConfig) -> dict:
     env.close()
 
     # 2. loss: SAC (twin Q, learned alpha) + user terms; finished egos masked; soft targets
-    base = sac_loss(actor, qnet, spec, gamma=a.gamma, alpha_init=a.alpha_init)
+    base = sac_loss(actor, qnet, spec, gamma=a.gamma, alpha_init=a.alpha_init, target_entropy=a.target_entropy)
     extra = terms_from_config(cfg.loss.extra_terms, term_modules(actor, base))
     loss = ComposedLoss(base, cfg.loss.weights, extra)
     target = target_updater(base, "soft", tau=a.tau)
