@@ -34,6 +34,8 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 OUT = ROOT / "results"
+DOCS_PAGE = ROOT / "docs" / "results.md"  # shows the table between these markers
+TABLE_START, TABLE_END = "<!-- results-table -->", "<!-- /results-table -->"
 RUNS_DIR = OUT / "runs"  # full run folders (gitignored); checkpoints/ holds the shipped slim ones
 ALGOS = ("ppo", "dqn", "sac")
 SCENARIOS = ("merge", "loop", "intersection", "roundabout")
@@ -276,8 +278,11 @@ def table(args) -> None:
     text = "\n".join(lines)
     (OUT / "table.md").write_text(text + "\n")
     (OUT / "table.json").write_text(json.dumps(data, indent=2))
+    page = DOCS_PAGE.read_text()
+    start, end = page.index(TABLE_START) + len(TABLE_START), page.index(TABLE_END)
+    DOCS_PAGE.write_text(page[:start] + "\n" + text + "\n" + page[end:])
     print(text)
-    print(f"written: {OUT / 'table.md'}, {OUT / 'table.json'}")
+    print(f"written: {OUT / 'table.md'}, {OUT / 'table.json'}, the table in {DOCS_PAGE.relative_to(ROOT)}")
 
 
 def main(argv=None) -> None:
