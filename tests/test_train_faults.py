@@ -53,6 +53,9 @@ def ppo(run: Path, *extra: str) -> subprocess.Popen:
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
+        # Ctrl-C must reach the run even when this suite was started in the background, where
+        # the shell ignores SIGINT for it and a child would inherit that (no KeyboardInterrupt)
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )
     STARTED.append(proc)
     return proc

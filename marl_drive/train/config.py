@@ -195,9 +195,7 @@ class SACConfig(AlgoBase):
     warmup_frames: int = 500  # random actions before learning starts
     tau: float = 0.005  # soft target update rate
     alpha_init: float = 1.0  # initial entropy temperature (learned)
-    # the policy entropy (nats) the temperature is tuned to hold; null: -(action dims) for
-    # continuous actions, 0.98 ln(4) = 1.36 for lane actions (TorchRL's "auto", near uniform)
-    target_entropy: float | None = None
+    target_entropy: float | None = None  # entropy (nats) the temperature holds; null: -(action dims), lane 0.98 ln 4
     centralised_critic: bool = False  # the critics see every ego's observation
 
 
