@@ -82,7 +82,7 @@ class EnvConfig:
     action: str = "lane"
     observations: tuple[str, ...] = DEFAULT_OBSERVATIONS
     seed: int | None = None
-    safety: str = "relaxed"
+    safety: str = "relaxed"  # the egos' safety level, one of `on`, `relaxed`, `off` (SUMO speed and lane-change modes)
     # the safety level of social vehicles under lane actions (those of bubbles and social
     # agents): "on", SUMO's checks, obeys traffic lights and right of way as the background does
     social_safety: str = "on"
@@ -103,9 +103,12 @@ class EnvConfig:
     wheelbase: float | None = None  # continuous actions: metres; None = 0.6 * ego length
     max_steering: float = MAX_STEERING  # radians of front-wheel angle at steering = +-1
     max_steering_rate: float = MAX_STEERING_RATE  # rad/s, the bound of actuator_dynamic's steering rate
-    done_on: Mapping[str, bool] = field(default_factory=lambda: dict(DEFAULT_DONE_ON))
+    done_on: Mapping[str, bool] = field(
+        default_factory=lambda: dict(DEFAULT_DONE_ON)
+    )  # the events that end an ego's episode (terminated)
     not_moving_seconds: float = 60.0  # not_moving: less than not_moving_distance in this time
-    not_moving_distance: float = 1.0
+    not_moving_distance: float = 1.0  # metres, see `not_moving_seconds`
+    # weights of the reward terms: the built-in `progress`, `collision`, `off_road`, `goal` and any of `reward_terms`
     reward_weights: Mapping[str, float] = field(default_factory=lambda: dict(DEFAULT_REWARD_WEIGHTS))
     reward_terms: Mapping[str, Callable] = field(default_factory=dict)
     time_to_teleport: float = -1.0  # SUMO jam teleport delay, seconds; negative disables
