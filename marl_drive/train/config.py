@@ -32,6 +32,7 @@ from hydra.errors import HydraException
 from omegaconf import DictConfig, ListConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
+from ..constants import LANE_ACTIONS
 from ..errors import ConfigError  # noqa: F401 - re-exported: train.config.ConfigError
 
 ALGOS = ("dqn", "ppo", "sac")
@@ -421,19 +422,20 @@ def check(cfg: DictConfig) -> None:
     if cfg.buffer.backend == "ray" and a.name == "ppo":
         raise ConfigError("buffer.backend=ray: PPO keeps no replay buffer; use it with algo=dqn or algo=sac")
     if a.name == "sac" and a.get("target_entropy") is not None and cfg.env.get("action", "lane") == "lane":
-        top = math.log(4)  # four lane actions: a uniform policy's entropy
+        top = math.log(len(LANE_ACTIONS))  # a uniform policy's entropy
         if not 0.0 <= a.target_entropy < top:
             raise ConfigError(
                 f"algo.target_entropy={a.target_entropy}: with lane actions it must be from 0 to below "
-                f"ln(4) = {top:.3f} nats (a policy's entropy cannot exceed a uniform one's)"
+                f"ln({len(LANE_ACTIONS)}) = {top:.3f} nats (a policy's entropy cannot exceed a uniform one's)"
             )
     if not c.sync:
         from ..collectors import collects_in_learner
-    if not c.sync and (c.backend != "local" or collects_in_learner(cfg)):
-        raise ConfigError(
-            "collector.sync=false needs worker processes that collect while the learner updates: "
-            "collector.backend=local with collector.isolate=true or collector.workers>1"
-        )
+
+        if c.backend != "local" or collects_in_learner(cfg):
+            raise ConfigError(
+                "collector.sync=false needs worker processes that collect while the learner updates: "
+                "collector.backend=local with collector.isolate=true or collector.workers>1"
+            )
     if c.max_worker_restarts < 0:
         raise ConfigError(f"collector.max_worker_restarts={c.max_worker_restarts}: must be 0 or more")
     if cfg.eval.every < 0 or cfg.eval.episodes < 1:

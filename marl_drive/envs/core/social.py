@@ -126,6 +126,8 @@ class SocialFleet(BubbleTransitions):
         )
         kinds = {k for a in self.agents for k in a.observations} or {"ego"}
         self.kinds = [k for k in OBSERVATION_KINDS if k in kinds]
+        # the next traffic light is read from SUMO only when an agent observes it
+        self._signal_range = self.config.signal_range if "signals" in kinds else None
 
     @property
     def library(self):
@@ -264,11 +266,7 @@ class SocialFleet(BubbleTransitions):
         e.row[live] = rows[live]
         if not live.size:
             return
-        r = self.sim.read_egos(
-            [self.ids[s] for s in live.tolist()],
-            self.core.map.lane_row,
-            self.config.signal_range if "signals" in self.kinds else None,
-        )
+        r = self.sim.read_egos([self.ids[s] for s in live.tolist()], self.core.map.lane_row, self._signal_range)
         init = self.fresh.copy()
         given = np.zeros(self.n, bool)
         if self.dynamic:  # vehicles we move: progress from their position (SUMO may remap routes)
