@@ -360,10 +360,13 @@ def perturb_dead_slots(batch) -> TensorDict:
     return out
 
 
+@pytest.mark.parametrize("centralised", [False, True], ids=["ippo", "mappo"])
 @pytest.mark.parametrize("share", [True, False], ids=["shared", "per_ego"])
-def test_gae_ignores_masked_slots(share):
+def test_gae_ignores_masked_slots(share, centralised):
+    """Nothing in a finished ego's slot reaches a live ego's advantage or value target, also
+    under MAPPO, whose critic reads every ego's slot (it sees the mask and zeroes the rest)."""
     env = spec_env("lane", 3)
-    cfg = ModelConfig(hidden=16, share_params=share)
+    cfg = ModelConfig(hidden=16, share_params=share, centralised_critic=centralised)
     loss = ppo_loss(stochastic_actor(env, cfg), state_value_critic(env, cfg), gamma=GAMMA, lmbda=LMBDA)
     # 5 steps of 3 egos: ego 2 crashes at step 0, ego 1 at step 2, ego 0 lives throughout
     mask = [[True, True, True], [True, True, False], [True, True, False], [True, False, False], [True, False, False]]
@@ -403,7 +406,8 @@ def test_mappo_critic_sees_the_other_egos_and_ippo_does_not(share):
     moved["ego"][:, 1] += 3.0  # only ego 1's own features change
 
     def values(critic, o):
-        td = TensorDict({"agents": TensorDict({"observation": o}, [4, 3])}, [4])
+        live = torch.ones(4, 3, dtype=torch.bool)
+        td = TensorDict({"agents": TensorDict({"observation": o, "mask": live}, [4, 3])}, [4])
         with torch.no_grad():
             return critic(td)["agents", "state_value"].squeeze(-1)  # (4, 3)
 
@@ -425,6 +429,43 @@ def test_mappo_critic_sees_the_other_egos_and_ippo_does_not(share):
     adv, _ = run_gae(loss, batch)
     adv2, _ = run_gae(loss, shifted)
     assert (adv2[:, 0] - adv[:, 0]).abs().min() > 1e-5
+
+
+@pytest.mark.parametrize("share", [True, False], ids=["shared", "per_ego"])
+def test_mappo_critic_reads_which_egos_are_live_not_a_finished_egos_slot(share):
+    env = spec_env("lane", 3)
+    critic = state_value_critic(env, ModelConfig(hidden=16, share_params=share, centralised_critic=True))
+    obs = full_obs(env, (4,))
+    live = torch.tensor([True, True, False]).expand(4, 3)
+
+    def values(o, mask):
+        td = TensorDict({"agents": TensorDict({"observation": o, "mask": mask}, [4, 3])}, [4])
+        with torch.no_grad():
+            return critic(td)["agents", "state_value"].squeeze(-1)
+
+    before = values(obs, live)
+    odd = obs.clone()
+    odd["ego"][:, 2] += 5.0  # ego 2 has finished: whatever its slot holds
+    torch.testing.assert_close(values(odd, live)[:, :2], before[:, :2], atol=0, rtol=0)
+    everyone = values(obs, torch.ones(4, 3, dtype=torch.bool))  # ego 2 live: its observation counts
+    assert (everyone[:, :2] - before[:, :2]).abs().min() > 1e-5
+
+
+def test_a_centralised_critic_saved_without_the_live_mask_still_loads():
+    """Checkpoints of MAPPO critics from before the live mask: the mask's weights start at
+    zero, so with every ego live the loaded critic gives the saved critic's values."""
+    from marl_drive.models.multiagent import MultiAgentNet
+    from marl_drive.models.policies import observation_inputs
+
+    env = spec_env("lane", 3)
+    keys, leaves = observation_inputs(env)
+    for share in (True, False):
+        old = MultiAgentNet(leaves, 1, 3, share_params=share, centralised=True, hidden=16)
+        new = MultiAgentNet(leaves, 1, 3, share_params=share, centralised=True, live_mask=True, hidden=16)
+        new.load_state_dict(old.state_dict())
+        obs = full_obs(env, (4,))
+        inputs = [obs.get(k[2:] if len(k) > 3 else k[2]) for k in keys]
+        torch.testing.assert_close(new(*inputs, torch.ones(4, 3, dtype=torch.bool)), old(*inputs))
 
 
 # ------------------------------------------------------------------------ SAC: twin Q minimum

@@ -25,6 +25,7 @@ GROUP = "agents"
 OBS = (GROUP, "observation")
 ACTION = (GROUP, "action")
 LOG_PROB = (GROUP, "action_log_prob")
+MASK = (GROUP, "mask")  # (*B, N) bool: the ego is live
 
 
 @dataclass
@@ -32,7 +33,7 @@ class ModelConfig:
     """Network settings shared by every algorithm."""
 
     share_params: bool = True  # one network for every ego (True) or one per ego
-    centralised_critic: bool = False  # MAPPO: the critic sees every ego's observation
+    centralised_critic: bool = False  # MAPPO: the critic sees every live ego's observation
     hidden: int = 128
     depth: int = 2
     cnn_channels: int = 16
@@ -67,12 +68,15 @@ def _net(env, cfg: ModelConfig, n_out: int, *, extra_keys=(), centralised=False)
         spec = env.full_action_spec[key] if key in env.full_action_spec.keys(True) else env.full_observation_spec[key]
         keys.append(key)
         leaves.append(_leaf(spec))
+    if centralised:  # which egos are live: a finished ego's zeroed slot is not read as an observation
+        keys.append(MASK)
     net = MultiAgentNet(
         leaves,
         n_out,
         env.n_agents,
         share_params=cfg.share_params,
         centralised=centralised,
+        live_mask=centralised,
         hidden=cfg.hidden,
         depth=cfg.depth,
         cnn_channels=cfg.cnn_channels,

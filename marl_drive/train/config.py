@@ -182,7 +182,7 @@ class PPOConfig(AlgoBase):
     epochs: int = 4  # passes over each collected batch
     minibatch_size: int = 256  # env steps per minibatch
     normalize_advantage: bool = True  # over live egos only
-    centralised_critic: bool = False  # MAPPO: each ego's value sees every ego's observation
+    centralised_critic: bool = False  # MAPPO: each ego's value sees every live ego's observation
 
 
 @dataclass
@@ -197,7 +197,7 @@ class SACConfig(AlgoBase):
     tau: float = 0.005  # soft target update rate
     alpha_init: float = 1.0  # initial entropy temperature (learned)
     target_entropy: float | None = None  # entropy (nats) the temperature holds; null: -(action dims), lane 0.98 ln 4
-    centralised_critic: bool = False  # the critics see every ego's observation
+    centralised_critic: bool = False  # the critics see every live ego's observation
 
 
 @dataclass

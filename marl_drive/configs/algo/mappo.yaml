@@ -1,4 +1,4 @@
-# PPO with a centralised critic (MAPPO): each ego's value sees every ego's observation.
+# PPO with a centralised critic (MAPPO): each ego's value sees every live ego's observation.
 defaults:
   - ppo_schema
 centralised_critic: true
