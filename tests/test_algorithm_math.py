@@ -86,7 +86,8 @@ def transitions(
     next_mask = mask & ~done.squeeze(-1)
     return TensorDict(
         {
-            "agents": TensorDict({"observation": obs, "action": action, "mask": mask}, shape),
+            # observed: the slots holding an observation (the env's rule: live during the step)
+            "agents": TensorDict({"observation": obs, "action": action, "mask": mask, "observed": mask}, shape),
             "done": torch.zeros(*batch, 1, dtype=torch.bool),
             "terminated": torch.zeros(*batch, 1, dtype=torch.bool),
             "next": TensorDict(
@@ -99,6 +100,7 @@ def transitions(
                             "terminated": term,
                             "truncated": trunc,
                             "mask": next_mask,
+                            "observed": mask,  # a finished ego's final observation is in "next"
                         },
                         shape,
                     ),
@@ -407,7 +409,7 @@ def test_mappo_critic_sees_the_other_egos_and_ippo_does_not(share):
 
     def values(critic, o):
         live = torch.ones(4, 3, dtype=torch.bool)
-        td = TensorDict({"agents": TensorDict({"observation": o, "mask": live}, [4, 3])}, [4])
+        td = TensorDict({"agents": TensorDict({"observation": o, "mask": live, "observed": live}, [4, 3])}, [4])
         with torch.no_grad():
             return critic(td)["agents", "state_value"].squeeze(-1)  # (4, 3)
 
@@ -439,7 +441,7 @@ def test_mappo_critic_reads_which_egos_are_live_not_a_finished_egos_slot(share):
     live = torch.tensor([True, True, False]).expand(4, 3)
 
     def values(o, mask):
-        td = TensorDict({"agents": TensorDict({"observation": o, "mask": mask}, [4, 3])}, [4])
+        td = TensorDict({"agents": TensorDict({"observation": o, "observed": mask}, [4, 3])}, [4])
         with torch.no_grad():
             return critic(td)["agents", "state_value"].squeeze(-1)
 
@@ -451,21 +453,26 @@ def test_mappo_critic_reads_which_egos_are_live_not_a_finished_egos_slot(share):
     assert (everyone[:, :2] - before[:, :2]).abs().min() > 1e-5
 
 
-def test_a_centralised_critic_saved_without_the_live_mask_still_loads():
-    """Checkpoints of MAPPO critics from before the live mask: the mask's weights start at
-    zero, so with every ego live the loaded critic gives the saved critic's values."""
+def test_resuming_a_centralised_critic_saved_before_the_live_mask_is_refused_clearly():
+    """A MAPPO loss saved when the critic's head had no mask inputs: resuming names the
+    layer and says that the actor still loads but training does not resume."""
+    from tensordict.nn import TensorDictModule
+
     from marl_drive.models.multiagent import MultiAgentNet
     from marl_drive.models.policies import observation_inputs
+    from marl_drive.train.checkpoints import load_module_state
 
     env = spec_env("lane", 3)
     keys, leaves = observation_inputs(env)
     for share in (True, False):
-        old = MultiAgentNet(leaves, 1, 3, share_params=share, centralised=True, hidden=16)
-        new = MultiAgentNet(leaves, 1, 3, share_params=share, centralised=True, live_mask=True, hidden=16)
-        new.load_state_dict(old.state_dict())
-        obs = full_obs(env, (4,))
-        inputs = [obs.get(k[2:] if len(k) > 3 else k[2]) for k in keys]
-        torch.testing.assert_close(new(*inputs, torch.ones(4, 3, dtype=torch.bool)), old(*inputs))
+        cfg = ModelConfig(hidden=16, share_params=share, centralised_critic=True)
+        old_net = MultiAgentNet(leaves, 1, 3, share_params=share, centralised=True, hidden=16)
+        old_critic = TensorDictModule(old_net, in_keys=keys, out_keys=[("agents", "state_value")])
+        old = ppo_loss(stochastic_actor(env, cfg), old_critic, gamma=GAMMA, lmbda=LMBDA)
+        new = ppo_loss(stochastic_actor(env, cfg), state_value_critic(env, cfg), gamma=GAMMA, lmbda=LMBDA)
+        with pytest.raises(ValueError, match="head.*its actor still loads for evaluation"):
+            load_module_state(new, old.state_dict())
+        load_module_state(new, new.state_dict())  # the same layout loads
 
 
 # ------------------------------------------------------------------------ SAC: twin Q minimum

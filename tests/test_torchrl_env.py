@@ -119,6 +119,11 @@ def test_finished_egos_are_masked_with_sticky_dones(torchrl_env):
     assert (nxt[GROUP, "observation", "neighbors", "mask"][was_done] == 0).all()
     # the root mask of a step says which egos were live during it: the losses' mask
     assert torch.equal(rollout[GROUP, "mask"], ~was_done)
+    # "observed": the slots that hold an observation, a finished ego's final one included
+    # (what a centralised critic reads, also when it bootstraps a truncated ego)
+    observed = nxt[GROUP, "observed"]
+    assert torch.equal(observed, ~was_done) and (observed & done).any()
+    assert (nxt[GROUP, "observation", "ego"][observed & done].abs().sum(-1) > 0).all()
 
 
 def test_runs_in_parallel_env_and_two_process_collector():

@@ -7,6 +7,8 @@ batch `(K,)`, one entry per scene of the simulation. With B the batch shape and 
   ("agents", "reward")                     (*B, N, 1), 0 for egos finished before the step
   ("agents", "done" | "terminated" | "truncated")  (*B, N, 1)
   ("agents", "mask")                       (*B, N) bool, True while the ego is live (acts next)
+  ("agents", "observed")                   (*B, N) bool, True where the slot holds an ego's observation:
+                                           the live egos and, on the step it finishes, an ego's final one
   ("agents", "info", "events" | "route_progress" | "distance_to_goal" | "speed" | "episode_return")
   "done" | "terminated" | "truncated"      (*B, 1): the scene's episode is over
 
@@ -66,7 +68,11 @@ class DrivingTorchEnv(EnvBase):
         )
         groups = {
             GROUP: Composite(
-                observation=spec_from_space(core.observation_space, n, B), mask=_flag(g), info=info, shape=g
+                observation=spec_from_space(core.observation_space, n, B),
+                mask=_flag(g),
+                observed=_flag(g),
+                info=info,
+                shape=g,
             )
         }
         if core.social is not None:  # vehicles zoo agents drove in the step, and their outcomes
@@ -150,8 +156,8 @@ class DrivingTorchEnv(EnvBase):
     def _output(self, step, active: np.ndarray | None) -> TensorDictBase:
         core, g = self.core, self._shape
         B = g[:-1]
-        keep = step.alive if active is None else (active | step.alive)
-        keep = None if keep.all() else keep
+        observed = step.alive.copy() if active is None else (active | step.alive)
+        keep = None if observed.all() else observed
         term = torch.from_numpy(self._terminated.reshape(*g, 1).copy())
         trunc = torch.from_numpy(self._truncated.reshape(*g, 1).copy())
         done = term | trunc
@@ -168,6 +174,7 @@ class DrivingTorchEnv(EnvBase):
         agents = {
             "observation": arrays_to_tensors(step.obs, core.observation_space, keep, g),
             "mask": torch.from_numpy(step.alive.reshape(g)),
+            "observed": torch.from_numpy(observed.reshape(g)),
             "info": info,
             "done": done,
             "terminated": term,

@@ -339,10 +339,9 @@ class MultiAgentNet(nn.Module):
     centralised: each agent's head reads its own features and every agent's (flattened),
     so a shared centralised critic still tells the agents apart.
     live_mask (centralised only): `forward` takes one more input after the leaves, the
-    (..., n_agents) mask of live egos; a finished ego's features are zeroed in the
-    everyone-view and the mask itself is read too, so the head can tell "ego gone" from an
-    ego whose observation happens to be zeros. A checkpoint of a centralised net without
-    it loads: the mask's input weights start at zero.
+    (..., n_agents) mask of the slots that hold an ego's observation; the other slots'
+    features are zeroed in the everyone-view and the mask itself is read too, so the head
+    can tell "ego gone" from an ego whose observation happens to be zeros.
     method: how per-agent networks (share_params=False) run, see `PerAgent`.
     """
 
@@ -368,13 +367,10 @@ class MultiAgentNet(nn.Module):
         n_feat = encoder().n_features
         self.encoder = PerAgent(encoder, n_agents, share_params, [len(leaf.shape) for leaf in leaves], method)
         n_head = n_feat * (1 + n_agents) if centralised else n_feat
-        self._unmasked_inputs = n_head  # the head's inputs without the mask (older checkpoints)
         n_head += n_agents if live_mask else 0
         self.head = PerAgent(
             lambda: mlp(n_head, n_out, hidden=hidden, depth=depth - 1), n_agents, share_params, [1], method
         )
-        if live_mask:
-            self._register_load_state_dict_pre_hook(self._from_unmasked_head)
 
     def forward(self, *inputs: torch.Tensor) -> torch.Tensor:
         if self.live_mask:
@@ -383,6 +379,8 @@ class MultiAgentNet(nn.Module):
         if self.centralised:
             shown = feats
             if self.live_mask:
+                if mask.shape[-1] != self.n_agents:
+                    raise ValueError(f"the live mask has shape {tuple(mask.shape)}; expected (..., {self.n_agents})")
                 live = mask.to(feats.dtype).expand(feats.shape[:-1])  # (..., n)
                 shown = feats * live.unsqueeze(-1)
             everyone = shown.flatten(-2).unsqueeze(-2).expand(*feats.shape[:-1], -1)  # (..., n, n*F)
@@ -391,16 +389,6 @@ class MultiAgentNet(nn.Module):
                 parts.append(live.unsqueeze(-2).expand(*feats.shape[:-1], -1))  # (..., n, n)
             feats = torch.cat(parts, -1)
         return self.head(feats)
-
-    def _from_unmasked_head(self, state_dict, prefix: str, *_) -> None:
-        """load_state_dict pre-hook: a centralised head saved without the live mask (its first
-        layer `n_agents` inputs narrower) gets zero weights for the mask's inputs."""
-        for key in list(state_dict):
-            if not (key.startswith(prefix + "head.") and key.endswith("0.weight")):
-                continue
-            w = state_dict[key]
-            if w.ndim >= 2 and w.shape[-1] == self._unmasked_inputs:
-                state_dict[key] = torch.cat([w, w.new_zeros(*w.shape[:-1], self.n_agents)], -1)
 
     def agent_state_dict(self, i: int) -> dict[str, torch.Tensor]:
         """Agent i's weights in the layout of a shared network (`encoder.net.*`, `head.net.*`),

@@ -25,7 +25,8 @@ GROUP = "agents"
 OBS = (GROUP, "observation")
 ACTION = (GROUP, "action")
 LOG_PROB = (GROUP, "action_log_prob")
-MASK = (GROUP, "mask")  # (*B, N) bool: the ego is live
+MASK = (GROUP, "mask")  # (*B, N) bool: the ego is live (acts next)
+OBSERVED = (GROUP, "observed")  # (*B, N) bool: the slot holds an ego's observation (also its final one)
 
 
 @dataclass
@@ -68,8 +69,9 @@ def _net(env, cfg: ModelConfig, n_out: int, *, extra_keys=(), centralised=False)
         spec = env.full_action_spec[key] if key in env.full_action_spec.keys(True) else env.full_observation_spec[key]
         keys.append(key)
         leaves.append(_leaf(spec))
-    if centralised:  # which egos are live: a finished ego's zeroed slot is not read as an observation
-        keys.append(MASK)
+    if centralised:  # which slots hold an observation: a finished ego's zeroed slot is not read as one
+        has_observed = OBSERVED in env.full_observation_spec.keys(True)
+        keys.append(OBSERVED if has_observed else MASK)  # (a PettingZoo env's TorchRL view has the mask only)
     net = MultiAgentNet(
         leaves,
         n_out,

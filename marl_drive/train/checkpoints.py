@@ -144,9 +144,27 @@ def restore(state: dict, counters: Counters, lr: float | None = None, **modules)
     torch.set_rng_state(state["torch_rng"])
 
 
+CENTRALISED_HINT = (
+    "A centralised critic (MAPPO, algo.centralised_critic=true) saved before the critics read which egos "
+    "hold an observation has a narrower first layer: its actor still loads for evaluation and the zoo, "
+    "but its training does not resume; train a new run"
+)
+
+
 def load_module_state(module: torch.nn.Module, saved: dict) -> None:
     """`load_state_dict`, also for buffers a module registers on first use (SACLoss's
-    `_target_entropy`): a fresh module lacks them, so they are registered from the saved state."""
+    `_target_entropy`): a fresh module lacks them, so they are registered from the saved state.
+    A tensor whose shape differs from this module's is a ValueError that names it."""
+    current = module.state_dict()
+    for key, value in saved.items():
+        here = current.get(key)
+        if isinstance(value, torch.Tensor) and isinstance(here, torch.Tensor) and value.shape != here.shape:
+            hint = "resume with the same algorithm, model and loss terms"
+            if ".head." in key and value.shape[:-1] == here.shape[:-1] and value.shape[-1] < here.shape[-1]:
+                hint = CENTRALISED_HINT
+            raise ValueError(
+                f"the checkpoint's {key!r} has shape {tuple(value.shape)}, this run's {tuple(here.shape)}: {hint}"
+            )
     missing, unexpected = module.load_state_dict(saved, strict=False)
     if missing:
         raise RuntimeError(f"the checkpoint lacks {missing} of {type(module).__name__}")
