@@ -147,6 +147,26 @@ def test_on_the_endless_loop_success_is_reaching_the_time_limit_unharmed(tmp_pat
     assert rates["random"]["collision"] > 0.0 and rates["random"]["success"] < 1.0
 
 
+def test_on_the_endless_loop_an_ego_that_stands_still_is_no_success(torchrl_env):
+    """Reaching the loop's time limit unharmed is a success only for an ego that drives: one
+    that brakes the whole episode is flagged not_moving, as it would be on the road."""
+    import torch
+
+    from marl_drive.eval.rollouts import run_episodes
+
+    env = torchrl_env("loop", n_agents=2, action="continuous", episode_steps=120, not_moving_seconds=5.0)
+
+    def brake(td):
+        td.set(("agents", "action"), torch.tensor([[0.0, 1.0, 0.0]] * 2))  # throttle 0, brake 1
+        return td
+
+    (episode,) = run_episodes(env, brake, 1, seed=0)[0]
+    assert episode["steps"] == 120
+    for agent in episode["agents"]:
+        assert not (agent["collision"] or agent["off_road"]) and agent["mean_speed"] < 0.5
+        assert agent["success"] is False
+
+
 def test_wilson_interval():
     from marl_drive.train.common import wilson_interval
 

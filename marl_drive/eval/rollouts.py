@@ -80,7 +80,9 @@ def run_episodes(
     route completion (progress / route length to the goal, goal missions only). Optionally
     a GIF (or .mp4) of the first, every `video_every`-th step, `video_size` pixels. Success is
     reaching the goal; on an endless mission (the loop) it is reaching the time limit with no
-    collision, no leaving the road and not being lost."""
+    collision, no leaving the road, not being lost and never standing still (the not_moving
+    event: less than `not_moving_distance` in `not_moving_seconds`), so that an ego that
+    stops for the whole episode does not count as a success."""
     from tensordict.nn import set_interaction_type
     from torchrl.envs.utils import ExplorationType, step_mdp
 
@@ -89,7 +91,10 @@ def run_episodes(
         from ..replay.recorder import Capture
 
         capture = Capture(env.core, limit=1)  # the first episode, kept in memory
-    ev = {name: EVENTS.index(name) for name in ("reached_goal", "collision", "off_road", "lost", "reached_max_steps")}
+    ev = {
+        name: EVENTS.index(name)
+        for name in ("reached_goal", "collision", "off_road", "lost", "reached_max_steps", "not_moving")
+    }
     goal, has_goal = env.core.goal_progress.tolist(), env.core.has_goal.tolist()
     with torch.no_grad(), set_interaction_type(ExplorationType.DETERMINISTIC):
         for episode in range(episodes):
@@ -122,7 +127,7 @@ def run_episodes(
                             "return": float(info.get("episode_return")[i]),
                             "success": bool(flags[i, 0])
                             if has_goal[i]
-                            else bool(flags[i, 4]) and not bool(flags[i, 1:4].any()),
+                            else bool(flags[i, 4]) and not bool(flags[i, 1:4].any() or flags[i, 5]),
                             "collision": bool(flags[i, 1]),
                             "off_road": bool(flags[i, 2]),
                             "mean_speed": float(speed_sum[i] / max(float(live_steps[i]), 1.0)),
