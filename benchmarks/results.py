@@ -1,11 +1,14 @@
 """The results table (results/table.md, docs/results.md): PPO, DQN and SAC trained on merge,
-loop, intersection and roundabout (4 egos, shared parameters, 8 scenes per simulation), three
-training seeds per row, each seed evaluated on the same 20 episodes as the random, keep_lane
-and sumo baselines.
+loop, intersection and roundabout with lane actions, and PPO and SAC on merge and loop with
+continuous actions (`env.action=continuous`); 4 egos, shared parameters, 8 scenes per
+simulation, three training seeds per row, each seed evaluated on the same 20 episodes as the
+baselines of that action type (random, keep_lane and sumo; continuous: keep_lane, a pure
+pursuit driver, and sumo).
 
     python benchmarks/results.py train                 # every run not yet trained (two at a time)
     python benchmarks/results.py train ppo-merge       # the three seeds of one row
     python benchmarks/results.py train ppo-merge-s1    # one run
+    python benchmarks/results.py train sac-loop-continuous   # a continuous-control row
     python benchmarks/results.py ship                  # slim checkpoints -> results/checkpoints/
     python benchmarks/results.py table                 # evaluate and write results/table.{md,json}
 
@@ -37,13 +40,22 @@ OUT = ROOT / "results"
 DOCS_PAGE = ROOT / "docs" / "results.md"  # shows the table between these markers
 TABLE_START, TABLE_END = "<!-- results-table -->", "<!-- /results-table -->"
 RUNS_DIR = OUT / "runs"  # full run folders (gitignored); checkpoints/ holds the shipped slim ones
-ALGOS = ("ppo", "dqn", "sac")
-SCENARIOS = ("merge", "loop", "intersection", "roundabout")
 SEEDS = (0, 1, 2)
-BASELINES = ("sumo", "keep_lane", "random")
+# the tables: (scenario, action type) -> the algorithms trained there and the baselines beside them
+TABLES = {
+    ("merge", "lane"): (("ppo", "dqn", "sac"), ("sumo", "keep_lane", "random")),
+    ("loop", "lane"): (("ppo", "dqn", "sac"), ("sumo", "keep_lane", "random")),
+    ("intersection", "lane"): (("ppo", "dqn", "sac"), ("sumo", "keep_lane", "random")),
+    ("roundabout", "lane"): (("ppo", "dqn", "sac"), ("sumo", "keep_lane", "random")),
+    ("merge", "continuous"): (("ppo", "sac"), ("sumo", "keep_lane")),
+    ("loop", "continuous"): (("ppo", "sac"), ("sumo", "keep_lane")),
+}
 # env steps per run (x 4 egos = agent-steps)
 DEFAULT_FRAMES = {"ppo": 200_000, "dqn": 40_000, "sac": 40_000}
-FRAMES: dict[str, int] = {}  # per row, where it differs from DEFAULT_FRAMES
+FRAMES: dict[str, int] = {  # per row, where it differs from DEFAULT_FRAMES
+    "ppo-merge-continuous": 400_000,
+    "ppo-loop-continuous": 400_000,
+}
 EVAL_EPISODES = 20
 EVAL = [f"episodes={EVAL_EPISODES}", "seeds=[0]", "video=false"]  # the same 20 episodes for every policy
 RECIPE = [
@@ -55,8 +67,24 @@ RECIPE = [
 ]
 
 
+def table_name(scenario: str, action: str) -> str:
+    """`merge` (lane actions) or `merge-continuous`: the key of a table and the tail of its rows' names."""
+    return scenario if action == "lane" else f"{scenario}-{action}"
+
+
+def row_name(algo: str, scenario: str, action: str) -> str:
+    return f"{algo}-{table_name(scenario, action)}"
+
+
 def rows() -> list[str]:
-    return [f"{a}-{s}" for s in SCENARIOS for a in ALGOS]
+    return [row_name(a, s, act) for (s, act), (algos, _) in TABLES.items() for a in algos]
+
+
+def parse_row(row: str) -> tuple[str, str, str]:
+    """`sac-loop-continuous` -> ("sac", "loop", "continuous"); `ppo-merge` -> ("ppo", "merge", "lane")."""
+    algo, rest = row.split("-", 1)
+    scenario, _, action = rest.partition("-")
+    return algo, scenario, action or "lane"
 
 
 def runs_of(selection) -> list[str]:
@@ -75,7 +103,7 @@ def runs_of(selection) -> list[str]:
 
 def budget(run: str) -> int:
     row = run.rsplit("-s", 1)[0]
-    return FRAMES.get(row, DEFAULT_FRAMES[row.split("-")[0]])
+    return FRAMES.get(row, DEFAULT_FRAMES[parse_row(row)[0]])
 
 
 def marl_drive(*args) -> list[str]:
@@ -84,11 +112,12 @@ def marl_drive(*args) -> list[str]:
 
 def train_command(run: str, frames: int) -> list[str]:
     row, seed = run.rsplit("-s", 1)
-    algo, scenario = row.split("-", 1)
+    algo, scenario, action = parse_row(row)
     return marl_drive(
         "train",
         f"algo={algo}",
         f"scenario={scenario}",
+        *([f"env.action={action}"] if action != "lane" else []),
         f"seed={seed}",
         f"collector.total_frames={frames}",
         f"run_dir={(RUNS_DIR / run).relative_to(ROOT)}",
@@ -241,25 +270,26 @@ def table(args) -> None:
     evals.mkdir(parents=True, exist_ok=True)
     lines: list[str] = []
     data: dict[str, list[dict]] = {}
-    for scenario in SCENARIOS:
+    for (scenario, action), (algos, baselines) in TABLES.items():
+        name = table_name(scenario, action)
+        actions = "" if action == "lane" else f", {action} actions"
         lines += [
-            f"**{scenario}** (4 egos, {EVAL_EPISODES} evaluation episodes per policy and seed)",
+            f"**{scenario}**{actions} (4 egos, {EVAL_EPISODES} evaluation episodes per policy and seed)",
             "",
             "| policy | seeds | frames | wall time | success | collision | mean speed m/s |",
             "|---|---|---|---|---|---|---|",
         ]
-        data[scenario] = []
-        for base in BASELINES:
-            s = evaluate(
-                [f"policy={base}", f"scenario={scenario}", "env.n_agents=4"], evals / f"{base}-{scenario}.json"
-            )
+        data[name] = []
+        env_args = [f"scenario={scenario}", "env.n_agents=4", *([f"env.action={action}"] if action != "lane" else [])]
+        for base in baselines:
+            s = evaluate([f"policy={base}", *env_args], evals / f"{base}-{name}.json")
             line, d = baseline_row(base, s)
             lines.append(line)
-            data[scenario].append(d)
-        for algo in ALGOS:
+            data[name].append(d)
+        for algo in algos:
             seeds = []
             for seed in SEEDS:
-                ckpt = OUT / "checkpoints" / f"{algo}-{scenario}-s{seed}.pt"
+                ckpt = OUT / "checkpoints" / f"{row_name(algo, scenario, action)}-s{seed}.pt"
                 if ckpt.is_file():
                     ev = evaluate([f"checkpoint={ckpt.relative_to(ROOT)}"], evals / f"{ckpt.stem}.json", ckpt)
                     info = torch.load(ckpt, map_location="cpu", weights_only=False)["train"]
@@ -269,7 +299,7 @@ def table(args) -> None:
                 continue
             line, d = trained_row(algo, seeds)
             lines.append(line)
-            data[scenario].append(d)
+            data[name].append(d)
         lines.append("")
     lines.append(
         "Trained rows: mean over the training seeds, the lowest and highest seed in brackets. Baselines: "

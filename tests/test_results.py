@@ -2,12 +2,21 @@
 
 from __future__ import annotations
 
+import importlib.util
 import json
 from pathlib import Path
 
 import pytest
 
 RESULTS = Path(__file__).resolve().parents[1] / "results"
+
+
+def results_script():
+    """benchmarks/results.py, the script that writes the table."""
+    spec = importlib.util.spec_from_file_location("results_script", RESULTS.parent / "benchmarks" / "results.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
 
 
 @pytest.mark.parametrize("name", ["ppo-merge-s0", "sac-loop-s1", "dqn-intersection-s2", "ppo-roundabout-s0"])
@@ -41,9 +50,12 @@ def test_a_shipped_checkpoint_repeats_its_recorded_episode(name, tmp_path):
 def test_the_results_table_is_the_recorded_evaluations():
     table = (RESULTS / "table.md").read_text()
     data = json.loads((RESULTS / "table.json").read_text())
-    assert set(data) == {"merge", "loop", "intersection", "roundabout"}
+    script = results_script()
+    tables = {script.table_name(s, a): (s, a) for s, a in script.TABLES}
+    assert set(data) == set(tables) >= {"merge", "loop", "intersection", "roundabout", "merge-continuous"}
     for scenario, rows in data.items():
-        assert f"**{scenario}**" in table
+        name, action = tables[scenario]
+        assert f"**{name}**" + ("" if action == "lane" else f", {action} actions") in table
         for row in rows:
             if "seeds" not in row:  # a baseline: one evaluation
                 recorded = json.loads((RESULTS / "eval" / f"{row['policy']}-{scenario}.json").read_text())["overall"]
@@ -64,3 +76,15 @@ def test_the_docs_page_shows_the_table():
     start, end = "<!-- results-table -->", "<!-- /results-table -->"
     shown = page[page.index(start) + len(start) : page.index(end)].strip()
     assert shown == (RESULTS / "table.md").read_text().strip(), "run: python benchmarks/results.py table"
+
+
+def test_row_names_say_the_algorithm_scenario_and_action_type():
+    script = results_script()
+    assert script.parse_row("ppo-merge") == ("ppo", "merge", "lane")
+    assert script.parse_row("sac-loop-continuous") == ("sac", "loop", "continuous")
+    assert script.runs_of(["sac-loop-continuous"]) == [f"sac-loop-continuous-s{s}" for s in script.SEEDS]
+    command = script.train_command("sac-loop-continuous-s1", 1000)
+    assert {"algo=sac", "scenario=loop", "env.action=continuous", "seed=1"} <= set(command)
+    assert not any(a.startswith("env.action=") for a in script.train_command("dqn-intersection-s0", 1000))
+    with pytest.raises(SystemExit, match="unknown row"):
+        script.runs_of(["dqn-merge-continuous"])  # DQN has no continuous rows
