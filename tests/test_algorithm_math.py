@@ -453,6 +453,15 @@ def test_mappo_critic_reads_which_egos_are_live_not_a_finished_egos_slot(share):
     assert (everyone[:, :2] - before[:, :2]).abs().min() > 1e-5
 
 
+def test_a_centralised_critic_on_an_env_without_observed_slots_is_a_clear_error():
+    env = marl_drive.make_torchrl_env("merge", n_agents=3, seed=0)  # its own: spec_env's are shared
+    env.close()
+    del env.observation_spec["agents", "observed"]
+    with pytest.raises(ValueError, match="reads \\('agents', 'observed'\\).*this env has none"):
+        state_value_critic(env, ModelConfig(hidden=16, centralised_critic=True))
+    state_value_critic(env, ModelConfig(hidden=16))  # a decentralised critic does not need it
+
+
 def test_resuming_a_centralised_critic_saved_before_the_live_mask_is_refused_clearly():
     """A MAPPO loss saved when the critic's head had no mask inputs: resuming names the
     layer and says that the actor still loads but training does not resume."""

@@ -107,6 +107,7 @@ def test_generic_path_matches_the_fast_path_when_agents_leave_one_by_one():
         ("agents", "terminated"),
         ("agents", "truncated"),
         ("agents", "mask"),
+        ("agents", "observed"),  # what a centralised critic reads: the same on both paths
         ("agents", "info", "episode_return"),
         "done",
         ("agents", "observation", "ego"),

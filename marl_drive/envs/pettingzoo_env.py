@@ -7,6 +7,8 @@ arrays over the fixed slots of `possible_agents`, in the group "agents" the trai
   ("agents", "action")             (N, ...)
   ("agents", "reward" | "done" | "terminated" | "truncated")   (N, 1)
   ("agents", "mask")               (N,) True for agents in `env.agents` (they act next)
+  ("agents", "observed")           (N,) True for the agents the step's observations hold (a
+                                   leaving agent's final one included)
   ("agents", "info", "episode_return")   (N,) each agent's reward summed over its episode
   "done" | "terminated" | "truncated"    (1,) every agent has left
 An agent that leaves keeps its slot, masked, with zero observation and reward and its done
@@ -75,7 +77,15 @@ class PettingZooTorchEnv(EnvBase):
         g = (n,)
         info = Composite(episode_return=Unbounded(g, dtype=torch.float32), shape=g)
         self.observation_spec = Composite(
-            {GROUP: Composite(observation=spec_from_space(self._obs_space, n), mask=_flag(g), info=info, shape=g)}
+            {
+                GROUP: Composite(
+                    observation=spec_from_space(self._obs_space, n),
+                    mask=_flag(g),
+                    observed=_flag(g),
+                    info=info,
+                    shape=g,
+                )
+            }
         )
         self.action_spec = Composite({GROUP: Composite(action=spec_from_space(act_space, n), shape=g)})
         self.reward_spec = Composite({GROUP: Composite(reward=Unbounded((n, 1), dtype=torch.float32), shape=g)})
@@ -132,6 +142,8 @@ class PettingZooTorchEnv(EnvBase):
         done_now = self._terminated | self._truncated
         live &= ~done_now  # an agent reported done has left, whatever env.agents still says
         rows = [self._index[a] for a in obs]
+        observed = np.zeros(n, bool)
+        observed[rows] = True
         values = [o if self._dict_obs else {OBS_KEY: o} for o in obs.values()]
         observation = _stack(self._obs_space, values, rows, n)
         term = torch.from_numpy(self._terminated.reshape(n, 1).copy())
@@ -139,6 +151,7 @@ class PettingZooTorchEnv(EnvBase):
         agents = {
             "observation": observation,
             "mask": torch.from_numpy(live),
+            "observed": torch.from_numpy(observed),
             "info": {"episode_return": torch.from_numpy(self._return.copy())},
             "done": term | trunc,
             "terminated": term,

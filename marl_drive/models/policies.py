@@ -25,7 +25,6 @@ GROUP = "agents"
 OBS = (GROUP, "observation")
 ACTION = (GROUP, "action")
 LOG_PROB = (GROUP, "action_log_prob")
-MASK = (GROUP, "mask")  # (*B, N) bool: the ego is live (acts next)
 OBSERVED = (GROUP, "observed")  # (*B, N) bool: the slot holds an ego's observation (also its final one)
 
 
@@ -70,8 +69,13 @@ def _net(env, cfg: ModelConfig, n_out: int, *, extra_keys=(), centralised=False)
         keys.append(key)
         leaves.append(_leaf(spec))
     if centralised:  # which slots hold an observation: a finished ego's zeroed slot is not read as one
-        has_observed = OBSERVED in env.full_observation_spec.keys(True)
-        keys.append(OBSERVED if has_observed else MASK)  # (a PettingZoo env's TorchRL view has the mask only)
+        if OBSERVED not in env.full_observation_spec.keys(True):
+            raise ValueError(
+                f"a centralised critic reads {OBSERVED}, the (*B, N) bool of the slots that hold an "
+                "observation, and this env has none: add it to the env's observation spec and output "
+                "(marl_drive's TorchRL views and from_pettingzoo write it)"
+            )
+        keys.append(OBSERVED)
     net = MultiAgentNet(
         leaves,
         n_out,
