@@ -72,6 +72,11 @@ def table_name(scenario: str, action: str) -> str:
     return scenario if action == "lane" else f"{scenario}-{action}"
 
 
+def action_args(action: str) -> list[str]:
+    """The override of a non-default action type (`env.action=continuous`); none for lane actions."""
+    return [] if action == "lane" else [f"env.action={action}"]
+
+
 def row_name(algo: str, scenario: str, action: str) -> str:
     return f"{algo}-{table_name(scenario, action)}"
 
@@ -117,7 +122,7 @@ def train_command(run: str, frames: int) -> list[str]:
         "train",
         f"algo={algo}",
         f"scenario={scenario}",
-        *([f"env.action={action}"] if action != "lane" else []),
+        *action_args(action),
         f"seed={seed}",
         f"collector.total_frames={frames}",
         f"run_dir={(RUNS_DIR / run).relative_to(ROOT)}",
@@ -280,7 +285,7 @@ def table(args) -> None:
             "|---|---|---|---|---|---|---|",
         ]
         data[name] = []
-        env_args = [f"scenario={scenario}", "env.n_agents=4", *([f"env.action={action}"] if action != "lane" else [])]
+        env_args = [f"scenario={scenario}", "env.n_agents=4", *action_args(action)]
         for base in baselines:
             s = evaluate([f"policy={base}", *env_args], evals / f"{base}-{name}.json")
             line, d = baseline_row(base, s)
