@@ -22,11 +22,13 @@ import resource
 import shutil
 import subprocess
 import sys
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
-from omegaconf import OmegaConf
+from omegaconf import ListConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
 from .train.config import ConfigError
@@ -40,12 +42,17 @@ class ScalingConfig:
     n_agents: list = field(default_factory=lambda: [1, 2, 4, 8, 16])  # ego counts N, one cell row each
     share_params: list = field(default_factory=lambda: [True, False])  # shared and / or per-ego networks
     seeds: list = field(default_factory=lambda: [0, 1, 2])  # a cell per seed
-    algo: str = "ppo"  # dqn, ppo, mappo or sac
+    algo: Any = "ppo"  # dqn, ppo, mappo or sac, or a list of them: [ppo,mappo] compares IPPO with MAPPO
     scenario: str = "merge"  # a scenario preset (marl_drive/configs/scenario, or a --config-dir of yours)
-    frames: int = 20_000  # training frames (env steps) per cell
+    frames: int = 20_000  # training frames per cell (a frame: one step of one scene, N agent-steps)
+    num_envs: int = 8  # scenes in the cell's simulation (env.num_envs)
+    respawn: bool = True  # training: a finished ego is replaced at once, so N egos are live at every step
     env_steps: int = 300  # env steps of the random-action throughput measurement
-    eval_episodes: int = 3  # deterministic episodes per evaluated checkpoint
-    eval_points: int = 3  # checkpoints evaluated per cell at most, evenly spread (the last included)
+    eval_episodes: int = 20  # deterministic episodes per evaluated checkpoint (one mission per ego)
+    eval_points: int = 4  # checkpoints evaluated per cell at most, evenly spread (the last included)
+    thresholds: list = field(default_factory=lambda: [0.7, 0.9])  # fractions of the best group's final
+    #                   success: the report gives the wall time and agent-steps each cell took to reach them
+    parallel: int = 1  # cells run at once, each in its own process (their throughputs then share the CPUs)
     root: str = "study"  # where study folders go
     train_args: list = field(default_factory=list)  # more training overrides, e.g. ["model=small"]
     timeout_s: float = 0.0  # per cell; 0 = none
@@ -69,20 +76,45 @@ def parse(argv) -> ScalingConfig:
         raise ConfigError("seeds and share_params must be non-empty lists and frames at least 1")
     if out.eval_points < 1 or out.eval_episodes < 1:
         raise ConfigError(f"eval_points={out.eval_points}, eval_episodes={out.eval_episodes}: both must be at least 1")
+    names = algos(out)
+    unknown = [a for a in names if a not in ALGOS]
+    if not names or unknown or len(set(names)) < len(names):
+        raise ConfigError(f"algo={out.algo}: give one of {', '.join(ALGOS)} or a list of them, each once")
+    if out.num_envs < 1 or out.parallel < 1:
+        raise ConfigError(f"num_envs={out.num_envs}, parallel={out.parallel}: both must be at least 1")
+    if not all(0 < float(q) <= 1 for q in out.thresholds):
+        raise ConfigError(f"thresholds={out.thresholds}: fractions of the best final success, in (0, 1]")
     return out
 
 
-def cell_name(n: int, shared: bool, seed: int) -> str:
-    return f"n{n:02d}-{'shared' if shared else 'independent'}-s{seed}"
+ALGOS = ("dqn", "ppo", "mappo", "sac")
+ALGO_LABELS = {"ppo": "IPPO", "mappo": "MAPPO", "dqn": "DQN", "sac": "SAC"}
+
+
+def algos(cfg: ScalingConfig) -> list[str]:
+    """The study's algorithms: `algo` as a list."""
+    return [str(a) for a in cfg.algo] if isinstance(cfg.algo, (list, tuple, ListConfig)) else [str(cfg.algo)]
+
+
+def cell_name(algo: str, n: int, shared: bool, seed: int) -> str:
+    return f"{algo}-n{n:02d}-{'shared' if shared else 'independent'}-s{seed}"
 
 
 def cells(cfg: ScalingConfig) -> list[dict]:
-    """Every cell of the grid, N x parameters x seed, in the order the sweep runs them."""
+    """Every cell of the grid, algorithm x N x parameters x seed, in the order the sweep runs
+    them: seed by seed, so that an interrupted sweep has whole grids of its first seeds."""
     return [
-        {"n_agents": int(n), "share_params": bool(s), "seed": int(seed), "name": cell_name(int(n), bool(s), int(seed))}
+        {
+            "algo": a,
+            "n_agents": int(n),
+            "share_params": bool(s),
+            "seed": int(seed),
+            "name": cell_name(a, int(n), bool(s), int(seed)),
+        }
+        for seed in cfg.seeds
+        for a in algos(cfg)
         for n in cfg.n_agents
         for s in cfg.share_params
-        for seed in cfg.seeds
     ]
 
 
@@ -101,15 +133,20 @@ def eval_seed(cfg: ScalingConfig, seed: int) -> int:
 
 
 def training_overrides(cfg: ScalingConfig, cell: dict, run_dir: Path) -> list[str]:
-    """The training overrides of one cell: its N, parameters and seed, the frame budget,
-    checkpoints for `eval_points`, collection in the cell's process, then `train_args`."""
+    """The training overrides of one cell: its algorithm, N, parameters and seed, the scenes
+    and respawn, the frame budget, checkpoints for `eval_points`, collection in the cell's
+    process, then `train_args`."""
+    k = int(cfg.num_envs)
     fpb = max(16, min(1000, cfg.frames // 4))  # a few iterations even on tiny budgets
+    fpb = max(k, fpb - fpb % k)  # whole steps of every scene
     iterations = -(-cfg.frames // fpb)
     every = checkpoint_every(iterations, cfg.eval_points)
     return [
-        f"algo={cfg.algo}",
+        f"algo={cell['algo']}",
         f"scenario={cfg.scenario}",
         f"env.n_agents={cell['n_agents']}",
+        f"env.num_envs={k}",
+        f"env.overrides.respawn={str(bool(cfg.respawn)).lower()}",
         f"model.share_params={str(cell['share_params']).lower()}",
         f"seed={cell['seed']}",
         f"collector.total_frames={cfg.frames}",
@@ -137,30 +174,32 @@ def run_cell(spec: dict) -> dict:
     run_dir = Path(spec["run_dir"])
     cfg = compose(spec["overrides"])
     t0 = time.perf_counter()
-    # env throughput: random actions, no learning
+    # env throughput: random actions, no learning; agent-steps count every ego slot of every scene
     env = common.env_factory(cfg)()
     try:
         env.set_seed(int(cfg.seed))
         td = env.reset()
+        slots = int(td.get(("agents", "mask")).numel())
         steps, start = 0, time.perf_counter()
-        from torchrl.envs.utils import step_mdp
-
         while steps < spec["env_steps"]:
-            td = env.step(env.rand_action(td))
+            _, td = env.step_and_maybe_reset(env.rand_action(td))
             steps += 1
-            td = env.reset() if bool(td.get(("next", "done")).all()) else step_mdp(td)
-        env_sps = steps * env.n_agents / (time.perf_counter() - start)
+        env_sps = steps * slots / (time.perf_counter() - start)
     finally:
         env.close()
     # training
     from .train.cli import train_from_config
 
-    start = time.perf_counter()
+    start, started = time.perf_counter(), time.time()
     result = train_from_config(cfg)
     train_wall = time.perf_counter() - start
     frames = result["counters"].frames
-    # evaluation of the checkpoints: the learning outcome by frames, the last one as the final
-    env = common.spec_env(cfg)
+    n = int(cfg.env.n_agents)
+    # evaluation of the checkpoints: the learning outcome by frames and by wall time (a
+    # checkpoint's file time since training began), the last one as the final. Evaluation
+    # episodes are those of `marl-drive eval`: one mission per ego, no respawn
+    eval_cfg = compose([*spec["overrides"], "env.overrides.respawn=false"])
+    env = common.spec_env(eval_cfg)
     eval_curve = []
     try:
         for path in sorted((run_dir / "checkpoints").glob("iter_*.pt")):
@@ -169,13 +208,21 @@ def run_cell(spec: dict) -> dict:
                 env, common.eval_policy(state, env), spec["eval_episodes"], seed=spec["eval_seed"]
             )
             summary = common.summarise(episodes)
-            eval_curve.append({"frames": state["counters"]["frames"], **summary["overall"]})
+            at = int(state["counters"]["frames"])
+            eval_curve.append(
+                {
+                    "frames": at,
+                    "agent_steps": at * n,
+                    "wall_s": max(0.0, path.stat().st_mtime - started),
+                    **summary["overall"],
+                    "ci95_success": summary["ci95"]["success"],
+                }
+            )
     finally:
         env.close()
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # KiB -> MiB (Linux)
-    n = int(cfg.env.n_agents)
     return {
-        **{k: spec[k] for k in ("name", "n_agents", "share_params", "seed")},
+        **{k: spec[k] for k in ("name", "algo", "n_agents", "share_params", "seed")},
         "env_agent_steps_per_s": env_sps,
         "train_frames": frames,
         "train_frames_per_s": frames / train_wall,
@@ -193,6 +240,8 @@ def run_cell(spec: dict) -> dict:
             **summary["overall"],
             "ci95": summary["ci95"],
         },
+        "respawn": bool(cfg.env.overrides.get("respawn", False)),
+        "num_envs": int(cfg.env.num_envs),
         "torch_threads": torch.get_num_threads(),
         "numpy": np.__version__,
     }
@@ -228,7 +277,10 @@ def _cell_main(spec_path: str) -> int:
 
 # -- the sweep ------------------------------------------------------------------------------------
 def sweep(cfg: ScalingConfig, log=print) -> dict:
-    """Run every cell not done yet (one subprocess each), then write the report."""
+    """Run every cell not done yet (one subprocess each, `parallel` at once), then write the
+    report."""
+    from concurrent.futures import ThreadPoolExecutor
+
     from .train.config import compose
 
     root = Path(cfg.root) / cfg.name
@@ -238,15 +290,24 @@ def sweep(cfg: ScalingConfig, log=print) -> dict:
     (root / "cells").mkdir(parents=True, exist_ok=True)
     (root / "study.yaml").write_text(OmegaConf.to_yaml(OmegaConf.structured(cfg)))
     ran, skipped, failed, spent = [], [], [], []
+    pending = []
     for k, cell in enumerate(todo, 1):
-        out = root / "cells" / f"{cell['name']}.json"
-        if out.is_file():
+        if result_path(root, cfg, cell).is_file():
             skipped.append(cell["name"])
             log(f"[{k}/{len(todo)}] {cell['name']}: done before, skipped")
-            continue
-        remaining = sum(1 for c in todo[k - 1 :] if not (root / "cells" / f"{c['name']}.json").is_file())
-        eta = f", ETA {sum(spent) / len(spent) * remaining / 60:.1f} min" if spent else ""
-        log(f"[{k}/{len(todo)}] {cell['name']}: training {cfg.frames} frames of {cfg.algo} on {cfg.scenario}{eta}")
+        else:
+            pending.append((k, cell))
+    lock = threading.Lock()
+    left = [len(pending)]
+
+    def run_one(k: int, cell: dict) -> None:
+        out = root / "cells" / f"{cell['name']}.json"
+        with lock:
+            eta = f", ETA {sum(spent) / len(spent) * left[0] / cfg.parallel / 60:.1f} min" if spent else ""
+            log(
+                f"[{k}/{len(todo)}] {cell['name']}: training {cfg.frames} frames of {cell['algo']} "
+                f"on {cfg.scenario}{eta}"
+            )
         run_dir = root / "runs" / cell["name"]
         if run_dir.exists():  # what a failed or interrupted attempt left: the cell starts clean
             shutil.rmtree(run_dir)
@@ -272,61 +333,133 @@ def sweep(cfg: ScalingConfig, log=print) -> dict:
             code, err = proc.returncode, proc.stderr
         except subprocess.TimeoutExpired:
             code, err = -1, f"timed out after {cfg.timeout_s} s"
-        spent.append(time.perf_counter() - start)
-        if code == 0 and out.is_file():
-            ran.append(cell["name"])
-            (root / "cells" / f"{cell['name']}.error.txt").unlink(missing_ok=True)
-            r = json.loads(out.read_text())
-            log(
-                f"    {r['train_frames']} frames in {r['train_wall_s']:.1f} s "
-                f"({r['train_frames_per_s']:.0f} frames/s), "
-                f"env {r['env_agent_steps_per_s']:.0f} agent-steps/s, eval success {r['eval']['success']:.2f}"
-            )
-        else:
-            failed.append(cell["name"])
-            (root / "cells" / f"{cell['name']}.error.txt").write_text(err or f"exit code {code}")
-            log(
-                f"    FAILED (exit {code}): {(err or '').strip().splitlines()[-1:] or ''}; "
-                f"see {root / 'cells' / (cell['name'] + '.error.txt')}"
-            )
+        with lock:
+            spent.append(time.perf_counter() - start)
+            left[0] -= 1
+            if code == 0 and out.is_file():
+                ran.append(cell["name"])
+                (root / "cells" / f"{cell['name']}.error.txt").unlink(missing_ok=True)
+                r = json.loads(out.read_text())
+                log(
+                    f"    {cell['name']}: {r['train_frames']} frames in {r['train_wall_s']:.1f} s "
+                    f"({r['train_frames_per_s']:.0f} frames/s), "
+                    f"env {r['env_agent_steps_per_s']:.0f} agent-steps/s, eval success {r['eval']['success']:.2f}"
+                )
+            else:
+                failed.append(cell["name"])
+                (root / "cells" / f"{cell['name']}.error.txt").write_text(err or f"exit code {code}")
+                log(
+                    f"    {cell['name']} FAILED (exit {code}): {(err or '').strip().splitlines()[-1:] or ''}; "
+                    f"see {root / 'cells' / (cell['name'] + '.error.txt')}"
+                )
+
+    if cfg.parallel == 1:
+        for k, cell in pending:
+            run_one(k, cell)
+    else:
+        with ThreadPoolExecutor(max_workers=cfg.parallel) as pool:
+            for future in [pool.submit(run_one, k, cell) for k, cell in pending]:
+                future.result()
     report = write_report(cfg, root)
     log(f"report: {report}")
     return {"ran": ran, "skipped": skipped, "failed": failed, "report": str(report)}
 
 
 # -- the report -------------------------------------------------------------------------------------
-def load_results(root: Path) -> list[dict]:
-    return [
-        json.loads(p.read_text())
-        for p in sorted((root / "cells").glob("n*-s*.json"))
-        if not p.name.endswith(".spec.json")
-    ]
+def result_path(root: Path, cfg: ScalingConfig, cell: dict) -> Path:
+    """Where a cell's result is: cells/<cell>.json. A study made before the algorithm was part
+    of the grid named its cells without it (n04-shared-s0): such a result counts as the cell
+    of the study's first algorithm, so that its sweep resumes and its report can be written
+    again."""
+    path = root / "cells" / f"{cell['name']}.json"
+    if not path.is_file() and cell["algo"] == algos(cfg)[0]:
+        legacy = root / "cells" / f"{cell['name'].split('-', 1)[1]}.json"
+        if legacy.is_file():
+            return legacy
+    return path
+
+
+def load_results(root: Path, cfg: ScalingConfig) -> list[dict]:
+    """The results of the grid's cells done in `root` (a result without `algo`, from a study
+    made before the algorithm was part of the grid, gets the cell's)."""
+    out = []
+    for cell in cells(cfg):
+        path = result_path(root, cfg, cell)
+        if path.is_file():
+            r = json.loads(path.read_text())
+            r.setdefault("algo", cell["algo"])
+            out.append(r)
+    return out
+
+
+STATS = {  # report column -> a cell's value
+    "env_agent_steps_per_s": lambda r: r["env_agent_steps_per_s"],
+    "train_frames_per_s": lambda r: r["train_frames_per_s"],
+    "train_agent_steps_per_s": lambda r: r.get("train_agent_steps_per_s", r["train_frames_per_s"] * r["n_agents"]),
+    "us_per_agent_step_train": lambda r: r["us_per_agent_step_train"],
+    "peak_rss_mb": lambda r: r["peak_rss_mb"],
+    "wall_s": lambda r: r["wall_s"],
+    "success": lambda r: r["eval"]["success"],
+    "collision": lambda r: r["eval"]["collision"],
+    "off_road": lambda r: r["eval"]["off_road"],
+    "return": lambda r: r["eval"]["return"],
+    # how much the last evaluation moved from the one before: near 0 where the curve has flattened
+    "last_step": lambda r: (
+        r["eval_curve"][-1]["success"] - r["eval_curve"][-2]["success"] if len(r.get("eval_curve", [])) > 1 else None
+    ),
+}
 
 
 def _group(results: list[dict]) -> dict:
+    """(algo, N, shared) -> {"seeds": count, column: (mean, std, 95 % t half-width)} over
+    the group's cells (one per seed); std and half-width are 0.0 and None for one cell."""
     import numpy as np
+
+    from .eval.stats import t_half_width
 
     groups: dict[tuple, list] = {}
     for r in results:
-        groups.setdefault((r["n_agents"], r["share_params"]), []).append(r)
+        groups.setdefault((r.get("algo", "ppo"), r["n_agents"], r["share_params"]), []).append(r)
     table = {}
-    for key, rows in sorted(groups.items()):
-        stats = {}
-        for name, f in [
-            ("env_agent_steps_per_s", lambda r: r["env_agent_steps_per_s"]),
-            ("train_frames_per_s", lambda r: r["train_frames_per_s"]),
-            ("us_per_agent_step_train", lambda r: r["us_per_agent_step_train"]),
-            ("peak_rss_mb", lambda r: r["peak_rss_mb"]),
-            ("wall_s", lambda r: r["wall_s"]),
-            ("success", lambda r: r["eval"]["success"]),
-            ("collision", lambda r: r["eval"]["collision"]),
-            ("off_road", lambda r: r["eval"]["off_road"]),
-            ("return", lambda r: r["eval"]["return"]),
-        ]:
-            values = np.array([f(r) for r in rows], float)
-            stats[name] = (float(values.mean()), float(values.std(ddof=1)) if len(values) > 1 else 0.0)
+    for key, rows in sorted(groups.items(), key=lambda kv: (_order(kv[0][0]), kv[0][1], not kv[0][2])):
+        stats: dict = {}
+        for name, f in STATS.items():
+            values = np.array([v for v in (f(r) for r in rows) if v is not None], float)
+            if not len(values):
+                stats[name] = (None, None, None)
+                continue
+            std = float(values.std(ddof=1)) if len(values) > 1 else 0.0
+            stats[name] = (float(values.mean()), std, t_half_width(values))
         table[key] = {"seeds": len(rows), **stats}
     return table
+
+
+def reach(results: list[dict], table: dict, fractions) -> dict:
+    """Per group and fraction q of the best group's final mean success: how many of its
+    cells reached q x best at an evaluated checkpoint, and the mean wall time (training,
+    seconds) and agent-steps at the first one that did, over the cells that reached it."""
+    import numpy as np
+
+    finals = [row["success"][0] for row in table.values() if row["success"][0] is not None]
+    best = max(finals) if finals else 0.0
+    out: dict = {}
+    for key in table:
+        rows = [r for r in results if (r.get("algo", "ppo"), r["n_agents"], r["share_params"]) == key]
+        out[key] = {}
+        for q in fractions:
+            level = float(q) * best
+            hits = [next((c for c in r.get("eval_curve", []) if c["success"] >= level - 1e-9), None) for r in rows]
+            hits = [h for h in hits if h is not None]
+            walls = [h["wall_s"] for h in hits if h.get("wall_s") is not None]
+            steps = [h.get("agent_steps", h["frames"] * key[1]) for h in hits]
+            out[key][float(q)] = {
+                "level": level,
+                "reached": len(hits),
+                "cells": len(rows),
+                "wall_s": float(np.mean(walls)) if walls else None,
+                "agent_steps": float(np.mean(steps)) if steps else None,
+            }
+    return {"best": best, "groups": out}
 
 
 def _points(results: list[dict]) -> str:
@@ -337,91 +470,101 @@ def _points(results: list[dict]) -> str:
     return str(counts[0]) if len(counts) == 1 else f"{counts[0]} to {counts[-1]}"
 
 
+def _order(algo: str) -> tuple:
+    """Algorithms in ALGOS order (IPPO before MAPPO), then others by name."""
+    return (ALGOS.index(algo) if algo in ALGOS else len(ALGOS), algo)
+
+
+def _label(algo: str, shared: bool) -> str:
+    return f"{ALGO_LABELS.get(algo, algo)}, {'shared' if shared else 'independent'}"
+
+
+def _fmt(stat: tuple, digits: int) -> str:
+    """mean ± 95 % half-width (mean alone for one seed)."""
+    mean, _, half = stat
+    if mean is None:
+        return "-"
+    return f"{mean:.{digits}f}" + (f" ± {half:.{digits}f}" if half is not None else "")
+
+
+CSV_KEYS = [
+    "name",
+    "algo",
+    "n_agents",
+    "share_params",
+    "seed",
+    "env_agent_steps_per_s",
+    "train_frames",
+    "train_frames_per_s",
+    "train_agent_steps_per_s",
+    "us_per_agent_step_train",
+    "us_per_agent_step_env",
+    "peak_rss_mb",
+    "wall_s",
+]
+CURVE_KEYS = ["frames", "agent_steps", "wall_s", "success", "collision", "off_road", "route_completion", "return"]
+
+
 def write_report(cfg: ScalingConfig, root: Path) -> Path:
     """report.md, results.csv, eval_curves.csv, results.json and the PNG plots of the cells
-    done in `root`; returns the report's path."""
+    done in `root`; returns the report's path. A `findings.md` in `root` (what the data say,
+    written by whoever ran the study) opens the report."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    results = load_results(root)
+    results = load_results(root, cfg)
     table = _group(results)
+    reached = reach(results, table, cfg.thresholds)
     with open(root / "results.csv", "w", newline="") as f:
-        keys = [
-            "name",
-            "n_agents",
-            "share_params",
-            "seed",
-            "env_agent_steps_per_s",
-            "train_frames",
-            "train_frames_per_s",
-            "us_per_agent_step_train",
-            "us_per_agent_step_env",
-            "peak_rss_mb",
-            "wall_s",
-        ]
         w = csv.writer(f)
-        w.writerow(keys + ["success", "collision", "off_road", "return"])
+        w.writerow(CSV_KEYS + ["success", "collision", "off_road", "return"])
         for r in results:
-            w.writerow([r[k] for k in keys] + [r["eval"][k] for k in ("success", "collision", "off_road", "return")])
+            w.writerow(
+                [STATS[k](r) if k in STATS else r.get(k) for k in CSV_KEYS]
+                + [r["eval"][k] for k in ("success", "collision", "off_road", "return")]
+            )
     with open(root / "eval_curves.csv", "w", newline="") as f:
         w = csv.writer(f)
-        w.writerow(
-            [
-                "name",
-                "n_agents",
-                "share_params",
-                "seed",
-                "frames",
-                "success",
-                "collision",
-                "off_road",
-                "route_completion",
-                "return",
-            ]
-        )
+        w.writerow(["name", "algo", "n_agents", "share_params", "seed", *CURVE_KEYS])
         for r in results:
             for c in r.get("eval_curve", []):
                 w.writerow(
-                    [
-                        r["name"],
-                        r["n_agents"],
-                        r["share_params"],
-                        r["seed"],
-                        c["frames"],
-                        c["success"],
-                        c["collision"],
-                        c["off_road"],
-                        c["route_completion"],
-                        c["return"],
-                    ]
+                    [r["name"], r["algo"], r["n_agents"], r["share_params"], r["seed"]]
+                    + [c.get(k, c["frames"] * r["n_agents"] if k == "agent_steps" else None) for k in CURVE_KEYS]
                 )
     (root / "results.json").write_text(json.dumps(results, indent=2))
 
     plots = {}
+    modes = sorted({(a, s) for a, _, s in table}, key=lambda m: (_order(m[0]), not m[1]))
     if results:  # nothing to plot before the first cell is done
-        modes = sorted({s for _, s in table}, reverse=True)
-        label = lambda s: "shared" if s else "independent"  # noqa: E731
 
-        def line_plot(file, metric, ylabel, title):
-            fig, ax = plt.subplots(figsize=(5, 3.5))
-            for s in modes:
-                ns = sorted(n for n, ss in table if ss == s)
-                mean = [table[(n, s)][metric][0] for n in ns]
-                std = [table[(n, s)][metric][1] for n in ns]
-                ax.errorbar(ns, mean, yerr=std, marker="o", capsize=3, label=label(s))
+        def line_plot(file, metric, ylabel, title, values=None):
+            fig, ax = plt.subplots(figsize=(5.5, 3.8))
+            for a, s in modes:
+                ns = sorted(n for aa, n, ss in table if (aa, ss) == (a, s))
+                if values is None:
+                    stats = [table[(a, n, s)][metric] for n in ns]
+                    mean = [st[0] for st in stats]
+                    err = [st[2] or 0.0 for st in stats]
+                else:
+                    mean, err = [values((a, n, s)) for n in ns], None
+                pts = [(n, m, e) for n, m, e in zip(ns, mean, err or [0.0] * len(ns), strict=True) if m is not None]
+                if pts:
+                    x, y, e = zip(*pts, strict=True)
+                    ax.errorbar(x, y, yerr=e if err else None, marker="o", capsize=3, label=_label(a, s))
             ax.set_xscale("log", base=2)
             ax.set_xlabel("egos N")
             ax.set_ylabel(ylabel)
             ax.set_title(title)
-            ax.legend()
+            ax.legend(fontsize=8)
             fig.tight_layout()
             fig.savefig(root / file, dpi=100)
             plt.close(fig)
             plots[title] = file
 
-        line_plot("throughput.png", "train_frames_per_s", "training frames/s", "Training throughput vs N")
+        line_plot("throughput.png", "train_agent_steps_per_s", "training agent-steps/s", "Training throughput vs N")
         line_plot("env_throughput.png", "env_agent_steps_per_s", "env agent-steps/s", "Env throughput vs N")
         line_plot(
             "cost_per_agent_step.png",
@@ -429,18 +572,28 @@ def write_report(cfg: ScalingConfig, root: Path) -> Path:
             "µs per agent-step (training)",
             "Cost per agent-step vs N",
         )
-        line_plot("final_success.png", "success", "eval success rate", "Final success vs N")
+        line_plot("final_success.png", "success", "eval success rate (95 % interval over seeds)", "Final success vs N")
+        if cfg.thresholds:
+            q = float(cfg.thresholds[0])
+            line_plot(
+                "time_to_success.png",
+                None,
+                f"training wall s to {q:g} x best final success",
+                "Wall time to a given success vs N",
+                values=lambda key: reached["groups"][key][q]["wall_s"],
+            )
 
         all_n = sorted({x["n_agents"] for x in results})
 
-        def curve_plot(file, title, ylabel, points, **style):
-            """One panel per parameter mode, a line per cell coloured by N; `points(cell)`
-            gives its (frames, value) pairs."""
-            fig, axes = plt.subplots(1, len(modes), figsize=(5 * len(modes), 3.5), squeeze=False)
+        def curve_plot(file, title, xlabel, ylabel, points, **style):
+            """One panel per (algorithm, parameters), a line per cell coloured by N; `points(cell)`
+            gives its (x, y) pairs."""
+            fig, axes = plt.subplots(1, len(modes), figsize=(4.5 * len(modes), 3.5), squeeze=False)
             ylim = style.pop("ylim", None)
-            for ax, s in zip(axes[0], modes, strict=True):
+            for ax, (a, s) in zip(axes[0], modes, strict=True):
                 for n in all_n:
-                    for k, r in enumerate(x for x in results if x["n_agents"] == n and x["share_params"] == s):
+                    cells_n = [x for x in results if (x["algo"], x["n_agents"], x["share_params"]) == (a, n, s)]
+                    for k, r in enumerate(cells_n):
                         pts = points(r)
                         if pts:
                             ax.plot(
@@ -450,73 +603,118 @@ def write_report(cfg: ScalingConfig, root: Path) -> Path:
                                 label=f"N={n}" if k == 0 else None,
                                 **style,
                             )
-                ax.set_xlabel("frames")
+                ax.set_xlabel(xlabel)
                 ax.set_ylabel(ylabel)
                 if ylim:
                     ax.set_ylim(*ylim)
-                ax.set_title(f"{title} ({label(s)})")
+                ax.set_title(f"{title} ({_label(a, s)})", fontsize=9)
                 if ax.get_legend_handles_labels()[1]:
-                    ax.legend()
+                    ax.legend(fontsize=7)
             fig.tight_layout()
             fig.savefig(root / file, dpi=100)
             plt.close(fig)
+            plots[title] = file
 
         curve_plot(
             "learning_curves.png",
             "Learning curves",
+            "frames",
             "training episode return",
             lambda r: [(c["frames"], c["episode_return"]) for c in r["curve"] if "episode_return" in c],
         )
-        plots["Learning curves per N"] = "learning_curves.png"
         curve_plot(
             "eval_curves.png",
-            "Evaluated checkpoints",
+            "Evaluated success by frames",
+            "frames (scene steps)",
             "eval success rate",
             lambda r: [(c["frames"], c["success"]) for c in r.get("eval_curve", [])],
             marker="o",
             ylim=(-0.05, 1.05),
         )
-        plots["Evaluation success by frames per N"] = "eval_curves.png"
+        curve_plot(
+            "eval_curves_agent_steps.png",
+            "Evaluated success by agent-steps",
+            "agent-steps",
+            "eval success rate",
+            lambda r: [
+                (c.get("agent_steps", c["frames"] * r["n_agents"]), c["success"]) for c in r.get("eval_curve", [])
+            ],
+            marker="o",
+            ylim=(-0.05, 1.05),
+        )
+        curve_plot(
+            "eval_curves_wall.png",
+            "Evaluated success by wall time",
+            "training wall s",
+            "eval success rate",
+            lambda r: [(c["wall_s"], c["success"]) for c in r.get("eval_curve", []) if c.get("wall_s") is not None],
+            marker="o",
+            ylim=(-0.05, 1.05),
+        )
 
-    lines = [
-        f"# Scaling study `{cfg.name}`",
+    names = ", ".join(ALGO_LABELS.get(a, a) for a in algos(cfg))
+    lines = [f"# Scaling study `{cfg.name}`", ""]
+    findings = root / "findings.md"
+    if findings.is_file():
+        lines += [findings.read_text().strip(), ""]
+    lines += [
+        "## Setup",
         "",
-        f"{cfg.algo} on `{cfg.scenario}`, {cfg.frames} training frames per cell, seeds {list(cfg.seeds)}; "
-        f"{len(results)} of {len(cells(cfg))} cells done. Values: mean ± std over seeds. Final evaluation: "
-        f"{cfg.eval_episodes} deterministic episodes of the last checkpoint (`eval_curves.png`: of each "
-        f"of {_points(results)} checkpoints per cell), on evaluation seeds of each training seed's own.",
+        f"{names} on `{cfg.scenario}`, {cfg.frames} training frames per cell (a frame is one step of one "
+        f"scene, N agent-steps), {cfg.num_envs} scenes per simulation, respawn "
+        f"{'on' if cfg.respawn else 'off'} in training, seeds {list(cfg.seeds)}; {len(results)} of "
+        f"{len(cells(cfg))} cells done, {cfg.parallel} at a time on this machine. Evaluation: "
+        f"{cfg.eval_episodes} deterministic episodes (one mission per ego, no respawn) of each of "
+        f"{_points(results)} checkpoints per cell, on evaluation seeds of each training seed's own; the "
+        "last checkpoint's is the final result.",
         "",
-        "| N | params | seeds | env agent-steps/s | train frames/s | µs/agent-step | peak RSS MB | wall s "
-        "| success | collision | off-road | return |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "Values are the mean over seeds ± the half-width of its 95 % Student-t interval (no interval "
+        "for one seed). *Δ last* is the change of success between the last two evaluated checkpoints "
+        "(near 0 where the learning curve has flattened). *To q x best*: training wall seconds to the "
+        f"first checkpoint at q times the best group's final success ({reached['best']:.2f}), mean over "
+        "the seeds that reached it (how many did, in brackets).",
+        "",
     ]
-    for (n, s), row in table.items():
+    qs = [float(q) for q in cfg.thresholds]
+    head = (
+        "| algo | N | params | seeds | env agent-steps/s | train agent-steps/s | µs/agent-step | peak RSS MB "
+        "| wall s | success | collision | Δ last | " + " | ".join(f"to {q:g} x best, s" for q in qs) + " |"
+    )
+    lines += [head, "|" + "---|" * (12 + len(qs))]
+    for (a, n, s), row in table.items():
         cols = [
-            f"{row[k][0]:.{d}f} ± {row[k][1]:.{d}f}"
+            _fmt(row[k], d)
             for k, d in [
                 ("env_agent_steps_per_s", 0),
-                ("train_frames_per_s", 0),
+                ("train_agent_steps_per_s", 0),
                 ("us_per_agent_step_train", 0),
                 ("peak_rss_mb", 0),
-                ("wall_s", 1),
+                ("wall_s", 0),
                 ("success", 2),
                 ("collision", 2),
-                ("off_road", 2),
-                ("return", 2),
+                ("last_step", 2),
             ]
         ]
-        lines.append(f"| {n} | {label(s)} | {row['seeds']} | " + " | ".join(cols) + " |")
+        for q in qs:
+            hit = reached["groups"][(a, n, s)][q]
+            wall = "-" if hit["wall_s"] is None else f"{hit['wall_s']:.0f}"
+            cols.append(f"{wall} ({hit['reached']}/{hit['cells']})")
+        lines.append(
+            f"| {ALGO_LABELS.get(a, a)} | {n} | {'shared' if s else 'independent'} | {row['seeds']} | "
+            + " | ".join(cols)
+            + " |"
+        )
     lines += [
         "",
         "## Cells",
         "",
-        "| cell | frames | train frames/s | success | collision | return |",
+        "| cell | frames | train agent-steps/s | success | collision | return |",
         "|---|---|---|---|---|---|",
     ]
     for r in results:
         e = r["eval"]
         lines.append(
-            f"| {r['name']} | {r['train_frames']} | {r['train_frames_per_s']:.0f} | {e['success']:.2f} "
+            f"| {r['name']} | {r['train_frames']} | {STATS['train_agent_steps_per_s'](r):.0f} | {e['success']:.2f} "
             f"| {e['collision']:.2f} | {e['return']:.2f} |"
         )
     failed = sorted(
@@ -527,7 +725,7 @@ def write_report(cfg: ScalingConfig, root: Path) -> Path:
     if failed:
         lines += ["", f"Failed cells (rerun to retry): {', '.join(failed)}"]
     lines += [""] + [f"## {title}\n\n![{title}]({file})\n" for title, file in plots.items()]
-    lines += ["Raw data: `results.csv`, `results.json`, `cells/*.json` (with per-iteration learning curves)."]
+    lines += ["Raw data: `results.csv`, `eval_curves.csv`, `results.json` (with per-iteration learning curves)."]
     report = root / "report.md"
     report.write_text("\n".join(lines) + "\n")
     return report

@@ -62,3 +62,21 @@ def wilson_interval(successes: int, trials: int, z: float = 1.96) -> list[float]
 def _mean(values) -> float | None:
     values = [float(v) for v in values if v is not None]
     return float(np.mean(values)) if values else None  # None: no value (JSON null)
+
+
+# Student's t distribution, two-sided 95 %: the 0.975 quantile for 1 to 30 degrees of freedom
+T975 = (
+    12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228,
+    2.201, 2.179, 2.160, 2.145, 2.131, 2.120, 2.110, 2.101, 2.093, 2.086,
+    2.080, 2.074, 2.069, 2.064, 2.060, 2.056, 2.052, 2.048, 2.045, 2.042,
+)  # fmt: skip
+
+
+def t_half_width(values) -> float | None:
+    """Half-width of the 95 % Student-t interval of the mean of `values` (e.g. one result per
+    training seed); None for fewer than two values. Above 30 degrees of freedom, 1.96."""
+    x = np.asarray([float(v) for v in values], float)
+    if len(x) < 2:
+        return None
+    t = T975[len(x) - 2] if len(x) - 1 <= len(T975) else 1.96
+    return float(t * x.std(ddof=1) / np.sqrt(len(x)))
