@@ -1,13 +1,14 @@
 """`marl-drive study scaling`: how cost and learning change with the number of egos.
 
-    marl-drive study scaling name=scaling n_agents=[1,2,4,8,16] share_params=[true,false] \\
-        seeds=[0,1,2] algo=ppo scenario=merge frames=20000
+    marl-drive study scaling name=scaling n_agents=[1,2,4,8,16,32] share_params=[true,false] \\
+        seeds=[0,1,2] algo=[ppo,mappo] scenario=intersection frames=50000 parallel=2
 
-Each cell (N egos x shared / per-ego parameters x seed) runs in its own subprocess (one
-SUMO per process; a crash loses only that cell) and writes study/<name>/cells/<cell>.json:
-env agent-steps/s (random actions, no learning), training frames/s, peak RSS, wall time,
-the training episode metrics per iteration (the learning curve) and evaluations of up to
-`eval_points` checkpoints along the run (the last one included). A cell whose JSON exists
+Each cell (algorithm x N egos x shared / per-ego parameters x seed) runs in its own
+subprocess (one SUMO per process; a crash loses only that cell) and writes
+study/<name>/cells/<cell>.json: env agent-steps/s (random actions, no learning), training
+frames/s and agent-steps/s, peak RSS, wall time, the training episode metrics per iteration
+(the learning curve) and evaluations of up to `eval_points` checkpoints along the run (the
+last one included), each at its frames, agent-steps and wall time. A cell whose JSON exists
 is done: a rerun skips it (resume); a cell without one (failed, timed out, interrupted)
 starts again from an empty run folder. At the end study/<name>/report.md gathers the cells
 into tables and PNG plots, with results.csv.
@@ -132,21 +133,38 @@ def eval_seed(cfg: ScalingConfig, seed: int) -> int:
     return 10_000 + seed * cfg.eval_episodes
 
 
+def frames_per_batch(frames: int, scenes: int) -> int:
+    """Frames per training iteration: about frames / 4, at least 16 and at most 1000 (a few
+    iterations even on tiny budgets), a multiple of `scenes` (whole steps of every scene)
+    and, where one such value is close, a divisor of `frames`, so that the run trains
+    exactly its budget; otherwise the last batch runs past it (the cell records its frames)."""
+    target = max(16, min(1000, frames // 4))
+    target = max(scenes, target - target % scenes)
+    for fpb in range(target, max(scenes, target // 2) - 1, -scenes):
+        if frames % fpb == 0:
+            return fpb
+    return target
+
+
+def _has_factory(cfg: ScalingConfig) -> bool:
+    return any(str(a).replace("+", "").startswith("env.factory=") for a in cfg.train_args)
+
+
 def training_overrides(cfg: ScalingConfig, cell: dict, run_dir: Path) -> list[str]:
     """The training overrides of one cell: its algorithm, N, parameters and seed, the scenes
     and respawn, the frame budget, checkpoints for `eval_points`, collection in the cell's
     process, then `train_args`."""
-    k = int(cfg.num_envs)
-    fpb = max(16, min(1000, cfg.frames // 4))  # a few iterations even on tiny budgets
-    fpb = max(k, fpb - fpb % k)  # whole steps of every scene
+    fpb = frames_per_batch(cfg.frames, int(cfg.num_envs))
     iterations = -(-cfg.frames // fpb)
     every = checkpoint_every(iterations, cfg.eval_points)
+    # a user's PettingZoo env (env.factory) brings its own agents: no scenes, no respawn
+    respawn = f"env.overrides.respawn={str(bool(cfg.respawn)).lower()}"
+    scenes = [] if _has_factory(cfg) else [f"env.num_envs={cfg.num_envs}", respawn]
     return [
         f"algo={cell['algo']}",
         f"scenario={cfg.scenario}",
         f"env.n_agents={cell['n_agents']}",
-        f"env.num_envs={k}",
-        f"env.overrides.respawn={str(bool(cfg.respawn)).lower()}",
+        *scenes,
         f"model.share_params={str(cell['share_params']).lower()}",
         f"seed={cell['seed']}",
         f"collector.total_frames={cfg.frames}",
@@ -213,7 +231,7 @@ def run_cell(spec: dict) -> dict:
                 {
                     "frames": at,
                     "agent_steps": at * n,
-                    "wall_s": max(0.0, path.stat().st_mtime - started),
+                    "wall_s": path.stat().st_mtime - started,
                     **summary["overall"],
                     "ci95_success": summary["ci95"]["success"],
                 }
@@ -285,7 +303,8 @@ def sweep(cfg: ScalingConfig, log=print) -> dict:
 
     root = Path(cfg.root) / cfg.name
     todo = cells(cfg)
-    for cell in todo[:1]:  # bad training settings fail here, not in every cell
+    for algo in algos(cfg):  # bad training settings fail here, not in every cell
+        cell = next(c for c in todo if c["algo"] == algo)
         compose(training_overrides(cfg, cell, root / "runs" / cell["name"]))
     (root / "cells").mkdir(parents=True, exist_ok=True)
     (root / "study.yaml").write_text(OmegaConf.to_yaml(OmegaConf.structured(cfg)))
@@ -357,9 +376,14 @@ def sweep(cfg: ScalingConfig, log=print) -> dict:
         for k, cell in pending:
             run_one(k, cell)
     else:
-        with ThreadPoolExecutor(max_workers=cfg.parallel) as pool:
+        pool = ThreadPoolExecutor(max_workers=cfg.parallel)
+        try:
             for future in [pool.submit(run_one, k, cell) for k, cell in pending]:
                 future.result()
+        except BaseException:  # Ctrl-C: no queued cell starts; the running ones get the signal too
+            pool.shutdown(wait=True, cancel_futures=True)
+            raise
+        pool.shutdown()
     report = write_report(cfg, root)
     log(f"report: {report}")
     return {"ran": ran, "skipped": skipped, "failed": failed, "report": str(report)}
@@ -369,12 +393,14 @@ def sweep(cfg: ScalingConfig, log=print) -> dict:
 def result_path(root: Path, cfg: ScalingConfig, cell: dict) -> Path:
     """Where a cell's result is: cells/<cell>.json. A study made before the algorithm was part
     of the grid named its cells without it (n04-shared-s0): such a result counts as the cell
-    of the study's first algorithm, so that its sweep resumes and its report can be written
-    again."""
+    of the algorithm its spec trained (`algo=` in cells/<old name>.spec.json), so that its
+    sweep resumes and its report can be written again."""
     path = root / "cells" / f"{cell['name']}.json"
-    if not path.is_file() and cell["algo"] == algos(cfg)[0]:
+    if not path.is_file():
         legacy = root / "cells" / f"{cell['name'].split('-', 1)[1]}.json"
-        if legacy.is_file():
+        spec = legacy.with_suffix(".spec.json")
+        trained = json.loads(spec.read_text()).get("overrides", []) if spec.is_file() else []
+        if legacy.is_file() and f"algo={cell['algo']}" in trained:
             return legacy
     return path
 
@@ -443,6 +469,8 @@ def reach(results: list[dict], table: dict, fractions) -> dict:
     finals = [row["success"][0] for row in table.values() if row["success"][0] is not None]
     best = max(finals) if finals else 0.0
     out: dict = {}
+    if best <= 0:  # nothing learned anywhere: no level to reach
+        return {"best": best, "groups": {key: {} for key in table}}
     for key in table:
         rows = [r for r in results if (r.get("algo", "ppo"), r["n_agents"], r["share_params"]) == key]
         out[key] = {}
@@ -540,7 +568,7 @@ def write_report(cfg: ScalingConfig, root: Path) -> Path:
     modes = sorted({(a, s) for a, _, s in table}, key=lambda m: (_order(m[0]), not m[1]))
     if results:  # nothing to plot before the first cell is done
 
-        def line_plot(file, metric, ylabel, title, values=None):
+        def line_plot(file, metric, ylabel, title, values=None, notes=None):
             fig, ax = plt.subplots(figsize=(5.5, 3.8))
             for a, s in modes:
                 ns = sorted(n for aa, n, ss in table if (aa, ss) == (a, s))
@@ -554,6 +582,8 @@ def write_report(cfg: ScalingConfig, root: Path) -> Path:
                 if pts:
                     x, y, e = zip(*pts, strict=True)
                     ax.errorbar(x, y, yerr=e if err else None, marker="o", capsize=3, label=_label(a, s))
+                    for n, m in zip(x, y, strict=True) if notes else ():
+                        ax.annotate(notes((a, n, s)), (n, m), fontsize=7, xytext=(3, 3), textcoords="offset points")
             ax.set_xscale("log", base=2)
             ax.set_xlabel("egos N")
             ax.set_ylabel(ylabel)
@@ -573,7 +603,7 @@ def write_report(cfg: ScalingConfig, root: Path) -> Path:
             "Cost per agent-step vs N",
         )
         line_plot("final_success.png", "success", "eval success rate (95 % interval over seeds)", "Final success vs N")
-        if cfg.thresholds:
+        if cfg.thresholds and reached["best"] > 0:
             q = float(cfg.thresholds[0])
             line_plot(
                 "time_to_success.png",
@@ -581,6 +611,7 @@ def write_report(cfg: ScalingConfig, root: Path) -> Path:
                 f"training wall s to {q:g} x best final success",
                 "Wall time to a given success vs N",
                 values=lambda key: reached["groups"][key][q]["wall_s"],
+                notes=lambda key: f"{reached['groups'][key][q]['reached']}/{reached['groups'][key][q]['cells']}",
             )
 
         all_n = sorted({x["n_agents"] for x in results})
@@ -669,16 +700,18 @@ def write_report(cfg: ScalingConfig, root: Path) -> Path:
         "last checkpoint's is the final result.",
         "",
         "Values are the mean over seeds ± the half-width of its 95 % Student-t interval (no interval "
-        "for one seed). *Δ last* is the change of success between the last two evaluated checkpoints "
-        "(near 0 where the learning curve has flattened). *To q x best*: training wall seconds to the "
-        f"first checkpoint at q times the best group's final success ({reached['best']:.2f}), mean over "
-        "the seeds that reached it (how many did, in brackets).",
+        "for one seed). *Δ last*: the change of success between the last two evaluated checkpoints, "
+        "per seed, then its mean and interval over seeds; an interval that holds 0 and is narrow says the "
+        "curve has flattened, a wide one that the seeds disagree. *To q x best*: training wall seconds "
+        f"and agent-steps to the first checkpoint at q times the best group's final success "
+        f"({reached['best']:.2f}), means over the seeds that reached it (how many did, in brackets); "
+        "the plot of it marks the same counts.",
         "",
     ]
     qs = [float(q) for q in cfg.thresholds]
     head = (
         "| algo | N | params | seeds | env agent-steps/s | train agent-steps/s | µs/agent-step | peak RSS MB "
-        "| wall s | success | collision | Δ last | " + " | ".join(f"to {q:g} x best, s" for q in qs) + " |"
+        "| wall s | success | collision | Δ last | " + " | ".join(f"to {q:g} x best: s, agent-steps" for q in qs) + " |"
     )
     lines += [head, "|" + "---|" * (12 + len(qs))]
     for (a, n, s), row in table.items():
@@ -696,9 +729,13 @@ def write_report(cfg: ScalingConfig, root: Path) -> Path:
             ]
         ]
         for q in qs:
-            hit = reached["groups"][(a, n, s)][q]
-            wall = "-" if hit["wall_s"] is None else f"{hit['wall_s']:.0f}"
-            cols.append(f"{wall} ({hit['reached']}/{hit['cells']})")
+            hit = reached["groups"][(a, n, s)].get(q)
+            if hit is None:  # no success anywhere: no level
+                cols.append("-")
+                continue
+            wall = "-" if hit["wall_s"] is None else f"{hit['wall_s']:.0f} s"
+            steps = "" if hit["agent_steps"] is None else f", {hit['agent_steps'] / 1e6:.2f}M"
+            cols.append(f"{wall}{steps} ({hit['reached']}/{hit['cells']})")
         lines.append(
             f"| {ALGO_LABELS.get(a, a)} | {n} | {'shared' if s else 'independent'} | {row['seeds']} | "
             + " | ".join(cols)

@@ -5,6 +5,7 @@ re-run cells."""
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -55,7 +56,7 @@ def test_tiny_scaling_sweep_resumes_and_reports(tmp_path, capsys):
     curve = result["eval_curve"]
     assert [c["frames"] for c in curve] == [32, 64]  # the checkpoints evaluated, the last included
     assert [c["agent_steps"] for c in curve] == [64, 128]
-    assert 0 <= curve[0]["wall_s"] <= curve[1]["wall_s"] <= result["train_wall_s"] + 1.0
+    assert 0 < curve[0]["wall_s"] < curve[1]["wall_s"] <= result["train_wall_s"] + 1.0
     spec = json.loads((root / "cells" / "mappo-n02-shared-s0.spec.json").read_text())
     assert "algo=mappo" in spec["overrides"] and "env.overrides.respawn=true" in spec["overrides"]
     assert sorted(p.name for p in (root / "runs" / "mappo-n02-shared-s0" / "checkpoints").glob("iter_*.pt")) == [
@@ -85,28 +86,50 @@ def test_tiny_scaling_sweep_resumes_and_reports(tmp_path, capsys):
         "eval_curves_agent_steps.png",
         "eval_curves_wall.png",
         "final_success.png",
-        "time_to_success.png",
     ):
         assert (root / png).read_bytes()[:4] == b"\x89PNG" and f"({png})" in report
     assert (root / "results.csv").read_text().count("\n") == 5  # header + 4 cells
     assert (root / "eval_curves.csv").read_text().count("\n") == 9  # header + 4 cells x 2 checkpoints
 
-    # what the data say, written beside the cells, opens the report when it is written again
+    # with no success anywhere there is no level to reach: no times, no plot of them
+    assert not (root / "time_to_success.png").exists() or result["eval"]["success"] > 0
+
+    # what the data say, written beside the cells, opens the report when it is written again;
+    # a cell whose checkpoints reached some success gets its time to the levels
     (root / "findings.md").write_text("## Findings\n\nMore egos, more frames.")
+    path = root / "cells" / "mappo-n02-shared-s0.json"
+    edited = json.loads(path.read_text())
+    edited["eval_curve"][0]["success"], edited["eval_curve"][1]["success"] = 0.5, 1.0
+    edited["eval"]["success"] = 1.0
+    path.write_text(json.dumps(edited))
     assert cli_main(argv) == 0
     report = (root / "report.md").read_text()
     assert report.index("More egos, more frames.") < report.index("## Setup")
+    row = _row(report, "| MAPPO | 2 | shared |")
+    second = edited["eval_curve"][1]  # 0.7 and 0.9 x the best 1.0: the first checkpoint's 0.5 falls short
+    assert row[12] == row[13] == f"{second['wall_s']:.0f} s, {second['agent_steps'] / 1e6:.2f}M (1/1)"
+    assert _row(report, "| IPPO | 2 | shared |")[12] == "- (0/1)"
+    assert (root / "time_to_success.png").read_bytes()[:4] == b"\x89PNG"
 
     # a cell of a study from before the algorithm was part of the grid (no algo in its name
     # or result) counts as the first algorithm's: the sweep resumes, the report keeps its row
     old = json.loads((root / "cells" / "ppo-n01-shared-s0.json").read_text())
     del old["algo"]
     (root / "cells" / "n01-shared-s0.json").write_text(json.dumps(old))
-    (root / "cells" / "ppo-n01-shared-s0.json").unlink()
+    (root / "cells" / "ppo-n01-shared-s0.json").rename(root / "cells" / "kept.json")
+    (root / "cells" / "ppo-n01-shared-s0.spec.json").rename(root / "cells" / "n01-shared-s0.spec.json")
     capsys.readouterr()
     assert cli_main(argv) == 0
     assert capsys.readouterr().out.count("done before, skipped") == 4
     assert "| IPPO | 1 | shared |" in (root / "report.md").read_text()
+    # it is credited to the algorithm its spec trained, and to no other
+    from marl_drive.study import parse, result_path
+
+    cfg = parse(argv[2:])
+    assert result_path(root, cfg, {"name": "ppo-n01-shared-s0", "algo": "ppo"}).name == "n01-shared-s0.json"
+    assert result_path(root, cfg, {"name": "mappo-n01-shared-s0", "algo": "mappo"}).name == "mappo-n01-shared-s0.json"
+    (root / "cells" / "mappo-n01-shared-s0.json").unlink()
+    assert result_path(root, cfg, {"name": "mappo-n01-shared-s0", "algo": "mappo"}).name == "mappo-n01-shared-s0.json"
 
 
 def test_a_second_run_of_a_finished_cell_reproduces_its_numbers(tmp_path):
@@ -279,5 +302,25 @@ def test_the_t_interval_of_seeds():
     assert t_half_width([1.0]) is None
     assert t_half_width([0.0, 1.0]) == pytest.approx(12.706 * np.sqrt(0.5) / np.sqrt(2))
     assert t_half_width([0.5, 0.5, 0.5]) == 0.0
-    values = np.arange(40.0)
-    assert t_half_width(values) == pytest.approx(1.96 * values.std(ddof=1) / np.sqrt(40))
+    values = np.arange(40.0)  # 39 degrees of freedom: past the table, t = 2.0227
+    assert t_half_width(values) == pytest.approx(2.0227 * values.std(ddof=1) / np.sqrt(40), rel=1e-4)
+
+
+def test_a_cells_batches_are_whole_scene_steps_and_divide_its_budget_where_they_can():
+    from marl_drive.study import cells, frames_per_batch, parse, training_overrides
+    from marl_drive.train.config import compose
+
+    assert frames_per_batch(50_000, 8) == 1000
+    assert frames_per_batch(2000, 8) == 400  # about 2000 / 4, a multiple of 8 that divides 2000
+    assert frames_per_batch(64, 2) == 16
+    assert frames_per_batch(97, 1) == 24  # a prime budget: the last batch runs past it
+    for k in (1, 3, 8):
+        cfg = parse([f"num_envs={k}", "frames=1000", "n_agents=[2]", "seeds=[0]"])
+        over = training_overrides(cfg, cells(cfg)[0], Path("runs/x"))
+        assert f"env.num_envs={k}" in over and "env.overrides.respawn=true" in over
+        fpb = compose(over).collector.frames_per_batch  # passes the config's own checks
+        assert fpb % k == 0
+    # a user's PettingZoo env brings its own agents: no scenes or respawn for it
+    cfg = parse(["train_args=[env.factory=pkg.mod:make_env]", "n_agents=[2]", "seeds=[0]"])
+    over = training_overrides(cfg, cells(cfg)[0], Path("runs/x"))
+    assert not any(o.startswith(("env.num_envs", "env.overrides.respawn")) for o in over)

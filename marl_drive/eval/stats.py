@@ -72,11 +72,19 @@ T975 = (
 )  # fmt: skip
 
 
+def t975(df: int) -> float:
+    """The 0.975 quantile of Student's t with `df` degrees of freedom: the table up to 30,
+    above it the Cornish-Fisher expansion around the normal quantile (error below 1e-4)."""
+    if df <= len(T975):
+        return T975[df - 1]
+    z = 1.959964
+    return z + (z**3 + z) / (4 * df) + (5 * z**5 + 16 * z**3 + 3 * z) / (96 * df**2)
+
+
 def t_half_width(values) -> float | None:
     """Half-width of the 95 % Student-t interval of the mean of `values` (e.g. one result per
-    training seed); None for fewer than two values. Above 30 degrees of freedom, 1.96."""
+    training seed); None for fewer than two values."""
     x = np.asarray([float(v) for v in values], float)
     if len(x) < 2:
         return None
-    t = T975[len(x) - 2] if len(x) - 1 <= len(T975) else 1.96
-    return float(t * x.std(ddof=1) / np.sqrt(len(x)))
+    return float(t975(len(x) - 1) * x.std(ddof=1) / np.sqrt(len(x)))
