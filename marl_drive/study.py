@@ -54,6 +54,8 @@ class ScalingConfig:
     thresholds: list = field(default_factory=lambda: [0.7, 0.9])  # fractions of the best group's final
     #                   success: the report gives the wall time and agent-steps each cell took to reach them
     parallel: int = 1  # cells run at once, each in its own process (their throughputs then share the CPUs)
+    baselines: list = field(default_factory=list)  # zoo drivers (random, keep_lane, sumo) evaluated at
+    #                   every N on the cells' evaluation episodes: how hard the task is at that N
     root: str = "study"  # where study folders go
     train_args: list = field(default_factory=list)  # more training overrides, e.g. ["model=small"]
     timeout_s: float = 0.0  # per cell; 0 = none
@@ -83,6 +85,11 @@ def parse(argv) -> ScalingConfig:
         raise ConfigError(f"algo={out.algo}: give one of {', '.join(ALGOS)} or a list of them, each once")
     if out.num_envs < 1 or out.parallel < 1:
         raise ConfigError(f"num_envs={out.num_envs}, parallel={out.parallel}: both must be at least 1")
+    from .policies import is_known
+
+    unknown = [b for b in out.baselines if not is_known(str(b))]
+    if unknown:
+        raise ConfigError(f"baselines={out.baselines}: {unknown} unknown; e.g. baselines=[sumo,keep_lane,random]")
     if not all(0 < float(q) <= 1 for q in out.thresholds):
         raise ConfigError(f"thresholds={out.thresholds}: fractions of the best final success, in (0, 1]")
     return out
@@ -131,6 +138,16 @@ def eval_seed(cfg: ScalingConfig, seed: int) -> int:
     seed evaluates on `eval_episodes` episodes of its own (no two seeds share one), far
     from the training seeds."""
     return 10_000 + seed * cfg.eval_episodes
+
+
+def baseline_cells(cfg: ScalingConfig) -> list[dict]:
+    """A cell per (baseline, N): the baseline drives the N egos on the evaluation episodes of
+    every training seed."""
+    return [
+        {"kind": "baseline", "baseline": str(b), "n_agents": int(n), "name": f"baseline-{b}-n{int(n):02d}"}
+        for b in cfg.baselines
+        for n in cfg.n_agents
+    ]
 
 
 def frames_per_batch(frames: int, scenes: int) -> int:
@@ -283,9 +300,37 @@ def read_curve(run_dir: Path) -> list[dict]:
     return [rows[k] for k in sorted(rows)]
 
 
+def run_baseline(spec: dict) -> dict:
+    """Evaluate one baseline at one N (called in the cell's subprocess) on the evaluation
+    episodes of every training seed, as the trained cells are evaluated."""
+    from .train import common
+    from .train.config import compose
+
+    cfg = compose(spec["overrides"])
+    env = common.spec_env(cfg)
+    episodes = []
+    try:
+        for first in spec["eval_seeds"]:
+            policy = common.baseline_policy(spec["baseline"], env, seed=first)
+            got, _ = common.run_episodes(env, policy, spec["eval_episodes"], seed=first)
+            episodes += got
+    finally:
+        env.close()
+    summary = common.summarise(episodes)
+    return {
+        **{k: spec[k] for k in ("name", "kind", "baseline", "n_agents")},
+        "eval": {
+            "episodes": summary["episodes"],
+            "seeds": [first + k for first in spec["eval_seeds"] for k in range(spec["eval_episodes"])],
+            **summary["overall"],
+            "ci95": summary["ci95"],
+        },
+    }
+
+
 def _cell_main(spec_path: str) -> int:
     spec = json.loads(Path(spec_path).read_text())
-    result = run_cell(spec)
+    result = run_baseline(spec) if spec.get("kind") == "baseline" else run_cell(spec)
     out = Path(spec["out"])
     tmp = out.with_suffix(".json.tmp")
     tmp.write_text(json.dumps(result, indent=2))
@@ -302,7 +347,7 @@ def sweep(cfg: ScalingConfig, log=print) -> dict:
     from .train.config import compose
 
     root = Path(cfg.root) / cfg.name
-    todo = cells(cfg)
+    todo = cells(cfg) + baseline_cells(cfg)
     for algo in algos(cfg):  # bad training settings fail here, not in every cell
         cell = next(c for c in todo if c["algo"] == algo)
         compose(training_overrides(cfg, cell, root / "runs" / cell["name"]))
@@ -321,24 +366,37 @@ def sweep(cfg: ScalingConfig, log=print) -> dict:
 
     def run_one(k: int, cell: dict) -> None:
         out = root / "cells" / f"{cell['name']}.json"
+        baseline = cell.get("kind") == "baseline"
         with lock:
             eta = f", ETA {sum(spent) / len(spent) * left[0] / cfg.parallel / 60:.1f} min" if spent else ""
-            log(
-                f"[{k}/{len(todo)}] {cell['name']}: training {cfg.frames} frames of {cell['algo']} "
-                f"on {cfg.scenario}{eta}"
+            what = (
+                f"evaluating {cell['baseline']} on {cfg.scenario}"
+                if baseline
+                else f"training {cfg.frames} frames of {cell['algo']} on {cfg.scenario}"
             )
+            log(f"[{k}/{len(todo)}] {cell['name']}: {what}{eta}")
         run_dir = root / "runs" / cell["name"]
         if run_dir.exists():  # what a failed or interrupted attempt left: the cell starts clean
             shutil.rmtree(run_dir)
-        spec = {
-            **cell,
-            "run_dir": str(run_dir),
-            "out": str(out),
-            "env_steps": cfg.env_steps,
-            "eval_episodes": cfg.eval_episodes,
-            "eval_seed": eval_seed(cfg, cell["seed"]),
-            "overrides": training_overrides(cfg, cell, run_dir),
-        }
+        if baseline:  # the env of the cells with this N, evaluated as they are
+            like = {"algo": algos(cfg)[0], "n_agents": cell["n_agents"], "share_params": True, "seed": cfg.seeds[0]}
+            spec = {
+                **cell,
+                "out": str(out),
+                "eval_episodes": cfg.eval_episodes,
+                "eval_seeds": [eval_seed(cfg, int(s)) for s in cfg.seeds],
+                "overrides": [*training_overrides(cfg, like, run_dir), "env.overrides.respawn=false"],
+            }
+        else:
+            spec = {
+                **cell,
+                "run_dir": str(run_dir),
+                "out": str(out),
+                "env_steps": cfg.env_steps,
+                "eval_episodes": cfg.eval_episodes,
+                "eval_seed": eval_seed(cfg, cell["seed"]),
+                "overrides": training_overrides(cfg, cell, run_dir),
+            }
         spec_path = root / "cells" / f"{cell['name']}.spec.json"
         spec_path.write_text(json.dumps(spec, indent=2))
         start = time.perf_counter()
@@ -359,11 +417,17 @@ def sweep(cfg: ScalingConfig, log=print) -> dict:
                 ran.append(cell["name"])
                 (root / "cells" / f"{cell['name']}.error.txt").unlink(missing_ok=True)
                 r = json.loads(out.read_text())
-                log(
-                    f"    {cell['name']}: {r['train_frames']} frames in {r['train_wall_s']:.1f} s "
-                    f"({r['train_frames_per_s']:.0f} frames/s), "
-                    f"env {r['env_agent_steps_per_s']:.0f} agent-steps/s, eval success {r['eval']['success']:.2f}"
-                )
+                if baseline:
+                    log(
+                        f"    {cell['name']}: {r['eval']['episodes']} episodes, success {r['eval']['success']:.2f}, "
+                        f"collision {r['eval']['collision']:.2f}"
+                    )
+                else:
+                    log(
+                        f"    {cell['name']}: {r['train_frames']} frames in {r['train_wall_s']:.1f} s "
+                        f"({r['train_frames_per_s']:.0f} frames/s), env {r['env_agent_steps_per_s']:.0f} "
+                        f"agent-steps/s, eval success {r['eval']['success']:.2f}"
+                    )
             else:
                 failed.append(cell["name"])
                 (root / "cells" / f"{cell['name']}.error.txt").write_text(err or f"exit code {code}")
@@ -416,6 +480,12 @@ def load_results(root: Path, cfg: ScalingConfig) -> list[dict]:
             r.setdefault("algo", cell["algo"])
             out.append(r)
     return out
+
+
+def load_baselines(root: Path, cfg: ScalingConfig) -> list[dict]:
+    """The baseline cells done in `root`, of the baselines and N given."""
+    paths = [root / "cells" / f"{c['name']}.json" for c in baseline_cells(cfg)]
+    return [json.loads(p.read_text()) for p in paths if p.is_file()]
 
 
 STATS = {  # report column -> a cell's value
@@ -543,6 +613,7 @@ def write_report(cfg: ScalingConfig, root: Path) -> Path:
     import matplotlib.pyplot as plt
 
     results = load_results(root, cfg)
+    baselines = load_baselines(root, cfg)
     table = _group(results)
     reached = reach(results, table, cfg.thresholds)
     with open(root / "results.csv", "w", newline="") as f:
@@ -568,8 +639,12 @@ def write_report(cfg: ScalingConfig, root: Path) -> Path:
     modes = sorted({(a, s) for a, _, s in table}, key=lambda m: (_order(m[0]), not m[1]))
     if results:  # nothing to plot before the first cell is done
 
-        def line_plot(file, metric, ylabel, title, values=None, notes=None):
+        def line_plot(file, metric, ylabel, title, values=None, notes=None, reference=None):
             fig, ax = plt.subplots(figsize=(5.5, 3.8))
+            for name in dict.fromkeys(b["baseline"] for b in baselines) if reference else ():
+                pts = sorted((b["n_agents"], b["eval"][reference]) for b in baselines if b["baseline"] == name)
+                ax.plot(*zip(*pts, strict=True), linestyle="--", color="grey", alpha=0.8, marker="x")
+                ax.annotate(name, pts[-1], fontsize=7, xytext=(3, -8), textcoords="offset points", color="grey")
             for a, s in modes:
                 ns = sorted(n for aa, n, ss in table if (aa, ss) == (a, s))
                 if values is None:
@@ -602,7 +677,20 @@ def write_report(cfg: ScalingConfig, root: Path) -> Path:
             "µs per agent-step (training)",
             "Cost per agent-step vs N",
         )
-        line_plot("final_success.png", "success", "eval success rate (95 % interval over seeds)", "Final success vs N")
+        line_plot(
+            "final_success.png",
+            "success",
+            "eval success rate (95 % interval over seeds)",
+            "Final success vs N",
+            reference="success",
+        )
+        line_plot(
+            "final_collision.png",
+            "collision",
+            "eval collision rate (95 % interval over seeds)",
+            "Final collision rate vs N",
+            reference="collision",
+        )
         if cfg.thresholds and reached["best"] > 0:
             q = float(cfg.thresholds[0])
             line_plot(
@@ -741,6 +829,25 @@ def write_report(cfg: ScalingConfig, root: Path) -> Path:
             + " | ".join(cols)
             + " |"
         )
+    if baselines:
+        lines += [
+            "",
+            "## Baselines at each N",
+            "",
+            "The zoo's drivers on the same evaluation episodes (those of every training seed): how hard "
+            "the task is at each N. Brackets: 95 % bootstrap interval over episodes. They appear dashed "
+            "in the success and collision plots.",
+            "",
+            "| baseline | N | episodes | success | collision | off-road |",
+            "|---|---|---|---|---|---|",
+        ]
+        for b in sorted(baselines, key=lambda b: (b["baseline"], b["n_agents"])):
+            e, ci = b["eval"], b["eval"]["ci95"]
+            lines.append(
+                f"| `{b['baseline']}` | {b['n_agents']} | {e['episodes']} | {e['success']:.2f} "
+                f"[{ci['success'][0]:.2f}, {ci['success'][1]:.2f}] | {e['collision']:.2f} "
+                f"[{ci['collision'][0]:.2f}, {ci['collision'][1]:.2f}] | {e['off_road']:.2f} |"
+            )
     lines += [
         "",
         "## Cells",

@@ -86,6 +86,7 @@ def test_tiny_scaling_sweep_resumes_and_reports(tmp_path, capsys):
         "eval_curves_agent_steps.png",
         "eval_curves_wall.png",
         "final_success.png",
+        "final_collision.png",
     ):
         assert (root / png).read_bytes()[:4] == b"\x89PNG" and f"({png})" in report
     assert (root / "results.csv").read_text().count("\n") == 5  # header + 4 cells
@@ -130,6 +131,25 @@ def test_tiny_scaling_sweep_resumes_and_reports(tmp_path, capsys):
     assert result_path(root, cfg, {"name": "mappo-n01-shared-s0", "algo": "mappo"}).name == "mappo-n01-shared-s0.json"
     (root / "cells" / "mappo-n01-shared-s0.json").unlink()
     assert result_path(root, cfg, {"name": "mappo-n01-shared-s0", "algo": "mappo"}).name == "mappo-n01-shared-s0.json"
+
+
+def test_baselines_are_evaluated_at_every_n_on_the_cells_episodes_and_reported(tmp_path, capsys):
+    argv = ["study", "scaling", "name=base", f"root={tmp_path}", *TINY, "seeds=[0,1]", "baselines=[sumo]"]
+    assert cli_main(argv) == 0
+    out = capsys.readouterr().out
+    assert "baseline-sumo-n02: evaluating sumo on" in out
+    root = tmp_path / "base"
+    b = json.loads((root / "cells" / "baseline-sumo-n02.json").read_text())
+    assert b["kind"] == "baseline" and b["n_agents"] == 2
+    cells = [json.loads((root / "cells" / f"ppo-n02-shared-s{s}.json").read_text()) for s in (0, 1)]
+    assert b["eval"]["seeds"] == cells[0]["eval"]["seeds"] + cells[1]["eval"]["seeds"]  # the cells' episodes
+    assert b["eval"]["episodes"] == 2
+    report = (root / "report.md").read_text()
+    row = _row(report, "| `sumo` | 2 |")
+    assert row[2] == "2" and row[3].startswith(f"{b['eval']['success']:.2f} [")
+    assert "| `sumo` | 1 |" in report and (root / "final_collision.png").is_file()
+    assert cli_main([*argv[:-1], "baselines=[nope]"]) == 2
+    assert "unknown" in capsys.readouterr().err
 
 
 def test_a_second_run_of_a_finished_cell_reproduces_its_numbers(tmp_path):
