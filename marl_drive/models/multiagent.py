@@ -383,12 +383,32 @@ class MultiAgentNet(nn.Module):
                     raise ValueError(f"the live mask has shape {tuple(mask.shape)}; expected (..., {self.n_agents})")
                 live = mask.to(feats.dtype).expand(feats.shape[:-1])  # (..., n)
                 shown = feats * live.unsqueeze(-1)
+            if self.head.share_params and isinstance(self.head.net[0], nn.Linear):
+                return self._shared_centralised_head(feats, shown, live if self.live_mask else None)
             everyone = shown.flatten(-2).unsqueeze(-2).expand(*feats.shape[:-1], -1)  # (..., n, n*F)
             parts = [feats, everyone]
             if self.live_mask:
                 parts.append(live.unsqueeze(-2).expand(*feats.shape[:-1], -1))  # (..., n, n)
             feats = torch.cat(parts, -1)
         return self.head(feats)
+
+    def _shared_centralised_head(
+        self, feats: torch.Tensor, shown: torch.Tensor, live: torch.Tensor | None
+    ) -> torch.Tensor:
+        """The shared head on [own features, everyone's, live mask], its first layer split by
+        those blocks: the everyone and mask blocks are the same for every agent of a scene, so
+        they are multiplied once per scene instead of once per agent (n times less work there,
+        which grows with n^2 otherwise). The same function and parameters as the concatenation."""
+        layers = self.head.net
+        w, b = layers[0].weight, layers[0].bias  # read now: TorchRL's loss modules swap their own in
+        f = feats.shape[-1]
+        nf = f * self.n_agents
+        h = feats @ w[:, :f].T + (shown.flatten(-2) @ w[:, f : f + nf].T).unsqueeze(-2)
+        if live is not None:
+            h = h + (live @ w[:, f + nf :].T).unsqueeze(-2)  # (..., n) mask -> (..., 1, H)
+        if b is not None:
+            h = h + b
+        return layers[1:](h)
 
     def agent_state_dict(self, i: int) -> dict[str, torch.Tensor]:
         """Agent i's weights in the layout of a shared network (`encoder.net.*`, `head.net.*`),
