@@ -72,6 +72,9 @@ def test_two_iterations_move_the_parameters(tmp_path, algo, share, n_agents):
     "algo, extra",
     [
         ("mappo", ["env.n_agents=3"]),  # centralised critic
+        ("mappo", ["env.n_agents=3", "model.share_params=false"]),  # per-ego centralised heads, stacked
+        ("sac", ["env.n_agents=3", "algo.centralised_critic=true"]),  # centralised twin Q, vmapped
+        ("sac", ["env.n_agents=3", "algo.centralised_critic=true", "model.share_params=false"]),
         ("ppo", ["env.action=continuous", "env.n_agents=2"]),
         ("sac", ["env.action=lane", "env.n_agents=2"]),  # discrete SAC
         (
