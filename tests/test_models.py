@@ -470,16 +470,14 @@ def test_an_old_per_ego_optimiser_state_is_refused_with_the_reason(old_layout):
         new.load_state_dict(old)
 
 
-@pytest.mark.parametrize("share", [True, False], ids=["shared", "independent"])
 @pytest.mark.parametrize("live_mask", [False, True], ids=["no_mask", "live_mask"])
 @pytest.mark.parametrize("depth", [1, 2])
-def test_the_centralised_head_is_the_head_on_own_everyones_and_mask_features(live_mask, depth, share):
-    """The centralised head multiplies the blocks its agents share once per scene (shared) or
-    in one GEMM for all agents (independent); its outputs and gradients are those of its MLP
-    on the concatenated [own, everyone, mask] input."""
+def test_the_shared_centralised_head_is_the_head_on_own_everyones_and_mask_features(live_mask, depth):
+    """The shared centralised head multiplies the blocks its agents share once per scene; its
+    outputs and gradients are those of its MLP on the concatenated [own, everyone, mask] input."""
     _, _, leaves, inputs = leaves_and_inputs("vector", n=5)
     torch.manual_seed(3)
-    net = MultiAgentNet(leaves, 2, 5, share_params=share, centralised=True, live_mask=live_mask, hidden=16, depth=depth)
+    net = MultiAgentNet(leaves, 2, 5, share_params=True, centralised=True, live_mask=live_mask, hidden=16, depth=depth)
     mask = torch.rand(inputs[0].shape[: inputs[0].ndim - len(leaves[0].shape)]) > 0.4  # (scenes, T, n)
     args = (*inputs, mask) if live_mask else tuple(inputs)
     out = net(*args)
@@ -489,7 +487,7 @@ def test_the_centralised_head_is_the_head_on_own_everyones_and_mask_features(liv
     parts = [feats, shown.flatten(-2).unsqueeze(-2).expand(*feats.shape[:-1], -1)]
     if live_mask:
         parts.append(live.unsqueeze(-2).expand(*feats.shape[:-1], -1))
-    ref = (net.head.net if share else net.head.stack)(torch.cat(parts, -1))
+    ref = net.head.net(torch.cat(parts, -1))
     assert out.shape == (*feats.shape[:-1], 2)
     torch.testing.assert_close(out, ref)
     params = list(net.parameters())

@@ -383,10 +383,8 @@ class MultiAgentNet(nn.Module):
                     raise ValueError(f"the live mask has shape {tuple(mask.shape)}; expected (..., {self.n_agents})")
                 live = mask.to(feats.dtype).expand(feats.shape[:-1])  # (..., n)
                 shown = feats * live.unsqueeze(-1)
-            if getattr(self.head, "method", None) == "shared" and isinstance(self.head.net[0], nn.Linear):
+            if self.head.share_params and isinstance(self.head.net[0], nn.Linear):
                 return self._shared_centralised_head(feats, shown, live if self.live_mask else None)
-            if getattr(self.head, "method", None) == "batched" and isinstance(self.head.stack[0], _StackedLinear):
-                return self._stacked_centralised_head(feats, shown, live if self.live_mask else None)
             everyone = shown.flatten(-2).unsqueeze(-2).expand(*feats.shape[:-1], -1)  # (..., n, n*F)
             parts = [feats, everyone]
             if self.live_mask:
@@ -408,26 +406,6 @@ class MultiAgentNet(nn.Module):
         h = feats @ w[:, :f].T + (shown.flatten(-2) @ w[:, f : f + nf].T).unsqueeze(-2)
         if live is not None:
             h = h + (live @ w[:, f + nf :].T).unsqueeze(-2)  # (..., n) mask -> (..., 1, H)
-        if b is not None:
-            h = h + b
-        return layers[1:](h)
-
-    def _stacked_centralised_head(
-        self, feats: torch.Tensor, shown: torch.Tensor, live: torch.Tensor | None
-    ) -> torch.Tensor:
-        """Per-agent heads on [own features, everyone's, live mask], their stacked first layer
-        split by those blocks: the everyone and mask blocks of every agent's weights are one
-        matrix multiplied by the scene's shared vector (one GEMM for all agents, no per-agent
-        copy of that vector). The same function and parameters as the concatenation."""
-        layers = self.head.stack
-        w, b = layers[0].weight, layers[0].bias  # (n, H, in), (n, H); read now (see above)
-        n, hidden = w.shape[0], w.shape[1]
-        f = feats.shape[-1]
-        nf = f * n
-        h = torch.einsum("...af,ahf->...ah", feats, w[:, :, :f])
-        h = h + (shown.flatten(-2) @ w[:, :, f : f + nf].reshape(n * hidden, nf).T).unflatten(-1, (n, hidden))
-        if live is not None:
-            h = h + (live @ w[:, :, f + nf :].reshape(n * hidden, n).T).unflatten(-1, (n, hidden))
         if b is not None:
             h = h + b
         return layers[1:](h)
