@@ -77,7 +77,7 @@ nav:
       - Benchmarks: benchmarks.md
       - Results: results.md
   - Architecture: architecture.md
-  - Results of the scaling study: results/scaling_ppo_intersection/report.md
+  - Results of the scaling study: results/scaling_intersection/report.md
   - API reference:
       - marl_drive: api/index.md
       - Environments: api/envs.md

@@ -639,7 +639,7 @@ def write_report(cfg: ScalingConfig, root: Path) -> Path:
     modes = sorted({(a, s) for a, _, s in table}, key=lambda m: (_order(m[0]), not m[1]))
     if results:  # nothing to plot before the first cell is done
 
-        def line_plot(file, metric, ylabel, title, values=None, notes=None, reference=None):
+        def line_plot(file, metric, ylabel, title, values=None, notes=None, reference=None, ylim=None):
             fig, ax = plt.subplots(figsize=(5.5, 3.8))
             for name in dict.fromkeys(b["baseline"] for b in baselines) if reference else ():
                 pts = sorted((b["n_agents"], b["eval"][reference]) for b in baselines if b["baseline"] == name)
@@ -662,6 +662,8 @@ def write_report(cfg: ScalingConfig, root: Path) -> Path:
             ax.set_xscale("log", base=2)
             ax.set_xlabel("egos N")
             ax.set_ylabel(ylabel)
+            if ylim:  # rates: an interval wider than [0, 1] (two seeds) is cut at the axis
+                ax.set_ylim(*ylim)
             ax.set_title(title)
             ax.legend(fontsize=8)
             fig.tight_layout()
@@ -683,6 +685,7 @@ def write_report(cfg: ScalingConfig, root: Path) -> Path:
             "eval success rate (95 % interval over seeds)",
             "Final success vs N",
             reference="success",
+            ylim=(-0.05, 1.05),
         )
         line_plot(
             "final_collision.png",
@@ -690,6 +693,7 @@ def write_report(cfg: ScalingConfig, root: Path) -> Path:
             "eval collision rate (95 % interval over seeds)",
             "Final collision rate vs N",
             reference="collision",
+            ylim=(-0.05, 1.05),
         )
         if cfg.thresholds and reached["best"] > 0:
             q = float(cfg.thresholds[0])
