@@ -197,6 +197,10 @@ def training_overrides(cfg: ScalingConfig, cell: dict, run_dir: Path) -> list[st
     ]
 
 
+# evaluation episodes are those of `marl-drive eval`: one mission per ego, no respawn
+EVAL_OVERRIDES = ("env.overrides.respawn=false",)
+
+
 # -- one cell, in its own process --------------------------------------------------------------
 def run_cell(spec: dict) -> dict:
     """Measure one cell (called in the cell's subprocess); returns its result."""
@@ -233,7 +237,7 @@ def run_cell(spec: dict) -> dict:
     # evaluation of the checkpoints: the learning outcome by frames and by wall time (a
     # checkpoint's file time since training began), the last one as the final. Evaluation
     # episodes are those of `marl-drive eval`: one mission per ego, no respawn
-    eval_cfg = compose([*spec["overrides"], "env.overrides.respawn=false"])
+    eval_cfg = compose([*spec["overrides"], *EVAL_OVERRIDES])
     env = common.spec_env(eval_cfg)
     eval_curve = []
     try:
@@ -306,7 +310,7 @@ def run_baseline(spec: dict) -> dict:
     from .train import common
     from .train.config import compose
 
-    cfg = compose(spec["overrides"])
+    cfg = compose([*spec["overrides"], *EVAL_OVERRIDES])
     env = common.spec_env(cfg)
     episodes = []
     try:
@@ -385,7 +389,7 @@ def sweep(cfg: ScalingConfig, log=print) -> dict:
                 "out": str(out),
                 "eval_episodes": cfg.eval_episodes,
                 "eval_seeds": [eval_seed(cfg, int(s)) for s in cfg.seeds],
-                "overrides": [*training_overrides(cfg, like, run_dir), "env.overrides.respawn=false"],
+                "overrides": training_overrides(cfg, like, run_dir),
             }
         else:
             spec = {
@@ -460,7 +464,7 @@ def result_path(root: Path, cfg: ScalingConfig, cell: dict) -> Path:
     of the algorithm its spec trained (`algo=` in cells/<old name>.spec.json), so that its
     sweep resumes and its report can be written again."""
     path = root / "cells" / f"{cell['name']}.json"
-    if not path.is_file():
+    if not path.is_file() and "algo" in cell:  # training cells only; baseline cells have no legacy name
         legacy = root / "cells" / f"{cell['name'].split('-', 1)[1]}.json"
         spec = legacy.with_suffix(".spec.json")
         trained = json.loads(spec.read_text()).get("overrides", []) if spec.is_file() else []
