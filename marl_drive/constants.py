@@ -31,7 +31,7 @@ def action_space(action: str, max_steering_rate: float = MAX_STEERING_RATE) -> g
 
 
 # -- observations ------------------------------------------------------------------------
-VECTOR_KINDS = ("ego", "neighbors", "waypoints", "events", "signals")
+VECTOR_KINDS = ("ego", "neighbors", "waypoints", "events", "signals", "junction_foes")
 IMAGE_KINDS = ("occupancy_grid", "drivable_area", "top_down_rgb")  # drawn from the map raster
 OBSERVATION_KINDS = VECTOR_KINDS + IMAGE_KINDS  # every valid kind
 # signals is opt-in: on intersection it made DQN learn worse at 40k and 100k frames (one seed each)
@@ -59,6 +59,19 @@ WAYPOINT_LANES = ("left", "current", "right")  # lane offsets +1, 0, -1
 # red (SUMO's r, R, u, s: stop), yellow (y, Y) or green (g, G); a light that is off is present
 # with no colour
 SIGNAL_FIELDS = ("present", "distance", "red", "yellow", "green")
+# the vehicles whose path through the next junction crosses or merges with the ego's (SUMO's
+# vehicle.getJunctionFoes), nearest conflict first: metres each of the two still has to drive
+# to the conflict point and to its exit (negative once past), the foe's speed, and who has to
+# yield (SUMO's right of way: 1 = must yield; both 1 on links of equal rank)
+JUNCTION_FOE_FIELDS = (
+    "ego_distance",
+    "foe_distance",
+    "ego_exit_distance",
+    "foe_exit_distance",
+    "foe_speed",
+    "ego_yields",
+    "foe_yields",
+)
 SIGNAL_COLOURS = {"r": 2, "R": 2, "u": 2, "s": 2, "y": 3, "Y": 3, "g": 4, "G": 4}  # state char -> field
 
 # -- events ------------------------------------------------------------------------------

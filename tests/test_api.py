@@ -20,6 +20,7 @@ from pettingzoo.test import parallel_api_test
 
 import marl_drive
 from conftest import BUILTINS, assert_obs_equal, random_policy, run_episode
+from marl_drive.constants import JUNCTION_FOE_FIELDS
 from marl_drive.envs.core import EGO_FIELDS, EVENTS, NEIGHBOR_FIELDS, SIGNAL_FIELDS, WAYPOINT_FIELDS, WAYPOINT_LANES
 
 REPO = Path(__file__).resolve().parents[1]
@@ -154,13 +155,14 @@ def test_cli_run_and_its_errors(tmp_path):
 
 # ----------------------------------------------------------------------- observation spaces
 
-VECTOR_KINDS = ("ego", "neighbors", "waypoints", "events", "signals")
+VECTOR_KINDS = ("ego", "neighbors", "waypoints", "events", "signals", "junction_foes")
 SELECTIONS = [
     ("ego",),
     ("neighbors",),
     ("waypoints",),
     ("events",),
     ("signals",),
+    ("junction_foes",),
     ("ego", "events"),
     ("waypoints", "neighbors"),
     VECTOR_KINDS,
@@ -171,11 +173,12 @@ SELECTIONS = [
 @pytest.mark.parametrize("kinds", SELECTIONS, ids=lambda k: "+".join(k) if not isinstance(k, str) else k)
 def test_observation_keys_follow_the_selection(make, kinds):
     want = {kinds} if isinstance(kinds, str) else set(kinds)
-    env = make("loop", n_agents=2, observations=kinds, neighbors=3, waypoints=4, seed=0)
+    env = make("loop", n_agents=2, observations=kinds, neighbors=3, waypoints=4, junction_foes=2, seed=0)
     shapes = {"ego": (len(EGO_FIELDS),), "events": (len(EVENTS),), "signals": (len(SIGNAL_FIELDS),)}
     nested = {
         "neighbors": {"features": (3, len(NEIGHBOR_FIELDS)), "mask": (3,)},
         "waypoints": {"features": (len(WAYPOINT_LANES), 4, len(WAYPOINT_FIELDS)), "mask": (len(WAYPOINT_LANES), 4)},
+        "junction_foes": {"features": (2, len(JUNCTION_FOE_FIELDS)), "mask": (2,)},
     }
     for agent in env.possible_agents:
         space = env.observation_space(agent)

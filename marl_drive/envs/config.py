@@ -94,6 +94,8 @@ class EnvConfig:
     neighbor_radius: float = 50.0  # metres
     waypoints: int = 12  # L waypoints per lane path
     signal_range: float = 100.0  # metres: the next traffic light is observed (`signals`) within this distance
+    junction_foes: int = 4  # conflicts observed by `junction_foes`, nearest first
+    junction_range: float = 50.0  # metres ahead on the route within which junction foes are looked for
     waypoint_spacing: float = 3.0  # metres between waypoints
     occupancy_size: int = 64  # cells per side of occupancy_grid and drivable_area
     occupancy_resolution: float = 0.5  # metres per cell
@@ -208,7 +210,7 @@ class EnvConfig:
             **{k: 1.0 for k in self.reward_terms},
             **{k: float(w) for k, w in self.reward_weights.items()},
         }
-        for name in ("neighbors", "waypoints", "occupancy_size", "rgb_size"):
+        for name in ("neighbors", "waypoints", "junction_foes", "occupancy_size", "rgb_size"):
             value = getattr(self, name)
             if not is_int(value) or value < 1:
                 raise ValueError(f"{name}={value!r}: must be an integer of at least 1")
@@ -217,6 +219,7 @@ class EnvConfig:
             "waypoint_spacing",
             "neighbor_radius",
             "signal_range",
+            "junction_range",
             "occupancy_resolution",
             "rgb_resolution",
             "map_resolution",

@@ -62,7 +62,12 @@ def make_agents(config: EnvConfig, built) -> dict | None:
     from .. import zoo
 
     space = obs_lib.spaces(
-        OBSERVATION_KINDS, config.neighbors, config.waypoints, config.occupancy_size, config.rgb_size
+        OBSERVATION_KINDS,
+        config.neighbors,
+        config.waypoints,
+        config.occupancy_size,
+        config.rgb_size,
+        config.junction_foes,
     )
     interface = agent_interface(config, built, OBSERVATION_KINDS, space)
     agents = {}

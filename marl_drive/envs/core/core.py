@@ -137,8 +137,14 @@ class DrivingCore:
         self.scene_dx = scenes.pitch * self.scene  # x shift of each slot's scene
         # the next traffic light is read from SUMO only when observed
         self._signal_range = config.signal_range if "signals" in config.observations else None
+        self._foes = (config.junction_foes, config.junction_range) if "junction_foes" in config.observations else None
         self.observation_space = obs_lib.spaces(
-            config.observations, config.neighbors, config.waypoints, config.occupancy_size, config.rgb_size
+            config.observations,
+            config.neighbors,
+            config.waypoints,
+            config.occupancy_size,
+            config.rgb_size,
+            config.junction_foes,
         )
         self.action_space = action_space(config.action, config.max_steering_rate)
         self.dynamic = config.action in DYNAMIC_ACTIONS  # egos moved by our bicycle model
@@ -162,7 +168,7 @@ class DrivingCore:
             [v for v in vehicles if float(v.get("depart", 0.0)) <= _INITIAL_DEPART]
             for vehicles in scenes.initial_vehicles
         ]
-        self.ego = EgoState.zeros(self.n)
+        self.ego = EgoState.zeros(self.n, self.config.junction_foes)
         self.alive = np.zeros(self.n, bool)
         self.pending = np.zeros(self.n, bool)  # added to SUMO, waiting to be inserted
         self.waiting = np.zeros(self.n, bool)  # respawn: waiting for a free start
@@ -257,7 +263,7 @@ class DrivingCore:
                 f"{_INSERT_TRIES} steps: their start positions are blocked; check the missions' "
                 "start_lane/start_pos"
             )
-        self.ego = EgoState.zeros(self.n)
+        self.ego = EgoState.zeros(self.n, self.config.junction_foes)
         self.alive = np.ones(self.n, bool)
         self.scene_steps[:] = 0
         self.scene_running[:] = True
@@ -647,7 +653,7 @@ class DrivingCore:
             live = np.flatnonzero(present)
             ids = [self.agent_ids[i] for i in live]
             e.row[:] = np.where(present, rows, -1)
-        r = self.sim.read_egos(ids, m.lane_row, self._signal_range)
+        r = self.sim.read_egos(ids, m.lane_row, self._signal_range, self._foes)
         given = self._given
         if self.dynamic and live.size:  # SUMO may remap a free ego's route: project
             given[:] = ~self._init

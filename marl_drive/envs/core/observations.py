@@ -17,6 +17,7 @@ from ...constants import (  # noqa: F401
     EGO_FIELDS,
     EVENTS,
     IMAGE_KINDS,
+    JUNCTION_FOE_FIELDS,
     NEIGHBOR_FIELDS,
     SIGNAL_FIELDS,
     WAYPOINT_FIELDS,
@@ -51,9 +52,12 @@ class EgoState:
     steering: np.ndarray  # front-wheel angle, radians (0 for SUMO-driven egos)
     tracks: np.ndarray  # (n, 3) int: route tracks left of, at and right of the ego, -1 none
     signal: np.ndarray  # (n, len(SIGNAL_FIELDS)) float32: the next traffic light (read only when observed)
+    # (n, K, len(JUNCTION_FOE_FIELDS)) float32 and (n, K) int8: the junction foes (read only when observed)
+    foes: np.ndarray
+    foe_mask: np.ndarray
 
     @classmethod
-    def zeros(cls, n: int) -> EgoState:
+    def zeros(cls, n: int, n_foes: int = 0) -> EgoState:
         z = lambda: np.zeros(n)  # noqa: E731
         return cls(
             np.zeros(n, complex),
@@ -71,6 +75,8 @@ class EgoState:
             z(),
             np.tile(np.array([-1, 0, -1]), (n, 1)),
             np.zeros((n, len(SIGNAL_FIELDS)), np.float32),
+            np.zeros((n, n_foes, len(JUNCTION_FOE_FIELDS)), np.float32),
+            np.zeros((n, n_foes), np.int8),
         )
 
     @property
@@ -78,7 +84,9 @@ class EgoState:
         return np.column_stack((self.z.real, self.z.imag))
 
 
-def spaces(kinds, n_neighbors: int, n_waypoints: int, occupancy_size: int = 64, rgb_size: int = 64) -> gs.Dict:
+def spaces(
+    kinds, n_neighbors: int, n_waypoints: int, occupancy_size: int = 64, rgb_size: int = 64, n_foes: int = 4
+) -> gs.Dict:
     """The observation space of one agent for the selected observation kinds."""
     inf = np.float32(np.inf)
     box = lambda *shape: gs.Box(-inf, inf, shape, np.float32)  # noqa: E731
@@ -96,6 +104,9 @@ def spaces(kinds, n_neighbors: int, n_waypoints: int, occupancy_size: int = 64, 
         ),
         "events": lambda: gs.MultiBinary(len(EVENTS)),
         "signals": lambda: box(len(SIGNAL_FIELDS)),
+        "junction_foes": lambda: gs.Dict(
+            {"features": box(n_foes, len(JUNCTION_FOE_FIELDS)), "mask": gs.MultiBinary(n_foes)}
+        ),
         "occupancy_grid": grid,
         "drivable_area": grid,
         "top_down_rgb": lambda: gs.Box(0, 255, (rgb_size, rgb_size, 3), np.uint8),
@@ -281,6 +292,8 @@ def observe(
             out["events"] = events.astype(np.int8)
         elif kind == "signals":
             out["signals"] = ego.signal.copy()
+        elif kind == "junction_foes":
+            out["junction_foes"] = {"features": ego.foes.copy(), "mask": ego.foe_mask.copy()}
         elif kind in ("occupancy_grid", "drivable_area"):
             if "occupancy_grid" not in out:  # one pass makes both
                 out["occupancy_grid"], out["drivable_area"] = grid_features(

@@ -20,7 +20,7 @@ import libsumo
 import numpy as np
 from libsumo import _libsumo
 
-from ...constants import SIGNAL_COLOURS, SIGNAL_FIELDS
+from ...constants import JUNCTION_FOE_FIELDS, SIGNAL_COLOURS, SIGNAL_FIELDS
 from ...scenarios.cache import sumo_binary
 from .kernels import vehicle_frames
 
@@ -88,6 +88,8 @@ class EgoReadings:
     route_index: np.ndarray  # (k,)
     accel: np.ndarray  # (k,) m/s^2
     signals: np.ndarray | None = None  # (k, len(SIGNAL_FIELDS)) the next traffic light, when asked for
+    # (k, K, len(JUNCTION_FOE_FIELDS)) and (k, K) mask: the junction foes, when asked for
+    foes: tuple[np.ndarray, np.ndarray] | None = None
 
 
 @dataclass
@@ -222,9 +224,16 @@ class Sim:
         return VehicleTable(ids, self._rows, z, u, heading, speed, lw[:, 0], lw[:, 1], self._vt)
 
     @_fatal_while("reading the egos")
-    def read_egos(self, ids: list[str], lane_row: dict, signal_range: float | None = None) -> EgoReadings:
+    def read_egos(
+        self,
+        ids: list[str],
+        lane_row: dict,
+        signal_range: float | None = None,
+        foes: tuple[int, float] | None = None,
+    ) -> EgoReadings:
         """Ego-only readings; `lane_row` maps lane ids to map rows (-1 for no lane); with a
-        `signal_range`, also the next traffic light within it (the `signals` observation)."""
+        `signal_range`, also the next traffic light within it (the `signals` observation);
+        with `foes` = (K, metres), the K nearest junction foes (`junction_foes`)."""
         v = _libsumo
         k = len(ids)
         return EgoReadings(
@@ -236,7 +245,33 @@ class Sim:
             route_index=np.fromiter(map(v.vehicle_getRouteIndex, ids), np.int64, k),
             accel=np.fromiter(map(v.vehicle_getAcceleration, ids), float, k),
             signals=None if signal_range is None else self.next_signals(ids, signal_range),
+            foes=None if foes is None else self.junction_foes(ids, *foes),
         )
+
+    def junction_foes(self, ids: Sequence[str], k: int, distance: float) -> tuple[np.ndarray, np.ndarray]:
+        """(len(ids), k, len(JUNCTION_FOE_FIELDS)) features and (len(ids), k) mask: for each
+        vehicle, the vehicles whose path through a junction within `distance` metres ahead
+        conflicts with its own (SUMO's getJunctionFoes, which knows the junction's internal
+        lanes and right of way), one row per foe at its nearest conflict, nearest first (ties: the nearer foe).
+        Conflicts that either vehicle has cleared, and foes that are not approaching the
+        conflict (SUMO reports those about 10 km away), are left out. One call per vehicle:
+        libsumo has no batched form."""
+        n = len(ids)
+        out = np.zeros((n, k, len(JUNCTION_FOE_FIELDS)), np.float32)
+        mask = np.zeros((n, k), np.int8)
+        get, speed = _libsumo.vehicle_getJunctionFoes, _libsumo.vehicle_getSpeed
+        for i, vid in enumerate(ids):
+            nearest: dict[str, tuple] = {}
+            for foe, ego_d, foe_d, ego_exit, foe_exit, _el, _fl, ego_yields, foe_yields in get(vid, distance):
+                if ego_exit <= 0 or foe_exit <= 0 or foe_d < -distance:
+                    continue
+                if foe not in nearest or ego_d < nearest[foe][0]:
+                    nearest[foe] = (ego_d, foe_d, ego_exit, foe_exit, ego_yields, foe_yields)
+            rows = sorted(nearest.items(), key=lambda item: item[1][:2])[:k]  # nearest conflict, then nearest foe
+            for j, (foe, (ego_d, foe_d, ego_exit, foe_exit, ego_yields, foe_yields)) in enumerate(rows):
+                out[i, j] = (ego_d, foe_d, ego_exit, foe_exit, speed(foe), ego_yields, foe_yields)
+                mask[i, j] = 1
+        return out, mask
 
     def next_signals(self, ids: Sequence[str], signal_range: float) -> np.ndarray:
         """(k, len(SIGNAL_FIELDS)): the next traffic light ahead on each vehicle's route

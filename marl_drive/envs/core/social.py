@@ -89,7 +89,7 @@ class SocialFleet(BubbleTransitions):
         self.placed_slots = np.concatenate([np.arange(*blk) for blk in self.block[nb:]] or [np.zeros(0, np.int64)])
         self.ids: list = [None] * n
         self.state = np.zeros(n, np.int8)
-        self.ego = EgoState.zeros(n)
+        self.ego = EgoState.zeros(n, c.junction_foes)
         self.path_of = np.zeros(n, np.int64)
         self.goal_progress = np.zeros(n)
         self.has_goal = np.zeros(n, bool)
@@ -128,6 +128,7 @@ class SocialFleet(BubbleTransitions):
         self.kinds = [k for k in OBSERVATION_KINDS if k in kinds]
         # the next traffic light is read from SUMO only when an agent observes it
         self._signal_range = self.config.signal_range if "signals" in kinds else None
+        self._foes = (self.config.junction_foes, self.config.junction_range) if "junction_foes" in kinds else None
 
     @property
     def library(self):
@@ -266,7 +267,9 @@ class SocialFleet(BubbleTransitions):
         e.row[live] = rows[live]
         if not live.size:
             return
-        r = self.sim.read_egos([self.ids[s] for s in live.tolist()], self.core.map.lane_row, self._signal_range)
+        r = self.sim.read_egos(
+            [self.ids[s] for s in live.tolist()], self.core.map.lane_row, self._signal_range, self._foes
+        )
         init = self.fresh.copy()
         given = np.zeros(self.n, bool)
         if self.dynamic:  # vehicles we move: progress from their position (SUMO may remap routes)

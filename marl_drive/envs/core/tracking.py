@@ -107,6 +107,8 @@ def update_state(
     )
     if r.signals is not None:
         e.signal[live] = r.signals
+    if r.foes is not None:
+        e.foes[live], e.foe_mask[live] = r.foes
 
 
 def collisions_and_off_road(
