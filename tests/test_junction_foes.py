@@ -24,22 +24,47 @@ RILSA = os.path.join(
 )
 
 
+def _inside(vid: str) -> dict[str, tuple]:
+    """The vehicles on internal lanes crossing the one `vid` is on or enters next, measured
+    to the start of those lanes (the documented rule for foes already inside a junction)."""
+    lane, pos = libsumo.vehicle.getLaneID(vid), libsumo.vehicle.getLanePosition(vid)
+    if lane.startswith(":"):
+        internal, ego_d = lane, -pos
+    else:
+        links = libsumo.vehicle.getNextLinks(vid)
+        ego_d = libsumo.lane.getLength(lane) - pos
+        if not links or not links[0][4].startswith(":") or ego_d > RANGE:
+            return {}
+        internal = links[0][4]
+    rows = {}
+    for foe_lane in libsumo.lane.getInternalFoes(internal):
+        for foe in libsumo.lane.getLastStepVehicleIDs(foe_lane):
+            foe_pos = libsumo.vehicle.getLanePosition(foe)
+            exit_d = libsumo.lane.getLength(foe_lane) - foe_pos
+            rows[foe] = (ego_d, -foe_pos, ego_d + libsumo.lane.getLength(internal), exit_d, 1.0, 0.0)
+    rows.pop(vid, None)
+    return rows
+
+
 def _nearest_per_foe(vid: str) -> dict[str, tuple]:
-    """libsumo's conflicts of `vid` that neither vehicle has cleared, the nearest one per foe."""
+    """libsumo's conflicts of `vid` that neither vehicle has cleared, and the vehicles inside
+    the junction on crossing lanes: the nearest one per foe."""
     best: dict[str, tuple] = {}
-    for foe, ego_d, foe_d, ego_exit, foe_exit, _el, _fl, ego_yields, foe_yields in libsumo.vehicle.getJunctionFoes(
-        vid, RANGE
-    ):
+    approaching = libsumo.vehicle.getJunctionFoes(vid, RANGE)
+    for foe, ego_d, foe_d, ego_exit, foe_exit, _el, _fl, ego_yields, foe_yields in approaching:
         if ego_exit > 0 and foe_exit > 0 and foe_d >= -RANGE and (foe not in best or ego_d < best[foe][0]):
-            best[foe] = (ego_d, foe_d, ego_exit, foe_exit, libsumo.vehicle.getSpeed(foe), ego_yields, foe_yields)
-    return best
+            best[foe] = (ego_d, foe_d, ego_exit, foe_exit, float(ego_yields), float(foe_yields))
+    for foe, row in _inside(vid).items():
+        if foe not in best or row[0] < best[foe][0]:
+            best[foe] = row
+    return {foe: (*row[:4], libsumo.vehicle.getSpeed(foe), *row[4:]) for foe, row in best.items()}
 
 
 def _drive_and_compare(env, policy, steps: int) -> dict[str, int]:
     """Step `env` under `policy`; after every step each live ego's `junction_foes` must hold
     the K nearest of libsumo's conflicts for it, nearest first, zero rows past the mask.
     Returns counts of what was seen."""
-    seen = {"rows": 0, "ego_yields": 0, "foe_yields": 0, "ego_first": 0}
+    seen = {"rows": 0, "ego_yields": 0, "foe_yields": 0, "ego_first": 0, "inside": 0}
     obs, _ = env.reset(seed=0)
     for _ in range(steps):
         in_sumo = set(libsumo.vehicle.getIDList())
@@ -57,6 +82,7 @@ def _drive_and_compare(env, policy, steps: int) -> dict[str, int]:
             seen["ego_yields"] += int(f[m == 1, EGO_YIELDS].sum())
             seen["foe_yields"] += int(f[m == 1, FOE_YIELDS].sum())
             seen["ego_first"] += int(((f[:, EGO_YIELDS] == 0) & (m == 1)).sum())
+            seen["inside"] += int(((f[:, FOE_D] <= 0) & (m == 1)).sum())  # a foe already in the junction
         obs, *_ = env.step(policy(obs))
         if not env.agents:
             break
@@ -73,8 +99,9 @@ def test_junction_foes_on_the_unsignalised_intersection(make):
         junction_range=RANGE,
     )
     seen = _drive_and_compare(env, make_policy("sumo", env), steps=250)
-    # egos meet the crossing traffic; SUMO's right of way makes some yield and some not
-    assert seen["rows"] > 100 and seen["ego_yields"] > 0 and seen["ego_first"] > 0, seen
+    # egos meet the crossing traffic, before and inside the junction; SUMO's right of way
+    # makes some yield and some not
+    assert seen["rows"] > 100 and seen["ego_yields"] > 0 and seen["ego_first"] > 0 and seen["inside"] > 0, seen
 
 
 def test_junction_foes_on_a_real_network(make):

@@ -118,6 +118,8 @@ class Sim:
         self.vtype_code: dict[str, int] = {}  # SUMO vType id -> code (kept across resets)
         self._last_ids = None
         self._route_ids: dict[tuple, str] = {}  # ego routes added to this simulation
+        self._lengths: dict[str, float] = {}  # lane id -> length (the network is fixed per simulation)
+        self._crossing: dict[str, tuple[str, ...]] = {}  # internal lane -> the internal lanes crossing it
         # the compiled functions behind libsumo's Python wrappers: same results, less overhead
         self._get_pos, self._get_angle, self._get_speed = (
             _libsumo.vehicle_getPosition,
@@ -251,27 +253,76 @@ class Sim:
     def junction_foes(self, ids: Sequence[str], k: int, distance: float) -> tuple[np.ndarray, np.ndarray]:
         """(len(ids), k, len(JUNCTION_FOE_FIELDS)) features and (len(ids), k) mask: for each
         vehicle, the vehicles whose path through a junction within `distance` metres ahead
-        conflicts with its own (SUMO's getJunctionFoes, which knows the junction's internal
-        lanes and right of way), one row per foe at its nearest conflict, nearest first (ties: the nearer foe).
-        Conflicts that either vehicle has cleared, and foes that are not approaching the
-        conflict (SUMO reports those about 10 km away), are left out. One call per vehicle:
-        libsumo has no batched form."""
+        conflicts with its own, one row per foe at its nearest conflict, nearest first (ties:
+        the nearer foe).
+
+        Two sources. SUMO's getJunctionFoes gives the foes approaching a conflict point, with
+        both distances and the right of way; conflicts that either vehicle has cleared, and
+        foes not approaching (SUMO reports those about 10 km away), are left out. It does not
+        report vehicles already inside the junction, nor any foe once the vehicle itself is
+        inside, so the vehicles on the internal lanes that cross the vehicle's own (its
+        current one, or the one its next link enters) are added, measured to the start of
+        those lanes: negative foe distances, and the vehicle yields to them. libsumo has no
+        batched form: a few calls per vehicle."""
         n = len(ids)
         out = np.zeros((n, k, len(JUNCTION_FOE_FIELDS)), np.float32)
         mask = np.zeros((n, k), np.int8)
-        get, speed = _libsumo.vehicle_getJunctionFoes, _libsumo.vehicle_getSpeed
+        v = _libsumo
+        occupants: dict[str, tuple] = {}  # internal lane -> its vehicles this step
         for i, vid in enumerate(ids):
             nearest: dict[str, tuple] = {}
-            for foe, ego_d, foe_d, ego_exit, foe_exit, _el, _fl, ego_yields, foe_yields in get(vid, distance):
+            for foe, ego_d, foe_d, ego_exit, foe_exit, _el, _fl, ego_yields, foe_yields in v.vehicle_getJunctionFoes(
+                vid, distance
+            ):
                 if ego_exit <= 0 or foe_exit <= 0 or foe_d < -distance:
                     continue
                 if foe not in nearest or ego_d < nearest[foe][0]:
                     nearest[foe] = (ego_d, foe_d, ego_exit, foe_exit, ego_yields, foe_yields)
+            for foe, row in self._foes_inside(vid, distance, occupants):
+                if foe not in nearest or row[0] < nearest[foe][0]:
+                    nearest[foe] = row
             rows = sorted(nearest.items(), key=lambda item: item[1][:2])[:k]  # nearest conflict, then nearest foe
             for j, (foe, (ego_d, foe_d, ego_exit, foe_exit, ego_yields, foe_yields)) in enumerate(rows):
-                out[i, j] = (ego_d, foe_d, ego_exit, foe_exit, speed(foe), ego_yields, foe_yields)
+                out[i, j] = (ego_d, foe_d, ego_exit, foe_exit, v.vehicle_getSpeed(foe), ego_yields, foe_yields)
                 mask[i, j] = 1
         return out, mask
+
+    def _foes_inside(self, vid: str, distance: float, occupants: dict) -> list[tuple[str, tuple]]:
+        """The vehicles on internal lanes that cross the one `vid` drives on or enters next
+        (within `distance`), as junction-foe rows measured to the start of those lanes."""
+        v = _libsumo
+        lane, pos = v.vehicle_getLaneID(vid), v.vehicle_getLanePosition(vid)
+        if lane.startswith(":"):  # inside the junction: the lane it is on
+            internal, ego_d = lane, -pos
+        else:  # approaching: the internal lane its next link enters
+            links = v.vehicle_getNextLinks(vid)
+            ego_d = self._lane_length(lane) - pos
+            if not links or not links[0][4].startswith(":") or ego_d > distance:
+                return []
+            internal = links[0][4]
+        ego_exit = ego_d + self._lane_length(internal)
+        found = []
+        for foe_lane in self._internal_foes(internal):
+            if foe_lane not in occupants:
+                occupants[foe_lane] = v.lane_getLastStepVehicleIDs(foe_lane)
+            for foe in occupants[foe_lane]:
+                if foe != vid:
+                    foe_pos = v.vehicle_getLanePosition(foe)
+                    found.append((foe, (ego_d, -foe_pos, ego_exit, self._lane_length(foe_lane) - foe_pos, True, False)))
+        return found
+
+    def _lane_length(self, lane: str) -> float:
+        length = self._lengths.get(lane)
+        if length is None:
+            length = self._lengths[lane] = _libsumo.lane_getLength(lane)
+        return length
+
+    def _internal_foes(self, lane: str) -> tuple[str, ...]:
+        """The internal lanes that cross internal `lane` (SUMO's lane.getInternalFoes; fixed per network)."""
+        foes = self._crossing.get(lane)
+        if foes is None:
+            foes = self._crossing[lane] = tuple(_libsumo.lane_getInternalFoes(lane))
+        return foes
 
     def next_signals(self, ids: Sequence[str], signal_range: float) -> np.ndarray:
         """(k, len(SIGNAL_FIELDS)): the next traffic light ahead on each vehicle's route
