@@ -59,10 +59,11 @@ WAYPOINT_LANES = ("left", "current", "right")  # lane offsets +1, 0, -1
 # red (SUMO's r, R, u, s: stop), yellow (y, Y) or green (g, G); a light that is off is present
 # with no colour
 SIGNAL_FIELDS = ("present", "distance", "red", "yellow", "green")
-# the vehicles whose path through the next junction crosses or merges with the ego's (SUMO's
-# vehicle.getJunctionFoes), nearest conflict first: metres each of the two still has to drive
-# to the conflict point and to its exit (negative once past), the foe's speed, and who has to
-# yield (SUMO's right of way: 1 = must yield; both 1 on links of equal rank)
+# the vehicles whose path through a junction crosses or merges with the ego's (SUMO's
+# vehicle.getJunctionFoes, and the vehicles already on crossing internal lanes), nearest
+# conflict first: metres each of the two still has to drive to the conflict point (negative
+# once inside it) and out of it, the foe's speed, and who has to yield (SUMO's right of way:
+# 1 = must yield; both 1 on links of equal rank; the ego yields to a foe already inside)
 JUNCTION_FOE_FIELDS = (
     "ego_distance",
     "foe_distance",

@@ -24,40 +24,50 @@ RILSA = os.path.join(
 )
 
 
+def _path_through(internal: str) -> list[str]:
+    """Internal `internal` and the internal lanes that follow it (a split turn has several)."""
+    path = [internal]
+    while (links := libsumo.lane.getLinks(path[-1])) and links[0][4].startswith(":"):
+        path.append(links[0][4])
+    return path
+
+
 def _inside(vid: str) -> dict[str, tuple]:
-    """The vehicles on internal lanes crossing the one `vid` is on or enters next, measured
-    to the start of those lanes (the documented rule for foes already inside a junction)."""
+    """The vehicles on internal lanes crossing `vid`'s path through the junction it is in or
+    enters next, measured to the start of those lanes (the documented rule for foes already
+    inside a junction)."""
     lane, pos = libsumo.vehicle.getLaneID(vid), libsumo.vehicle.getLanePosition(vid)
     if lane.startswith(":"):
-        internal, ego_d = lane, -pos
+        path, ego_d = _path_through(lane), -pos
     else:
         links = libsumo.vehicle.getNextLinks(vid)
         ego_d = libsumo.lane.getLength(lane) - pos
-        if not links or not links[0][4].startswith(":") or ego_d > RANGE:
+        if ego_d > RANGE or not links or not links[0][4].startswith(":"):
             return {}
-        internal = links[0][4]
+        path = _path_through(links[0][4])
+    ego_exit = ego_d + sum(libsumo.lane.getLength(p) for p in path)
     rows = {}
-    for foe_lane in libsumo.lane.getInternalFoes(internal):
+    for foe_lane in {f for p in path for f in libsumo.lane.getInternalFoes(p)}:
         for foe in libsumo.lane.getLastStepVehicleIDs(foe_lane):
             foe_pos = libsumo.vehicle.getLanePosition(foe)
-            exit_d = libsumo.lane.getLength(foe_lane) - foe_pos
-            rows[foe] = (ego_d, -foe_pos, ego_d + libsumo.lane.getLength(internal), exit_d, 1.0, 0.0)
+            rows[foe] = (ego_d, -foe_pos, ego_exit, libsumo.lane.getLength(foe_lane) - foe_pos, 1.0, 0.0)
     rows.pop(vid, None)
     return rows
 
 
-def _nearest_per_foe(vid: str) -> dict[str, tuple]:
+def _nearest_per_foe(vid: str) -> tuple[dict[str, tuple], set[str]]:
     """libsumo's conflicts of `vid` that neither vehicle has cleared, and the vehicles inside
-    the junction on crossing lanes: the nearest one per foe."""
+    the junction on crossing lanes that libsumo did not report: the nearest one per foe; and
+    the foes that came from the second source."""
     best: dict[str, tuple] = {}
     approaching = libsumo.vehicle.getJunctionFoes(vid, RANGE)
     for foe, ego_d, foe_d, ego_exit, foe_exit, _el, _fl, ego_yields, foe_yields in approaching:
         if ego_exit > 0 and foe_exit > 0 and foe_d >= -RANGE and (foe not in best or ego_d < best[foe][0]):
             best[foe] = (ego_d, foe_d, ego_exit, foe_exit, float(ego_yields), float(foe_yields))
-    for foe, row in _inside(vid).items():
-        if foe not in best or row[0] < best[foe][0]:
-            best[foe] = row
-    return {foe: (*row[:4], libsumo.vehicle.getSpeed(foe), *row[4:]) for foe, row in best.items()}
+    reported = {row[0] for row in approaching}
+    inside = {foe: row for foe, row in _inside(vid).items() if foe not in reported}
+    best.update(inside)
+    return {foe: (*row[:4], libsumo.vehicle.getSpeed(foe), *row[4:]) for foe, row in best.items()}, set(inside)
 
 
 def _drive_and_compare(env, policy, steps: int) -> dict[str, int]:
@@ -73,7 +83,8 @@ def _drive_and_compare(env, policy, steps: int) -> dict[str, int]:
                 continue
             f, m = o["junction_foes"]["features"], o["junction_foes"]["mask"]
             assert env.observation_space(agent)["junction_foes"].contains(o["junction_foes"])
-            want = sorted(_nearest_per_foe(agent).values())[:K]
+            conflicts, inside = _nearest_per_foe(agent)
+            want = sorted(conflicts.values())[:K]
             assert m.tolist() == [1] * len(want) + [0] * (K - len(want)), agent
             np.testing.assert_allclose(f[: len(want)], np.array(want, np.float32).reshape(-1, f.shape[1]), atol=1e-3)
             assert not f[len(want) :].any()
@@ -82,7 +93,8 @@ def _drive_and_compare(env, policy, steps: int) -> dict[str, int]:
             seen["ego_yields"] += int(f[m == 1, EGO_YIELDS].sum())
             seen["foe_yields"] += int(f[m == 1, FOE_YIELDS].sum())
             seen["ego_first"] += int(((f[:, EGO_YIELDS] == 0) & (m == 1)).sum())
-            seen["inside"] += int(((f[:, FOE_D] <= 0) & (m == 1)).sum())  # a foe already in the junction
+            nearest_k = sorted(conflicts, key=lambda foe: conflicts[foe][:2])[:K]
+            seen["inside"] += len(inside & set(nearest_k))  # shown foes already in the junction
         obs, *_ = env.step(policy(obs))
         if not env.agents:
             break
@@ -109,6 +121,20 @@ def test_junction_foes_on_a_real_network(make):
     env = make(RILSA, n_agents=4, seed=3, observations=("ego", "junction_foes"), junction_foes=K, junction_range=RANGE)
     seen = _drive_and_compare(env, make_policy("sumo", env), steps=200)
     assert seen["rows"] > 0, seen
+
+
+def test_junction_foes_of_egos_that_leave_the_road(make):
+    """Bicycle-model egos steered off the road stand on no lane: they observe no foes there,
+    and the step goes on (their off_road event ends them)."""
+    env = make("intersection", n_agents=4, seed=0, action="continuous", observations=("ego", "junction_foes"))
+    obs, _ = env.reset(seed=0)
+    ended = set()
+    for _ in range(80):
+        obs, _, terminated, truncated, infos = env.step({a: np.array([0.6, 0.0, 0.5], np.float32) for a in env.agents})
+        ended |= {a for a in infos if infos[a]["events"]["off_road"]}
+        if not env.agents:
+            break
+    assert ended  # the steering took egos off the road, and reading their foes did not fail
 
 
 def test_no_junction_no_foes(make):

@@ -270,7 +270,7 @@ class FrozenAgent(ZooAgent):
             if sub is not None and tuple(sub.shape) != shape:
                 raise ValueError(
                     f"zoo agent {self.name!r} reads {'/'.join(key)} of shape {shape}; this env gives "
-                    f"{tuple(sub.shape)} (check the neighbors= / waypoints= / image size settings)"
+                    f"{tuple(sub.shape)} (check the neighbors= / waypoints= / junction_foes= / image size settings)"
                 )
 
     def act(self, obs: Mapping) -> np.ndarray:

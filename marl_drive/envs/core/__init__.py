@@ -3,7 +3,14 @@
 from .actions import LANE_ACTIONS
 from .core import CoreStep, DrivingCore
 from .events import EVENTS
-from .observations import EGO_FIELDS, NEIGHBOR_FIELDS, SIGNAL_FIELDS, WAYPOINT_FIELDS, WAYPOINT_LANES
+from .observations import (
+    EGO_FIELDS,
+    JUNCTION_FOE_FIELDS,
+    NEIGHBOR_FIELDS,
+    SIGNAL_FIELDS,
+    WAYPOINT_FIELDS,
+    WAYPOINT_LANES,
+)
 from .rewards import StepContext
 from .sim import SimulationError
 
@@ -12,6 +19,7 @@ __all__ = [
     "DrivingCore",
     "EVENTS",
     "EGO_FIELDS",
+    "JUNCTION_FOE_FIELDS",
     "LANE_ACTIONS",
     "NEIGHBOR_FIELDS",
     "SIGNAL_FIELDS",

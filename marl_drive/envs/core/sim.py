@@ -120,6 +120,7 @@ class Sim:
         self._route_ids: dict[tuple, str] = {}  # ego routes added to this simulation
         self._lengths: dict[str, float] = {}  # lane id -> length (the network is fixed per simulation)
         self._crossing: dict[str, tuple[str, ...]] = {}  # internal lane -> the internal lanes crossing it
+        self._chains: dict[str, tuple[str, ...]] = {}  # internal lane -> it and the internal lanes after it
         # the compiled functions behind libsumo's Python wrappers: same results, less overhead
         self._get_pos, self._get_angle, self._get_speed = (
             _libsumo.vehicle_getPosition,
@@ -258,12 +259,12 @@ class Sim:
 
         Two sources. SUMO's getJunctionFoes gives the foes approaching a conflict point, with
         both distances and the right of way; conflicts that either vehicle has cleared, and
-        foes not approaching (SUMO reports those about 10 km away), are left out. It does not
-        report vehicles already inside the junction, nor any foe once the vehicle itself is
-        inside, so the vehicles on the internal lanes that cross the vehicle's own (its
-        current one, or the one its next link enters) are added, measured to the start of
-        those lanes: negative foe distances, and the vehicle yields to them. libsumo has no
-        batched form: a few calls per vehicle."""
+        foes not approaching (SUMO reports those about 10 km away), are left out. It may miss
+        vehicles already inside the junction, so the vehicles on the internal lanes that
+        cross the vehicle's path through it (the internal lane it is on or enters next and
+        those that follow it) are added, unless SUMO reported them: their distances are to
+        the start of the internal lanes (the foe's is zero or negative), and the vehicle
+        yields to them. libsumo has no batched form: a few calls per vehicle."""
         n = len(ids)
         out = np.zeros((n, k, len(JUNCTION_FOE_FIELDS)), np.float32)
         mask = np.zeros((n, k), np.int8)
@@ -271,15 +272,17 @@ class Sim:
         occupants: dict[str, tuple] = {}  # internal lane -> its vehicles this step
         for i, vid in enumerate(ids):
             nearest: dict[str, tuple] = {}
+            reported = set()
             for foe, ego_d, foe_d, ego_exit, foe_exit, _el, _fl, ego_yields, foe_yields in v.vehicle_getJunctionFoes(
                 vid, distance
             ):
+                reported.add(foe)
                 if ego_exit <= 0 or foe_exit <= 0 or foe_d < -distance:
                     continue
                 if foe not in nearest or ego_d < nearest[foe][0]:
                     nearest[foe] = (ego_d, foe_d, ego_exit, foe_exit, ego_yields, foe_yields)
             for foe, row in self._foes_inside(vid, distance, occupants):
-                if foe not in nearest or row[0] < nearest[foe][0]:
+                if foe not in reported and (foe not in nearest or row[0] < nearest[foe][0]):
                     nearest[foe] = row
             rows = sorted(nearest.items(), key=lambda item: item[1][:2])[:k]  # nearest conflict, then nearest foe
             for j, (foe, (ego_d, foe_d, ego_exit, foe_exit, ego_yields, foe_yields)) in enumerate(rows):
@@ -288,21 +291,27 @@ class Sim:
         return out, mask
 
     def _foes_inside(self, vid: str, distance: float, occupants: dict) -> list[tuple[str, tuple]]:
-        """The vehicles on internal lanes that cross the one `vid` drives on or enters next
-        (within `distance`), as junction-foe rows measured to the start of those lanes."""
+        """The vehicles on internal lanes that cross `vid`'s path through the junction it is
+        in or enters next (within `distance`), as junction-foe rows measured to the start of
+        those lanes. Nothing for a vehicle on no lane (a bicycle-model ego off the road)."""
         v = _libsumo
-        lane, pos = v.vehicle_getLaneID(vid), v.vehicle_getLanePosition(vid)
-        if lane.startswith(":"):  # inside the junction: the lane it is on
-            internal, ego_d = lane, -pos
-        else:  # approaching: the internal lane its next link enters
-            links = v.vehicle_getNextLinks(vid)
+        lane = v.vehicle_getLaneID(vid)
+        if not lane:
+            return []
+        pos = v.vehicle_getLanePosition(vid)
+        if lane.startswith(":"):  # inside the junction: from the lane it is on
+            chain, ego_d = self._internal_chain(lane), -pos
+        else:  # approaching: from the internal lane its next link enters
             ego_d = self._lane_length(lane) - pos
-            if not links or not links[0][4].startswith(":") or ego_d > distance:
+            if ego_d > distance:
                 return []
-            internal = links[0][4]
-        ego_exit = ego_d + self._lane_length(internal)
+            links = v.vehicle_getNextLinks(vid)
+            if not links or not links[0][4].startswith(":"):
+                return []
+            chain = self._internal_chain(links[0][4])
+        ego_exit = ego_d + sum(map(self._lane_length, chain))
         found = []
-        for foe_lane in self._internal_foes(internal):
+        for foe_lane in {f for internal in chain for f in self._internal_foes(internal)}:
             if foe_lane not in occupants:
                 occupants[foe_lane] = v.lane_getLastStepVehicleIDs(foe_lane)
             for foe in occupants[foe_lane]:
@@ -310,6 +319,20 @@ class Sim:
                     foe_pos = v.vehicle_getLanePosition(foe)
                     found.append((foe, (ego_d, -foe_pos, ego_exit, self._lane_length(foe_lane) - foe_pos, True, False)))
         return found
+
+    def _internal_chain(self, lane: str) -> tuple[str, ...]:
+        """Internal `lane` and the internal lanes that follow it through the junction (a turn
+        SUMO splits at an internal junction has two or more); fixed per network."""
+        chain = self._chains.get(lane)
+        if chain is None:
+            parts = [lane]
+            while len(parts) < 8:
+                links = _libsumo.lane_getLinks(parts[-1])
+                if not links or not links[0][4].startswith(":"):
+                    break
+                parts.append(links[0][4])
+            chain = self._chains[lane] = tuple(parts)
+        return chain
 
     def _lane_length(self, lane: str) -> float:
         length = self._lengths.get(lane)
