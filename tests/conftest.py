@@ -128,6 +128,21 @@ def random_policy(seed: int = 0) -> Callable:
     return lambda agent, obs, step: int(rng.integers(len(LANE_ACTIONS)))
 
 
+def observations_in_sumo(env, policy, steps: int):
+    """Reset `env` (seed 0) and step it under `policy` (obs dict -> action dict); yields
+    (agent, observation) of every ego still in SUMO after each step, while SUMO's state is
+    the one observed (so a test can ask libsumo about the same vehicle)."""
+    obs, _ = env.reset(seed=0)
+    for _ in range(steps):
+        in_sumo = set(libsumo.vehicle.getIDList())
+        for agent, o in obs.items():
+            if agent in in_sumo:  # an ego that arrived this step has its observation from before
+                yield agent, o
+        obs, *_ = env.step(policy(obs))
+        if not env.agents:
+            break
+
+
 def events_of(info: dict) -> set[str]:
     """The names of the events that happened, from one agent's info dict."""
     return {name for name, happened in info["events"].items() if happened}

@@ -13,6 +13,7 @@ import sumo
 import torch
 
 import marl_drive
+from conftest import observations_in_sumo
 from marl_drive.constants import JUNCTION_FOE_FIELDS
 from marl_drive.envs import make_torchrl_env
 from marl_drive.policies import make_policy
@@ -75,29 +76,21 @@ def _drive_and_compare(env, policy, steps: int) -> dict[str, int]:
     the K nearest of libsumo's conflicts for it, nearest first, zero rows past the mask.
     Returns counts of what was seen."""
     seen = {"rows": 0, "ego_yields": 0, "foe_yields": 0, "ego_first": 0, "inside": 0}
-    obs, _ = env.reset(seed=0)
-    for _ in range(steps):
-        in_sumo = set(libsumo.vehicle.getIDList())
-        for agent, o in obs.items():
-            if agent not in in_sumo:  # arrived this step: its last observation is from before
-                continue
-            f, m = o["junction_foes"]["features"], o["junction_foes"]["mask"]
-            assert env.observation_space(agent)["junction_foes"].contains(o["junction_foes"])
-            conflicts, inside = _nearest_per_foe(agent)
-            want = sorted(conflicts.values())[:K]
-            assert m.tolist() == [1] * len(want) + [0] * (K - len(want)), agent
-            np.testing.assert_allclose(f[: len(want)], np.array(want, np.float32).reshape(-1, f.shape[1]), atol=1e-3)
-            assert not f[len(want) :].any()
-            assert (np.diff(f[m == 1, EGO_D]) >= 0).all()  # nearest conflict first
-            seen["rows"] += len(want)
-            seen["ego_yields"] += int(f[m == 1, EGO_YIELDS].sum())
-            seen["foe_yields"] += int(f[m == 1, FOE_YIELDS].sum())
-            seen["ego_first"] += int(((f[:, EGO_YIELDS] == 0) & (m == 1)).sum())
-            nearest_k = sorted(conflicts, key=lambda foe: conflicts[foe][:2])[:K]
-            seen["inside"] += len(inside & set(nearest_k))  # shown foes already in the junction
-        obs, *_ = env.step(policy(obs))
-        if not env.agents:
-            break
+    for agent, o in observations_in_sumo(env, policy, steps):
+        f, m = o["junction_foes"]["features"], o["junction_foes"]["mask"]
+        assert env.observation_space(agent)["junction_foes"].contains(o["junction_foes"])
+        conflicts, inside = _nearest_per_foe(agent)
+        want = sorted(conflicts.values())[:K]
+        assert m.tolist() == [1] * len(want) + [0] * (K - len(want)), agent
+        np.testing.assert_allclose(f[: len(want)], np.array(want, np.float32).reshape(-1, f.shape[1]), atol=1e-3)
+        assert not f[len(want) :].any()
+        assert (np.diff(f[m == 1, EGO_D]) >= 0).all()  # nearest conflict first
+        seen["rows"] += len(want)
+        seen["ego_yields"] += int(f[m == 1, EGO_YIELDS].sum())
+        seen["foe_yields"] += int(f[m == 1, FOE_YIELDS].sum())
+        seen["ego_first"] += int(((f[:, EGO_YIELDS] == 0) & (m == 1)).sum())
+        nearest_k = sorted(conflicts, key=lambda foe: conflicts[foe][:2])[:K]
+        seen["inside"] += len(inside & set(nearest_k))  # shown foes already in the junction
     return seen
 
 

@@ -12,6 +12,7 @@ import sumo
 import torch
 
 import marl_drive
+from conftest import observations_in_sumo
 from marl_drive.constants import SIGNAL_COLOURS, SIGNAL_FIELDS
 from marl_drive.envs import make_torchrl_env
 from marl_drive.policies import make_policy
@@ -37,20 +38,12 @@ def _drive_and_compare(env, policy, steps: int) -> dict[str, int]:
     """Step `env` under `policy`; after every step each live ego's `signals` must equal what
     libsumo reports for it. Returns how often each colour was seen."""
     seen = {"red": 0, "yellow": 0, "green": 0, "present": 0}
-    obs, _ = env.reset(seed=0)
-    for _ in range(steps):
-        in_sumo = set(libsumo.vehicle.getIDList())
-        for agent, o in obs.items():
-            if agent not in in_sumo:  # arrived this step: its last observation is from before
-                continue
-            np.testing.assert_allclose(o["signals"], _expected(agent, RANGE), atol=1e-4, err_msg=agent)
-            assert env.observation_space(agent)["signals"].contains(o["signals"])
-            for k, name in enumerate(SIGNAL_FIELDS):
-                if name in seen:
-                    seen[name] += int(o["signals"][k] > 0)
-        obs, *_ = env.step(policy(obs))
-        if not env.agents:
-            break
+    for agent, o in observations_in_sumo(env, policy, steps):
+        np.testing.assert_allclose(o["signals"], _expected(agent, RANGE), atol=1e-4, err_msg=agent)
+        assert env.observation_space(agent)["signals"].contains(o["signals"])
+        for k, name in enumerate(SIGNAL_FIELDS):
+            if name in seen:
+                seen[name] += int(o["signals"][k] > 0)
     return seen
 
 
