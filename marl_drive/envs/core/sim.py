@@ -239,23 +239,27 @@ class Sim:
         with `foes` = (K, metres), the K nearest junction foes (`junction_foes`)."""
         v = _libsumo
         k = len(ids)
+        lanes = list(map(v.vehicle_getLaneID, ids))
+        lane_pos = np.fromiter(map(v.vehicle_getLanePosition, ids), float, k)
         return EgoReadings(
             ids=ids,
-            lane_row=np.fromiter(map(lane_row.get, map(v.vehicle_getLaneID, ids), repeat(-1)), np.int64, k),
+            lane_row=np.fromiter(map(lane_row.get, lanes, repeat(-1)), np.int64, k),
             lane_index=np.fromiter(map(v.vehicle_getLaneIndex, ids), np.int64, k),
-            lane_pos=np.fromiter(map(v.vehicle_getLanePosition, ids), float, k),
+            lane_pos=lane_pos,
             lateral=np.fromiter(map(v.vehicle_getLateralLanePosition, ids), float, k),
             route_index=np.fromiter(map(v.vehicle_getRouteIndex, ids), np.int64, k),
             accel=np.fromiter(map(v.vehicle_getAcceleration, ids), float, k),
             signals=None if signal_range is None else self.next_signals(ids, signal_range),
-            foes=None if foes is None else self.junction_foes(ids, *foes),
+            foes=None if foes is None else self.junction_foes(ids, lanes, lane_pos, *foes),
         )
 
-    def junction_foes(self, ids: Sequence[str], k: int, distance: float) -> tuple[np.ndarray, np.ndarray]:
+    def junction_foes(
+        self, ids: Sequence[str], lanes: Sequence[str], lane_pos: np.ndarray, k: int, distance: float
+    ) -> tuple[np.ndarray, np.ndarray]:
         """(len(ids), k, len(JUNCTION_FOE_FIELDS)) features and (len(ids), k) mask: for each
-        vehicle, the vehicles whose path through a junction within `distance` metres ahead
-        conflicts with its own, one row per foe at its nearest conflict, nearest first (ties:
-        the nearer foe).
+        vehicle (on `lanes` at `lane_pos` metres, as read_egos reads them), the vehicles
+        whose path through a junction within `distance` metres ahead conflicts with its own,
+        one row per foe at its nearest conflict, nearest first (ties: the nearer foe).
 
         Two sources. SUMO's getJunctionFoes gives the foes approaching a conflict point, with
         both distances and the right of way; conflicts that either vehicle has cleared, and
@@ -270,7 +274,7 @@ class Sim:
         mask = np.zeros((n, k), np.int8)
         v = _libsumo
         occupants: dict[str, tuple] = {}  # internal lane -> its vehicles this step
-        for i, vid in enumerate(ids):
+        for i, (vid, lane, pos) in enumerate(zip(ids, lanes, lane_pos.tolist(), strict=True)):
             nearest: dict[str, tuple] = {}
             reported = set()
             for foe, ego_d, foe_d, ego_exit, foe_exit, _el, _fl, ego_yields, foe_yields in v.vehicle_getJunctionFoes(
@@ -281,7 +285,7 @@ class Sim:
                     continue
                 if foe not in nearest or ego_d < nearest[foe][0]:
                     nearest[foe] = (ego_d, foe_d, ego_exit, foe_exit, ego_yields, foe_yields)
-            for foe, row in self._foes_inside(vid, distance, occupants):
+            for foe, row in self._foes_inside(vid, lane, pos, distance, occupants):
                 if foe not in reported and (foe not in nearest or row[0] < nearest[foe][0]):
                     nearest[foe] = row
             rows = sorted(nearest.items(), key=lambda item: item[1][:2])[:k]  # nearest conflict, then nearest foe
@@ -290,15 +294,16 @@ class Sim:
                 mask[i, j] = 1
         return out, mask
 
-    def _foes_inside(self, vid: str, distance: float, occupants: dict) -> list[tuple[str, tuple]]:
+    def _foes_inside(
+        self, vid: str, lane: str, pos: float, distance: float, occupants: dict
+    ) -> list[tuple[str, tuple]]:
         """The vehicles on internal lanes that cross `vid`'s path through the junction it is
-        in or enters next (within `distance`), as junction-foe rows measured to the start of
-        those lanes. Nothing for a vehicle on no lane (a bicycle-model ego off the road)."""
+        in or enters next (within `distance`; `vid` is `pos` metres along `lane`), as
+        junction-foe rows measured to the start of those lanes. Nothing for a vehicle on no
+        lane (a bicycle-model ego off the road)."""
         v = _libsumo
-        lane = v.vehicle_getLaneID(vid)
         if not lane:
             return []
-        pos = v.vehicle_getLanePosition(vid)
         if lane.startswith(":"):  # inside the junction: from the lane it is on
             chain, ego_d = self._internal_chain(lane), -pos
         else:  # approaching: from the internal lane its next link enters
