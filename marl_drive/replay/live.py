@@ -83,8 +83,8 @@ class LiveView(CoreTap):
             self._send(message)
 
     def _frame(self, out, actions, scenes) -> None:
-        if not self._clients or self.scene not in scenes:
-            return
+        if self.scene not in scenes:  # frames are kept while no page is attached: a page that
+            return  # attaches later gets the episode so far (the stream's backlog), its first frame too
         now = perf_counter()
         if actions is not None and now - self._last < self.min_interval:
             return
