@@ -31,7 +31,7 @@ def action_space(action: str, max_steering_rate: float = MAX_STEERING_RATE) -> g
 
 
 # -- observations ------------------------------------------------------------------------
-VECTOR_KINDS = ("ego", "neighbors", "waypoints", "events", "signals", "junction_foes")
+VECTOR_KINDS = ("ego", "neighbors", "waypoints", "events", "signals", "junction_foes", "time_left")
 IMAGE_KINDS = ("occupancy_grid", "drivable_area", "top_down_rgb")  # drawn from the map raster
 OBSERVATION_KINDS = VECTOR_KINDS + IMAGE_KINDS  # every valid kind
 # signals is opt-in: on intersection it made DQN learn worse at 40k and 100k frames (one seed each)

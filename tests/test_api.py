@@ -155,7 +155,7 @@ def test_cli_run_and_its_errors(tmp_path):
 
 # ----------------------------------------------------------------------- observation spaces
 
-VECTOR_KINDS = ("ego", "neighbors", "waypoints", "events", "signals", "junction_foes")
+VECTOR_KINDS = ("ego", "neighbors", "waypoints", "events", "signals", "junction_foes", "time_left")
 SELECTIONS = [
     ("ego",),
     ("neighbors",),
@@ -163,6 +163,7 @@ SELECTIONS = [
     ("events",),
     ("signals",),
     ("junction_foes",),
+    ("time_left",),
     ("ego", "events"),
     ("waypoints", "neighbors"),
     VECTOR_KINDS,
@@ -174,7 +175,7 @@ SELECTIONS = [
 def test_observation_keys_follow_the_selection(make, kinds):
     want = {kinds} if isinstance(kinds, str) else set(kinds)
     env = make("loop", n_agents=2, observations=kinds, neighbors=3, waypoints=4, junction_foes=2, seed=0)
-    shapes = {"ego": (len(EGO_FIELDS),), "events": (len(EVENTS),), "signals": (len(SIGNAL_FIELDS),)}
+    shapes = {"ego": (len(EGO_FIELDS),), "events": (len(EVENTS),), "signals": (len(SIGNAL_FIELDS),), "time_left": (1,)}
     nested = {
         "neighbors": {"features": (3, len(NEIGHBOR_FIELDS)), "mask": (3,)},
         "waypoints": {"features": (len(WAYPOINT_LANES), 4, len(WAYPOINT_FIELDS)), "mask": (len(WAYPOINT_LANES), 4)},

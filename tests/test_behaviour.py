@@ -90,11 +90,44 @@ def test_terminated_wins_over_the_time_limit_on_the_same_step(make, straight_roa
     mission = [road_mission(lane=0)]
     env = make(straight_road(1).blocked, n_agents=1, missions=mission, safety="off", seed=0)
     crash_step = run_episode(env, KEEP_LANE).outcomes["ego_0"].step
-    env = make(straight_road(1).blocked, n_agents=1, missions=mission, safety="off", seed=0, episode_steps=crash_step)
+    env = make(
+        straight_road(1).blocked,
+        n_agents=1,
+        missions=mission,
+        safety="off",
+        seed=0,
+        episode_steps=crash_step,
+        reward_weights={"time_out": -1000.0},
+    )
     out = run_episode(env, KEEP_LANE).outcomes["ego_0"]
     assert out.step == crash_step
     assert {"collision", "reached_max_steps"} <= out.events
     assert out.terminated and not out.truncated
+    assert -100.0 < out.reward < -90.0  # the crash is paid, not also the time-out
+
+
+def test_a_terminal_time_limit_fails_the_ego_and_time_left_counts_down(make, straight_road):
+    """done_on reached_max_steps: an ego still driving at the limit is terminated (no
+    bootstrapping through it) and pays `time_out`; `time_left` falls from 1 to 0."""
+    env = make(
+        straight_road(1).blocked,
+        n_agents=1,
+        missions=[road_mission(lane=0)],
+        safety="on",
+        episode_steps=60,
+        seed=0,
+        observations=("ego", "time_left"),
+        done_on={"reached_max_steps": True},
+        reward_weights={"time_out": -7.0},
+    )
+    episode = run_episode(env, KEEP_LANE, record=True)
+    out = episode.outcomes["ego_0"]
+    assert out.terminated and not out.truncated and out.events == {"reached_max_steps"}
+    assert episode.steps == 60
+    left = [episode.reset_obs["ego_0"]["time_left"][0]] + [t[1]["ego_0"]["time_left"][0] for t in episode.trace]
+    assert left == pytest.approx(1 - np.arange(61) / 60)
+    gained = ego(episode.trace[-1][1], field="route_progress") - ego(episode.trace[-2][1], field="route_progress")
+    assert out.reward == pytest.approx(-7.0 + gained, abs=1e-4)
 
 
 # ---------------------------------------------------------------------------- lane actions

@@ -170,7 +170,7 @@ def test_a_scene_resets_alone_and_the_others_go_on(torchrl_env):
 
 
 def test_scene_clocks_end_each_scene_at_its_own_time_limit(torchrl_env):
-    env = torchrl_env("loop", n_agents=1, num_envs=2, seed=0, episode_steps=12)
+    env = torchrl_env("loop", n_agents=1, num_envs=2, seed=0, episode_steps=12, observations=("ego", "time_left"))
     core = env.core
     env.reset()
     core.step(np.zeros(2, np.int64))
@@ -180,10 +180,13 @@ def test_scene_clocks_end_each_scene_at_its_own_time_limit(torchrl_env):
         if core.scene_over.any():
             core.reset_scenes(core.scene_over)
         step = core.step(np.zeros(2, np.int64))
+        # each ego observes its own scene's clock, 0 on the step of the limit
+        assert step.obs["time_left"][:, 0] == pytest.approx(1 - core.scene_steps / 12)
         for k in range(2):
             if step.truncated[k]:
                 ends[k].append(t)
                 assert step.events[k, EVENTS.index("reached_max_steps")]
+                assert step.obs["time_left"][k, 0] == 0
     assert ends[0][:2] == [10, 23] and ends[1][:2] == [12, 25]
 
 

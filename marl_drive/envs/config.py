@@ -43,11 +43,15 @@ DEFAULT_DONE_ON = {
     "wrong_way": False,
     "not_moving": False,
     "reached_goal": True,
+    # False: the time limit truncates (values bootstrap through it); True: it terminates, so
+    # an ego that has not arrived in time has failed and learns that waiting costs
+    "reached_max_steps": False,
 }
 
 # a crash costs more than an episode's progress on the built-ins (a few hundred metres), so that
 # what training learns first is not to collide
-DEFAULT_REWARD_WEIGHTS = {"progress": 1.0, "collision": -100.0, "off_road": -100.0, "goal": 20.0}
+# `time_out` is paid on the step an ego reaches the time limit without arriving
+DEFAULT_REWARD_WEIGHTS = {"progress": 1.0, "collision": -100.0, "off_road": -100.0, "goal": 20.0, "time_out": 0.0}
 
 # largest values of SUMO's bit fields: speed mode bits 0-6, lane-change mode bits 0-11
 MAX_SPEED_MODE = 127

@@ -137,6 +137,7 @@ class DrivingCore:
         self.scene_dx = scenes.pitch * self.scene  # x shift of each slot's scene
         # the next traffic light is read from SUMO only when observed
         self._signal_range = config.signal_range if "signals" in config.observations else None
+        self._time_left = "time_left" in config.observations
         self._foes = (config.junction_foes, config.junction_range) if "junction_foes" in config.observations else None
         self.observation_space = obs_lib.spaces(
             config.observations,
@@ -686,6 +687,9 @@ class DrivingCore:
         return present
 
     def _observe(self, table: VehicleTable, events: np.ndarray) -> dict:
+        if self._time_left:  # each ego's scene clock
+            left = 1.0 - self.scene_steps[self.scene] / self.built.episode_steps
+            np.clip(left, 0.0, 1.0, out=self.ego.time_left)
         obs = obs_lib.observe(
             self.config.observations,
             self.config,

@@ -264,18 +264,23 @@ def settle(
             events[a, REACHED_GOAL] = True
         events[a, COLLISION] = collided[a]
         events[a, LOST] = (not present[a] and not arrived[a] and not collided[a]) or lost[a]
-        if time_up[scene[a]]:
-            events[a, MAX_STEPS] = True
+        events[a, MAX_STEPS] = time_up[scene[a]]
         term = False
         trunc = False
         r = 0.0
         for e in range(n_events):
-            if events[a, e]:
+            if events[a, e] and e != MAX_STEPS:
                 r += event_weights[e]
                 if terminating[e]:
                     term = True
                 elif truncating[e]:
                     trunc = True
+        if events[a, MAX_STEPS] and not term:  # timed out: an ego that ended otherwise on this step did not
+            r += event_weights[MAX_STEPS]
+            if terminating[MAX_STEPS]:
+                term = True
+            else:
+                trunc = True
         d = progress[a] - prev_progress[a]
         delta[a] = d
         reward[a] = r + progress_weight * d

@@ -55,6 +55,9 @@ class EgoState:
     # (n, K, len(JUNCTION_FOE_FIELDS)) float32 and (n, K) int8: the junction foes (read only when observed)
     foes: np.ndarray
     foe_mask: np.ndarray
+    # (n,) float: the share of the episode's time limit still ahead, 1 at the start, 0 at the
+    # limit (the `time_left` observation; vehicles with no limit of their own keep 1)
+    time_left: np.ndarray
 
     @classmethod
     def zeros(cls, n: int, n_foes: int = 0) -> EgoState:
@@ -77,6 +80,7 @@ class EgoState:
             np.zeros((n, len(SIGNAL_FIELDS)), np.float32),
             np.zeros((n, n_foes, len(JUNCTION_FOE_FIELDS)), np.float32),
             np.zeros((n, n_foes), np.int8),
+            np.ones(n),
         )
 
     @property
@@ -104,6 +108,7 @@ def spaces(
         ),
         "events": lambda: gs.MultiBinary(len(EVENTS)),
         "signals": lambda: box(len(SIGNAL_FIELDS)),
+        "time_left": lambda: gs.Box(np.float32(0), np.float32(1), (1,), np.float32),
         "junction_foes": lambda: gs.Dict(
             {"features": box(n_foes, len(JUNCTION_FOE_FIELDS)), "mask": gs.MultiBinary(n_foes)}
         ),
@@ -292,6 +297,8 @@ def observe(
             out["events"] = events.astype(np.int8)
         elif kind == "signals":
             out["signals"] = ego.signal.copy()
+        elif kind == "time_left":
+            out["time_left"] = ego.time_left.astype(np.float32).reshape(-1, 1)
         elif kind == "junction_foes":
             out["junction_foes"] = {"features": ego.foes.copy(), "mask": ego.foe_mask.copy()}
         elif kind in ("occupancy_grid", "drivable_area"):

@@ -1,7 +1,8 @@
 """Reward: a weighted sum of named terms, each an (n_agents,) array.
 
 Built-in terms: `progress` (route metres gained this step), `collision`, `off_road` and
-`goal` (1.0 on the step the event happens). A user adds a term as a function of the
+`goal` (1.0 on the step the event happens), and `time_out` (1.0 on the step an ego reaches
+the time limit without ending otherwise). A user adds a term as a function of the
 `StepContext` (see `EnvConfig.reward_terms`) without editing the library.
 """
 
@@ -12,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .events import COLLISION, OFF_ROAD, REACHED_GOAL
+from .events import COLLISION, MAX_STEPS, OFF_ROAD, REACHED_GOAL
 from .observations import EgoState
 from .sim import VehicleTable
 
@@ -30,13 +31,8 @@ class StepContext:
     dt: float  # seconds per env step
 
 
-BUILTIN_TERMS: dict[str, Callable[[StepContext], np.ndarray]] = {
-    "progress": lambda c: c.progress_delta,
-    "collision": lambda c: c.events[:, COLLISION],
-    "off_road": lambda c: c.events[:, OFF_ROAD],
-    "goal": lambda c: c.events[:, REACHED_GOAL],
-}
-_EVENT_TERMS = {"collision": COLLISION, "off_road": OFF_ROAD, "goal": REACHED_GOAL}
+# the built-in terms that are events (`time_out` is paid only to egos that did not end otherwise: kernels.settle)
+_EVENT_TERMS = {"collision": COLLISION, "off_road": OFF_ROAD, "goal": REACHED_GOAL, "time_out": MAX_STEPS}
 
 
 class Reward:
@@ -66,9 +62,3 @@ class Reward:
                 raise ValueError(f"reward term {name!r} returned a value that is not finite: {value}")
         total[~ctx.active] = 0.0
         return total.astype(np.float32)
-
-    def __call__(self, ctx: StepContext) -> np.ndarray:
-        """(n_agents,) float32 reward; zero for egos that were already done."""
-        total = ctx.events @ self.event_weights + self.progress_weight * ctx.progress_delta
-        total[~ctx.active] = 0.0
-        return self.add_user_terms(ctx, total).astype(np.float32)
