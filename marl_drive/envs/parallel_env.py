@@ -6,7 +6,6 @@ every ego is done. Actions for agents that are already done are ignored.
 
 from __future__ import annotations
 
-import numpy as np
 from pettingzoo import ParallelEnv
 
 from .core import DrivingCore
@@ -58,16 +57,25 @@ class DrivingParallelEnv(ParallelEnv):
         if unknown:
             raise ValueError(f"actions for unknown agent(s) {sorted(unknown)}; agents are {self.possible_agents}")
         step = core.step(action_array(actions, self.possible_agents, core.alive, core.action_space))
-        slots = np.flatnonzero(step.active).tolist()
-        names = [self.possible_agents[i] for i in slots]
+        agents = self.possible_agents
         reward, term, trunc = step.reward.tolist(), step.terminated.tolist(), step.truncated.tolist()
         per_slot = split_agents(step.obs)
-        obs = {a: per_slot[i] for a, i in zip(names, slots, strict=True)}
-        rewards = {a: reward[i] for a, i in zip(names, slots, strict=True)}
-        terms = {a: term[i] for a, i in zip(names, slots, strict=True)}
-        truncs = {a: trunc[i] for a, i in zip(names, slots, strict=True)}
-        infos = dict(zip(names, agent_infos(step, core, slots), strict=True))
-        self.agents = [a for i, a in enumerate(self.possible_agents) if step.alive[i]]
+        active = step.active.tolist()
+        if all(active):  # the common case: every slot acted, in slot order
+            slots: list[int] | range = range(len(agents))
+            names = agents
+        else:
+            slots = [i for i, on in enumerate(active) if on]
+            names = [agents[i] for i in slots]
+            per_slot = [per_slot[i] for i in slots]
+            reward, term, trunc = ([v[i] for i in slots] for v in (reward, term, trunc))
+        # every list has one entry per name by construction (a strict zip costs more than the dict)
+        obs = dict(zip(names, per_slot, strict=False))
+        rewards = dict(zip(names, reward, strict=False))
+        terms = dict(zip(names, term, strict=False))
+        truncs = dict(zip(names, trunc, strict=False))
+        infos = dict(zip(names, agent_infos(step, core, slots), strict=False))
+        self.agents = [a for a, on in zip(agents, step.alive.tolist(), strict=True) if on]
         return obs, rewards, terms, truncs, infos
 
     def social_stats(self) -> dict:

@@ -9,9 +9,11 @@ from .core import EVENTS
 
 def split_agents(obs: dict) -> list[dict]:
     """Per-slot observations from the core's (n_agents, ...) arrays: views, not copies."""
-    parts = [split_agents(v) if type(v) is dict else list(v) for v in obs.values()]
-    keys = tuple(obs)
-    return [dict(zip(keys, values, strict=True)) for values in zip(*parts, strict=True)]
+    # indexing row by row makes the views faster than iterating the array does
+    parts = [split_agents(v) if type(v) is dict else list(map(v.__getitem__, range(len(v)))) for v in obs.values()]
+    keys = list(obs)
+    # one value per key by construction; a strict zip per dict would cost more than the dict
+    return [dict(zip(keys, values, strict=False)) for values in zip(*parts, strict=True)]
 
 
 _NO_EVENTS = dict.fromkeys(EVENTS, False)
@@ -37,6 +39,14 @@ def action_array(actions: dict, agents: list, alive: np.ndarray, space) -> np.nd
     """Collect a dict of per-agent actions into an (n, *space.shape) array for the core,
     which checks the values; finished agents are ignored."""
     shape = space.shape or ()
+    if not shape and len(actions) == len(agents) and np.count_nonzero(alive) == len(agents):
+        try:  # the common discrete case: a Python int for every agent, all live
+            given = list(map(actions.__getitem__, agents))
+        except KeyError:
+            pass  # the loop below names the missing agent
+        else:
+            if set(map(type, given)) == {int}:
+                return np.array(given, np.int64)
     values = np.zeros((len(agents),) + shape)
     integral = not shape
     for i, agent in enumerate(agents):

@@ -19,7 +19,7 @@ from gymnasium import spaces as gs
 # names and spaces live in marl_drive.constants (the zoo reads them there); re-exported here
 from ...constants import CONTINUOUS_FIELDS, DYNAMIC_ACTIONS, KEEP_LANE, LANE_ACTIONS, action_space  # noqa: F401
 from ...scenarios.params import DEFAULT_EGO_TYPE
-from .kernels import bicycle_step, lane_commands
+from .kernels import bicycle_step, lane_actions_valid, lane_commands
 from .sim import TraCIException
 
 DEFAULT_MAX_SPEED = 55.55  # m/s, SUMO's default maxSpeed of a passenger car (not in DEFAULT_EGO_TYPE)
@@ -86,9 +86,9 @@ def check_lane_actions(actions: np.ndarray, active: np.ndarray, agent_names) -> 
     if a.shape != active.shape:
         raise ValueError(f"expected {active.shape[0]} lane actions (one per agent slot), got shape {a.shape}")
     if a.dtype.kind in "iu":
-        ok = (a >= 0) & (a < len(LANE_ACTIONS))
-        if ok.all():
+        if lane_actions_valid(a, len(LANE_ACTIONS)):
             return a  # the common case: valid integers
+        ok = np.ones(a.shape, bool)
     elif a.dtype.kind == "f":
         ok = np.isfinite(a) & (a == np.round(a))
     else:
@@ -128,16 +128,11 @@ class LaneController:
         slots, targets, changers, directions = lane_commands(
             actions, active, speed, speed_limit, self.delta, self.commanded
         )
-        for i, target in zip(slots.tolist(), targets.tolist(), strict=True):
-            try:
-                self.sim.set_speed(self.ids[i], target)
-            except TraCIException:
-                failed[i] = True
-        for i, direction in zip(changers.tolist(), directions.tolist(), strict=True):
-            try:
-                self.sim.change_lane(self.ids[i], direction, self.duration)
-            except TraCIException:
-                failed[i] = True
+        refused = self.sim.lane_commands(
+            self.ids, slots.tolist(), targets.tolist(), changers.tolist(), directions.tolist(), self.duration
+        )
+        if refused:
+            failed[refused] = True
         return failed
 
 

@@ -293,6 +293,15 @@ def settle(
 
 
 @njit(cache=True, nogil=True)
+def lane_actions_valid(actions, n_actions):
+    """Whether every integer in `actions` is an action index, 0 to n_actions - 1."""
+    for a in range(actions.size):  # noqa: SIM110 - a loop numba compiles
+        if not 0 <= actions[a] < n_actions:
+            return False
+    return True
+
+
+@njit(cache=True, nogil=True)
 def lane_commands(actions, active, speed, speed_limit, slow_down_delta, commanded):
     """Speed targets of lane actions; returns (slots whose target changed, their targets,
     slots that asked for a lane change, +1 left / -1 right). Updates `commanded`."""

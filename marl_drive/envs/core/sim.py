@@ -172,22 +172,22 @@ class Sim:
 
     @_fatal_while("reading the time")
     def time(self) -> float:
-        return libsumo.simulation.getTime()
+        return _libsumo.simulation_getTime()
 
     # -- stepping --------------------------------------------------------------------
     def step(self, n: int = 1) -> StepReport:
         """Advance `n` SUMO steps, collecting collisions, arrivals and teleports."""
-        sim = libsumo.simulation
+        v = _libsumo  # the compiled calls: libsumo.simulationStep adds step listeners, which we have none of
         collided: set = set()
         arrived: set = set()
         teleported: set = set()
         start = perf_counter()
         try:
             for _ in range(n):
-                libsumo.simulationStep()
-                collided.update(sim.getCollidingVehiclesIDList())
-                arrived.update(sim.getArrivedIDList())
-                teleported.update(sim.getStartingTeleportIDList())
+                v.simulation_step(0.0)
+                collided.update(v.simulation_getCollidingVehiclesIDList())
+                arrived.update(v.simulation_getArrivedIDList())
+                teleported.update(v.simulation_getStartingTeleportIDList())
         except Exception as exc:  # noqa: BLE001 - any failure inside a step is fatal
             self.close()
             raise SimulationError(f"SUMO failed during a simulation step: {exc}") from exc
@@ -437,13 +437,31 @@ class Sim:
         _libsumo.vehicle_moveToXY(vid, "", -1, x, y, angle, 2)
         _libsumo.vehicle_setSpeed(vid, speed)
 
-    @_fatal_while("setting the speed of {vid}")
-    def set_speed(self, vid: str, speed: float) -> None:
-        _libsumo.vehicle_setSpeed(vid, speed)
-
-    @_fatal_while("changing the lane of {vid}")
-    def change_lane(self, vid: str, direction: int, duration: float) -> None:
-        _libsumo.vehicle_changeLaneRelative(vid, direction, duration)
+    @_fatal_while("sending speed and lane commands to the egos")
+    def lane_commands(
+        self,
+        ids: Sequence[str],
+        speed_slots: list[int],
+        speeds: list[float],
+        change_slots: list[int],
+        directions: list[int],
+        duration: float,
+    ) -> list[int]:
+        """setSpeed for `ids[speed_slots]`, then changeLaneRelative (+1 left, -1 right) over
+        `duration` seconds for `ids[change_slots]`; returns the slots SUMO refused a command."""
+        refused = []
+        set_speed, change_lane = _libsumo.vehicle_setSpeed, _libsumo.vehicle_changeLaneRelative
+        for i, speed in zip(speed_slots, speeds, strict=True):
+            try:
+                set_speed(ids[i], speed)
+            except TraCIException:
+                refused.append(i)
+        for i, direction in zip(change_slots, directions, strict=True):
+            try:
+                change_lane(ids[i], direction, duration)
+            except TraCIException:
+                refused.append(i)
+        return refused
 
     @_fatal_while("listing vehicles")
     def scene_vehicles(self, prefix: str) -> list[str]:
