@@ -36,7 +36,9 @@ _EVENT_TERMS = {"collision": COLLISION, "off_road": OFF_ROAD, "goal": REACHED_GO
 
 
 class Reward:
-    """The weighted sum of the configured terms; event terms cost one matrix product."""
+    """The weights of the configured terms: the built-in ones are summed in the step's one
+    pass over the slots (`kernels.settle`, from `event_weights` and `progress_weight`), the
+    user's terms added after it."""
 
     def __init__(self, weights: Mapping[str, float], user_terms: Mapping[str, Callable], n_events: int):
         self.event_weights = np.zeros(n_events)
