@@ -503,3 +503,38 @@ def test_a_frozen_agent_drives_bubble_vehicles_with_its_own_actions(trained, zoo
         checked += 1
     assert checked > 10 and env.social_stats()["captured"] >= 1
     spec_env.close()
+
+
+def test_social_agents_observe_junction_foes_and_an_untimed_clock(make):
+    """Social vehicles get the kinds their zoo agent asks for, read for them alone: the
+    junction foes of each vehicle, and `time_left` 1 (they have no time limit)."""
+    seen = []
+
+    @zoo.register("foe_watcher-v0", actions="lane", observations=("ego", "junction_foes", "time_left"))
+    def make_watcher(action, interface):
+        class Watcher:
+            def act(self, obs):
+                seen.append(obs)
+                return np.zeros(len(obs["ego"]), np.int64)  # keep lane
+
+        return Watcher()
+
+    env = make(
+        "intersection_unsignalised",
+        n_agents=1,
+        seed=0,
+        episode_steps=150,
+        social_agents=[{"agent": "foe_watcher-v0", "count": 3}],
+    )
+    env.reset(seed=0)
+    while env.agents:
+        env.step({a: 0 for a in env.agents})
+    assert seen
+    for obs in seen:
+        assert set(obs) == {"ego", "junction_foes", "time_left"}
+        k = len(obs["ego"])
+        assert obs["junction_foes"]["features"].shape == (k, 4, 7) and obs["junction_foes"]["mask"].shape == (k, 4)
+        assert (obs["time_left"] == 1).all()
+        rows = obs["junction_foes"]["features"][obs["junction_foes"]["mask"] == 1]
+        assert np.isfinite(rows).all() and (rows[:, 0] <= 50.0).all()  # within junction_range ahead
+    assert any(obs["junction_foes"]["mask"].any() for obs in seen)  # they meet crossing traffic
