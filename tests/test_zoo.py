@@ -536,5 +536,6 @@ def test_social_agents_observe_junction_foes_and_an_untimed_clock(make):
         assert obs["junction_foes"]["features"].shape == (k, 4, 7) and obs["junction_foes"]["mask"].shape == (k, 4)
         assert (obs["time_left"] == 1).all()
         rows = obs["junction_foes"]["features"][obs["junction_foes"]["mask"] == 1]
-        assert np.isfinite(rows).all() and (rows[:, 0] <= 50.0).all()  # within junction_range ahead
+        assert np.isfinite(rows).all()
+        assert (rows[:, 2] >= rows[:, 0]).all() and (rows[:, 3] >= rows[:, 1]).all()  # the exit lies beyond the entry
     assert any(obs["junction_foes"]["mask"].any() for obs in seen)  # they meet crossing traffic
