@@ -24,6 +24,7 @@ BAD_ACTIONS = [
     4,
     -1,
     17,
+    2**70,  # beyond int64
     "a",
     [1, 2],
     np.array([0, 1]),

@@ -114,7 +114,7 @@ class EnvConfig:
     )  # the events that end an ego's episode (terminated)
     not_moving_seconds: float = 60.0  # not_moving: less than not_moving_distance in this time
     not_moving_distance: float = 1.0  # metres, see `not_moving_seconds`
-    # weights of the reward terms: the built-in `progress`, `collision`, `off_road`, `goal` and any of `reward_terms`
+    # weights of the reward terms: built-in `progress`, `collision`, `off_road`, `goal`, `time_out`; `reward_terms`
     reward_weights: Mapping[str, float] = field(default_factory=lambda: dict(DEFAULT_REWARD_WEIGHTS))
     reward_terms: Mapping[str, Callable] = field(default_factory=dict)
     time_to_teleport: float = -1.0  # SUMO jam teleport delay, seconds; negative disables

@@ -46,7 +46,10 @@ def action_array(actions: dict, agents: list, alive: np.ndarray, space) -> np.nd
             pass  # the loop below names the missing agent
         else:
             if set(map(type, given)) == {int}:
-                return np.array(given, np.int64)
+                try:
+                    return np.array(given, np.int64)
+                except OverflowError:
+                    pass  # beyond int64: the loop below and the core's check name it
     values = np.zeros((len(agents),) + shape)
     integral = not shape
     for i, agent in enumerate(agents):

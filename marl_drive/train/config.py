@@ -60,7 +60,7 @@ class EnvConfig:
     num_envs: int = 1  # scenes in each worker's simulation (> 1: the env is batched (num_envs,))
     action: str = "lane"  # lane (discrete lane changes), continuous or actuator_dynamic (acceleration, steering)
     observations: list[str] = field(  # from ego, neighbors, waypoints, events, signals, junction_foes,
-        #                                     occupancy_grid, drivable_area, top_down_rgb
+        #                                     time_left, occupancy_grid, drivable_area, top_down_rgb
         default_factory=lambda: ["ego", "neighbors", "waypoints", "events"]
     )
     overrides: dict[str, Any] = field(default_factory=dict)  # marl_drive.envs.EnvConfig settings, e.g. {safety: "off"}

@@ -275,7 +275,7 @@ def settle(
                     term = True
                 elif truncating[e]:
                     trunc = True
-        if events[a, MAX_STEPS] and not term:  # timed out: an ego that ended otherwise on this step did not
+        if events[a, MAX_STEPS] and not (term or trunc):  # timed out: an ego that ended otherwise on this step did not
             r += event_weights[MAX_STEPS]
             if terminating[MAX_STEPS]:
                 term = True

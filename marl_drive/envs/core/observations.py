@@ -308,7 +308,7 @@ def observe(
                 )
         elif kind == "top_down_rgb":
             out["top_down_rgb"] = top_down_rgb(raster, paths, ego, live, table, c.rgb_size, c.rgb_resolution, path_of)
-    if len(out) != len(kinds):  # the grid asked for without its pair
+    if "occupancy_grid" in out:  # the grid asked for without its pair
         for kind in set(out) - set(kinds):
             del out[kind]
     return out

@@ -2,7 +2,7 @@
 
 Built-in terms: `progress` (route metres gained this step), `collision`, `off_road` and
 `goal` (1.0 on the step the event happens), and `time_out` (1.0 on the step an ego reaches
-the time limit without ending otherwise). A user adds a term as a function of the
+the time limit without ending otherwise on that step). A user adds a term as a function of the
 `StepContext` (see `EnvConfig.reward_terms`) without editing the library.
 """
 
