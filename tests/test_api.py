@@ -20,7 +20,7 @@ from pettingzoo.test import parallel_api_test
 
 import marl_drive
 from conftest import BUILTINS, assert_obs_equal, random_policy, run_episode
-from marl_drive.constants import JUNCTION_FOE_FIELDS
+from marl_drive.constants import JUNCTION_FOE_FIELDS, VECTOR_KINDS
 from marl_drive.envs.core import EGO_FIELDS, EVENTS, NEIGHBOR_FIELDS, SIGNAL_FIELDS, WAYPOINT_FIELDS, WAYPOINT_LANES
 
 REPO = Path(__file__).resolve().parents[1]
@@ -155,7 +155,6 @@ def test_cli_run_and_its_errors(tmp_path):
 
 # ----------------------------------------------------------------------- observation spaces
 
-VECTOR_KINDS = ("ego", "neighbors", "waypoints", "events", "signals", "junction_foes", "time_left")
 SELECTIONS = [
     ("ego",),
     ("neighbors",),
