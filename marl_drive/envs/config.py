@@ -50,7 +50,7 @@ DEFAULT_DONE_ON = {
 
 # a crash costs more than an episode's progress on the built-ins (a few hundred metres), so that
 # what training learns first is not to collide
-# `time_out` is paid on the step an ego reaches the time limit without arriving
+# `time_out` is paid on the step an ego reaches the time limit without ending otherwise on it
 DEFAULT_REWARD_WEIGHTS = {"progress": 1.0, "collision": -100.0, "off_road": -100.0, "goal": 20.0, "time_out": 0.0}
 
 # largest values of SUMO's bit fields: speed mode bits 0-6, lane-change mode bits 0-11
