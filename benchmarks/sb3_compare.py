@@ -13,9 +13,16 @@ Needs Stable-Baselines3 and SuperSuit (`pip install -e ".[compare]"`), best in a
   python -m venv /tmp/sb3venv && /tmp/sb3venv/bin/pip install torch==2.13.0
   /tmp/sb3venv/bin/pip install -e . "stable-baselines3==2.9.2" "supersuit==3.11.0"
 
-The three setups
+The setups
 - marl_drive: `marl_drive.train.ppo` (what `marl-drive train algo=ppo` runs) on the TorchRL
-  view, shared parameters, one collector worker, CSV logging only.
+  view, shared parameters, one collector worker, CSV logging only, collecting in the
+  learner's process (`collector.isolate=false`: one process, like SB3's).
+- marl_drive_prefetch: the same with the collector in a worker process that collects the
+  next batch while the learner updates, each batch whole from the weights of the iteration
+  before (`collector.isolate=true collector.prefetch=true`: repeatable for a seed).
+- marl_drive_async: the same with TorchRL's asynchronous collector (`collector.sync=false`),
+  whose worker takes new weights whenever they come. Both worker setups are two processes,
+  and their CPU seconds count the worker's.
 - sb3: `marl_drive.interop.sb3_vec_env(...)` with the config's scenes (`--num-envs`) and
   respawn setting: one VecEnv index per ego slot, flattened observations (the same
   `gymnasium.spaces.flatten` layout), per-index episode ends with `terminal_observation` and
@@ -49,7 +56,8 @@ learning rate, Adam eps (1e-8), epochs, rollout size (`collector.frames_per_batc
 minibatch_size * agents agent-steps), entropy coefficient, gradient-norm clip, advantage
 normalisation, torch threads. See the README in this folder for what still differs.
 
-Frames/s: training only, wall clock (SUMO start-up included), steady (from the end of the
+Frames/s: training only, wall clock (SUMO start-up and the worker process' start included; the
+training modules, torchrl and SB3, imported before the clock starts for both), steady (from the end of the
 first training iteration, collection + update, to the end of the last, as
 benchmarks/train_throughput.py) and per CPU second of the training process (its user + system
 time: on a machine shared with other jobs the two setups, trained one after the other, may
@@ -91,9 +99,10 @@ VERSIONS = (
     "numpy",
     "libsumo",
 )
-SETUPS = ("marl_drive", "marl_drive_async", "sb3", "sb3_supersuit")
-# marl_drive_async: the same PPO with its collector in a worker process that collects the next batch while
-# the learner updates (collector.isolate=true, collector.sync=false): two processes, which the CPU time counts
+SETUPS = ("marl_drive", "marl_drive_prefetch", "marl_drive_async", "sb3", "sb3_supersuit")
+# marl_drive_prefetch and marl_drive_async: the same PPO with its collector in a worker process that collects
+# the next batch while the learner updates (collector.prefetch=true / collector.sync=false): two processes,
+# which the CPU time counts
 
 
 def require_sb3():
@@ -389,7 +398,7 @@ def _index(tree: dict, i: int) -> dict:
 
 # -- marl_drive ---------------------------------------------------------------------------
 def train_marl_drive(cfg) -> dict:
-    from marl_drive.train import train_from_config
+    from marl_drive.train import ppo, train_from_config  # noqa: F401 - imported before the clock, as SB3 is
 
     n = int(cfg.env.n_agents)
     t0, c0, k0 = time.perf_counter(), time.process_time(), _children_cpu()
@@ -453,9 +462,12 @@ def run_setup(setup: str, args, work: Path) -> dict:
     """Train `setup` (one of SETUPS) and evaluate it; one row of the table."""
     from marl_drive.train import common
 
-    extra = ("collector.isolate=true", "collector.sync=false") if setup == "marl_drive_async" else ()
+    extra = {
+        "marl_drive_prefetch": ("collector.isolate=true", "collector.prefetch=true"),
+        "marl_drive_async": ("collector.isolate=true", "collector.sync=false"),
+    }.get(setup, ())
     cfg = make_config(args, run_dir=str(work / f"{setup}-run"), extra=extra)
-    if setup in ("marl_drive", "marl_drive_async"):
+    if setup.startswith("marl_drive"):
         row = train_marl_drive(cfg)
         state = common.load_checkpoint(row["run_dir"])
         summary = evaluate(cfg, lambda env: common.eval_policy(state, env), args)

@@ -1,6 +1,7 @@
 """Training throughput: frames/s and agent-frames/s of each algorithm with 1, 4 and 16 egos,
 1 or 8 scenes per simulation, one or two collector workers, shared or independent
-parameters, on the loop; beside each, the env alone (the TorchRL view, random actions, the
+parameters, with and without prefetching (workers collecting the next batch while the learner
+updates, `collector.prefetch`), on the loop; beside each, the env alone (the TorchRL view, random actions, the
 same egos and scenes, one process): training's share of what the simulator delivers.
 
 A frame is one step of one scene (it holds n_agents agent-steps). Each training figure
@@ -8,7 +9,8 @@ covers whole training iterations (collection + updates) after the first, so star
 processes, SUMO, numba) is left out.
 
   python benchmarks/train_throughput.py [--algos dqn ppo sac] [--agents 1 4 16] [--num-envs 1 8]
-      [--workers 1 2] [--share true false] [--frames-per-batch 800] [--iterations 4] [--out FILE]
+      [--workers 1 2] [--share true false] [--prefetch false true] [--frames-per-batch 800]
+      [--iterations 4] [--out FILE]
 """
 
 from __future__ import annotations
@@ -72,6 +74,7 @@ def main() -> None:
     parser.add_argument("--workers", nargs="+", type=int, default=[1, 2])
     parser.add_argument("--num-envs", nargs="+", type=int, default=[1, 8])
     parser.add_argument("--share", nargs="+", default=["true", "false"], choices=["true", "false"])
+    parser.add_argument("--prefetch", nargs="+", default=["false", "true"], choices=["true", "false"])
     parser.add_argument("--frames-per-batch", type=int, default=800)
     parser.add_argument("--iterations", type=int, default=4)
     parser.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results", "train_throughput.json"))
@@ -83,7 +86,7 @@ def main() -> None:
     rows, env_rate = [], {}
     print(
         f"{'algo':>5} {'agents':>6} {'scenes':>6} {'workers':>7} {'shared':>6} {'frames/s':>9} "
-        f"{'agent-frames/s':>14} {'env-only':>9} {'share':>6} {'updates':>7}"
+        f"{'prefetch':>8} {'agent-frames/s':>14} {'env-only':>9} {'share':>6} {'updates':>7}"
     )
     for algo in args.algos:
         action = "continuous" if algo == "sac" else "lane"
@@ -92,7 +95,7 @@ def main() -> None:
                 if (n, k, action) not in env_rate:
                     env_rate[n, k, action] = env_only(n, k, action)
                 for workers in args.workers:
-                    for share in args.share:
+                    for share, prefetch in ((s, p) for s in args.share for p in args.prefetch):
                         with tempfile.TemporaryDirectory() as tmp:
                             cfg = compose(
                                 [
@@ -102,6 +105,7 @@ def main() -> None:
                                     f"env.num_envs={k}",
                                     f"model.share_params={share}",
                                     f"collector.workers={workers}",
+                                    f"collector.prefetch={prefetch}",
                                     f"collector.frames_per_batch={fpb}",
                                     f"collector.total_frames={fpb * args.iterations}",
                                     "logger=csv",
@@ -122,6 +126,7 @@ def main() -> None:
                             "num_envs": k,
                             "workers": workers,
                             "share_params": share,
+                            "prefetch": prefetch,
                             "frames_per_s": fps,
                             "agent_frames_per_s": fps * n,
                             "env_only_agent_steps_per_s": alone,
@@ -132,8 +137,8 @@ def main() -> None:
                         }
                         rows.append(row)
                         print(
-                            f"{algo:>5} {n:>6} {k:>6} {workers:>7} {share:>6} {fps:>9.0f} {fps * n:>14.0f} "
-                            f"{alone:>9.0f} {fps * n / alone:>6.2f} {row['updates']:>7}",
+                            f"{algo:>5} {n:>6} {k:>6} {workers:>7} {share:>6} {fps:>9.0f} {prefetch:>8} "
+                            f"{fps * n:>14.0f} {alone:>9.0f} {fps * n / alone:>6.2f} {row['updates']:>7}",
                             flush=True,
                         )
     out = {

@@ -8,11 +8,13 @@ from __future__ import annotations
 import inspect
 import multiprocessing
 import sys
+import time
 
 import pytest
 import torch
 from tensordict import TensorDict
 
+from marl_drive import models
 from marl_drive.collectors import make_collector
 from marl_drive.envs.torchrl_env import GROUP
 from marl_drive.train import common
@@ -192,3 +194,58 @@ def test_collection_of_scenes_matches_a_rollout_by_hand(tmp_path, where):
         expected = _by_hand(cfg, steps, worker=w)
         for key in KEYS:
             assert torch.equal(batch[w][key], expected[key]), (w, key)
+
+
+def test_prefetched_batches_each_come_whole_from_the_weights_of_the_iteration_before(tmp_path):
+    """collector.prefetch=true: the worker collects batch k+1 while the learner works on batch
+    k. Here the learner's "update" rewrites the actor's weights in place several times, as
+    optimiser steps do, while the worker is collecting; each batch's logits must still come
+    from one set of weights: batch 0 and 1 from the first weights, batch k from the weights
+    sent after batch k-1 (weights that a worker read in place, or took in the middle of a
+    batch, would give logits of none of them). A batch handed to the learner is not written
+    to while the next one is collected."""
+    from marl_drive.train.ppo import networks_and_loss
+
+    cfg = compose(
+        [
+            "algo=ppo",
+            "scenario=loop",
+            "env.n_agents=2",
+            "env.num_envs=2",
+            "collector.frames_per_batch=60",
+            "collector.total_frames=240",
+            "collector.isolate=true",
+            "collector.prefetch=true",
+            "env.overrides={safety: 'off'}",
+            f"run_dir={tmp_path}",
+        ]
+    )
+    common.setup_torch(cfg)
+    actor, *_ = networks_and_loss(cfg)
+    params = TensorDict.from_module(actor)
+    sent = [params.clone()]  # the weights each batch should come from: W0 for batches 0 and 1
+    collector = make_collector(cfg, common.worker_envs(cfg), models.collection_policy(actor), common.Counters())
+    batches, previous = 0, None
+    try:
+        for k, batch in enumerate(collector):
+            if previous is not None:  # the batch the learner had stays as it came, the next one collected meanwhile
+                assert (previous[0] == previous[1]).all(), f"batch {k - 1} changed while batch {k} was collected"
+            previous = (batch, batch.clone())
+            expected = sent[max(k - 1, 0)]
+            obs = batch.select((GROUP, "observation")).clone()
+            with torch.no_grad(), expected.to_module(actor):
+                logits = actor(obs).get((GROUP, "logits"))
+            live = batch.get((GROUP, "mask"))
+            assert live.any()
+            torch.testing.assert_close(logits[live], batch.get((GROUP, "logits"))[live], msg=f"batch {k}")
+            for _ in range(5):  # an "update" made of in-place steps while the next batch is collected
+                with torch.no_grad():
+                    for p in actor.parameters():
+                        p.add_(0.05 * torch.randn_like(p))
+                time.sleep(0.02)
+            collector.update_policy_weights_()
+            sent.append(params.clone())
+            batches += 1
+    finally:
+        collector.shutdown()
+    assert batches == 4

@@ -20,7 +20,7 @@ from marl_drive.models import (
     state_value_critic,
     stochastic_actor,
 )
-from marl_drive.models.encoders import ImageEncoder
+from marl_drive.models.encoders import ImageEncoder, symlog
 
 N = 3
 
@@ -100,6 +100,19 @@ def test_the_collection_sampler_draws_what_the_actor_draws(share):
         collection_policy(stochastic_actor(spec_env("continuous"), ModelConfig(hidden=32))).__class__
         is not CategoricalSampler
     )
+
+
+def test_symlog_in_place_and_with_gradients_is_sign_times_log1p():
+    x = torch.tensor([[0.0, -0.0, 0.5, -0.5, 3.0, -250.0, 1e6, -1e6]])
+    expected = torch.sign(x) * torch.log1p(torch.abs(x))
+    before = x.clone()
+    torch.testing.assert_close(symlog(x), expected)  # observations: one buffer written in place
+    assert torch.equal(x, before)  # ... not the input's
+    y = x.clone().requires_grad_()
+    out = symlog(y)
+    torch.testing.assert_close(out, expected)
+    out.sum().backward()
+    torch.testing.assert_close(y.grad[:, 2:], 1.0 / (1.0 + x[:, 2:].abs()))  # d/dx log(1 + |x|) sign(x), x != 0
 
 
 def test_image_kinds_get_a_cnn_and_vector_kinds_an_mlp():

@@ -94,7 +94,11 @@ def test_tiny_comparison_gives_every_row(sb3_compare, tmp_path):
     )
     report = sb3_compare.compare(args, isolate=False)
     rows = {r["setup"]: r for r in report["results"]}
-    assert set(rows) == {"marl_drive", "marl_drive_async", "sb3", "sb3_supersuit"}
+    assert (
+        set(rows)
+        == set(sb3_compare.SETUPS)
+        == {"marl_drive", "marl_drive_prefetch", "marl_drive_async", "sb3", "sb3_supersuit"}
+    )
     assert report["budget"] == {"env_steps": 120, "agent_steps": 240}
     for r in rows.values():
         assert r["env_steps"] == 120 and r["agent_steps"] == 240  # the same agent-step budget
@@ -102,7 +106,7 @@ def test_tiny_comparison_gives_every_row(sb3_compare, tmp_path):
         for key in ("success", "collision", "off_road"):
             assert 0.0 <= r[key] <= 1.0
         assert np.isfinite(r["return"])
-    for setup in ("marl_drive_async", "sb3", "sb3_supersuit"):
+    for setup in ("marl_drive_prefetch", "marl_drive_async", "sb3", "sb3_supersuit"):
         assert rows[setup]["episode_seeds"] == rows["marl_drive"]["episode_seeds"]  # the same evaluation
     text = sb3_compare.table(report)
     assert all(setup in text for setup in rows)

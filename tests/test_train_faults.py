@@ -124,10 +124,16 @@ def worker_pids(parent: int) -> list[int]:
     return sorted(pids)
 
 
-@pytest.mark.parametrize("workers", [1, 2])  # 1: the default, a single worker process
-def test_a_sigkilled_worker_is_replaced_and_the_run_reaches_its_budget(tmp_path, workers):
+@pytest.mark.parametrize(
+    "workers, prefetch",
+    [(1, False), (2, False), (1, True)],  # 1: the default, a single worker process; prefetch: killed while
+    ids=["1-worker", "2-workers", "1-worker-prefetch"],  # the learner may be waiting on its next batch
+)
+def test_a_sigkilled_worker_is_replaced_and_the_run_reaches_its_budget(tmp_path, workers, prefetch):
     run, budget = tmp_path / "run", FPB * 24
-    proc = ppo(run, f"collector.workers={workers}", f"collector.total_frames={budget}")
+    proc = ppo(
+        run, f"collector.workers={workers}", f"collector.total_frames={budget}", f"collector.prefetch={prefetch}"
+    )
     folder = run / "checkpoints"
     deadline = time.monotonic() + 120
     while not (folder / "iter_000002.pt").exists() or len(worker_pids(proc.pid)) < workers:

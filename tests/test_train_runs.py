@@ -192,6 +192,8 @@ def test_two_collector_workers(tmp_path, monkeypatch):
         (["algo=ppo", "loss.weights={loss_entopy: 2.0}"], "unknown term(s) ['loss_entopy'] for algo=ppo"),
         (["loss.extra_terms=[{target: marl_drive.losses.examples.keep_lane_bc, wieght: 1}]"], "wieght"),
         (["collector.sync=false", "collector.isolate=false"], "collector.sync=false needs worker processes"),
+        (["collector.prefetch=true", "collector.isolate=false"], "collector.prefetch=true needs worker processes"),
+        (["collector.prefetch=true", "collector.sync=false"], "collector.sync=true"),
     ],
 )
 def test_bad_input_is_an_error_before_any_simulation(tmp_path, capsys, argv, message):

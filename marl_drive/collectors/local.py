@@ -29,7 +29,9 @@ def local_collector(cfg: DictConfig, factories: list, policy, *, frames: int, ra
     """TorchRL Collector on this machine: a MultiSyncCollector whose worker processes share
     the learner's weights without acknowledgements (an acknowledgement from a dead worker
     would be waited for without end); in this process for one worker with
-    collector.isolate=false."""
+    collector.isolate=false. With collector.prefetch the workers keep their own copy of the
+    weights, replaced when the learner sends them, and each send is acknowledged (TorchRL's
+    atomic shared-memory scheme, whose waits time out for a dead worker)."""
     from torchrl.collectors import Collector
     from torchrl.weight_update import SharedMemWeightSyncScheme
 
@@ -41,7 +43,13 @@ def local_collector(cfg: DictConfig, factories: list, policy, *, frames: int, ra
     )
     if collects_in_learner(cfg):
         return Collector(factories[0], policy, **common)
-    scheme = SharedMemWeightSyncScheme(atomic=False, sync=False)
+    if cfg.collector.get("prefetch", False):
+        # the workers collect while the learner trains: they keep a copy of their own, replaced only when
+        # the learner sends (between two batches, see SupervisedCollector), and each send waits for every
+        # worker's acknowledgement (TorchRL gives a dead worker WEIGHT_SYNC_TIMEOUT seconds, then goes on)
+        scheme = SharedMemWeightSyncScheme(atomic=True, sync=True)
+    else:  # the workers read the learner's weights in place: they are idle while it updates them
+        scheme = SharedMemWeightSyncScheme(atomic=False, sync=False)
     return Collector(
         factories,
         policy,

@@ -9,6 +9,15 @@ timeout and notices a dead worker within about a second, but `update_policy_weig
 (default shared-memory scheme) then blocks on a queue read for that worker's
 acknowledgement with no timeout. Here weights are shared without acknowledgements and worker
 liveness is checked before every call that talks to the workers.
+
+Prefetching (`prefetch=True`, `collector.prefetch`): while the learner updates on batch k,
+the workers already collect batch k+1, so the two overlap on separate cores. The weights
+the learner sends after its update reach the workers only once batch k+1 is in, between two
+batches, while the workers wait: every batch comes whole from one set of weights, those of
+the iteration before, and a run stays repeatable for a seed (TorchRL's asynchronous
+collector, `collector.sync=false`, lets weights change in the middle of a batch instead).
+The batch being collected is requested from a helper thread, which spends its time waiting
+on the workers' queue; the learner's thread keeps the CPU.
 """
 
 from __future__ import annotations
@@ -16,11 +25,15 @@ from __future__ import annotations
 import sys
 import time
 from collections.abc import Callable
+from concurrent.futures import Future, ThreadPoolExecutor
+
+import torch
 
 from ..errors import ConfigError
 from .internals import dead_worker_processes, kill_worker_processes, shutdown_now
 
 MAX_FAILURES_IN_A_ROW = 3  # rebuilt collectors that die before delivering a batch, before the run gives up
+_END = object()  # what a prefetch returns when the collector has no batch left
 
 
 class WorkerFault(RuntimeError):
@@ -32,7 +45,8 @@ class SupervisedCollector:
 
     `build(frames, random_frames, generation)` makes the underlying collector for the frames
     still to collect (`generation` counts rebuilds, for fresh env seeds). `on_restart(reason)`
-    is called once per rebuild, after the lost batch has been dropped."""
+    is called once per rebuild, after the lost batch has been dropped. `prefetch`: collect
+    the next batch while the learner works on this one (see the module's docstring)."""
 
     def __init__(
         self,
@@ -43,8 +57,13 @@ class SupervisedCollector:
         max_restarts: int,
         on_restart: Callable[[str], None],
         backend: str,
+        prefetch: bool = False,
     ):
         self._build, self._on_restart = build, on_restart
+        self.prefetch = prefetch
+        self._fetcher: ThreadPoolExecutor | None = None
+        self._next: Future | None = None  # the batch being prefetched
+        self._weights_due = False  # the learner sent weights while a batch was being prefetched
         self.total_frames, self.random_frames, self.max_restarts = total_frames, random_frames, max_restarts
         self.backend = backend
         self.restarts = 0
@@ -65,11 +84,7 @@ class SupervisedCollector:
                 self._restart(self._pending_fault, failures_in_a_row)
                 continue
             try:
-                if self._iterator is None:
-                    self._iterator = iter(self.collector)
-                batch = next(self._iterator)
-            except StopIteration:
-                return
+                batch = self._next_batch()
             except Exception as exc:  # a worker's death surfaces as RuntimeError, ValueError, OSError ...
                 self._raise_if_misconfigured(exc)
                 self._pending_fault = self._fault() or (
@@ -80,13 +95,25 @@ class SupervisedCollector:
                 if self._pending_fault is None:
                     raise
                 continue
+            if batch is _END:
+                return
             failures_in_a_row = 0
             self.delivered += batch.numel()
+            if self.prefetch and self.delivered < self.total_frames:
+                self._start_prefetch()
             yield batch
 
     def update_policy_weights_(self) -> None:
         """Send the learner's weights to live workers; a dead one is replaced at the next batch
-        instead (the new collector starts from the learner's current weights anyway)."""
+        instead (the new collector starts from the learner's current weights anyway). While a
+        batch is being prefetched the weights wait for it to come in (see `_next_batch`)."""
+        if self._next is not None:
+            self._weights_due = True
+            return
+        self._send_weights()
+
+    def _send_weights(self) -> None:
+        self._weights_due = False
         if self._pending_fault is None:
             self._pending_fault = self._fault()
         if self._pending_fault is not None:
@@ -104,8 +131,49 @@ class SupervisedCollector:
     def shutdown(self) -> None:
         if self.collector is not None:
             self._shutdown_collector(hard=False)
+        if self._fetcher is not None:
+            self._fetcher.shutdown(wait=False)
+            self._fetcher = None
 
     # -- internals -----------------------------------------------------------------------------
+    def _fetch(self):
+        """The collector's next batch, or `_END`."""
+        if self._iterator is None:
+            self._iterator = iter(self.collector)
+        return next(self._iterator, _END)
+
+    def _start_prefetch(self) -> None:
+        if self._fetcher is None:
+            threads = torch.get_num_threads()  # the learner's, not OpenMP's default for a new thread
+            self._fetcher = ThreadPoolExecutor(
+                max_workers=1,
+                thread_name_prefix="marl_drive-prefetch",
+                initializer=torch.set_num_threads,
+                initargs=(threads,),
+            )
+        self._next = self._fetcher.submit(self._fetch)
+
+    def _next_batch(self):
+        """The prefetched batch (waited for), else one fetched now. Weights the learner sent
+        meanwhile go to the workers once it is in, before the next batch is asked for."""
+        if self._next is None:
+            return self._fetch()
+        future, self._next = self._next, None
+        batch = future.result()  # re-raises what collecting raised
+        if self._weights_due:
+            self._send_weights()
+        return batch
+
+    def _drop_prefetch(self) -> None:
+        """Wait for the batch being prefetched and drop it (the collector is about to go)."""
+        future, self._next = self._next, None
+        self._weights_due = False
+        if future is not None:
+            try:
+                future.result(timeout=60)
+            except Exception:  # noqa: S110 - a batch being dropped: its error is not the run's
+                pass
+
     def _new_collector(self):
         remaining = self.total_frames - self.delivered
         random_frames = max(0, self.random_frames - self.delivered) or None
@@ -141,9 +209,10 @@ class SupervisedCollector:
         return ()
 
     def _shutdown_collector(self, hard: bool) -> None:
-        collector, self.collector, self._iterator = self.collector, None, None
         if hard:
-            kill_worker_processes(collector)
+            kill_worker_processes(self.collector)  # a prefetch waiting on them then fails at once
+        self._drop_prefetch()
+        collector, self.collector, self._iterator = self.collector, None, None
         try:
             shutdown_now(collector, raise_on_error=not hard)
         except Exception:

@@ -90,6 +90,8 @@ class CollectorConfig:
     backend: str = "local"  # local (this machine's processes) or ray (Ray actors, see `ray`)
     sync: bool = True  # local workers: false lets them collect the next batch while the learner
     #                    updates (a batch then comes from the weights of the iteration before)
+    prefetch: bool = False  # local workers: collect the next batch while the learner updates, each batch
+    #                         whole from the weights of the iteration before (repeatable, unlike sync=false)
     max_worker_restarts: int = 20  # dead collection workers replaced before the run gives up
 
 
@@ -435,6 +437,15 @@ def check(cfg: DictConfig) -> None:
             raise ConfigError(
                 "collector.sync=false needs worker processes that collect while the learner updates: "
                 "collector.backend=local with collector.isolate=true or collector.workers>1"
+            )
+    if c.prefetch:
+        from ..collectors import collects_in_learner
+
+        if c.backend != "local" or collects_in_learner(cfg) or not c.sync:
+            raise ConfigError(
+                "collector.prefetch=true needs worker processes that take weights between batches: "
+                "collector.backend=local with collector.isolate=true or collector.workers>1, and "
+                "collector.sync=true (sync=false already collects while the learner updates)"
             )
     if c.max_worker_restarts < 0:
         raise ConfigError(f"collector.max_worker_restarts={c.max_worker_restarts}: must be 0 or more")

@@ -140,7 +140,8 @@ Checked after composing, before any simulation starts (`marl_drive.train.config.
 - `collector.backend` and `buffer.backend` are `local` or `ray`; `buffer.backend=ray` is for
   the replay buffers of `dqn` and `sac` (PPO keeps none); Ray must be installed for either.
 - `collector.sync=false` needs worker processes: `collector.backend=local` with
-  `collector.isolate=true` or `collector.workers` above 1.
+  `collector.isolate=true` or `collector.workers` above 1. So does `collector.prefetch=true`,
+  which also needs `collector.sync=true`.
 - `algo=dqn` needs `env.action=lane` (discrete actions).
 - `env.factory` (a PettingZoo env of your own) excludes `env.num_envs` above 1,
   `env.overrides` and `scenario.params`; its arguments go in `env.factory_kwargs`.
