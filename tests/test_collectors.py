@@ -8,7 +8,6 @@ from __future__ import annotations
 import inspect
 import multiprocessing
 import sys
-import time
 
 import pytest
 import torch
@@ -212,8 +211,8 @@ def test_prefetched_batches_each_come_whole_from_the_weights_of_the_iteration_be
             "scenario=loop",
             "env.n_agents=2",
             "env.num_envs=2",
-            "collector.frames_per_batch=60",
-            "collector.total_frames=240",
+            "collector.frames_per_batch=200",  # the worker is still collecting when the "update" ends
+            "collector.total_frames=800",
             "collector.isolate=true",
             "collector.prefetch=true",
             "env.overrides={safety: 'off'}",
@@ -242,8 +241,7 @@ def test_prefetched_batches_each_come_whole_from_the_weights_of_the_iteration_be
                 with torch.no_grad():
                     for p in actor.parameters():
                         p.add_(0.05 * torch.randn_like(p))
-                time.sleep(0.02)
-            collector.update_policy_weights_()
+            collector.update_policy_weights_()  # sent at once, these would reach the batch being collected
             sent.append(params.clone())
             batches += 1
     finally:

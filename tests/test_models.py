@@ -103,11 +103,12 @@ def test_the_collection_sampler_draws_what_the_actor_draws(share):
 
 
 def test_symlog_in_place_and_with_gradients_is_sign_times_log1p():
-    x = torch.tensor([[0.0, -0.0, 0.5, -0.5, 3.0, -250.0, 1e6, -1e6]])
+    x = torch.tensor([[0.0, -0.0, 1e-7, -3e-7, 0.5, -0.5, 3.0, -250.0, 1e6, -1e6]])
     expected = torch.sign(x) * torch.log1p(torch.abs(x))
     before = x.clone()
     torch.testing.assert_close(symlog(x), expected)  # observations: one buffer written in place
     assert torch.equal(x, before)  # ... not the input's
+    assert symlog(torch.tensor([-3, 0, 2], dtype=torch.int8)).dtype == torch.float32  # integer masks
     y = x.clone().requires_grad_()
     out = symlog(y)
     torch.testing.assert_close(out, expected)

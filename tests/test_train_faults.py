@@ -126,8 +126,8 @@ def worker_pids(parent: int) -> list[int]:
 
 @pytest.mark.parametrize(
     "workers, prefetch",
-    [(1, False), (2, False), (1, True)],  # 1: the default, a single worker process; prefetch: killed while
-    ids=["1-worker", "2-workers", "1-worker-prefetch"],  # the learner may be waiting on its next batch
+    [(1, False), (2, False), (1, True), (2, True)],  # 1: the default, a single worker; prefetch: killed while
+    ids=["1-worker", "2-workers", "1-worker-prefetch", "2-workers-prefetch"],  # the learner may wait on a batch
 )
 def test_a_sigkilled_worker_is_replaced_and_the_run_reaches_its_budget(tmp_path, workers, prefetch):
     run, budget = tmp_path / "run", FPB * 24

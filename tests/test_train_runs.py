@@ -137,6 +137,29 @@ def test_sac_user_term_trains_the_critic_sac_uses(tmp_path):
     assert (run / "csv" / "scalars" / "loss_q.csv").is_file()
 
 
+@pytest.mark.parametrize("algo", ["ppo", "dqn"])
+def test_a_prefetching_run_is_repeatable(tmp_path, algo):
+    """collector.prefetch=true overlaps collection and updates, yet the same seed gives the
+    same networks, as without it (each batch comes whole from known weights)."""
+
+    def trained(name: str) -> dict:
+        cfg = fast_config(
+            tmp_path / name,
+            algo,
+            "env.n_agents=2",
+            "collector.isolate=true",
+            "collector.prefetch=true",
+            "collector.frames_per_batch=100",
+            "collector.total_frames=400",
+            "seed=5",
+        )
+        return network_params(find_checkpoint(Path(train_from_config(cfg)["run_dir"])))
+
+    first, second = trained("a"), trained("b")
+    assert first.keys() == second.keys()
+    assert all(torch.equal(first[k], second[k]) for k in first)
+
+
 def test_two_collector_workers(tmp_path, monkeypatch):
     from marl_drive.train import common
 

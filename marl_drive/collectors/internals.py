@@ -23,18 +23,26 @@ def dead_worker_processes(collector) -> list[str]:
     """Worker processes of a multi-process TorchRL collector that have exited."""
     dead = []
     for i, proc in enumerate(worker_processes(collector)):
-        if getattr(proc, "_closed", False):  # TorchRL closes every process once one died
+        try:
+            if getattr(proc, "_closed", False):  # TorchRL closes every process once one died
+                dead.append(f"worker {i} (closed)")
+            elif not proc.is_alive():
+                dead.append(f"worker {i} (pid {proc.pid}, exit code {proc.exitcode})")
+        except ValueError:  # closed by TorchRL in the meantime
             dead.append(f"worker {i} (closed)")
-        elif not proc.is_alive():
-            dead.append(f"worker {i} (pid {proc.pid}, exit code {proc.exitcode})")
     return dead
 
 
-def kill_worker_processes(collector) -> None:
+def kill_worker_processes(collector, join: bool = True) -> None:
+    """SIGKILL the live worker processes; `join`: and wait for them (5 s each)."""
     for proc in worker_processes(collector):
-        if not getattr(proc, "_closed", False) and proc.is_alive():
-            proc.kill()
-            proc.join(timeout=5)
+        try:
+            if not getattr(proc, "_closed", False) and proc.is_alive():
+                proc.kill()
+                if join:
+                    proc.join(timeout=5)
+        except ValueError:  # closed by TorchRL in the meantime: nothing left to kill
+            pass
 
 
 def shutdown_now(collector, raise_on_error: bool = True) -> None:

@@ -1,5 +1,6 @@
 """Collection on this machine: in the learner's process, or in worker processes (one SUMO
-each) that share the learner's weights without acknowledgements."""
+each) that share the learner's weights without acknowledgements (prefetching workers keep a
+copy of their own, replaced with an acknowledgement between batches)."""
 
 from __future__ import annotations
 

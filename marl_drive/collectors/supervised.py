@@ -7,8 +7,9 @@ learner's current weights) and goes on; the learner process never waits on a dea
 Why a plain MultiSyncCollector is not enough: its batch loop polls the output queue with a
 timeout and notices a dead worker within about a second, but `update_policy_weights_`
 (default shared-memory scheme) then blocks on a queue read for that worker's
-acknowledgement with no timeout. Here weights are shared without acknowledgements and worker
-liveness is checked before every call that talks to the workers.
+acknowledgement with no timeout. Here weights are shared without acknowledgements (or, when
+prefetching, with TorchRL's acknowledgements, whose waits time out) and worker liveness is
+checked before every call that talks to the workers.
 
 Prefetching (`prefetch=True`, `collector.prefetch`): while the learner updates on batch k,
 the workers already collect batch k+1, so the two overlap on separate cores. The weights
@@ -17,7 +18,10 @@ batches, while the workers wait: every batch comes whole from one set of weights
 the iteration before, and a run stays repeatable for a seed (TorchRL's asynchronous
 collector, `collector.sync=false`, lets weights change in the middle of a batch instead).
 The batch being collected is requested from a helper thread, which spends its time waiting
-on the workers' queue; the learner's thread keeps the CPU.
+on the workers' queue; the learner's thread keeps the CPU. While the helper is in the
+collector, the learner's thread leaves the collector and its processes alone: a dead worker
+is reported by the helper's request, and a shutdown waits for it (after killing the
+workers, when it must not wait for a batch).
 """
 
 from __future__ import annotations
@@ -26,6 +30,7 @@ import sys
 import time
 from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
+from concurrent.futures import TimeoutError as FutureTimeout
 
 import torch
 
@@ -34,6 +39,7 @@ from .internals import dead_worker_processes, kill_worker_processes, shutdown_no
 
 MAX_FAILURES_IN_A_ROW = 3  # rebuilt collectors that die before delivering a batch, before the run gives up
 _END = object()  # what a prefetch returns when the collector has no batch left
+PREFETCH_WAIT_S = 60.0  # a shutdown waits this long for the batch being prefetched, then kills the workers
 
 
 class WorkerFault(RuntimeError):
@@ -77,7 +83,7 @@ class SupervisedCollector:
     def __iter__(self):
         failures_in_a_row = 0
         while self.delivered < self.total_frames:
-            if self._pending_fault is None:
+            if self._pending_fault is None and self._next is None:  # in flight: the prefetch reports deaths
                 self._pending_fault = self._fault()
             if self._pending_fault is not None:
                 failures_in_a_row += 1
@@ -99,7 +105,7 @@ class SupervisedCollector:
                 return
             failures_in_a_row = 0
             self.delivered += batch.numel()
-            if self.prefetch and self.delivered < self.total_frames:
+            if self.prefetch and self.delivered < self.total_frames and self._pending_fault is None:
                 self._start_prefetch()
             yield batch
 
@@ -156,23 +162,41 @@ class SupervisedCollector:
     def _next_batch(self):
         """The prefetched batch (waited for), else one fetched now. Weights the learner sent
         meanwhile go to the workers once it is in, before the next batch is asked for."""
-        if self._next is None:
+        future = self._next
+        if future is None:
             return self._fetch()
-        future, self._next = self._next, None
-        batch = future.result()  # re-raises what collecting raised
+        try:
+            batch = future.result()  # re-raises what collecting raised
+        finally:  # interrupted (Ctrl-C) while the helper still collects: `_drop_prefetch` waits for it
+            if future.done():
+                self._next = None
         if self._weights_due:
             self._send_weights()
         return batch
 
-    def _drop_prefetch(self) -> None:
-        """Wait for the batch being prefetched and drop it (the collector is about to go)."""
-        future, self._next = self._next, None
-        self._weights_due = False
-        if future is not None:
+    def _drop_prefetch(self, collector) -> None:
+        """Wait for the batch being prefetched and drop it (the collector is about to go). A
+        prefetch still running after a minute is stopped by killing the workers, so that the
+        shutdown never runs beside it."""
+        future, self._weights_due = self._next, False
+        if future is None:
+            return
+        for attempt in range(3):
             try:
-                future.result(timeout=60)
-            except Exception:  # noqa: S110 - a batch being dropped: its error is not the run's
+                future.result(timeout=PREFETCH_WAIT_S)
+            except FutureTimeout:
+                if attempt == 0:
+                    print(
+                        f"the batch being prefetched did not come in {PREFETCH_WAIT_S:.0f} s; stopping the workers",
+                        file=sys.stderr,
+                        flush=True,
+                    )
+                    kill_worker_processes(collector, join=False)
+                continue
+            except BaseException:  # noqa: S110 - a batch being dropped: its error is not the run's
                 pass
+            break
+        self._next = None
 
     def _new_collector(self):
         remaining = self.total_frames - self.delivered
@@ -209,10 +233,13 @@ class SupervisedCollector:
         return ()
 
     def _shutdown_collector(self, hard: bool) -> None:
+        collector = self.collector
+        if hard:  # signalled only: a prefetch waiting on them then fails at once, and it owns the processes
+            kill_worker_processes(collector, join=False)
+        self._drop_prefetch(collector)
+        self.collector, self._iterator = None, None
         if hard:
-            kill_worker_processes(self.collector)  # a prefetch waiting on them then fails at once
-        self._drop_prefetch()
-        collector, self.collector, self._iterator = self.collector, None, None
+            kill_worker_processes(collector)
         try:
             shutdown_now(collector, raise_on_error=not hard)
         except Exception:

@@ -40,11 +40,13 @@ def mlp(n_in: int, n_out: int, *, hidden: int, depth: int, activation=nn.Tanh, l
 
 
 def symlog(x: torch.Tensor) -> torch.Tensor:
-    """sign(x) log(1 + |x|). Inputs that need no gradient (observations) take one buffer written
-    in place, about half the time of the four separate operations on the CPU."""
+    """sign(x) log(1 + |x|), as a float tensor. Inputs that need no gradient (observations)
+    take one buffer written in place, faster than the separate operations on the CPU."""
+    if not x.is_floating_point():
+        x = x.float()
     if x.requires_grad:
         return torch.sign(x) * torch.log1p(torch.abs(x))
-    return torch.abs(x).add_(1.0).log_().copysign_(x)
+    return torch.abs(x).log1p_().copysign_(x)
 
 
 class ImageEncoder(nn.Module):
