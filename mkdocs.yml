@@ -77,7 +77,9 @@ nav:
       - Benchmarks: benchmarks.md
       - Results: results.md
   - Architecture: architecture.md
-  - Results of the scaling study: results/scaling_intersection/report.md
+  - Results of the scaling study:
+      - Intersection: results/scaling_intersection/report.md
+      - Merge: results/scaling_merge/report.md
   - API reference:
       - marl_drive: api/index.md
       - Environments: api/envs.md
