@@ -80,6 +80,7 @@ nav:
   - Results of the scaling study:
       - Intersection: results/scaling_intersection/report.md
       - Merge: results/scaling_merge/report.md
+      - Merge, MAPPO: results/scaling_merge_mappo/report.md
   - API reference:
       - marl_drive: api/index.md
       - Environments: api/envs.md
