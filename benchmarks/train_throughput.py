@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import itertools
 import json
 import os
 import platform
@@ -95,7 +96,7 @@ def main() -> None:
                 if (n, k, action) not in env_rate:
                     env_rate[n, k, action] = env_only(n, k, action)
                 for workers in args.workers:
-                    for share, prefetch in ((s, p) for s in args.share for p in args.prefetch):
+                    for share, prefetch in itertools.product(args.share, args.prefetch):
                         with tempfile.TemporaryDirectory() as tmp:
                             cfg = compose(
                                 [

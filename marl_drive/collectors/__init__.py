@@ -76,7 +76,7 @@ def make_collector(cfg: DictConfig, env_factory: Callable, policy, counters, ini
             max_restarts=c.max_worker_restarts,
             on_restart=on_restart,
             backend=c.backend,
-            prefetch=bool(c.get("prefetch", False)),
+            prefetch=bool(c.prefetch),
         )
     except BaseException:
         if uses_ray:  # no collector to shut down: leave the Ray instance joined above

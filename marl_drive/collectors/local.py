@@ -44,7 +44,7 @@ def local_collector(cfg: DictConfig, factories: list, policy, *, frames: int, ra
     )
     if collects_in_learner(cfg):
         return Collector(factories[0], policy, **common)
-    if cfg.collector.get("prefetch", False):
+    if cfg.collector.prefetch:
         # the workers collect while the learner trains: they keep a copy of their own, replaced only when
         # the learner sends (between two batches, see SupervisedCollector), and each send waits for every
         # worker's acknowledgement (TorchRL gives a dead worker WEIGHT_SYNC_TIMEOUT seconds, then goes on)

@@ -430,23 +430,20 @@ def check(cfg: DictConfig) -> None:
                 f"algo.target_entropy={a.target_entropy}: with lane actions it must be from 0 to below "
                 f"ln({len(LANE_ACTIONS)}) = {top:.3f} nats (a policy's entropy cannot exceed a uniform one's)"
             )
-    if not c.sync:
-        from ..collectors import collects_in_learner
+    from ..collectors import collects_in_learner
 
-        if c.backend != "local" or collects_in_learner(cfg):
-            raise ConfigError(
-                "collector.sync=false needs worker processes that collect while the learner updates: "
-                "collector.backend=local with collector.isolate=true or collector.workers>1"
-            )
-    if c.prefetch:
-        from ..collectors import collects_in_learner
-
-        if c.backend != "local" or collects_in_learner(cfg) or not c.sync:
-            raise ConfigError(
-                "collector.prefetch=true needs worker processes that take weights between batches: "
-                "collector.backend=local with collector.isolate=true or collector.workers>1, and "
-                "collector.sync=true (sync=false already collects while the learner updates)"
-            )
+    local_workers = c.backend == "local" and not collects_in_learner(cfg)
+    if not c.sync and not local_workers:
+        raise ConfigError(
+            "collector.sync=false needs worker processes that collect while the learner updates: "
+            "collector.backend=local with collector.isolate=true or collector.workers>1"
+        )
+    if c.prefetch and not (local_workers and c.sync):
+        raise ConfigError(
+            "collector.prefetch=true needs worker processes that take weights between batches: "
+            "collector.backend=local with collector.isolate=true or collector.workers>1, and "
+            "collector.sync=true (sync=false already collects while the learner updates)"
+        )
     if c.max_worker_restarts < 0:
         raise ConfigError(f"collector.max_worker_restarts={c.max_worker_restarts}: must be 0 or more")
     if cfg.eval.every < 0 or cfg.eval.episodes < 1:
