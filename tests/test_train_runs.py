@@ -53,6 +53,26 @@ def test_resume_continues_from_the_checkpoint(tmp_path):
     assert not libsumo.simulation.isLoaded()
 
 
+def test_ppo_lr_anneal_falls_linearly_over_the_budget_and_on_resume(tmp_path):
+    """algo.lr_anneal=true: each batch's updates use lr x (1 - frames before it / budget),
+    also in a resumed run, which does not start again from algo.lr."""
+
+    def lrs(run: Path) -> dict[str, float]:
+        out = {}
+        for path in sorted((run / "checkpoints").glob("iter_*.pt")):
+            parts = torch.load(path, weights_only=False)["optim"]["parts"].values()
+            (lr,) = {g["lr"] for part in parts for g in part["param_groups"]}
+            out[path.name] = lr
+        return out
+
+    args = ("algo.lr=0.001", "algo.lr_anneal=true")
+    run = Path(train_from_config(fast_config(tmp_path, "ppo", *args))["run_dir"])  # 32 frames
+    assert lrs(run) == pytest.approx({"iter_000001.pt": 0.001, "iter_000002.pt": 0.0005})
+    train_from_config(fast_config(tmp_path, "ppo", *args, f"resume={run}", "collector.total_frames=64"))
+    # the resumed run's budget is 64 frames, 32 of them before its first batch (the last 3 checkpoints are kept)
+    assert lrs(run) == pytest.approx({"iter_000002.pt": 0.0005, "iter_000003.pt": 0.0005, "iter_000004.pt": 0.00025})
+
+
 def logged_episodes(run: Path, up_to_frames: int | None = None) -> int:
     """The sum of the per-batch episode counts the CSV logger wrote (a row per batch in which
     episodes ended)."""

@@ -65,6 +65,10 @@ def main(cfg: DictConfig) -> dict:
     metrics = {}
     try:
         for batch in common.batches(collector, run, counters, checkpoint_state):
+            if a.lr_anneal:  # linear decay over the budget, from the frames before this batch
+                left = max(1.0 - counters.frames / cfg.collector.total_frames, 0.0)
+                for group in optim.param_groups:
+                    group["lr"] = a.lr * left
             common.count_batch(counters, batch)  # frames, iterations, episodes ended
 
             # 4. advantages with GAE, per ego; normalised over the egos that were live
