@@ -73,6 +73,21 @@ def test_ppo_lr_anneal_falls_linearly_over_the_budget_and_on_resume(tmp_path):
     assert lrs(run) == pytest.approx({"iter_000002.pt": 0.0005, "iter_000003.pt": 0.0005, "iter_000004.pt": 0.00025})
 
 
+def test_sac_alpha_lr_is_the_temperatures_own_also_on_resume(tmp_path):
+    """algo.alpha_lr gives the temperature an Adam step of its own; the networks keep algo.lr."""
+
+    def part_lrs(run: Path) -> dict[str, float]:
+        parts = torch.load(find_checkpoint(run), weights_only=False)["optim"]["parts"]
+        return {name: part["param_groups"][0]["lr"] for name, part in parts.items()}
+
+    args = ("algo.lr=0.001", "algo.alpha_lr=0.05")
+    first = train_from_config(fast_config(tmp_path, "sac", *args))
+    run = Path(first["run_dir"])
+    assert part_lrs(run) == {"actor": 0.001, "critic": 0.001, "alpha": 0.05}
+    train_from_config(fast_config(tmp_path, "sac", *args, f"resume={run}", "collector.total_frames=48"))
+    assert part_lrs(run) == {"actor": 0.001, "critic": 0.001, "alpha": 0.05}
+
+
 def logged_episodes(run: Path, up_to_frames: int | None = None) -> int:
     """The sum of the per-batch episode counts the CSV logger wrote (a row per batch in which
     episodes ended)."""
@@ -229,6 +244,8 @@ def test_two_collector_workers(tmp_path, monkeypatch):
         (["algo=a2c"], "unknown algorithm 'a2c'"),
         (["env.n_agent=3"], "n_agent"),
         (["algo.lr=fast"], "algo.lr"),
+        (["algo.lr=-0.001"], "algo.lr=-0.001: a learning rate must be"),
+        (["algo=sac", "algo.alpha_lr=nan"], "algo.alpha_lr=nan"),
         (["+algo.momentum=0.9"], "momentum"),
         (["resume=/no/such/checkpoint.pt"], "does not exist"),
         (["scenario=merge", "scenario.params.densty=3"], "densty"),

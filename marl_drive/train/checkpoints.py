@@ -129,16 +129,21 @@ def check_resume_matches(cfg: DictConfig, state: dict) -> None:
 
 def restore(state: dict, counters: Counters, lr: float | None = None, **modules) -> None:
     """Load state dicts saved under the same names (loss, optim, buffer ...) and counters;
-    `lr` (this run's learning rate) replaces the optimiser's saved one."""
+    `lr` (this run's learning rate) replaces the optimiser's saved one (the parts with a rate
+    of their own take that)."""
     for name, module in modules.items():
         if module is not None:
             if isinstance(module, torch.nn.Module):
                 load_module_state(module, state[name])
             else:
                 module.load_state_dict(state[name])
-    if lr is not None and "optim" in modules:
-        for group in modules["optim"].param_groups:
-            group["lr"] = lr
+    optim = modules.get("optim")
+    if lr is not None and optim is not None:
+        if hasattr(optim, "set_lr"):
+            optim.set_lr(lr)
+        else:
+            for group in optim.param_groups:
+                group["lr"] = lr
     for k, v in state["counters"].items():
         setattr(counters, k, v)
     torch.set_rng_state(state["torch_rng"])

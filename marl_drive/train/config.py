@@ -199,6 +199,7 @@ class SACConfig(AlgoBase):
     warmup_frames: int = 500  # random actions before learning starts
     tau: float = 0.005  # soft target update rate
     alpha_init: float = 1.0  # initial entropy temperature (learned)
+    alpha_lr: float | None = None  # the temperature's Adam learning rate; null: algo.lr
     target_entropy: float | None = None  # entropy (nats) the temperature holds; null: -(action dims), lane 0.98 ln 4
     centralised_critic: bool = False  # the critics see every live ego's observation
 
@@ -424,6 +425,10 @@ def check(cfg: DictConfig) -> None:
         raise ConfigError(f"buffer.backend={cfg.buffer.backend!r}; choose one of {list(BACKENDS)}")
     if cfg.buffer.backend == "ray" and a.name == "ppo":
         raise ConfigError("buffer.backend=ray: PPO keeps no replay buffer; use it with algo=dqn or algo=sac")
+    for key in ("lr", "alpha_lr"):
+        value = a.get(key)
+        if value is not None and not (math.isfinite(value) and value >= 0):
+            raise ConfigError(f"algo.{key}={value}: a learning rate must be a finite number, at least 0 (e.g. 3e-4)")
     if a.name == "sac" and a.get("target_entropy") is not None and cfg.env.get("action", "lane") == "lane":
         top = math.log(len(LANE_ACTIONS))  # a uniform policy's entropy
         if not 0.0 <= a.target_entropy < top:

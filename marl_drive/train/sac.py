@@ -44,7 +44,8 @@ def main(cfg: DictConfig) -> dict:
     loss = ComposedLoss(base, cfg.loss.weights, extra)
     target = target_updater(base, "soft", tau=a.tau)
     # actor, critic and temperature: an optimiser each, each clipped on its own
-    optim = Optimisers.for_loss(loss, SAC_PARTS, lr=a.lr, max_grad_norm=a.max_grad_norm)
+    alpha_lr = {} if a.alpha_lr is None else {"alpha": a.alpha_lr}
+    optim = Optimisers.for_loss(loss, SAC_PARTS, lr=a.lr, max_grad_norm=a.max_grad_norm, part_lrs=alpha_lr)
     buffer = common.replay_buffer(cfg, a.buffer_size, a.batch_size)  # with the learner, or on Ray
 
     counters = common.start_or_resume(cfg, lr=a.lr, loss=loss, optim=optim, buffer=buffer)

@@ -43,19 +43,34 @@ class Optimisers:
         lr: float,
         max_grad_norm: float,
         order: list[nn.Parameter] | None = None,
+        part_lrs: Mapping[str, float] | None = None,
     ):
         self.groups = dict(groups)
-        self.optims = {name: torch.optim.Adam(params, lr=lr) for name, params in self.groups.items()}
+        self.part_lrs = {k: float(v) for k, v in (part_lrs or {}).items()}  # parts with a learning rate of their own
+        self.optims = {
+            name: torch.optim.Adam(params, lr=self.part_lrs.get(name, lr)) for name, params in self.groups.items()
+        }
         self.max_grad_norm = max_grad_norm
         # the order a single optimiser over all of them had (to load its checkpoints)
         self.order = order if order is not None else [p for params in self.groups.values() for p in params]
 
     @classmethod
     def for_loss(
-        cls, loss: nn.Module, prefixes: Mapping[str, str | Iterable[str]], lr: float, max_grad_norm: float
+        cls,
+        loss: nn.Module,
+        prefixes: Mapping[str, str | Iterable[str]],
+        lr: float,
+        max_grad_norm: float,
+        part_lrs: Mapping[str, float] | None = None,
     ) -> Optimisers:
-        """One optimiser per part of `loss` (see `parts`)."""
-        return cls(parts(loss, prefixes), lr, max_grad_norm, order=list(loss.parameters()))
+        """One optimiser per part of `loss` (see `parts`), at `lr` or the part's own in `part_lrs`."""
+        return cls(parts(loss, prefixes), lr, max_grad_norm, order=list(loss.parameters()), part_lrs=part_lrs)
+
+    def set_lr(self, lr: float) -> None:
+        """Every part's learning rate to `lr`, but those with one of their own (`part_lrs`)."""
+        for name, opt in self.optims.items():
+            for group in opt.param_groups:
+                group["lr"] = self.part_lrs.get(name, lr)
 
     @property
     def param_groups(self) -> list[dict]:
