@@ -65,3 +65,12 @@ def test_a_single_optimiser_checkpoint_loads_into_the_parts(sac):
         Optimisers.for_loss(sac, {"actor": "actor_network_params"}, lr=1e-3, max_grad_norm=1.0).load_state_dict(
             optim.state_dict()
         )
+
+
+def test_a_part_learning_rate_stays_its_own_and_names_no_other_part(sac):
+    optim = Optimisers.for_loss(sac, SAC_PARTS, lr=1e-3, max_grad_norm=1.0, part_lrs={"alpha": 0.05})
+    optim.set_lr(2e-4)
+    lrs = {name: {g["lr"] for g in opt.param_groups} for name, opt in optim.optims.items()}
+    assert lrs == {"actor": {2e-4}, "critic": {2e-4}, "alpha": {0.05}}
+    with pytest.raises(ValueError, match=r"learning rates for \['temperature'\]"):
+        Optimisers.for_loss(sac, SAC_PARTS, lr=1e-3, max_grad_norm=1.0, part_lrs={"temperature": 0.05})

@@ -185,7 +185,7 @@ class PPOConfig(AlgoBase):
     minibatch_size: int = 256  # env steps per minibatch
     normalize_advantage: bool = True  # over live egos only
     centralised_critic: bool = False  # MAPPO: each ego's value sees every live ego's observation
-    lr_anneal: bool = False  # the learning rate falls linearly from algo.lr to 0 over collector.total_frames
+    lr_anneal: bool = False  # the learning rate falls linearly from algo.lr towards 0 over collector.total_frames
 
 
 @dataclass

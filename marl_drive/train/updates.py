@@ -47,6 +47,9 @@ class Optimisers:
     ):
         self.groups = dict(groups)
         self.part_lrs = {k: float(v) for k, v in (part_lrs or {}).items()}  # parts with a learning rate of their own
+        unknown = set(self.part_lrs) - set(self.groups)
+        if unknown:
+            raise ValueError(f"learning rates for {sorted(unknown)}, which are no part of {sorted(self.groups)}")
         self.optims = {
             name: torch.optim.Adam(params, lr=self.part_lrs.get(name, lr)) for name, params in self.groups.items()
         }
