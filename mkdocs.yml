@@ -81,6 +81,8 @@ nav:
       - Intersection: results/scaling_intersection/report.md
       - Merge: results/scaling_merge/report.md
       - Merge, MAPPO: results/scaling_merge_mappo/report.md
+      - Merge, 200k frames: results/scaling_merge_long/report.md
+      - Merge, 200k frames, annealed rate: results/scaling_merge_anneal/report.md
   - API reference:
       - marl_drive: api/index.md
       - Environments: api/envs.md
