@@ -137,13 +137,8 @@ def restore(state: dict, counters: Counters, lr: float | None = None, **modules)
                 load_module_state(module, state[name])
             else:
                 module.load_state_dict(state[name])
-    optim = modules.get("optim")
-    if lr is not None and optim is not None:
-        if hasattr(optim, "set_lr"):
-            optim.set_lr(lr)
-        else:
-            for group in optim.param_groups:
-                group["lr"] = lr
+    if lr is not None and "optim" in modules:  # every script's optimiser is an updates.Optimisers
+        modules["optim"].set_lr(lr)
     for k, v in state["counters"].items():
         setattr(counters, k, v)
     torch.set_rng_state(state["torch_rng"])
