@@ -51,6 +51,7 @@ class ScalingConfig:
     env_steps: int = 300  # env steps of the random-action throughput measurement
     eval_episodes: int = 20  # deterministic episodes per evaluated checkpoint (one mission per ego)
     eval_points: int = 4  # checkpoints evaluated per cell at most, evenly spread (the last included)
+    late_points: int = 3  # the report's "late success": each cell's mean over its last this many checkpoints
     thresholds: list = field(default_factory=lambda: [0.7, 0.9])  # fractions of the best group's final
     #                   success: the report gives the wall time and agent-steps each cell took to reach them
     parallel: int = 1  # cells run at once, each in its own process (their throughputs then share the CPUs)
@@ -77,8 +78,11 @@ def parse(argv) -> ScalingConfig:
         raise ConfigError(f"n_agents={out.n_agents}: give a non-empty list of positive counts")
     if not out.seeds or not out.share_params or out.frames < 1:
         raise ConfigError("seeds and share_params must be non-empty lists and frames at least 1")
-    if out.eval_points < 1 or out.eval_episodes < 1:
-        raise ConfigError(f"eval_points={out.eval_points}, eval_episodes={out.eval_episodes}: both must be at least 1")
+    if out.eval_points < 1 or out.eval_episodes < 1 or out.late_points < 1:
+        raise ConfigError(
+            f"eval_points={out.eval_points}, eval_episodes={out.eval_episodes}, late_points={out.late_points}: "
+            "each must be at least 1"
+        )
     names = algos(out)
     unknown = [a for a in names if a not in ALGOS]
     if not names or unknown or len(set(names)) < len(names):
@@ -510,9 +514,17 @@ STATS = {  # report column -> a cell's value
 }
 
 
-def _group(results: list[dict]) -> dict:
+def late_success(r: dict, points: int) -> float | None:
+    """A cell's mean evaluated success over its last `points` checkpoints (fewer if it has
+    fewer): less at the mercy of one checkpoint than the final value where curves swing."""
+    curve = r.get("eval_curve", [])[-points:]
+    return sum(c["success"] for c in curve) / len(curve) if curve else None
+
+
+def _group(results: list[dict], late_points: int = 3) -> dict:
     """(algo, N, shared) -> {"seeds": count, column: (mean, std, 95 % t half-width)} over
-    the group's cells (one per seed); std and half-width are 0.0 and None for one cell."""
+    the group's cells (one per seed); std and half-width are 0.0 and None for one cell.
+    The columns are STATS's and "late_success" (`late_success` over `late_points`)."""
     import numpy as np
 
     from .eval.stats import t_half_width
@@ -520,10 +532,11 @@ def _group(results: list[dict]) -> dict:
     groups: dict[tuple, list] = {}
     for r in results:
         groups.setdefault((r.get("algo", "ppo"), r["n_agents"], r["share_params"]), []).append(r)
+    columns = {**STATS, "late_success": lambda r: late_success(r, late_points)}
     table = {}
     for key, rows in sorted(groups.items(), key=lambda kv: (_order(kv[0][0]), kv[0][1], not kv[0][2])):
         stats: dict = {}
-        for name, f in STATS.items():
+        for name, f in columns.items():
             values = np.array([v for v in (f(r) for r in rows) if v is not None], float)
             if not len(values):
                 stats[name] = (None, None, None)
@@ -618,7 +631,7 @@ def write_report(cfg: ScalingConfig, root: Path) -> Path:
 
     results = load_results(root, cfg)
     baselines = load_baselines(root, cfg)
-    table = _group(results)
+    table = _group(results, cfg.late_points)
     reached = reach(results, table, cfg.thresholds)
     with open(root / "results.csv", "w", newline="") as f:
         w = csv.writer(f)
@@ -798,7 +811,10 @@ def write_report(cfg: ScalingConfig, root: Path) -> Path:
         "Values are the mean over seeds ± the half-width of its 95 % Student-t interval (no interval "
         "for one seed). *Δ last*: the change of success between the last two evaluated checkpoints, "
         "per seed, then its mean and interval over seeds; an interval that holds 0 and is narrow says the "
-        "curve has flattened, a wide one that the seeds disagree. *To q x best*: training wall seconds "
+        "curve has flattened, a wide one that the seeds disagree. *Late success*: each seed's mean success over "
+        f"its last {cfg.late_points} evaluated checkpoints (`late_points`; fewer where it has fewer), then the "
+        "mean and interval over seeds: where a curve swings from checkpoint to checkpoint, a steadier figure "
+        "of what the budget's late training gives than the last checkpoint alone. *To q x best*: training wall seconds "
         f"and agent-steps to the first checkpoint at q times the best group's final success "
         f"({reached['best']:.2f}), means over the seeds that reached it (how many did, in brackets); "
         "the plot of it marks the same counts.",
@@ -807,9 +823,11 @@ def write_report(cfg: ScalingConfig, root: Path) -> Path:
     qs = [float(q) for q in cfg.thresholds]
     head = (
         "| algo | N | params | seeds | env agent-steps/s | train agent-steps/s | µs/agent-step | peak RSS MB "
-        "| wall s | success | collision | Δ last | " + " | ".join(f"to {q:g} x best: s, agent-steps" for q in qs) + " |"
+        "| wall s | success | collision | Δ last | late success | "
+        + " | ".join(f"to {q:g} x best: s, agent-steps" for q in qs)
+        + " |"
     )
-    lines += [head, "|" + "---|" * (12 + len(qs))]
+    lines += [head, "|" + "---|" * (13 + len(qs))]
     for (a, n, s), row in table.items():
         cols = [
             _fmt(row[k], d)
@@ -822,6 +840,7 @@ def write_report(cfg: ScalingConfig, root: Path) -> Path:
                 ("success", 2),
                 ("collision", 2),
                 ("last_step", 2),
+                ("late_success", 2),
             ]
         ]
         for q in qs:

@@ -108,8 +108,9 @@ def test_tiny_scaling_sweep_resumes_and_reports(tmp_path, capsys):
     assert report.index("More egos, more frames.") < report.index("## Setup")
     row = _row(report, "| MAPPO | 2 | shared |")
     second = edited["eval_curve"][1]  # 0.7 and 0.9 x the best 1.0: the first checkpoint's 0.5 falls short
-    assert row[12] == row[13] == f"{second['wall_s']:.0f} s, {second['agent_steps'] / 1e6:.2f}M (1/1)"
-    assert _row(report, "| IPPO | 2 | shared |")[12] == "- (0/1)"
+    assert row[11] == "0.50" and row[12] == "0.75"  # Δ last, and late success: the mean of its 2 checkpoints
+    assert row[13] == row[14] == f"{second['wall_s']:.0f} s, {second['agent_steps'] / 1e6:.2f}M (1/1)"
+    assert _row(report, "| IPPO | 2 | shared |")[13] == "- (0/1)"
     assert (root / "time_to_success.png").read_bytes()[:4] == b"\x89PNG"
 
     # a cell of a study from before the algorithm was part of the grid (no algo in its name
@@ -314,6 +315,24 @@ def test_the_time_to_a_success_level_is_the_first_checkpoint_at_it_over_the_seed
     # 0.9 x 0.95 = 0.855: seed 0 at 30 s, seed 1 at 36 s
     assert small[0.9]["wall_s"] == pytest.approx(33.0) and small[0.9]["reached"] == 2
     assert large[0.7] == {"level": pytest.approx(0.665), "reached": 0, "cells": 1, "wall_s": None, "agent_steps": None}
+
+
+def test_late_success_is_each_seeds_mean_over_its_last_checkpoints_then_the_mean_over_seeds():
+    """Where curves swing, the report's late success averages each seed's last checkpoints."""
+    from marl_drive.study import _group, late_success
+
+    swinging = _cell("ppo", 16, True, 0, 1.0, [(100, 0.9, 1.0), (200, 0.2, 2.0), (300, 0.8, 3.0), (400, 0.5, 4.0)])
+    steady = _cell("ppo", 16, True, 1, 1.0, [(100, 0.1, 1.0), (200, 0.7, 2.0), (300, 0.7, 3.0), (400, 0.7, 4.0)])
+    short = _cell("ppo", 2, True, 0, 1.0, [(100, 0.4, 1.0), (200, 1.0, 2.0)])
+    assert late_success(swinging, 3) == pytest.approx(0.5)  # (0.2 + 0.8 + 0.5) / 3: the first point left out
+    assert late_success(swinging, 1) == pytest.approx(0.5)  # the final value
+    assert late_success(short, 3) == pytest.approx(0.7)  # fewer checkpoints than asked: all of them
+    assert late_success(_cell("ppo", 2, True, 0, 1.0), 3) is None  # none evaluated
+    row = _group([swinging, steady, short], late_points=3)[("ppo", 16, True)]
+    std = float(np.std([0.5, 0.7], ddof=1))
+    assert row["late_success"] == pytest.approx((0.6, std, 12.706 * std / np.sqrt(2)))
+    assert row["success"][0] == pytest.approx(0.6)  # the finals: 0.5 and 0.7
+    assert _group([swinging], late_points=2)[("ppo", 16, True)]["late_success"][0] == pytest.approx(0.65)
 
 
 def test_the_t_interval_of_seeds():
