@@ -43,10 +43,13 @@ sumo_tool = sumo_binary  # path of a SUMO executable (netconvert, netgenerate, .
 
 @pytest.fixture(scope="session", autouse=True)
 def marl_drive_cache(tmp_path_factory):
-    """Scenario networks and route files go to a temporary cache, not ~/.cache."""
+    """Scenario networks and route files go to a temporary cache, not ~/.cache; and
+    Stable-Baselines3's logger, which makes a folder per learn() call (in /tmp when
+    SB3_LOGDIR is unset), a temporary folder of the session's."""
     with pytest.MonkeyPatch.context() as mp:
         path = tmp_path_factory.mktemp("marl_drive_env_cache")
         mp.setenv("MARL_DRIVE_CACHE", str(path))
+        mp.setenv("SB3_LOGDIR", str(tmp_path_factory.mktemp("sb3_logs")))
         yield path
 
 
