@@ -52,6 +52,7 @@ class ScalingConfig:
     eval_episodes: int = 20  # deterministic episodes per evaluated checkpoint (one mission per ego)
     eval_points: int = 4  # checkpoints evaluated per cell at most, evenly spread (the last included)
     late_points: int = 3  # the report's "late success": each cell's mean over its last this many checkpoints
+    eval_deterministic: bool = True  # evaluate the policy's most likely actions; false: actions drawn from it
     thresholds: list = field(default_factory=lambda: [0.7, 0.9])  # fractions of the best group's final
     #                   success: the report gives the wall time and agent-steps each cell took to reach them
     parallel: int = 1  # cells run at once, each in its own process (their throughputs then share the CPUs)
@@ -248,7 +249,11 @@ def run_cell(spec: dict) -> dict:
         for path in sorted((run_dir / "checkpoints").glob("iter_*.pt")):
             state = common.load_checkpoint(path)
             episodes, _ = common.run_episodes(
-                env, common.eval_policy(state, env), spec["eval_episodes"], seed=spec["eval_seed"]
+                env,
+                common.eval_policy(state, env),
+                spec["eval_episodes"],
+                seed=spec["eval_seed"],
+                deterministic=spec.get("eval_deterministic", True),
             )
             summary = common.summarise(episodes)
             at = int(state["counters"]["frames"])
@@ -403,6 +408,7 @@ def sweep(cfg: ScalingConfig, log=print) -> dict:
                 "env_steps": cfg.env_steps,
                 "eval_episodes": cfg.eval_episodes,
                 "eval_seed": eval_seed(cfg, cell["seed"]),
+                "eval_deterministic": cfg.eval_deterministic,
                 "overrides": training_overrides(cfg, cell, run_dir),
             }
         spec_path = root / "cells" / f"{cell['name']}.spec.json"
@@ -793,6 +799,7 @@ def write_report(cfg: ScalingConfig, root: Path) -> Path:
         )
 
     names = ", ".join(ALGO_LABELS.get(a, a) for a in algos(cfg))
+    acting = "deterministic" if cfg.eval_deterministic else "sampled (actions drawn from the policy, seeded)"
     lines = [f"# Scaling study `{cfg.name}`", ""]
     findings = root / "findings.md"
     if findings.is_file():
@@ -804,7 +811,7 @@ def write_report(cfg: ScalingConfig, root: Path) -> Path:
         f"scene, N agent-steps), {cfg.num_envs} scenes per simulation, respawn "
         f"{'on' if cfg.respawn else 'off'} in training, seeds {list(cfg.seeds)}; {len(results)} of "
         f"{len(cells(cfg))} cells done, {cfg.parallel} at a time on this machine. Evaluation: "
-        f"{cfg.eval_episodes} deterministic episodes (one mission per ego, no respawn) of each of "
+        f"{cfg.eval_episodes} {acting} episodes (one mission per ego, no respawn) of each of "
         f"{_points(results)} checkpoints per cell, on evaluation seeds of each training seed's own; the "
         "last checkpoint's is the final result.",
         "",

@@ -153,11 +153,17 @@ def test_baselines_are_evaluated_at_every_n_on_the_cells_episodes_and_reported(t
     assert "unknown" in capsys.readouterr().err
 
 
-def test_a_second_run_of_a_finished_cell_reproduces_its_numbers(tmp_path):
+@pytest.mark.parametrize("deterministic", [True, False], ids=["most_likely_actions", "sampled_actions"])
+def test_a_second_run_of_a_finished_cell_reproduces_its_numbers(tmp_path, deterministic):
     argv = ["study", "scaling", "name=again", f"root={tmp_path}", *TINY, "n_agents=[2]", "num_envs=2", "frames=64"]
+    argv.append(f"eval_deterministic={str(deterministic).lower()}")
     assert cli_main(argv) == 0
     path = tmp_path / "again" / "cells" / "ppo-n02-shared-s0.json"
     first = json.loads(path.read_text())
+    spec = json.loads(path.with_suffix(".spec.json").read_text())
+    assert spec["eval_deterministic"] is deterministic
+    setup = (tmp_path / "again" / "report.md").read_text()
+    assert ("deterministic episodes" in setup) is deterministic and ("sampled" in setup) is not deterministic
     path.unlink()
     assert cli_main(argv) == 0
     second = json.loads(path.read_text())

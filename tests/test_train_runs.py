@@ -153,6 +153,29 @@ def test_eval_reads_a_checkpoint(tmp_path, capsys):
     assert (run / "eval_episode.gif").stat().st_size > 0
 
 
+def test_eval_can_draw_the_actions_from_the_policy_and_repeats_its_draws(tmp_path, capsys):
+    """deterministic=false samples each action from the policy, seeded per episode: two runs
+    give the same episodes whatever state torch's generator is in, and differ from the most
+    likely actions."""
+    run = Path(train_from_config(fast_config(tmp_path, "ppo", "env.n_agents=2"))["run_dir"])
+    base = [f"checkpoint={run}", "episodes=2", "video=false"]
+
+    def episodes(*extra, out):
+        assert evaluate([*base, *extra, f"out={tmp_path / out}"]) == 0
+        summary = json.loads((tmp_path / out).read_text())
+        return summary, [[a["return"] for a in r["agents"]] for r in summary["results"]]
+
+    capsys.readouterr()
+    sampled, first = episodes("deterministic=false", out="a.json")
+    assert "actions drawn from the policy" in capsys.readouterr().out
+    torch.manual_seed(123)  # the global generator elsewhere: the episodes' own seeds decide the draws
+    _, second = episodes("deterministic=false", out="b.json")
+    greedy, modes = episodes(out="c.json")
+    assert sampled["deterministic"] is False and greedy["deterministic"] is True
+    assert first == second  # the same draws
+    assert first != modes  # a barely trained policy: its draws are not its modes
+
+
 def test_batched_scenes_count_every_episode(tmp_path):
     """env.num_envs=2: batches are (num_envs, T); every scene's ended episodes are counted."""
     result = train_from_config(fast_config(tmp_path, "ppo", "env.num_envs=2", "scenario.params.episode_steps=10"))

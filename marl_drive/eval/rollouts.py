@@ -74,8 +74,12 @@ def run_episodes(
     video_path: Path | None = None,
     video_every: int = 2,
     video_size: tuple[int, int] = (640, 360),
+    deterministic: bool = True,
 ) -> tuple[list[dict], str | None]:
-    """Drive `episodes` episodes deterministically (episode k with seed `seed + k`); per
+    """Drive `episodes` episodes (episode k with seed `seed + k`), the policy's deterministic
+    action (its mode) at each step, or with `deterministic=False` an action drawn from its
+    distribution (torch's generator seeded with the episode's seed, restored afterwards, so
+    that the same call draws the same actions); per
     episode and ego: return, outcome flags, mean speed while live, final route progress and
     route completion (progress / route length to the goal, goal missions only). Optionally
     a GIF (or .mp4) of the first, every `video_every`-th step, `video_size` pixels. Success is
@@ -96,9 +100,12 @@ def run_episodes(
         for name in ("reached_goal", "collision", "off_road", "lost", "reached_max_steps", "not_moving")
     }
     goal, has_goal = env.core.goal_progress.tolist(), env.core.has_goal.tolist()
-    with torch.no_grad(), set_interaction_type(ExplorationType.DETERMINISTIC):
+    mode = ExplorationType.DETERMINISTIC if deterministic else ExplorationType.RANDOM
+    with torch.no_grad(), torch.random.fork_rng(devices=[]), set_interaction_type(mode):
         for episode in range(episodes):
             env.set_seed(seed + episode)
+            if not deterministic:
+                torch.manual_seed(seed + episode)
             td = env.reset()
             n = env.n_agents
             flags = torch.zeros(n, len(ev), dtype=torch.bool)

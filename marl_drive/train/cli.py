@@ -164,10 +164,22 @@ class EvalConfig:
     record: bool = False  # write every episode to <run folder>/recordings (replay: marl-drive view FOLDER)
     out: str | None = None  # default: <run folder>/eval.json, runs/eval-<policy>-<scenario>/eval.json
     baselines: list[str] | None = None  # also these baselines / zoo agents, same scenario and episodes, in one table
+    deterministic: bool = True  # the policy's most likely action; false: actions drawn from it (seeded per episode)
     env_args: tuple = ()  # policies: training-config overrides (scenario=..., env.n_agents=...); not a key
 
 
-_EVAL_KEYS = ("checkpoint", "policy", "episodes", "seed", "seeds", "video", "record", "out", "baselines")
+_EVAL_KEYS = (
+    "checkpoint",
+    "policy",
+    "episodes",
+    "seed",
+    "seeds",
+    "video",
+    "record",
+    "out",
+    "baselines",
+    "deterministic",
+)
 
 
 def _eval_config(argv) -> EvalConfig:
@@ -252,7 +264,12 @@ def evaluate_checkpoint(args: EvalConfig) -> dict:
                 policy = common.eval_policy(state, env)
             for k, (seed, first) in enumerate(zip(seeds, _episode_seeds(seeds), strict=True)):
                 got, note = common.run_episodes(
-                    env, policy, args.episodes, seed=first, video_path=video_path if k == 0 else None
+                    env,
+                    policy,
+                    args.episodes,
+                    seed=first,
+                    video_path=video_path if k == 0 else None,
+                    deterministic=args.deterministic or policy_name is not None,  # baselines: their own choice
                 )
                 video = video or note
                 results += [{**r, "seed": int(seed), "episode_seed": first + r["episode"]} for r in got]
@@ -275,6 +292,7 @@ def evaluate_checkpoint(args: EvalConfig) -> dict:
             "frames": state["counters"]["frames"],
             "scenario": str(cfg.scenario.name),
             "n_agents": int(cfg.env.n_agents),
+            "deterministic": bool(args.deterministic),
         }
     summary = {
         **head,
@@ -321,10 +339,11 @@ def eval_help() -> str:
             "       marl-drive eval policy=NAME [key=value ...]",
             "                       [training overrides: scenario=... env.n_agents=... ...]",
             "",
-            "Evaluate a trained checkpoint, or a baseline policy or zoo agent, on deterministic episodes: per ego",
-            "and overall success, collision and off-road rates, mean speed, route progress and completion, return,",
-            "with 95% bootstrap confidence intervals over episodes. Writes eval.json (and a GIF of the first",
-            "episode); exit 2 on bad arguments, before any simulation starts.",
+            "Evaluate a trained checkpoint, or a baseline policy or zoo agent, on seeded episodes (a checkpoint's",
+            "most likely action at each step; deterministic=false draws its actions): per ego and overall success,",
+            "collision and off-road rates, mean speed, route progress and completion, return, with 95% bootstrap",
+            "confidence intervals over episodes. Writes eval.json (and a GIF of the first episode); exit 2 on bad",
+            "arguments, before any simulation starts.",
             "",
             "keys (EvalConfig in marl_drive/train/cli.py):",
             *schema_help(EvalConfig, skip={"env_args"}),
@@ -356,6 +375,8 @@ def evaluate(argv=()) -> int:
         what = f"policy {summary['policy']}"
     else:
         what = f"{summary['algo']} checkpoint {summary['checkpoint']} ({summary['frames']} frames)"
+        if not summary["deterministic"]:
+            what += ", actions drawn from the policy"
     print(
         f"{what} on {summary['scenario']} with {summary['n_agents']} egos: {summary['episodes']} episodes, "
         f"seeds {summary['seeds']}"
