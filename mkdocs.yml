@@ -83,6 +83,8 @@ nav:
       - Merge, MAPPO: results/scaling_merge_mappo/report.md
       - Merge, 200k frames: results/scaling_merge_long/report.md
       - Merge, 200k frames, annealed rate: results/scaling_merge_anneal/report.md
+      - Merge, 200k frames, a third of the rate: results/scaling_merge_lr1e4/report.md
+      - Merge, 200k frames, sampled evaluation: results/scaling_merge_sampled/report.md
   - API reference:
       - marl_drive: api/index.md
       - Environments: api/envs.md
