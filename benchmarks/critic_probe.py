@@ -7,7 +7,8 @@ episodes of `marl-drive eval`, one scene, as its config has them) and records, a
 step of every live ego, the critic's value of each action (DQN: Q(o, .); discrete SAC: the
 smaller of its twin soft Q(o, .)) and the reward. Then it compares the value of the action
 taken with the discounted return the ego really got from that step on (gamma of the
-checkpoint), by outcome (goal, collision, time-out), and in the last steps before each
+checkpoint), by outcome (goal, collision, time-out, other: off the road or lost), and in
+the last steps before each
 collision: a critic that has taken in the collision penalty values those states far below
 the others. With a full checkpoint (one a run wrote, not a slim shipped one), it also counts
 the collisions among the live transitions of the replay buffer. Lane actions only (DQN and
@@ -26,6 +27,7 @@ import numpy as np
 import torch
 from omegaconf import OmegaConf
 from tensordict.nn import set_interaction_type
+from torchrl.data import Categorical
 from torchrl.envs.utils import ExplorationType, step_mdp
 
 from marl_drive.envs.core import EVENTS
@@ -48,21 +50,24 @@ def critic_and_policy(state: dict, env):
         policy = common.eval_policy(state, env)
         qnet = policy[0]  # greedy_q_policy: the Q network, then the argmax
         return (lambda td: qnet(td.clone()).get((GROUP, "action_value"))), policy, None
-    if state["algo"] != "sac" or "loss" not in state:
-        raise SystemExit(f"{state['path']}: a DQN checkpoint, or a full SAC one (with its loss, as a run writes it)")
+    spec = action_spec(env)
+    if state["algo"] != "sac" or "loss" not in state or not isinstance(spec, Categorical):
+        raise SystemExit(
+            f"{state['path']}: give a DQN checkpoint, or a full SAC one (with its loss, as a run writes it) "
+            "trained with lane actions"
+        )
     actor, qnet = stochastic_actor(env, model), q_network(env, model)
     a = cfg.algo
-    spec = action_spec(env)
     loss = sac_loss(actor, qnet, spec, gamma=a.gamma, alpha_init=a.alpha_init, target_entropy=a.target_entropy)
     load_module_state(loss, {k[len("base.") :]: v for k, v in state["loss"].items() if k.startswith("base.")})
     actor.load_state_dict(state["networks"]["actor"])
 
-    def q(td):  # the smaller twin, as SAC's targets and actor use it
+    def q(td):  # the smallest twin, as SAC's targets and actor use it
         values = []
         for k in range(loss.num_qvalue_nets):
             with loss.qvalue_network_params[k].to_module(loss.qvalue_network):
                 values.append(loss.qvalue_network(td.clone()).get((GROUP, "action_value")))
-        return torch.minimum(*values)
+        return torch.stack(values).amin(dim=0)
 
     return q, actor, float(loss.log_alpha.detach().exp())
 
@@ -70,6 +75,7 @@ def critic_and_policy(state: dict, env):
 def episodes(env, q, policy, count: int, seed: int) -> list[dict]:
     """Per ego-episode: outcome, and per live step the action values, the action and the reward."""
     collision, goal = EVENTS.index("collision"), EVENTS.index("reached_goal")
+    other = [EVENTS.index(e) for e in ("off_road", "lost")]
     out = []
     with torch.no_grad(), set_interaction_type(ExplorationType.DETERMINISTIC):
         for episode in range(count):
@@ -92,6 +98,8 @@ def episodes(env, q, policy, count: int, seed: int) -> list[dict]:
                         outcome[i] = "collision"
                     elif events[i, goal]:
                         outcome[i] = "goal"
+                    elif events[i, other].any():
+                        outcome[i] = "other"
                 if bool(nxt.get("done").all()):
                     break
                 td = step_mdp(td)
@@ -100,6 +108,9 @@ def episodes(env, q, policy, count: int, seed: int) -> list[dict]:
 
 
 def analyse(runs: list[dict], gamma: float) -> dict:
+    """Per outcome, the mean value of the action taken and the mean discounted return from
+    each step on; and the same k steps before the last step of each collided ego (its
+    collision), with the spread of the values over the actions there."""
     for r in runs:
         rewards = [s[2] for s in r["steps"]]
         ret, g = np.zeros(len(rewards)), 0.0
@@ -110,7 +121,7 @@ def analyse(runs: list[dict], gamma: float) -> dict:
         r["values"] = np.array([s[0] for s in r["steps"]]).reshape(len(rewards), -1)
         r["taken"] = np.array([s[0][s[1]] for s in r["steps"]])
     by_outcome = {}
-    for outcome in ("goal", "collision", "time-out"):
+    for outcome in ("goal", "collision", "time-out", "other"):
         rows = [r for r in runs if r["outcome"] == outcome and len(r["steps"])]
         if rows:
             by_outcome[outcome] = {

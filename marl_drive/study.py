@@ -88,6 +88,11 @@ def parse(argv) -> ScalingConfig:
     unknown = [a for a in names if a not in ALGOS]
     if not names or unknown or len(set(names)) < len(names):
         raise ConfigError(f"algo={out.algo}: give one of {', '.join(ALGOS)} or a list of them, each once")
+    if not out.eval_deterministic and "dqn" in names:
+        raise ConfigError(
+            "eval_deterministic=false with algo dqn: a DQN policy is the argmax of its Q-values, with no "
+            "distribution to draw actions from; leave eval_deterministic=true or drop dqn"
+        )
     if out.num_envs < 1 or out.parallel < 1:
         raise ConfigError(f"num_envs={out.num_envs}, parallel={out.parallel}: both must be at least 1")
     from .policies import is_known
@@ -290,6 +295,7 @@ def run_cell(spec: dict) -> dict:
         },
         "respawn": bool(cfg.env.overrides.get("respawn", False)),
         "num_envs": int(cfg.env.num_envs),
+        "eval_deterministic": bool(spec.get("eval_deterministic", True)),
         "torch_threads": torch.get_num_threads(),
         "numpy": np.__version__,
     }
@@ -492,6 +498,11 @@ def load_results(root: Path, cfg: ScalingConfig) -> list[dict]:
         if path.is_file():
             r = json.loads(path.read_text())
             r.setdefault("algo", cell["algo"])
+            if "eval_deterministic" not in r:  # a result from before the key: its spec says, if it has it
+                spec = path.with_suffix(".spec.json")
+                r["eval_deterministic"] = (
+                    json.loads(spec.read_text()).get("eval_deterministic", True) if spec.is_file() else True
+                )
             out.append(r)
     return out
 
@@ -641,11 +652,12 @@ def write_report(cfg: ScalingConfig, root: Path) -> Path:
     reached = reach(results, table, cfg.thresholds)
     with open(root / "results.csv", "w", newline="") as f:
         w = csv.writer(f)
-        w.writerow(CSV_KEYS + ["success", "collision", "off_road", "return"])
+        w.writerow(CSV_KEYS + ["success", "collision", "off_road", "return", "late_success", "eval_deterministic"])
         for r in results:
             w.writerow(
                 [STATS[k](r) if k in STATS else r.get(k) for k in CSV_KEYS]
                 + [r["eval"][k] for k in ("success", "collision", "off_road", "return")]
+                + [late_success(r, cfg.late_points), r.get("eval_deterministic", True)]
             )
     with open(root / "eval_curves.csv", "w", newline="") as f:
         w = csv.writer(f)
@@ -799,7 +811,11 @@ def write_report(cfg: ScalingConfig, root: Path) -> Path:
         )
 
     names = ", ".join(ALGO_LABELS.get(a, a) for a in algos(cfg))
-    acting = "deterministic" if cfg.eval_deterministic else "sampled (actions drawn from the policy, seeded)"
+    modes = {bool(r.get("eval_deterministic", True)) for r in results} or {bool(cfg.eval_deterministic)}
+    acting = {
+        frozenset({True}): "deterministic",
+        frozenset({False}): "sampled (actions drawn from the policy, seeded)",
+    }.get(frozenset(modes), "deterministic (some cells) and sampled (others: see results.csv)")
     lines = [f"# Scaling study `{cfg.name}`", ""]
     findings = root / "findings.md"
     if findings.is_file():

@@ -36,6 +36,17 @@ BUILTINS = marl_drive.scenarios.names()
 
 
 sumo_tool = sumo_binary  # path of a SUMO executable (netconvert, netgenerate, ...) from the wheel
+BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
+
+
+def benchmark_script(name: str):
+    """benchmarks/<name>.py imported as a module (the scripts are not a package)."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(name, BENCHMARKS / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
 
 
 # ------------------------------------------------------------------------------ fixtures

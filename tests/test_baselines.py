@@ -183,6 +183,7 @@ def test_wilson_interval():
         (["checkpoint=x.pt", "scenario=merge"], "brings its own scenario"),
         (["policy=sumo", "seeds=[]"], "non-empty list"),
         (["policy=sumo", "baselines=[random,keep_lan]"], r"unknown \['keep_lan'\]"),
+        (["policy=random", "deterministic=false"], "choose their own actions"),
     ],
 )
 def test_eval_argument_errors(argv, message):

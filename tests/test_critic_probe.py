@@ -4,26 +4,22 @@ critic) is refused with a message that says what it needs."""
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import math
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
+from conftest import benchmark_script
 from marl_drive.train import train_from_config
 from test_train_algorithms import fast_config
-
-SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "critic_probe.py"
 
 
 @pytest.fixture(scope="module")
 def probe():
-    spec = importlib.util.spec_from_file_location("critic_probe", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return benchmark_script("critic_probe")
 
 
 @pytest.mark.parametrize("algo", ["dqn", "sac"])
@@ -49,3 +45,29 @@ def test_a_slim_sac_checkpoint_is_refused(tmp_path, probe):
     torch.save({k: v for k, v in state.items() if k not in ("loss", "optim", "buffer")}, slim)
     with pytest.raises(SystemExit, match="a full SAC one"):
         probe.main([str(slim), "--episodes", "1", "--out", str(tmp_path / "x.json")])
+
+
+def test_the_analysis_sets_the_value_taken_beside_the_discounted_return_from_each_step(probe):
+    """Rewards 1, 1, -100 at gamma 0.9 give returns -79.1, -89, -100 from each step; the
+    steps before the collision count back from the last."""
+    crash = {
+        "outcome": "collision",
+        "steps": [(np.array([0.0, 1.0]), 1, 1.0), (np.array([2.0, 3.0]), 0, 1.0), (np.array([4.0, 6.0]), 1, -100.0)],
+    }
+    goal = {"outcome": "goal", "steps": [(np.array([7.0, 8.0]), 0, 2.0)]}
+    out = probe.analyse([crash, goal], gamma=0.9)
+    assert out["by_outcome"]["collision"] == {
+        "ego_episodes": 1,
+        "mean_q_taken": pytest.approx((1.0 + 2.0 + 6.0) / 3),
+        "mean_return": pytest.approx((-79.1 - 89.0 - 100.0) / 3),
+    }
+    assert out["by_outcome"]["goal"]["mean_q_taken"] == 7.0 and out["by_outcome"]["goal"]["mean_return"] == 2.0
+    assert out["before_collision"][1] == {
+        "ego_episodes": 1,
+        "mean_q_taken": 6.0,
+        "mean_return": pytest.approx(-100.0),
+        "q_spread_over_actions": 2.0,
+    }
+    assert out["before_collision"][2]["mean_q_taken"] == 2.0
+    assert out["before_collision"][2]["mean_return"] == pytest.approx(-89.0)
+    assert 5 not in out["before_collision"]  # the ego drove only 3 steps

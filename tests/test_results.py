@@ -2,21 +2,19 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 from pathlib import Path
 
 import pytest
+
+from conftest import benchmark_script
 
 RESULTS = Path(__file__).resolve().parents[1] / "results"
 
 
 def results_script():
     """benchmarks/results.py, the script that writes the table."""
-    spec = importlib.util.spec_from_file_location("results_script", RESULTS.parent / "benchmarks" / "results.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return benchmark_script("results")
 
 
 @pytest.mark.parametrize("name", ["ppo-merge-s0", "sac-loop-s1", "dqn-intersection-s2", "ppo-roundabout-s0"])

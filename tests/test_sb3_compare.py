@@ -8,25 +8,19 @@ dependencies; see the header of benchmarks/sb3_compare.py for the install).
 
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
-
 import gymnasium
 import numpy as np
 import pytest
 
+from conftest import benchmark_script
+
 pytest.importorskip("stable_baselines3")
 pytest.importorskip("supersuit")
-
-SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "sb3_compare.py"
 
 
 @pytest.fixture(scope="module")
 def sb3_compare():
-    spec = importlib.util.spec_from_file_location("sb3_compare", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return benchmark_script("sb3_compare")
 
 
 def test_vectorised_env_is_the_flattened_pettingzoo_env(sb3_compare):

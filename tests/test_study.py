@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from marl_drive.cli import main as cli_main
+from marl_drive.train import ConfigError
 
 TRAIN_ARGS = "model=small,scenario.params.episode_steps=40,algo.minibatch_size=8,algo.epochs=1"
 TINY = [
@@ -153,27 +154,48 @@ def test_baselines_are_evaluated_at_every_n_on_the_cells_episodes_and_reported(t
     assert "unknown" in capsys.readouterr().err
 
 
-@pytest.mark.parametrize("deterministic", [True, False], ids=["most_likely_actions", "sampled_actions"])
-def test_a_second_run_of_a_finished_cell_reproduces_its_numbers(tmp_path, deterministic):
-    argv = ["study", "scaling", "name=again", f"root={tmp_path}", *TINY, "n_agents=[2]", "num_envs=2", "frames=64"]
-    argv.append(f"eval_deterministic={str(deterministic).lower()}")
-    assert cli_main(argv) == 0
-    path = tmp_path / "again" / "cells" / "ppo-n02-shared-s0.json"
-    first = json.loads(path.read_text())
-    spec = json.loads(path.with_suffix(".spec.json").read_text())
-    assert spec["eval_deterministic"] is deterministic
-    setup = (tmp_path / "again" / "report.md").read_text()
-    assert ("deterministic episodes" in setup) is deterministic and ("sampled" in setup) is not deterministic
-    path.unlink()
-    assert cli_main(argv) == 0
-    second = json.loads(path.read_text())
-    assert second["train_frames"] == first["train_frames"] == 64
+def test_a_second_run_of_a_finished_cell_reproduces_its_numbers_also_with_sampled_actions(tmp_path):
+    """A finished cell run again gives the same numbers; with eval_deterministic=false its
+    checkpoints are evaluated on actions drawn from the policy (seeded per episode), which
+    reproduce too and differ from the most likely actions' evaluation of the same checkpoints."""
+    base = ["study", "scaling", *TINY, "n_agents=[2]", "num_envs=2", "frames=64"]
     keys = ("frames", "success", "collision", "off_road", "return")
-    assert [{k: c[k] for k in keys} for c in second["eval_curve"]] == [
-        {k: c[k] for k in keys} for c in first["eval_curve"]
-    ]
-    assert [c.get("episode_return") for c in second["curve"]] == [c.get("episode_return") for c in first["curve"]]
-    assert second["eval"]["return"] == first["eval"]["return"]
+
+    def run(name: str, *extra: str, again: bool = False) -> dict:
+        argv = [*base, f"name={name}", f"root={tmp_path}", *extra]
+        path = tmp_path / name / "cells" / "ppo-n02-shared-s0.json"
+        assert cli_main(argv) == 0
+        first = json.loads(path.read_text())
+        if again:
+            path.unlink()
+            assert cli_main(argv) == 0
+            second = json.loads(path.read_text())
+            assert second["train_frames"] == first["train_frames"] == 64
+            assert [{k: c[k] for k in keys} for c in second["eval_curve"]] == [
+                {k: c[k] for k in keys} for c in first["eval_curve"]
+            ]
+            returns = [[c.get("episode_return") for c in r["curve"]] for r in (first, second)]
+            assert returns[0] == returns[1]
+            assert second["eval"]["return"] == first["eval"]["return"]
+        return first
+
+    greedy = run("greedy", again=True)
+    sampled = run("sampled", "eval_deterministic=false", again=True)
+    assert greedy["eval_deterministic"] is True and sampled["eval_deterministic"] is False
+    assert [c["episode_return"] for c in sampled["curve"] if "episode_return" in c] == [
+        c["episode_return"] for c in greedy["curve"] if "episode_return" in c
+    ]  # the same training, so the same checkpoints
+    assert [c["return"] for c in sampled["eval_curve"]] != [c["return"] for c in greedy["eval_curve"]]
+    report = (tmp_path / "sampled" / "report.md").read_text()
+    assert "sampled (actions drawn from the policy, seeded) episodes" in report
+    assert "deterministic episodes" in (tmp_path / "greedy" / "report.md").read_text()
+
+
+def test_sampled_evaluation_of_dqn_is_refused():
+    from marl_drive.study import parse
+
+    with pytest.raises(ConfigError, match="eval_deterministic=false with algo dqn"):
+        parse(["algo=[ppo,dqn]", "eval_deterministic=false"])
 
 
 def _row(report: str, start: str) -> list[str]:

@@ -10,6 +10,7 @@ from pathlib import Path
 import libsumo
 import pytest
 import torch
+from omegaconf import OmegaConf
 
 import marl_drive
 from marl_drive.cli import main as cli_main
@@ -174,6 +175,25 @@ def test_eval_can_draw_the_actions_from_the_policy_and_repeats_its_draws(tmp_pat
     assert sampled["deterministic"] is False and greedy["deterministic"] is True
     assert first == second  # the same draws
     assert first != modes  # a barely trained policy: its draws are not its modes
+
+    # the draws leave torch's own generator as they found it
+    from marl_drive.train import common
+
+    state = common.load_checkpoint(run)
+    env = common.spec_env(OmegaConf.create(state["config"]))
+    try:
+        policy = common.eval_policy(state, env)
+        rng = torch.get_rng_state()
+        common.run_episodes(env, policy, 1, seed=7, deterministic=False)
+        assert torch.equal(torch.get_rng_state(), rng)
+    finally:
+        env.close()
+
+    # a DQN checkpoint has no distribution to draw from: refused before any episode
+    dqn = Path(train_from_config(fast_config(tmp_path / "dqn", "dqn"))["run_dir"])
+    capsys.readouterr()
+    assert evaluate([f"checkpoint={dqn}", "episodes=1", "deterministic=false"]) == 2
+    assert "deterministic=false with a DQN checkpoint" in capsys.readouterr().err
 
 
 def test_batched_scenes_count_every_episode(tmp_path):

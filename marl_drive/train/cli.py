@@ -210,6 +210,11 @@ def _eval_config(argv) -> EvalConfig:
         )
     if cfg.episodes < 1:
         raise ConfigError(f"episodes={cfg.episodes}: must be at least 1")
+    if cfg.policy is not None and not cfg.deterministic:
+        raise ConfigError(
+            f"deterministic=false with policy={cfg.policy}: baselines and zoo agents choose their own actions; "
+            "it applies to checkpoints (checkpoint=PATH)"
+        )
     if cfg.seeds is not None and (len(cfg.seeds) == 0 or cfg.seed is not None):
         raise ConfigError(f"seeds={cfg.seeds}: give a non-empty list, and not together with seed=")
     if cfg.baselines is not None:
@@ -242,6 +247,11 @@ def evaluate_checkpoint(args: EvalConfig) -> dict:
         default_seed = 0
     else:
         state = common.load_checkpoint(args.checkpoint)  # missing -> FileNotFoundError before any SUMO
+        if not args.deterministic and state["algo"] == "dqn":
+            raise ConfigError(
+                "deterministic=false with a DQN checkpoint: its policy is the argmax of its Q-values, with no "
+                "distribution to draw actions from; evaluate it with deterministic=true (the default)"
+            )
         cfg = OmegaConf.create(state["config"])
         run_dir = Path(state["path"]).parent.parent
         default_seed = int(cfg.seed) + 10_000
@@ -269,7 +279,7 @@ def evaluate_checkpoint(args: EvalConfig) -> dict:
                     args.episodes,
                     seed=first,
                     video_path=video_path if k == 0 else None,
-                    deterministic=args.deterministic or policy_name is not None,  # baselines: their own choice
+                    deterministic=args.deterministic or policy_name is not None,  # the baselines beside it
                 )
                 video = video or note
                 results += [{**r, "seed": int(seed), "episode_seed": first + r["episode"]} for r in got]
