@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import json
 import sys
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from pathlib import Path
 
 from omegaconf import DictConfig, OmegaConf
@@ -168,18 +168,7 @@ class EvalConfig:
     env_args: tuple = ()  # policies: training-config overrides (scenario=..., env.n_agents=...); not a key
 
 
-_EVAL_KEYS = (
-    "checkpoint",
-    "policy",
-    "episodes",
-    "seed",
-    "seeds",
-    "video",
-    "record",
-    "out",
-    "baselines",
-    "deterministic",
-)
+_EVAL_KEYS = tuple(f.name for f in fields(EvalConfig) if f.name != "env_args")  # the key=value keys
 
 
 def _eval_config(argv) -> EvalConfig:
