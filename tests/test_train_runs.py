@@ -5,6 +5,7 @@ rejected before any simulation starts."""
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 
 import libsumo
@@ -196,6 +197,38 @@ def test_eval_can_draw_the_actions_from_the_policy_and_repeats_its_draws(tmp_pat
     assert "deterministic=false with a DQN checkpoint" in capsys.readouterr().err
 
 
+def test_periodic_evaluation_can_draw_the_actions_from_the_policy(tmp_path):
+    """eval.deterministic=false: the evaluation process draws its actions as `run_episodes(...,
+    deterministic=False)` does, and its eval.json says so; the default takes the modes."""
+    from marl_drive.eval.periodic import evaluate_checkpoint
+    from marl_drive.train import common
+
+    run = Path(train_from_config(fast_config(tmp_path, "ppo", "env.n_agents=2"))["run_dir"])
+    checkpoint = run / "checkpoints" / "iter_000002.pt"
+    summaries = {}
+    for deterministic in (True, False):
+        out = tmp_path / f"eval-{deterministic}"
+        out.mkdir()
+        own = out / "checkpoint.pt"  # the evaluation removes its own link once loaded
+        os.link(checkpoint, own)
+        evaluate_checkpoint(str(own), str(out), 2, 10_000, False, False, deterministic)
+        summaries[deterministic] = json.loads((out / "eval.json").read_text())
+        assert summaries[deterministic]["deterministic"] is deterministic and not own.exists()
+
+    def returns(summary_results):
+        return [[a["return"] for a in r["agents"]] for r in summary_results]
+
+    state = common.load_checkpoint(checkpoint)
+    env = common.spec_env(OmegaConf.create(state["config"]))
+    try:
+        policy = common.eval_policy(state, env)
+        by_hand, _ = common.run_episodes(env, policy, 2, seed=10_000, deterministic=False)
+    finally:
+        env.close()
+    assert returns(summaries[False]["results"]) == returns(by_hand)
+    assert returns(summaries[False]["results"]) != returns(summaries[True]["results"])
+
+
 def test_batched_scenes_count_every_episode(tmp_path):
     """env.num_envs=2: batches are (num_envs, T); every scene's ended episodes are counted."""
     result = train_from_config(fast_config(tmp_path, "ppo", "env.num_envs=2", "scenario.params.episode_steps=10"))
@@ -299,6 +332,7 @@ def test_two_collector_workers(tmp_path, monkeypatch):
         (["collector.sync=false", "collector.isolate=false"], "collector.sync=false needs worker processes"),
         (["collector.prefetch=true", "collector.isolate=false"], "collector.prefetch=true needs worker processes"),
         (["collector.prefetch=true", "collector.sync=false"], "collector.sync=true"),
+        (["algo=dqn", "eval.every=1", "eval.deterministic=false"], "eval.deterministic=false with algo=dqn"),
     ],
 )
 def test_bad_input_is_an_error_before_any_simulation(tmp_path, capsys, argv, message):

@@ -1,6 +1,8 @@
 """Evaluation during training (`eval.every=K`): every K iterations the iteration's
-checkpoint is evaluated deterministically in a separate process (its own SUMO: libsumo holds
-one simulation per process), while training goes on.
+checkpoint is evaluated in a separate process (its own SUMO: libsumo holds
+one simulation per process), while training goes on: the policy's most likely actions, or
+with `eval.deterministic=false` actions drawn from it (seeded per episode, as `marl-drive eval
+deterministic=false`).
 
 The evaluation writes `<run>/eval/iter_NNNNNN/eval.json` (success, collision and off-road
 rates, return, ... as `marl-drive eval`), a video of its first episode (`episode.gif`, the
@@ -23,7 +25,9 @@ from pathlib import Path
 LOGGED = ("success", "collision", "off_road", "mean_speed", "route_completion", "return")
 
 
-def evaluate_checkpoint(checkpoint: str, out_dir: str, episodes: int, seed: int, video: bool, record: bool) -> None:
+def evaluate_checkpoint(
+    checkpoint: str, out_dir: str, episodes: int, seed: int, video: bool, record: bool, deterministic: bool = True
+) -> None:
     """In the evaluation process: evaluate `checkpoint` (then remove it: it is this
     evaluation's own link to the file) and write `out_dir`/eval.json."""
     from omegaconf import OmegaConf
@@ -42,7 +46,12 @@ def evaluate_checkpoint(checkpoint: str, out_dir: str, episodes: int, seed: int,
             start_recording(env.core, out / "recordings")
         policy = common.eval_policy(state, env)
         results, note = common.run_episodes(
-            env, policy, episodes, seed=seed, video_path=out / "episode.gif" if video else None
+            env,
+            policy,
+            episodes,
+            seed=seed,
+            video_path=out / "episode.gif" if video else None,
+            deterministic=deterministic,
         )
     finally:
         env.close()
@@ -50,6 +59,7 @@ def evaluate_checkpoint(checkpoint: str, out_dir: str, episodes: int, seed: int,
         "iteration": state["counters"]["iterations"],
         "frames": state["counters"]["frames"],
         "seed": seed,
+        "deterministic": deterministic,
         **common.summarise(results),
         "results": results,
         "video": note,
@@ -89,7 +99,15 @@ class PeriodicEval:
         process = self._ctx.Process(
             target=evaluate_checkpoint,
             name=f"marl_drive-eval-{counters.iterations}",
-            args=(str(own), str(out), int(e.episodes), int(self.cfg.seed) + 10_000, bool(e.video), bool(e.record)),
+            args=(
+                str(own),
+                str(out),
+                int(e.episodes),
+                int(self.cfg.seed) + 10_000,
+                bool(e.video),
+                bool(e.record),
+                bool(e.deterministic),
+            ),
             daemon=True,
         )
         process.start()

@@ -131,7 +131,8 @@ class TrainEvalConfig:
     """Evaluation during training, in a separate process beside it (marl_drive/eval/periodic.py)."""
 
     every: int = 0  # iterations between evaluations of the current checkpoint; 0: none
-    episodes: int = 2  # deterministic episodes per evaluation
+    episodes: int = 2  # episodes per evaluation
+    deterministic: bool = True  # the policy's most likely action; false: actions drawn from it (not for dqn)
     video: bool = True  # a GIF of the first episode: <run_dir>/eval/iter_N/episode.gif and wandb eval/video
     record: bool = False  # also record every evaluated episode (<run_dir>/eval/iter_N/recordings)
 
@@ -456,6 +457,11 @@ def check(cfg: DictConfig) -> None:
         raise ConfigError(
             f"eval.every={cfg.eval.every}, eval.episodes={cfg.eval.episodes}: every must be 0 (no "
             "evaluation) or more, episodes at least 1"
+        )
+    if not cfg.eval.deterministic and cfg.algo.name == "dqn":
+        raise ConfigError(
+            "eval.deterministic=false with algo=dqn: a DQN policy is the argmax of its Q-values, with no "
+            "distribution to draw actions from; leave eval.deterministic=true"
         )
     r = cfg.ray
     if r.envs_per_worker < 1:

@@ -147,7 +147,8 @@ Checked after composing, before any simulation starts (`marl_drive.train.config.
   `env.overrides` and `scenario.params`; its arguments go in `env.factory_kwargs`.
 - `loss.weights` names terms of the algorithm's loss (listed under each algorithm above),
   and every `loss.extra_terms` target imports.
-- `eval.every` is 0 or more, `eval.episodes` and `checkpoint_every` at least 1.
+- `eval.every` is 0 or more, `eval.episodes` and `checkpoint_every` at least 1;
+  `eval.deterministic=false` is refused with `algo=dqn`.
 - A resumed run (`resume=`) must have the checkpoint's `algo.name`, `env.n_agents`,
   `env.action`, `env.observations`, `model` and `scenario.name`; this is checked when the
   run starts.
