@@ -365,11 +365,15 @@ def run_scenes(args, n: int) -> list[dict]:
                 "rss_mb": memory[k]["rss_mb"],
                 "memory_mb_per_scene": None,
                 "speedup_vs_k1": None,
+                "speedup_ceiling": None,
             }
         )
     base = rows[0]  # K=1
     for r in rows:
         r["speedup_vs_k1"] = r["torchrl_agent_steps_per_s"] / base["torchrl_agent_steps_per_s"]
+        # what the speedup would be if everything but SUMO's own step cost nothing at this K:
+        # K=1's whole step time over K scenes' SUMO time, K times (steps, not agent-steps)
+        r["speedup_ceiling"] = 1e6 / base["torchrl_steps_per_s"] / r["sumo_us_per_scene"]
         if r["num_envs"] > 1:
             r["memory_mb_per_scene"] = (r["rss_mb"] - base["rss_mb"]) / (r["num_envs"] - 1)
     return rows
@@ -378,7 +382,8 @@ def run_scenes(args, n: int) -> list[dict]:
 def print_scenes(rows: list[dict]) -> None:
     print(
         f"{'egos':>4} {'K':>3} {'vehicles':>8} {'trl/s':>6} {'trl agent-st/s':>14} {'scene-st/s':>10} "
-        f"{'speedup':>7} {'sumo us/sc':>10} {'env us/sc':>9} {'raw/s':>6} {'raw us/sc':>9} {'trl/raw':>7} "
+        f"{'speedup':>7} {'ceiling':>7} {'sumo us/sc':>10} {'env us/sc':>9} {'raw/s':>6} {'raw us/sc':>9} "
+        f"{'trl/raw':>7} "
         f"{'reset ms':>8} {'rss MB':>7} {'MB/scene':>8} {'restarts':>8}"
     )
     for r in rows:
@@ -386,7 +391,8 @@ def print_scenes(rows: list[dict]) -> None:
         print(
             f"{r['agents']:>4} {r['num_envs']:>3} {r['vehicles']:>8.1f} {r['torchrl_steps_per_s']:>6.0f} "
             f"{r['torchrl_agent_steps_per_s']:>14.0f} {r['torchrl_scene_steps_per_s']:>10.0f} "
-            f"{r['speedup_vs_k1']:>7.2f} {r['sumo_us_per_scene']:>10.0f} {r['env_us_per_scene']:>9.0f} "
+            f"{r['speedup_vs_k1']:>7.2f} {r['speedup_ceiling']:>7.2f} {r['sumo_us_per_scene']:>10.0f} "
+            f"{r['env_us_per_scene']:>9.0f} "
             f"{r['raw_steps_per_s']:>6.0f} {r['raw_us_per_scene']:>9.0f} {r['torchrl_cost_vs_raw']:>7.2f} "
             f"{r['scene_reset_ms']:>8.2f} {r['rss_mb']:>7.0f} {mb:>8} {r['scenes_restarted']:>8}"
         )
@@ -396,8 +402,8 @@ def check_targets(egos_rows: list[dict], scene_rows: list[dict]) -> list[dict]:
     """Each target: what it asks, the measured value, passed (None: not measured in this run)."""
     checks = []
 
-    def check(name, wanted, value, ok):
-        checks.append({"target": name, "wanted": wanted, "value": value, "passed": ok})
+    def check(name, wanted, value, ok, note=None):
+        checks.append({"target": name, "wanted": wanted, "value": value, "passed": ok, "note": note})
 
     pz = [r for r in egos_rows if r["agents"] == TARGET_PZ_AGENTS]
     check(
@@ -414,6 +420,7 @@ def check_targets(egos_rows: list[dict], scene_rows: list[dict]) -> list[dict]:
             f">= {TARGET_SPEEDUP}x",
             at[0]["speedup_vs_k1"] if at else None,
             bool(at[0]["speedup_vs_k1"] >= TARGET_SPEEDUP) if at else None,
+            f"SUMO's own step alone allows at most {at[0]['speedup_ceiling']:.2f}x" if at else None,
         )
         worst = max(group, key=lambda r: r["scene_reset_ms"])
         check(
@@ -437,7 +444,8 @@ def print_targets(checks: list[dict]) -> None:
     for c in checks:
         verdict = {True: "PASS", False: "FAIL", None: "n/a (not measured in this run)"}[c["passed"]]
         value = "-" if c["value"] is None else f"{c['value']:.2f}"
-        print(f"{verdict:<4}  {c['target']}: {value} (target {c['wanted']})")
+        note = f"; {c['note']}" if c.get("note") else ""
+        print(f"{verdict:<4}  {c['target']}: {value} (target {c['wanted']}{note})")
 
 
 def run_egos(args, rng) -> list[dict]:

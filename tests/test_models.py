@@ -73,6 +73,30 @@ def test_declared_keys_and_shapes(action):
 
 
 @pytest.mark.parametrize("share", [True, False])
+def test_a_continuous_actor_can_start_at_a_chosen_mean_action(share):
+    """init_action moves the untrained actor's most likely action (throttle, brake, steering)
+    from the box centre to the values given, for every ego; bad values are refused."""
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    env = spec_env("continuous")
+    td = env.full_observation_spec.rand((256,))
+
+    def mean_action(init):
+        torch.manual_seed(0)
+        actor = stochastic_actor(env, ModelConfig(hidden=32, share_params=share, init_action=init))
+        with set_exploration_type(ExplorationType.DETERMINISTIC):
+            return actor(td.clone())["agents", "action"].mean(0)  # (N, 3)
+
+    centre, moved = mean_action(None), mean_action((0.5, 0.05, 0.0))
+    assert (centre[:, 1] - 0.5).abs().max() < 0.15  # brake half on: the box centre
+    assert (moved[:, 1] < 0.15).all() and (moved[:, 0] - 0.5).abs().max() < 0.15
+    assert moved[:, 2].abs().max() < 0.15
+    for bad, message in (((0.5, 0.0), "give 3 finite values"), ((0.5, 2.0, 0.0), "outside the action box")):
+        with pytest.raises(ValueError, match=message):
+            stochastic_actor(env, ModelConfig(hidden=32, share_params=share, init_action=bad))
+
+
+@pytest.mark.parametrize("share", [True, False])
 def test_the_collection_sampler_draws_what_the_actor_draws(share):
     """CategoricalSampler (what the collectors step with) gives the actor's actions, log
     probabilities and logits, for the same RNG state, sampling and deterministic; it holds

@@ -333,6 +333,9 @@ def test_two_collector_workers(tmp_path, monkeypatch):
         (["collector.prefetch=true", "collector.isolate=false"], "collector.prefetch=true needs worker processes"),
         (["collector.prefetch=true", "collector.sync=false"], "collector.sync=true"),
         (["algo=dqn", "eval.every=1", "eval.deterministic=false"], "eval.deterministic=false with algo=dqn"),
+        (["model.init_action=[0.5,0.05,0.0]"], "use env.action=continuous with ppo or sac"),
+        (["env.action=continuous", "model.init_action=[0.5,0.05]"], "give 3 numbers, one per action dimension"),
+        (["env.action=continuous", "model.init_action=[0.5,-1,0]"], "from [0.0, 0.0, -1.0] to [1.0, 1.0, 1.0]"),
     ],
 )
 def test_bad_input_is_an_error_before_any_simulation(tmp_path, capsys, argv, message):

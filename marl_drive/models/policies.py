@@ -37,6 +37,9 @@ class ModelConfig:
     hidden: int = 128
     depth: int = 2
     cnn_channels: int = 16
+    # Box actions: the actor's mean action at the start (one value per action dimension, in
+    # the action's units), set through its last layer's bias; None: the centre of the box
+    init_action: tuple[float, ...] | None = None
 
 
 def observation_inputs(env) -> tuple[list[tuple], list[Leaf]]:
@@ -110,6 +113,8 @@ def stochastic_actor(env, cfg: ModelConfig) -> ProbabilisticActor:
         )
     n_act = spec.shape[-1]
     net, keys = _net(env, cfg, 2 * n_act)
+    if cfg.init_action is not None:
+        _start_at(net, spec, cfg.init_action)
     module = TensorDictSequential(
         TensorDictModule(net, in_keys=keys, out_keys=[(GROUP, "params")]),
         TensorDictModule(
@@ -126,6 +131,29 @@ def stochastic_actor(env, cfg: ModelConfig) -> ProbabilisticActor:
         return_log_prob=True,
         log_prob_key=LOG_PROB,
     )
+
+
+def _start_at(net: MultiAgentNet, spec, action) -> None:
+    """Shift the actor's pre-tanh mean so that its untrained mean action is `action`: the
+    last layer's bias of the loc outputs (every ego's, shared or not). Values at a bound of
+    the box are taken 2.5 % of its width inside it (tanh reaches a bound only at infinity)."""
+    low, high = spec.space.low[0].double(), spec.space.high[0].double()
+    n_act = low.numel()
+    values = torch.as_tensor([float(v) for v in action], dtype=torch.float64)
+    if values.shape != (n_act,) or not torch.isfinite(values).all():
+        raise ValueError(f"model.init_action={list(action)}: give {n_act} finite values, one per action dimension")
+    if ((values < low) | (values > high)).any():
+        raise ValueError(
+            f"model.init_action={list(action)}: outside the action box, from {low.tolist()} to {high.tolist()}"
+        )
+    margin = 0.025 * (high - low)
+    inside = torch.minimum(torch.maximum(values, low + margin), high - margin)
+    loc = torch.atanh(2 * (inside - low) / (high - low) - 1)
+    name, bias = list(net.head.named_parameters())[-1]
+    if not name.endswith("bias") or bias.shape[-1] != 2 * n_act:
+        raise RuntimeError(f"the actor's last parameter is {name} of shape {tuple(bias.shape)}, not its output bias")
+    with torch.no_grad():
+        bias[..., :n_act] = loc.to(bias.dtype)
 
 
 class CategoricalSampler(TensorDictModuleBase):

@@ -139,6 +139,7 @@ def model_config(cfg: DictConfig, centralised_critic: bool = False) -> ModelConf
         hidden=m.hidden,
         depth=m.depth,
         cnn_channels=m.cnn_channels,
+        init_action=None if m.get("init_action") is None else tuple(m.init_action),
     )
 
 

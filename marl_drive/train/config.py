@@ -32,7 +32,7 @@ from hydra.errors import HydraException
 from omegaconf import DictConfig, ListConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
-from ..constants import LANE_ACTIONS
+from ..constants import LANE_ACTIONS, action_space
 from ..errors import ConfigError  # noqa: F401 - re-exported: train.config.ConfigError
 
 ALGOS = ("dqn", "ppo", "sac")
@@ -76,6 +76,9 @@ class ModelConfig:
     hidden: int = 128  # units per hidden layer
     depth: int = 2  # hidden layers
     cnn_channels: int = 16  # channels of the image encoders (image observations only)
+    # continuous actions: the actor's mean action before training, one value per dimension in
+    # its units (e.g. [0.5, 0.05, 0.0]: half throttle, little brake, straight); null: the box centre
+    init_action: list[float] | None = None
 
 
 @dataclass
@@ -490,6 +493,26 @@ def check(cfg: DictConfig) -> None:
             f"DQN needs discrete lane actions, but env.action={cfg.env.action!r}; "
             "use env.action=lane, or algo=ppo / algo=sac for continuous actions"
         )
+    init = cfg.model.get("init_action")
+    if init is not None:
+        if cfg.env.get("factory") or cfg.env.action == "lane" or a.name == "dqn":
+            raise ConfigError(
+                f"model.init_action={list(init)}: the starting mean of a continuous actor; this run "
+                f"has {'env.factory' if cfg.env.get('factory') else 'env.action=' + str(cfg.env.action)} "
+                f"and algo={a.name}: drop model.init_action, or use env.action=continuous with ppo or sac"
+            )
+        space = action_space(str(cfg.env.action))
+        try:
+            values = [float(v) for v in init]
+        except (TypeError, ValueError):
+            values = []
+        if len(values) != space.shape[0] or not all(
+            math.isfinite(v) and lo <= v <= hi for v, lo, hi in zip(values, space.low, space.high, strict=False)
+        ):
+            raise ConfigError(
+                f"model.init_action={list(init)}: give {space.shape[0]} numbers, one per action dimension "
+                f"of env.action={cfg.env.action}, from {space.low.tolist()} to {space.high.tolist()}"
+            )
     if cfg.checkpoint_every < 1:
         raise ConfigError(f"checkpoint_every={cfg.checkpoint_every}: must be at least 1")
     check_loss(cfg)

@@ -143,6 +143,9 @@ Checked after composing, before any simulation starts (`marl_drive.train.config.
   `collector.isolate=true` or `collector.workers` above 1. So does `collector.prefetch=true`,
   which also needs `collector.sync=true`.
 - `algo=dqn` needs `env.action=lane` (discrete actions).
+- `model.init_action` is for continuous actions (`env.action=continuous` or
+  `actuator_dynamic`, not with `algo=dqn` or `env.factory`): one value per action
+  dimension, inside the action box.
 - `env.factory` (a PettingZoo env of your own) excludes `env.num_envs` above 1,
   `env.overrides` and `scenario.params`; its arguments go in `env.factory_kwargs`.
 - `loss.weights` names terms of the algorithm's loss (listed under each algorithm above),
