@@ -102,6 +102,32 @@ def test_ppo_trains_through_a_ray_cluster(tmp_path, cluster, recwarn):
     assert actors_gone(), f"the run should stop its actors, still running: {collector_pids()}"
 
 
+def test_a_run_without_an_address_starts_a_ray_instance_of_its_own(tmp_path, cluster, monkeypatch):
+    """No ray.address and no $RAY_ADDRESS: the run starts its own local instance, even with
+    another cluster running on this machine (which Ray would otherwise join, refusing the
+    run's num_cpus), and leaves it at the end; the other cluster goes on."""
+    monkeypatch.delenv("RAY_ADDRESS", raising=False)
+    joined = []
+    init = ray.init
+
+    def recording_init(**kwargs):
+        out = init(**kwargs)
+        joined.append(ray.get_runtime_context().gcs_address)
+        return out
+
+    monkeypatch.setattr(ray, "init", recording_init)
+    cfg = fast_config(tmp_path, "ppo", "collector.backend=ray", "collector.workers=1", "ray.num_cpus=1")
+    result = train_from_config(cfg)
+    assert result["counters"].frames == 32
+    assert len(joined) == 1 and joined[0] != cluster.address, (joined, cluster.address)
+    assert not ray.is_initialized()
+    ray.init(address=cluster.address)  # the other cluster still runs
+    try:
+        assert ray.cluster_resources()["CPU"] == 2
+    finally:
+        ray.shutdown()
+
+
 @pytest.mark.parametrize("backend", ["ray", "local"])
 def test_weights_reach_the_workers_after_each_update(tmp_path, cluster, backend):
     extra = on_ray(cluster) if backend == "ray" else ["collector.workers=2"]

@@ -31,7 +31,8 @@ _connected_here = False  # this module connected (and disconnects at the end of 
 
 
 def init_ray(cfg: DictConfig) -> None:
-    """Join `ray.address`, or start a local Ray instance if it is null; nothing if this
+    """Join `ray.address` (or the cluster $RAY_ADDRESS names, Ray's own convention), or
+    start a local Ray instance of this run's own if neither is set; nothing if this
     process is connected already (a caller's own `ray.init`)."""
     global _connected_here
     require_ray(f"collector.backend={cfg.collector.backend}, buffer.backend={cfg.buffer.backend}")
@@ -48,7 +49,10 @@ def init_ray(cfg: DictConfig) -> None:
         logging_level="warning",
         runtime_env={"env_vars": env_vars} if env_vars else None,
     )
-    if r.address is None:
+    if r.address is None and not os.environ.get("RAY_ADDRESS"):
+        # a Ray instance of this run's own: "local", for without an address Ray joins the
+        # newest instance another process started on this machine (and refuses num_cpus)
+        kwargs["address"] = "local"
         kwargs["num_cpus"] = r.num_cpus
         kwargs["num_gpus"] = 0 if r.num_gpus_per_worker == 0 else None
     try:

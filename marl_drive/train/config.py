@@ -76,9 +76,9 @@ class ModelConfig:
     hidden: int = 128  # units per hidden layer
     depth: int = 2  # hidden layers
     cnn_channels: int = 16  # channels of the image encoders (image observations only)
-    # continuous actions: the actor's mean action before training, one value per dimension in
-    # its units (e.g. [0.5, 0.05, 0.0]: half throttle, little brake, straight); null: the box centre
-    init_action: list[float] | None = None
+    init_action: list[float] | None = None  # continuous actions: the actor's mean action before
+    #                                         training, one value per dimension in its units (e.g.
+    #                                         [0.5, 0.05, 0.0]: half throttle, little brake); null: the box centre
 
 
 @dataclass
@@ -102,7 +102,8 @@ class CollectorConfig:
 class RayConfig:
     """Collection on Ray (`collector.backend=ray`): one actor per `collector.workers`."""
 
-    address: str | None = None  # null: start a local Ray instance; HOST:PORT: join that cluster
+    address: str | None = None  # null: start a local Ray instance of the run's own ($RAY_ADDRESS set:
+    #                             join that cluster); HOST:PORT: join that cluster
     num_cpus: int | None = None  # CPUs of the local instance (null: all); ignored with an address
     num_cpus_per_worker: float = 1.0  # CPUs each collection actor reserves
     num_gpus_per_worker: float = 0.0  # GPUs each collection actor reserves
