@@ -56,11 +56,13 @@ def benchmark_script(name: str):
 def marl_drive_cache(tmp_path_factory):
     """Scenario networks and route files go to a temporary cache, not ~/.cache; and
     Stable-Baselines3's logger, which makes a folder per learn() call (in /tmp when
-    SB3_LOGDIR is unset), a temporary folder of the session's."""
+    SB3_LOGDIR is unset), a temporary folder of the session's. No $RAY_ADDRESS: a test's Ray
+    is its own instance or a cluster it names, never one of the shell's."""
     with pytest.MonkeyPatch.context() as mp:
         path = tmp_path_factory.mktemp("marl_drive_env_cache")
         mp.setenv("MARL_DRIVE_CACHE", str(path))
         mp.setenv("SB3_LOGDIR", str(tmp_path_factory.mktemp("sb3_logs")))
+        mp.delenv("RAY_ADDRESS", raising=False)
         yield path
 
 

@@ -415,8 +415,9 @@ def test_demo_writes_a_video_that_follows_the_egos(tmp_path):
 @pytest.mark.slow
 def test_training_evaluates_in_its_own_process_and_logs_rates_and_a_video(tmp_path):
     """eval.every=1 on two PPO iterations: the first iteration's checkpoint is evaluated in a
-    process of its own, beside training; its rates reach the CSV and wandb loggers at the
-    checkpoint's frames, its first episode a GIF (also logged to wandb) and recordings."""
+    process of its own, beside training (here with actions drawn from the policy,
+    eval.deterministic=false); its rates reach the CSV and wandb loggers at the checkpoint's
+    frames, its first episode a GIF (also logged to wandb) and recordings."""
     from marl_drive.train import train_from_config
     from test_train_algorithms import fast_config
 
@@ -429,12 +430,14 @@ def test_training_evaluates_in_its_own_process_and_logs_rates_and_a_video(tmp_pa
         "eval.every=1",
         "eval.episodes=1",
         "eval.record=true",
+        "eval.deterministic=false",
         "scenario.params.episode_steps=60",
     )
     run = Path(train_from_config(cfg)["run_dir"])
     first = run / "eval" / "iter_000001"
     summary = json.loads((first / "eval.json").read_text())
     assert summary["iteration"] == 1 and summary["frames"] == 16 and summary["episodes"] == 1
+    assert summary["deterministic"] is False  # the key reached the evaluation process
     assert not (first / "checkpoint.pt").exists()  # its own link to the checkpoint, removed once loaded
     _check_video(first / "episode.gif", (640, 360))
     rec = replay.load(next((first / "recordings").glob("*.npz")))

@@ -36,6 +36,10 @@ def test_resume_continues_from_the_checkpoint(tmp_path):
     first = train_from_config(fast_config(tmp_path, "dqn", "env.n_agents=2"))
     run = Path(first["run_dir"])
     saved = network_params(run / "checkpoints" / "iter_000002.pt")
+    # a checkpoint saved before a model key existed (here model.init_action) still resumes
+    old = torch.load(run / "checkpoints" / "iter_000002.pt", weights_only=False)
+    del old["config"]["model"]["init_action"]
+    torch.save(old, run / "checkpoints" / "iter_000002.pt")
     # lr=0: the resumed run must start from exactly the saved parameters and keep them
     resumed = train_from_config(
         fast_config(tmp_path, "dqn", "env.n_agents=2", f"resume={run}", "collector.total_frames=48", "algo.lr=0.0")

@@ -58,6 +58,11 @@ def init_ray(cfg: DictConfig) -> None:
     try:
         ray.init(**kwargs)
     except ConnectionError as exc:
+        if r.address is None:  # the address came from the environment
+            raise ConfigError(
+                f"$RAY_ADDRESS={os.environ.get('RAY_ADDRESS')!r}: cannot join that Ray cluster ({exc}); "
+                "start it, or unset RAY_ADDRESS to start a local Ray instance for this run"
+            ) from None
         raise ConfigError(
             f"ray.address={r.address!r}: cannot join that Ray cluster ({exc}); start it with "
             "`ray start --head --port=PORT` and give ray.address=HEAD_IP:PORT"

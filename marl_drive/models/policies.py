@@ -37,8 +37,9 @@ class ModelConfig:
     hidden: int = 128
     depth: int = 2
     cnn_channels: int = 16
-    # Box actions: the actor's mean action at the start (one value per action dimension, in
-    # the action's units), set through its last layer's bias; None: the centre of the box
+    # Box actions: the actor's most likely action at the start (one value per action
+    # dimension, in the action's units), set through its last layer's bias; None: the centre
+    # of the box. Drawn actions spread around it, nearer the centre on average
     init_action: tuple[float, ...] | None = None
 
 
@@ -134,9 +135,10 @@ def stochastic_actor(env, cfg: ModelConfig) -> ProbabilisticActor:
 
 
 def _start_at(net: MultiAgentNet, spec, action) -> None:
-    """Shift the actor's pre-tanh mean so that its untrained mean action is `action`: the
-    last layer's bias of the loc outputs (every ego's, shared or not). Values at a bound of
-    the box are taken 2.5 % of its width inside it (tanh reaches a bound only at infinity)."""
+    """Shift the actor's pre-tanh mean so that its untrained most likely action is
+    `action`: the last layer's bias of the loc outputs (every ego's, shared or not). Values
+    within 2.5 % of the box's width of a bound are taken that far inside it (tanh reaches a
+    bound only at infinity)."""
     low, high = spec.space.low[0].double(), spec.space.high[0].double()
     n_act = low.numel()
     values = torch.as_tensor([float(v) for v in action], dtype=torch.float64)

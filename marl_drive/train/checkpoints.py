@@ -5,13 +5,13 @@ from __future__ import annotations
 
 import os
 import sys
-from dataclasses import asdict
+from dataclasses import MISSING, asdict, fields
 from pathlib import Path
 
 import torch
 from omegaconf import DictConfig
 
-from .config import ConfigError, to_dict
+from .config import ConfigError, ModelConfig, to_dict
 from .run import Counters, Run
 
 
@@ -122,6 +122,9 @@ def check_resume_matches(cfg: DictConfig, state: dict) -> None:
     for section, key in keys:
         a = saved[section] if key is None else saved[section][key]
         b = current[section] if key is None else current[section][key]
+        if section == "model":  # keys added since the checkpoint was saved: it had their defaults
+            defaults = {f.name: f.default for f in fields(ModelConfig) if f.default is not MISSING}
+            a = {**{k: v for k, v in defaults.items() if k in b}, **a}
         if a != b:
             where = section if key is None else f"{section}.{key}"
             raise ConfigError(f"resume={state['path']}: the checkpoint has {where}={a!r}, this run {b!r}")

@@ -32,7 +32,7 @@ from hydra.errors import HydraException
 from omegaconf import DictConfig, ListConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
-from ..constants import LANE_ACTIONS, action_space
+from ..constants import LANE_ACTIONS, MAX_STEERING_RATE, action_space
 from ..errors import ConfigError  # noqa: F401 - re-exported: train.config.ConfigError
 
 ALGOS = ("dqn", "ppo", "sac")
@@ -76,8 +76,8 @@ class ModelConfig:
     hidden: int = 128  # units per hidden layer
     depth: int = 2  # hidden layers
     cnn_channels: int = 16  # channels of the image encoders (image observations only)
-    init_action: list[float] | None = None  # continuous actions: the actor's mean action before
-    #                                         training, one value per dimension in its units (e.g.
+    init_action: list[float] | None = None  # continuous actions: the actor's most likely action
+    #                                         before training, one value per dimension in its units (e.g.
     #                                         [0.5, 0.05, 0.0]: half throttle, little brake); null: the box centre
 
 
@@ -462,7 +462,7 @@ def check(cfg: DictConfig) -> None:
             f"eval.every={cfg.eval.every}, eval.episodes={cfg.eval.episodes}: every must be 0 (no "
             "evaluation) or more, episodes at least 1"
         )
-    if not cfg.eval.deterministic and cfg.algo.name == "dqn":
+    if cfg.eval.every > 0 and not cfg.eval.deterministic and cfg.algo.name == "dqn":
         raise ConfigError(
             "eval.deterministic=false with algo=dqn: a DQN policy is the argmax of its Q-values, with no "
             "distribution to draw actions from; leave eval.deterministic=true"
@@ -502,7 +502,8 @@ def check(cfg: DictConfig) -> None:
                 f"has {'env.factory' if cfg.env.get('factory') else 'env.action=' + str(cfg.env.action)} "
                 f"and algo={a.name}: drop model.init_action, or use env.action=continuous with ppo or sac"
             )
-        space = action_space(str(cfg.env.action))
+        rate = (cfg.env.get("overrides") or {}).get("max_steering_rate", MAX_STEERING_RATE)
+        space = action_space(str(cfg.env.action), float(rate))
         try:
             values = [float(v) for v in init]
         except (TypeError, ValueError):
