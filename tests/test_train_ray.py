@@ -22,7 +22,6 @@ ray = pytest.importorskip("ray")
 # warns once, when the module is imported: import them here, so that the warnings a run
 # records are the run's own
 import torchrl.collectors.distributed  # noqa: E402, F401
-from ray._private import ray_constants  # noqa: E402
 from ray.cluster_utils import Cluster  # noqa: E402
 
 from marl_drive.collectors import make_collector  # noqa: E402
@@ -45,10 +44,8 @@ def cluster():
     try:
         c.add_node(num_cpus=1)
         c.wait_for_nodes()
-        _CLUSTERS.append(c)
         yield c
     finally:
-        _CLUSTERS.clear()
         if ray.is_initialized():
             ray.shutdown()
         c.shutdown()
@@ -58,28 +55,16 @@ def on_ray(cluster, *extra):
     return ["collector.backend=ray", f"ray.address={cluster.address}", "collector.workers=2", *extra]
 
 
-_CLUSTERS: list = []  # the module's cluster, once its fixture has made it
-
-
 def collector_pids() -> list[int]:
-    """Processes of the collection actors (Ray names them `ray::Collector...`) that the
-    module's cluster runs: children of its raylets, not the actors of a Ray instance another
-    test process started."""
-    raylets = {
-        p.process.pid
-        for c in _CLUSTERS
-        for node in c.list_all_nodes()
-        for p in node.all_processes.get(ray_constants.PROCESS_TYPE_RAYLET, [])
-    }
+    """Processes of the collection actors (Ray names them `ray::Collector...`)."""
     pids = []
     for entry in Path("/proc").iterdir():
         if entry.name.isdigit():
             try:
                 cmdline = (entry / "cmdline").read_bytes().split(b"\0")[0].decode()
-                ppid = int((entry / "stat").read_text().rsplit(")", 1)[1].split()[1])
-            except (OSError, ValueError, IndexError):
+            except OSError:
                 continue
-            if cmdline.startswith("ray::Collector") and ppid in raylets:
+            if cmdline.startswith("ray::Collector"):
                 pids.append(int(entry.name))
     return pids
 
