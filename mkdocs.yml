@@ -81,6 +81,7 @@ nav:
       - Intersection: results/scaling_intersection/report.md
       - Merge: results/scaling_merge/report.md
       - Merge, MAPPO: results/scaling_merge_mappo/report.md
+      - Merge, MAPPO, per-ego parameters: results/scaling_merge_mappo_independent/report.md
       - Merge, 200k frames: results/scaling_merge_long/report.md
       - Merge, 200k frames, annealed rate: results/scaling_merge_anneal/report.md
       - Merge, 200k frames, a third of the rate: results/scaling_merge_lr1e4/report.md
