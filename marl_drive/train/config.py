@@ -498,7 +498,7 @@ def check(cfg: DictConfig) -> None:
     if init is not None:
         if cfg.env.get("factory") or cfg.env.action == "lane" or a.name == "dqn":
             raise ConfigError(
-                f"model.init_action={list(init)}: the starting mean of a continuous actor; this run "
+                f"model.init_action={list(init)}: the starting action of a continuous actor; this run "
                 f"has {'env.factory' if cfg.env.get('factory') else 'env.action=' + str(cfg.env.action)} "
                 f"and algo={a.name}: drop model.init_action, or use env.action=continuous with ppo or sac"
             )
