@@ -32,7 +32,7 @@ from typing import Any
 from omegaconf import ListConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
-from .train.config import ConfigError
+from .train.config import DQN_DRAWS_NOTHING, ConfigError
 
 
 @dataclass
@@ -90,8 +90,7 @@ def parse(argv) -> ScalingConfig:
         raise ConfigError(f"algo={out.algo}: give one of {', '.join(ALGOS)} or a list of them, each once")
     if not out.eval_deterministic and "dqn" in names:
         raise ConfigError(
-            "eval_deterministic=false with algo dqn: a DQN policy is the argmax of its Q-values, with no "
-            "distribution to draw actions from; leave eval_deterministic=true or drop dqn"
+            f"eval_deterministic=false with algo dqn: {DQN_DRAWS_NOTHING}; leave eval_deterministic=true or drop dqn"
         )
     if out.num_envs < 1 or out.parallel < 1:
         raise ConfigError(f"num_envs={out.num_envs}, parallel={out.parallel}: both must be at least 1")

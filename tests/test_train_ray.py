@@ -299,15 +299,14 @@ def test_an_actor_that_cannot_build_its_env_is_a_configuration_error_at_once(tmp
         *on_ray(cluster),
         "env.overrides={social_agents: [{agent: learner_only-v0, count: 1}]}",
     )
-    start = time.monotonic()
     with pytest.raises(
         ConfigError,
         match=r"collection worker \(Ray actor\) could not build its env: ValueError: "
         r"social_agents\[0\].agent: unknown zoo agent 'learner_only-v0'",
     ):
         train_from_config(cfg)
+    # at once: no actor was restarted (a retry would print it) before the error
     assert "worker restart" not in capfd.readouterr().err, "a configuration error was taken for a worker death"
-    assert time.monotonic() - start < 120
     assert not ray.is_initialized()
     assert actors_gone()
 

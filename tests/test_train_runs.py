@@ -324,7 +324,9 @@ def test_two_collector_workers(tmp_path, monkeypatch):
     [
         (["algo=dqn", "env.action=continuous"], "DQN needs discrete"),
         (["algo=a2c"], "unknown algorithm 'a2c'"),
-        (["env.n_agent=3"], "n_agent"),
+        (["env.n_agent=3"], "'n_agent' not in 'EnvConfig'); did you mean env.n_agents?"),
+        (["env.safety=off"], "safety is a setting of the simulator's env: pass it as +env.overrides.safety=VALUE"),
+        (["algo.gama=0.9"], "'gama' not in 'PPOConfig'); did you mean algo.gamma?"),
         (["algo.lr=fast"], "algo.lr"),
         (["algo.lr=-0.001"], "algo.lr=-0.001: a learning rate must be"),
         (["algo=sac", "algo.alpha_lr=nan"], "algo.alpha_lr=nan"),

@@ -15,7 +15,7 @@ from pathlib import Path
 from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
-from .config import ConfigError, compose, format_value, take_config_dirs
+from .config import DQN_DRAWS_NOTHING, ConfigError, compose, format_value, take_config_dirs
 
 
 def train_from_config(cfg: DictConfig) -> dict:
@@ -238,8 +238,8 @@ def evaluate_checkpoint(args: EvalConfig) -> dict:
         state = common.load_checkpoint(args.checkpoint)  # missing -> FileNotFoundError before any SUMO
         if not args.deterministic and state["algo"] == "dqn":
             raise ConfigError(
-                "deterministic=false with a DQN checkpoint: its policy is the argmax of its Q-values, with no "
-                "distribution to draw actions from; evaluate it with deterministic=true (the default)"
+                f"deterministic=false with a DQN checkpoint: {DQN_DRAWS_NOTHING}; "
+                "evaluate it with deterministic=true (the default)"
             )
         cfg = OmegaConf.create(state["config"])
         run_dir = Path(state["path"]).parent.parent

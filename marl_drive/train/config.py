@@ -42,6 +42,8 @@ GROUPS = ("algo", "scenario", "model", "logger")
 CONFIG_DIR = Path(str(resources.files("marl_drive") / "configs"))
 # the user's config folders, searched after ours (os.pathsep between several)
 CONFIG_DIR_ENV = "MARL_DRIVE_CONFIG_DIR"
+# why a DQN policy cannot be evaluated with drawn actions (training, `marl-drive eval`, studies)
+DQN_DRAWS_NOTHING = "a DQN policy is the argmax of its Q-values, with no distribution to draw actions from"
 
 
 @dataclass
@@ -358,7 +360,8 @@ def compose(overrides=(), *, algo: str | None = None, config_dirs=()) -> DictCon
             detail = f" {lines[1].strip()}"
         else:
             detail = ""
-        raise ConfigError(f"bad training config: {lines[0]}{detail}") from None
+        hint = _unknown_key_hint(f"{exc} {exc.__cause__}")
+        raise ConfigError(f"bad training config: {lines[0]}{detail}{hint}") from None
     _validate(cfg)
     check(cfg)
     if algo is not None and cfg.algo.name != algo:
@@ -367,6 +370,32 @@ def compose(overrides=(), *, algo: str | None = None, config_dirs=()) -> DictCon
             "drop the algo= override or use `marl-drive train`"
         )
     return cfg
+
+
+def _unknown_key_hint(message: str) -> str:
+    """The fix for an override of a key a schema lacks: the schema's nearest keys, and for
+    an env setting of the simulator (`env.safety=on`) the `+env.overrides.` form it takes."""
+    import difflib
+    import re
+
+    unknown = re.search(r"Could not override '([\w.]+)'", message)
+    schema = re.search(r"Key '(\w+)' not in '(\w+)'", message)
+    if not (unknown and schema):
+        return ""
+    path, (key, name) = unknown.group(1), schema.groups()
+    cls = globals().get(name)
+    fields = [f.name for f in dataclasses.fields(cls)] if dataclasses.is_dataclass(cls) else []
+    hints = []
+    if path == f"env.{key}":
+        from ..envs.config import EnvConfig as SimConfig
+
+        if key in {f.name for f in dataclasses.fields(SimConfig)}:
+            hints.append(f"{key} is a setting of the simulator's env: pass it as +env.overrides.{key}=VALUE")
+    close = difflib.get_close_matches(key, fields, n=3)
+    if close and not hints:
+        prefix = path.rsplit(".", 1)[0] + "." if "." in path else ""
+        hints.append("did you mean " + " or ".join(prefix + c for c in close) + "?")
+    return "; " + "; ".join(hints) if hints else ""
 
 
 # dicts whose keys are the user's (scenario parameters, env settings, loss term weights):
@@ -463,10 +492,7 @@ def check(cfg: DictConfig) -> None:
             "evaluation) or more, episodes at least 1"
         )
     if cfg.eval.every > 0 and not cfg.eval.deterministic and cfg.algo.name == "dqn":
-        raise ConfigError(
-            "eval.deterministic=false with algo=dqn: a DQN policy is the argmax of its Q-values, with no "
-            "distribution to draw actions from; leave eval.deterministic=true"
-        )
+        raise ConfigError(f"eval.deterministic=false with algo=dqn: {DQN_DRAWS_NOTHING}; leave eval.deterministic=true")
     r = cfg.ray
     if r.envs_per_worker < 1:
         raise ConfigError(f"ray.envs_per_worker={r.envs_per_worker}: must be at least 1")
