@@ -55,8 +55,24 @@ def on_ray(cluster, *extra):
     return ["collector.backend=ray", f"ray.address={cluster.address}", "collector.workers=2", *extra]
 
 
+def _descends_from_us(pid: int) -> bool:
+    """Whether process `pid` was started, through any chain of parents, by this test process:
+    the actors of the clusters this process starts are children of their raylets, which are
+    its children. Actors of another pytest process (an xdist worker) are not counted."""
+    me = os.getpid()
+    while pid > 1:
+        if pid == me:
+            return True
+        try:
+            stat = Path(f"/proc/{pid}/stat").read_text()
+        except OSError:
+            return False
+        pid = int(stat.rsplit(")", 1)[1].split()[1])  # the field after the command name: ppid
+    return False
+
+
 def collector_pids() -> list[int]:
-    """Processes of the collection actors (Ray names them `ray::Collector...`)."""
+    """Processes of this test process's collection actors (Ray names them `ray::Collector...`)."""
     pids = []
     for entry in Path("/proc").iterdir():
         if entry.name.isdigit():
@@ -64,7 +80,7 @@ def collector_pids() -> list[int]:
                 cmdline = (entry / "cmdline").read_bytes().split(b"\0")[0].decode()
             except OSError:
                 continue
-            if cmdline.startswith("ray::Collector"):
+            if cmdline.startswith("ray::Collector") and _descends_from_us(int(entry.name)):
                 pids.append(int(entry.name))
     return pids
 
