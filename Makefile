@@ -2,14 +2,16 @@
 #   make run    create .venv, install marl_drive, train PPO on the built-in default (merge, 4
 #               egos, 8 scenes, 200k frames, a few minutes on 2 cores), then evaluate the
 #               checkpoint beside the random, keep_lane and sumo baselines on the same episodes
-#   make test   create .venv, install marl_drive with test extras, run the test suite (the 25
-#               slowest tests shown)
+#   make test   create .venv, install marl_drive with test extras, run the test suite (in
+#               TEST_WORKERS=2 processes, a test file per process at a time, 0 for one process;
+#               the 25 slowest shown)
 #   make lint   the checks CI runs before the tests: ruff lint, ruff format check, mypy
 #   make min-versions  the fast suite in a fresh venv with every requirement at its lower bound
 #   make docs   build the documentation site into site/ (warnings are errors); docs-serve: preview it
 PYTHON ?= python3
 VENV ?= .venv
 PY := $(VENV)/bin/python
+TEST_WORKERS ?= 2
 
 .PHONY: setup run test lint bench docs docs-serve min-versions
 
@@ -29,7 +31,7 @@ run: setup
 	$(VENV)/bin/marl-drive eval checkpoint=runs/default episodes=15 'baselines=[random,keep_lane,sumo]'
 
 test: setup
-	$(PY) -m pytest -q --durations=25
+	$(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadfile --durations=25
 
 lint: setup
 	$(VENV)/bin/ruff check .
