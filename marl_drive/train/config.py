@@ -360,7 +360,7 @@ def compose(overrides=(), *, algo: str | None = None, config_dirs=()) -> DictCon
             detail = f" {lines[1].strip()}"
         else:
             detail = ""
-        hint = _unknown_key_hint(f"{exc} {exc.__cause__}")
+        hint = _unknown_key_hint(exc)
         raise ConfigError(f"bad training config: {lines[0]}{detail}{hint}") from None
     _validate(cfg)
     check(cfg)
@@ -372,30 +372,39 @@ def compose(overrides=(), *, algo: str | None = None, config_dirs=()) -> DictCon
     return cfg
 
 
-def _unknown_key_hint(message: str) -> str:
-    """The fix for an override of a key a schema lacks: the schema's nearest keys, and for
-    an env setting of the simulator (`env.safety=on`) the `+env.overrides.` form it takes."""
+# simulator settings (marl_drive.envs.EnvConfig) that env.overrides does not take: the training
+# config sets these itself (env.n_agents, env.num_envs, env.action, env.observations, seed), and
+# reward_terms holds Python functions
+ENV_OWN = ("n_agents", "num_envs", "action", "observations", "seed")
+ENV_PYTHON_ONLY = ("reward_terms",)
+
+
+def _unknown_key_hint(exc: BaseException, base: str = "") -> str:
+    """The fix for an override of a key a schema lacks (omegaconf's error, which Hydra's
+    wraps, names the key, its full path and the schema): the schema's nearest keys, and for a setting
+    of the simulator's env (`env.safety=on`, `env.done_on.reached_max_steps=true`) the
+    `env.overrides.` form it takes. `base` is the path of the node the schema checked."""
     import difflib
     import re
 
-    unknown = re.search(r"Could not override '([\w.]+)'", message)
-    schema = re.search(r"Key '(\w+)' not in '(\w+)'", message)
-    if not (unknown and schema):
+    cause = exc.__cause__ if exc.__cause__ is not None else exc  # Hydra's wraps omegaconf's
+    key, full_key, schema = (getattr(cause, name, None) for name in ("key", "full_key", "object_type"))
+    if not (isinstance(key, str) and isinstance(full_key, str) and dataclasses.is_dataclass(schema)):
         return ""
-    path, (key, name) = unknown.group(1), schema.groups()
-    cls = globals().get(name)
-    fields = [f.name for f in dataclasses.fields(cls)] if dataclasses.is_dataclass(cls) else []
-    hints = []
-    if path == f"env.{key}":
+    full_key = base + full_key
+    found = re.search(r"Could not override '([^']+)'", str(exc))  # the override's own path
+    given = found.group(1) if found else None
+    prefix = full_key.rsplit(".", 1)[0] + "." if "." in full_key else ""
+    if prefix == "env.":
         from ..envs.config import EnvConfig as SimConfig
 
-        if key in {f.name for f in dataclasses.fields(SimConfig)}:
-            hints.append(f"{key} is a setting of the simulator's env: pass it as +env.overrides.{key}=VALUE")
-    close = difflib.get_close_matches(key, fields, n=3)
-    if close and not hints:
-        prefix = path.rsplit(".", 1)[0] + "." if "." in path else ""
-        hints.append("did you mean " + " or ".join(prefix + c for c in close) + "?")
-    return "; " + "; ".join(hints) if hints else ""
+        if key == "seed":
+            return "; the env's seed comes from the top-level key: seed=N"
+        if key in {f.name for f in dataclasses.fields(SimConfig)} and key not in ENV_OWN + ENV_PYTHON_ONLY:
+            rest = given[len(full_key) :] if given and given.startswith(full_key) else ""
+            return f"; {key} is a setting of the simulator's env: pass it as env.overrides.{key}{rest}=VALUE"
+    close = difflib.get_close_matches(key, [f.name for f in dataclasses.fields(schema)], n=3)
+    return "; did you mean " + " or ".join(prefix + c for c in close) + "?" if close else ""
 
 
 # dicts whose keys are the user's (scenario parameters, env settings, loss term weights):
@@ -421,7 +430,8 @@ def _validate(cfg: DictConfig) -> None:
             plain = OmegaConf.to_container(OmegaConf.create(node))  # drops the node's own schema
             OmegaConf.merge(OmegaConf.structured(schema), plain)
         except OmegaConfBaseException as exc:
-            raise ConfigError(f"bad training config ({where}): {str(exc).splitlines()[0]}") from None
+            hint = _unknown_key_hint(exc, "algo." if where == "algo" else "")
+            raise ConfigError(f"bad training config ({where}): {str(exc).splitlines()[0]}{hint}") from None
 
 
 def _presets(folder: Path, group: str) -> list[str]:

@@ -38,8 +38,7 @@ SECTIONS = ("scenario", "env", "model", "collector", "ray", "buffer", "logger", 
 ALGO_SCHEMAS = (("ppo", C.PPOConfig), ("dqn", C.DQNConfig), ("sac", C.SACConfig))
 # env settings the training config sets with keys of its own (env.n_agents ...) or that take
 # Python objects only
-ENV_OWN = ("n_agents", "num_envs", "action", "observations", "seed")
-ENV_PYTHON_ONLY = ("reward_terms",)
+ENV_OWN, ENV_PYTHON_ONLY = C.ENV_OWN, C.ENV_PYTHON_ONLY
 
 
 INTRO = f"""\
