@@ -64,7 +64,10 @@ INTRO = f"""\
   (`'loss.weights={{loss_entropy: 2.0}}'`); quote an argument with spaces or braces.
 
 After composing, every section is checked against its schema: an unknown key, a wrong type
-or a bad value is an error that names it (exit code 2), before any simulation starts.
+or a bad value is an error that names it (exit code 2), before any simulation starts. An
+unknown key's error names the section's nearest keys (`env.n_agent`: did you mean
+`env.n_agents`?), and for a setting of the simulator's env given under `env` (`env.safety=on`)
+the `env.overrides.safety=VALUE` form it takes.
 `scenario.params`, `env.overrides`, `env.factory_kwargs` and `loss.weights` are open
 mappings: their keys are checked by the scenario, the environment and the loss.
 `marl-drive train --help` prints the same keys with the defaults under the overrides given
