@@ -14,10 +14,12 @@ from __future__ import annotations
 
 import ast
 import dataclasses
+import difflib
 import inspect
 import io
 import math
 import os
+import re
 import textwrap
 import tokenize
 from dataclasses import dataclass, field
@@ -384,9 +386,6 @@ def _unknown_key_hint(exc: BaseException, base: str = "") -> str:
     wraps, names the key, its full path and the schema): the schema's nearest keys, and for a setting
     of the simulator's env (`env.safety=on`, `env.done_on.reached_max_steps=true`) the
     `env.overrides.` form it takes. `base` is the path of the node the schema checked."""
-    import difflib
-    import re
-
     cause = exc.__cause__ if exc.__cause__ is not None else exc  # Hydra's wraps omegaconf's
     key, full_key, schema = (getattr(cause, name, None) for name in ("key", "full_key", "object_type"))
     if not (isinstance(key, str) and isinstance(full_key, str) and dataclasses.is_dataclass(schema)):

@@ -36,9 +36,6 @@ REGENERATE = f"python -m marl_drive.train.reference {PAGE}"
 # the sections of the training config, in the order of the page
 SECTIONS = ("scenario", "env", "model", "collector", "ray", "buffer", "logger", "eval", "loss")
 ALGO_SCHEMAS = (("ppo", C.PPOConfig), ("dqn", C.DQNConfig), ("sac", C.SACConfig))
-# env settings the training config sets with keys of its own (env.n_agents ...) or that take
-# Python objects only
-ENV_OWN, ENV_PYTHON_ONLY = C.ENV_OWN, C.ENV_PYTHON_ONLY
 
 
 INTRO = f"""\
@@ -342,10 +339,10 @@ def _env_overrides_table() -> list[str]:
         "`env.overrides.KEY=VALUE` sets any other setting of `marl_drive.envs.EnvConfig` "
         "(what `marl_drive.make_env` takes as keyword arguments; see the "
         "[Environments](../environments/scenarios.md) pages). "
-        + ", ".join(f"`{k}`" for k in ENV_OWN)
+        + ", ".join(f"`{k}`" for k in C.ENV_OWN)
         + " are not among them: the training config sets them itself (`env.n_agents`, "
         "`env.num_envs`, `env.action`, `env.observations`, `seed`); "
-        + ", ".join(f"`{k}`" for k in ENV_PYTHON_ONLY)
+        + ", ".join(f"`{k}`" for k in C.ENV_PYTHON_ONLY)
         + " takes Python functions, so it is set from Python only. The environment checks "
         "these settings when the run builds its env, before SUMO starts.",
         "",
@@ -353,7 +350,7 @@ def _env_overrides_table() -> list[str]:
         "|---|---|---|---|",
     ]
     for f in dataclasses.fields(CoreEnvConfig):
-        if f.name in ENV_OWN or f.name in ENV_PYTHON_ONLY:
+        if f.name in C.ENV_OWN or f.name in C.ENV_PYTHON_ONLY:
             continue
         out.append(
             f"| `env.overrides.{f.name}` | {_type(f)} | {_code(_default(f))} | {_escape(docs.get(f.name, ''))} |"
