@@ -552,6 +552,16 @@ def check(cfg: DictConfig) -> None:
             )
     if cfg.checkpoint_every < 1:
         raise ConfigError(f"checkpoint_every={cfg.checkpoint_every}: must be at least 1")
+    for key in cfg.env.get("overrides") or {}:
+        if key in ENV_OWN:
+            own = "seed=N" if key == "seed" else f"env.{key}=VALUE"
+            raise ConfigError(f"env.overrides.{key}: the training config sets {key} itself; give {own} instead")
+        if key in ENV_PYTHON_ONLY:
+            raise ConfigError(
+                f"env.overrides.{key}: it takes Python functions, which a config cannot hold; "
+                "point env.factory=pkg.mod:make_env at a function of yours that returns "
+                "marl_drive.make_env(..., reward_terms=...)"
+            )
     check_loss(cfg)
 
 
