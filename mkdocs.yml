@@ -9,6 +9,8 @@ edit_uri: edit/main/docs/
 docs_dir: docs
 site_dir: site
 strict: true
+exclude_docs: |  # a study's findings.md is the source of its report's first section, not a page
+  results/*/findings.md
 validation:
   omitted_files: warn
   absolute_links: warn
