@@ -21,6 +21,7 @@ __all__ = [
     "collects_in_learner",
     "make_collector",
     "replay_buffer",
+    "update_priorities",
 ]
 
 RESTART_SEED_STRIDE = 7919  # seed offset of each generation of replacement workers
@@ -100,12 +101,40 @@ def make_collector(cfg: DictConfig, env_factory: Callable, policy, counters, ini
 
 
 def replay_buffer(cfg: DictConfig, size: int, batch_size: int):
-    """The off-policy replay buffer: with the learner (buffer.backend=local) or in a Ray actor."""
+    """The off-policy replay buffer: with the learner (buffer.backend=local) or in a Ray actor.
+    With buffer.prioritized, transitions (one step of one scene each) are drawn in proportion
+    to priority^alpha (`ProportionalSampler`), a transition's priority being the largest TD
+    error of its live egos (`update_priorities`), and the losses weight them by importance."""
     from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 
-    if cfg.buffer.backend == "ray":
+    b = cfg.buffer
+    if b.backend == "ray":
         from . import ray
 
         ray.init_ray(cfg)
-        return ray.replay_buffer(size, batch_size, cfg.buffer.num_cpus)
-    return TensorDictReplayBuffer(storage=LazyTensorStorage(size), batch_size=batch_size)
+        return ray.replay_buffer(size, batch_size, b.num_cpus)
+    sampler = None
+    if b.get("prioritized", False):
+        from .prioritized import ProportionalSampler
+
+        sampler = ProportionalSampler(size, alpha=float(b.alpha), beta=float(b.beta), seed=int(cfg.seed))
+    return TensorDictReplayBuffer(storage=LazyTensorStorage(size), batch_size=batch_size, sampler=sampler)
+
+
+def update_priorities(buffer, sample, squared: bool = False) -> None:
+    """After a loss on `sample` (drawn from a prioritised `buffer`): the new priorities of its
+    transitions, the largest absolute TD error among each one's live egos (TorchRL's DQN and
+    SAC losses write the errors to "td_error", DQN's squared: `squared=True` takes its root;
+    finished or absent egos are masked out of the loss and their errors mean nothing). A
+    uniform buffer is left alone."""
+    from .prioritized import ProportionalSampler
+
+    sampler = getattr(buffer, "sampler", None)
+    if not isinstance(sampler, ProportionalSampler):
+        return
+    error = sample.get("td_error").detach().abs()
+    if squared:
+        error = error.sqrt()
+    live = sample.get(("agents", "mask"))
+    error = error.reshape(live.shape + (-1,)).amax(-1) * live.to(error.dtype)  # (batch, agents)
+    sampler.update_priority(sample.get("index"), error.reshape(error.shape[0], -1).amax(-1))

@@ -122,6 +122,9 @@ class BufferConfig:
 
     backend: str = "local"  # local or ray
     num_cpus: float = 0.0  # CPUs reserved for the buffer actor (ray)
+    prioritized: bool = False  # prioritised replay: transitions drawn by TD error (DQN, SAC; local buffer)
+    alpha: float = 0.6  # prioritised replay: how strongly the TD error decides (0: uniform)
+    beta: float = 0.4  # prioritised replay: importance-sampling correction of the loss (1: full)
 
 
 @dataclass
@@ -468,6 +471,19 @@ def check(cfg: DictConfig) -> None:
         raise ConfigError(f"buffer.backend={cfg.buffer.backend!r}; choose one of {list(BACKENDS)}")
     if cfg.buffer.backend == "ray" and a.name == "ppo":
         raise ConfigError("buffer.backend=ray: PPO keeps no replay buffer; use it with algo=dqn or algo=sac")
+    if cfg.buffer.prioritized:
+        if a.name == "ppo":
+            raise ConfigError("buffer.prioritized=true: PPO keeps no replay buffer; use it with algo=dqn or algo=sac")
+        if cfg.buffer.backend == "ray":
+            raise ConfigError(
+                "buffer.prioritized=true needs the learner's own buffer (its priorities follow every "
+                "update): set buffer.backend=local"
+            )
+        if not cfg.buffer.alpha >= 0.0 or not 0.0 <= cfg.buffer.beta <= 1.0:
+            raise ConfigError(
+                f"buffer.alpha={cfg.buffer.alpha}, buffer.beta={cfg.buffer.beta}: alpha must be at least 0 "
+                "(0 draws uniformly) and beta within [0, 1]"
+            )
     for key in ("lr", "alpha_lr"):
         value = a.get(key)
         if value is not None and not (math.isfinite(value) and value >= 0):

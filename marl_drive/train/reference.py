@@ -138,6 +138,8 @@ Checked after composing, before any simulation starts (`marl_drive.train.config.
   `ray.envs_per_worker`.
 - `collector.backend` and `buffer.backend` are `local` or `ray`; `buffer.backend=ray` is for
   the replay buffers of `dqn` and `sac` (PPO keeps none); Ray must be installed for either.
+- `buffer.prioritized=true` is for `dqn` and `sac` with `buffer.backend=local`;
+  `buffer.alpha` is at least 0 and `buffer.beta` within [0, 1].
 - `collector.sync=false` needs worker processes: `collector.backend=local` with
   `collector.isolate=true` or `collector.workers` above 1. So does `collector.prefetch=true`,
   which also needs `collector.sync=true`.

@@ -147,10 +147,17 @@ def _check_layout(name: str, saved: dict, params: list[nn.Parameter]) -> None:
 def replay_updates(loss, optimisers: Optimisers, buffer, target, n: int, counters):
     """`n` updates on transitions sampled from `buffer`, the target networks following each;
     returns the last update's loss outputs."""
+    from torchrl.objectives import DQNLoss
+
+    from ..collectors import update_priorities
+
+    squared = isinstance(getattr(loss, "base", loss), DQNLoss)  # DQN writes squared TD errors, SAC absolute ones
     out = None
     for _ in range(n):
-        out = loss(buffer.sample())
+        sample = buffer.sample()
+        out = loss(sample)
         optimisers.step(loss.total(out))
+        update_priorities(buffer, sample, squared)  # prioritised replay: the errors the loss just wrote
         target.step()
         counters.updates += 1
     return out
