@@ -66,6 +66,11 @@ def test_state_dict_restores_priorities_and_draws():
         buffer_of(6).sampler.load_state_dict(first.sampler.state_dict())
     with pytest.raises(ValueError, match="2 slots but 3 priorities"):
         first.sampler.update_priority(torch.tensor([0, 1]), torch.ones(3))
+    with pytest.raises(ValueError, match="a TD error is not finite"):
+        first.sampler.update_priority(torch.tensor([0, 1]), torch.tensor([1.0, float("nan")]))
+    uniform = TensorDictReplayBuffer(storage=LazyTensorStorage(5), batch_size=2)
+    with pytest.raises(ValueError, match="resume it with buffer.prioritized=false"):
+        first.sampler.load_state_dict(uniform.sampler.state_dict())
 
 
 def test_a_transitions_priority_is_its_largest_live_td_error():
@@ -73,13 +78,14 @@ def test_a_transitions_priority_is_its_largest_live_td_error():
     sample = TensorDict(
         {
             "index": torch.tensor([0, 1, 2]),
-            "td_error": torch.tensor([[[1.0], [7.0]], [[-4.0], [2.0]], [[9.0], [3.0]]]),
+            "td_error": torch.tensor([[[1.0], [7.0]], [[-4.0], [float("nan")]], [[float("inf")], [3.0]]]),
             "agents": {"mask": torch.tensor([[True, True], [True, False], [False, True]])},
         },
         batch_size=[3],
     )
     update_priorities(buffer, sample)
-    assert buffer.sampler._weights[:3] == pytest.approx([7.0, 4.0, 3.0], rel=1e-5)  # ego 2 of row 2 is gone
+    # masked egos count for nothing, not even a non-finite error (ego 1 of row 1, ego 0 of row 2)
+    assert buffer.sampler._weights[:3] == pytest.approx([7.0, 4.0, 3.0], rel=1e-5)
     sample.set("td_error", torch.tensor([[[16.0], [1.0]], [[4.0], [0.0]], [[0.0], [25.0]]]))
     update_priorities(buffer, sample, squared=True)  # DQN's errors are squared
     assert buffer.sampler._weights[:3] == pytest.approx([4.0, 2.0, 5.0], rel=1e-5)

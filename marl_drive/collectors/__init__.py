@@ -127,6 +127,8 @@ def update_priorities(buffer, sample, squared: bool = False) -> None:
     SAC losses write the errors to "td_error", DQN's squared: `squared=True` takes its root;
     finished or absent egos are masked out of the loss and their errors mean nothing). A
     uniform buffer is left alone."""
+    import torch
+
     from .prioritized import ProportionalSampler
 
     sampler = getattr(buffer, "sampler", None)
@@ -136,5 +138,6 @@ def update_priorities(buffer, sample, squared: bool = False) -> None:
     if squared:
         error = error.sqrt()
     live = sample.get(("agents", "mask"))
-    error = error.reshape(live.shape + (-1,)).amax(-1) * live.to(error.dtype)  # (batch, agents)
+    error = error.reshape(live.shape + (-1,)).amax(-1)  # (batch, agents)
+    error = torch.where(live, error, torch.zeros_like(error))  # (a masked ego's error may be nan)
     sampler.update_priority(sample.get("index"), error.reshape(error.shape[0], -1).amax(-1))

@@ -5,7 +5,7 @@ its compiled extension (`torchrl._torchrl`), and that extension does not load be
 torch builds this project installs (an undefined symbol at import; TorchRL then raises
 "SumSegmentTreeFp32 is not available" on the first sample). This sampler keeps the
 priorities in a numpy array instead and draws a batch with one cumulative sum and a
-binary search: O(buffer size) per batch, about 0.1 ms for 50,000 transitions, which is
+binary search: O(buffer size) per batch, about 0.2 ms for 50,000 transitions, which is
 small beside an update. It plugs into TorchRL's `TensorDictReplayBuffer` like any sampler:
 the buffer tells it which slots were written (`extend`), samples carry `index` and
 `priority_weight` (which TorchRL's DQN and SAC losses read as importance weights), and
@@ -24,8 +24,10 @@ from torchrl.data.replay_buffers.samplers import Sampler
 class ProportionalSampler(Sampler):
     """Draws slot i with probability p_i^alpha / sum_j p_j^alpha, where p_i is the last TD
     error the loss reported for it (plus `eps`); a new transition gets the largest priority
-    seen so far, so that it is drawn at least once soon. Each sample's `priority_weight` is
-    its importance weight (N P(i))^-beta over the batch's largest, as in the paper."""
+    seen so far, or 1 if none was larger (as in the paper), so that it is drawn soon. Each
+    sample's `priority_weight` is its importance weight (N P(i))^-beta over the batch's
+    largest. TorchRL's losses take the weighted mean over the batch (sum w L / sum w), so
+    only the weights' ratios matter there."""
 
     def __init__(self, capacity: int, alpha: float = 0.6, beta: float = 0.4, eps: float = 1e-6, seed: int = 0):
         if capacity < 1:
@@ -64,6 +66,11 @@ class ProportionalSampler(Sampler):
         p = np.abs(np.asarray(torch.as_tensor(priority).detach().reshape(-1).cpu(), dtype=np.float64)) + self.eps
         if p.shape != slots.shape:
             raise ValueError(f"update_priority: {slots.size} slots but {p.size} priorities")
+        if not np.isfinite(p).all():
+            raise ValueError(
+                "update_priority: a TD error is not finite (the critic diverged); the last checkpoint "
+                "holds the run before it: resume from it with a lower algo.lr or algo.max_grad_norm"
+            )
         self._weights[slots] = p**self.alpha
         self._max_priority = max(self._max_priority, float(p.max(initial=0.0)))
 
@@ -83,6 +90,11 @@ class ProportionalSampler(Sampler):
         }
 
     def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        if "weights" not in state_dict:
+            raise ValueError(
+                "the checkpoint's replay buffer draws uniformly (it was saved with buffer.prioritized=false): "
+                "resume it with buffer.prioritized=false, or start a new run for prioritised replay"
+            )
         weights = np.asarray(state_dict["weights"], dtype=np.float64)
         if weights.shape != self._weights.shape:
             raise ValueError(
