@@ -5,14 +5,14 @@ n_agents:
 - 4
 - 8
 - 16
+- 32
 share_params:
 - false
 seeds:
 - 0
 - 1
 - 2
-algo:
-- mappo
+algo: mappo
 scenario: merge
 frames: 50000
 num_envs: 8
