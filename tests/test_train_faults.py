@@ -18,6 +18,7 @@ from tensordict.nn import TensorDictModule
 from marl_drive.collectors import make_collector
 from marl_drive.train import compose
 from marl_drive.train.common import Counters, batches, find_checkpoint, load_checkpoint, start_run, worker_envs
+from procs import processes
 
 FPB, BUDGET = 16, 16 * 12
 ARGS = [
@@ -110,18 +111,7 @@ def test_sigkilled_run_resumes_from_its_last_checkpoint(tmp_path):
 def worker_pids(parent: int) -> list[int]:
     """Collection worker processes of `parent` (multiprocessing spawn children; not its
     resource tracker)."""
-    pids = []
-    for entry in Path("/proc").iterdir():
-        if not entry.name.isdigit():
-            continue
-        try:
-            ppid = int((entry / "stat").read_text().rsplit(")", 1)[1].split()[1])
-            cmdline = (entry / "cmdline").read_bytes().replace(b"\0", b" ").decode()
-        except (OSError, IndexError, ValueError):
-            continue
-        if ppid == parent and "spawn_main" in cmdline:
-            pids.append(int(entry.name))
-    return sorted(pids)
+    return sorted(pid for pid, ppid, argv in processes() if ppid == parent and "spawn_main" in " ".join(argv))
 
 
 @pytest.mark.parametrize(

@@ -32,6 +32,7 @@ from marl_drive.train import (  # noqa: E402
     compose,
     train_from_config,
 )
+from procs import descends_from, processes  # noqa: E402
 from test_train_algorithms import assert_parameters_moved, fast_config  # noqa: E402
 
 LOG_PROB = ("agents", "action_log_prob")
@@ -55,34 +56,12 @@ def on_ray(cluster, *extra):
     return ["collector.backend=ray", f"ray.address={cluster.address}", "collector.workers=2", *extra]
 
 
-def _descends_from_us(pid: int) -> bool:
-    """Whether process `pid` was started, through any chain of parents, by this test process:
+def collector_pids() -> list[int]:
+    """Processes of this test process's collection actors (Ray names them `ray::Collector...`):
     the actors of the clusters this process starts are children of their raylets, which are
     its children. Actors of another pytest process (an xdist worker) are not counted."""
     me = os.getpid()
-    while pid > 1:
-        if pid == me:
-            return True
-        try:
-            stat = Path(f"/proc/{pid}/stat").read_text()
-        except OSError:
-            return False
-        pid = int(stat.rsplit(")", 1)[1].split()[1])  # the field after the command name: ppid
-    return False
-
-
-def collector_pids() -> list[int]:
-    """Processes of this test process's collection actors (Ray names them `ray::Collector...`)."""
-    pids = []
-    for entry in Path("/proc").iterdir():
-        if entry.name.isdigit():
-            try:
-                cmdline = (entry / "cmdline").read_bytes().split(b"\0")[0].decode()
-            except OSError:
-                continue
-            if cmdline.startswith("ray::Collector") and _descends_from_us(int(entry.name)):
-                pids.append(int(entry.name))
-    return pids
+    return [pid for pid, _, argv in processes() if argv[0].startswith("ray::Collector") and descends_from(pid, me)]
 
 
 def actors_gone(timeout: float = 60.0) -> bool:
