@@ -4,7 +4,8 @@
 #               checkpoint beside the random, keep_lane and sumo baselines on the same episodes
 #   make test   create .venv, install marl_drive with test extras, run the test suite (in
 #               TEST_WORKERS=2 processes, a test file per process at a time, 0 for one process;
-#               the 25 slowest shown)
+#               the 25 slowest shown), then the tests that start Ray (marker `ray`) alone: Ray's
+#               own processes slow down several-fold beside another test process on 2 cores
 #   make lint   the checks CI runs before the tests: ruff lint, ruff format check, mypy
 #   make min-versions  the fast suite in a fresh venv with every requirement at its lower bound
 #   make docs   build the documentation site into site/ (warnings are errors); docs-serve: preview it
@@ -31,7 +32,10 @@ run: setup
 	$(VENV)/bin/marl-drive eval checkpoint=runs/default episodes=15 'baselines=[random,keep_lane,sumo]'
 
 test: setup
-	$(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadfile --durations=25
+	status=0; \
+	$(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadfile --durations=25 -m "not ray" || status=$$?; \
+	$(PY) -m pytest -q --durations=10 -m ray || { s=$$?; [ $$s -eq 5 ] || status=$$s; }; \
+	exit $$status
 
 lint: setup
 	$(VENV)/bin/ruff check .

@@ -157,7 +157,7 @@ WHERE = {
         "worker_process",
         "worker_process_async",
         pytest.param("two_workers", marks=pytest.mark.slow),
-        pytest.param("ray", marks=pytest.mark.slow),
+        pytest.param("ray", marks=[pytest.mark.slow, pytest.mark.ray]),
     ],
 )
 def test_collection_of_scenes_matches_a_rollout_by_hand(tmp_path, where):

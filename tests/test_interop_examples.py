@@ -33,6 +33,7 @@ def test_pettingzoo_example_runs():
 
 
 @pytest.mark.slow
+@pytest.mark.ray
 def test_rllib_example_runs():
     pytest.importorskip("ray.rllib")
     import ray

@@ -13,6 +13,8 @@ pytest.importorskip("pandas")  # ray[rllib]'s own dependencies (pip install -e "
 from marl_drive.envs import LANE_ACTIONS  # noqa: E402
 from marl_drive.interop import rllib_env  # noqa: E402
 
+pytestmark = pytest.mark.ray
+
 ENV = {"scenario": "loop", "n_agents": 2, "seed": 0, "episode_steps": 100}
 ITERATIONS = 8  # of 400 agent-steps: per-ego policies see half the data each
 

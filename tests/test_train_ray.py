@@ -36,6 +36,7 @@ from procs import descends_from, processes  # noqa: E402
 from test_train_algorithms import assert_parameters_moved, fast_config  # noqa: E402
 
 LOG_PROB = ("agents", "action_log_prob")
+pytestmark = pytest.mark.ray
 
 
 @pytest.fixture(scope="module")
