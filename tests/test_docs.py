@@ -13,7 +13,7 @@ import pytest
 
 from tests.docs_examples import ROOT, check_without_running, pages, python_script, shell_commands
 
-PYTHON_PAGES = [p for p in pages() if python_script(p)]
+PYTHON_SCRIPTS = {p: script for p in pages() if (script := python_script(p))}  # page -> its examples, one script
 COMMANDS = [c for p in pages() for c in shell_commands(p)]
 
 
@@ -41,10 +41,17 @@ def test_site_builds_strict(tmp_path):
     assert (tmp_path / "site" / "api" / "envs" / "index.html").is_file()
 
 
-@pytest.mark.parametrize("page", PYTHON_PAGES, ids=[str(p.relative_to(ROOT)) for p in PYTHON_PAGES])
+@pytest.mark.parametrize(
+    "page",
+    [
+        # a page whose examples start Ray runs with the other Ray tests (marker `ray`)
+        pytest.param(p, id=str(p.relative_to(ROOT)), marks=[pytest.mark.ray] if "import ray" in script else [])
+        for p, script in PYTHON_SCRIPTS.items()
+    ],
+)
 def test_python_examples_run(page, tmp_path):
     script = tmp_path / "examples.py"
-    script.write_text(python_script(page))
+    script.write_text(PYTHON_SCRIPTS[page])
     done = subprocess.run(
         [sys.executable, str(script)], cwd=tmp_path, env=_env(), capture_output=True, text=True, timeout=600
     )
@@ -69,5 +76,5 @@ def test_shell_examples(where, argv, tmp_path, monkeypatch):
 
 def test_examples_are_found():
     """The collector itself: the README's python examples and train commands are among them."""
-    assert ROOT / "README.md" in PYTHON_PAGES
+    assert ROOT / "README.md" in PYTHON_SCRIPTS
     assert any(w.startswith("README.md") and argv[0] == "train" for w, argv in COMMANDS)
