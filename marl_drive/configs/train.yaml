@@ -5,4 +5,6 @@ defaults:
   - scenario: loop
   - model: mlp
   - logger: default
+  # settings of one algorithm on one scenario (algo_scenario/ALGO_SCENARIO.yaml), where there are any
+  - optional algo_scenario: ${algo}_${scenario}
   - _self_

@@ -48,18 +48,35 @@ def _preset_note(group: str, name: str) -> str:
     """What a preset file is: its leading comment, or a built-in scenario's description."""
     from .config import preset_file
 
+    path = preset_file(group, name)
+    lines = [line for line in path.read_text().splitlines() if not line.startswith("# @package")]
+    settings = {k: v for k, v in OmegaConf.to_container(OmegaConf.load(path)).items() if k != "defaults"}
     if group == "scenario":
         from .. import scenarios
 
         if name in scenarios.names():
-            return scenarios.info(name).description
-    path = preset_file(group, name)
-    lines = path.read_text().splitlines()
+            note = scenarios.info(name).description
+            # a preset of the whole config (`# @package _global_`) sets more than the scenario
+            more = _flat(settings) if "scenario" in settings else {}
+            more.pop("scenario.name", None)
+            if more:
+                note += "; training settings: " + ", ".join(f"{k}={format_value(v)}" for k, v in more.items())
+            return note
     note = " ".join(line.lstrip("#").strip() for line in lines[:3] if line.startswith("#"))
     if note:
         return note
-    settings = {k: v for k, v in OmegaConf.to_container(OmegaConf.load(path)).items() if k != "defaults"}
     return ", ".join(f"{k}={format_value(v)}" for k, v in settings.items())
+
+
+def _flat(tree: dict, prefix: str = "") -> dict:
+    """{"a": {"b": 1}} -> {"a.b": 1}: the keys of a preset as a command line writes them."""
+    out: dict = {}
+    for key, value in tree.items():
+        if isinstance(value, dict) and value:
+            out.update(_flat(value, f"{prefix}{key}."))
+        else:
+            out[f"{prefix}{key}"] = value
+    return out
 
 
 def train_help(argv=(), algo: str | None = None) -> str:
@@ -90,14 +107,18 @@ def train_help(argv=(), algo: str | None = None) -> str:
         "config groups (GROUP=PRESET, a file in marl_drive/configs/GROUP/ or a config folder of yours):",
     ]
     defaults = {}
-    for item in OmegaConf.load(C.CONFIG_DIR / "train.yaml").defaults:
-        if isinstance(item, DictConfig):
-            defaults.update(OmegaConf.to_container(item))
+    # unresolved: the optional algo_scenario entry is an interpolation, `${algo}_${scenario}`
+    for item in OmegaConf.to_container(OmegaConf.load(C.CONFIG_DIR / "train.yaml").defaults, resolve=False):
+        if isinstance(item, dict):
+            defaults.update(item)
     for group in ("algo", "scenario", "model", "logger") if algo is None else ("scenario", "model", "logger"):
         out.append(f"  {group}:")
         for name in sorted(C._options(group)):
             mark = " (default)" if defaults.get(group) == name else ""
             out.append(f"    {name + mark:<32} {_preset_note(group, name)}".rstrip())
+    out.append("  algo_scenario (picked, not chosen: ALGO_SCENARIO where it exists; its keys can be overridden):")
+    for name in sorted(C._options("algo_scenario")):
+        out.append(f"    {name:<32} {_preset_note('algo_scenario', name)}".rstrip())
     algos = [chosen] if chosen else list(C.ALGOS)
     for name in algos:
         a = cfg.algo if chosen else compose([*argv, f"algo={name}"]).algo

@@ -39,7 +39,8 @@ from ..errors import ConfigError  # noqa: F401 - re-exported: train.config.Confi
 
 ALGOS = ("dqn", "ppo", "sac")
 BACKENDS = ("local", "ray")
-GROUPS = ("algo", "scenario", "model", "logger")
+# preset groups; algo_scenario is not chosen but picked: ALGO_SCENARIO.yaml where it exists (train.yaml)
+GROUPS = ("algo", "scenario", "model", "logger", "algo_scenario")
 # the built-in presets: package data (marl_drive/configs), in a clone and in an installed wheel
 CONFIG_DIR = Path(str(resources.files("marl_drive") / "configs"))
 # the user's config folders, searched after ours (os.pathsep between several)
@@ -415,9 +416,12 @@ _OPEN_DICTS = ("scenario.params", "env.overrides", "env.factory_kwargs", "loss.w
 
 
 def _open_dict_override(o: str) -> str:
-    key = o.split("=", 1)[0]
-    if any(key == d or key.startswith(d + ".") for d in _OPEN_DICTS):
-        return "++" + o
+    """A key of an open dict is set whether a preset has set it or not (`++`): `+KEY=`, which
+    Hydra refuses where a preset (scenario/intersection.yaml) has the key, works as `KEY=`."""
+    key, value = o.split("=", 1)
+    bare = key.lstrip("+")
+    if any(bare == d or bare.startswith(d + ".") for d in _OPEN_DICTS):
+        return f"++{bare}={value}"
     return o
 
 

@@ -25,7 +25,7 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import OmegaConf
 
 from . import config as C
 from .cli import EvalConfig, _preset_note
@@ -86,13 +86,22 @@ in `marl_drive/configs/` (so an installed wheel has them, as a clone does):
 `algo/`, `scenario/`, `model/` and `logger/` hold the presets. Each preset file names its
 schema first in its own defaults list (`defaults: [ppo_schema]`), so that its keys are
 checked as an override's are.
+
+A scenario preset may also set keys of other sections (a preset of the whole config, whose
+first line is `# @package _global_`): `scenario=intersection` brings the settings under which
+training beats SUMO's own driver there, listed below, and `scenario=intersection_plain` is
+the same junction without them. `algo_scenario/` holds settings of one algorithm on one
+scenario, `ALGO_SCENARIO.yaml` (`ppo_intersection.yaml`), which train.yaml's defaults list
+picks where one exists for the chosen pair (Hydra's optional defaults, `optional
+algo_scenario: ${algo}_${scenario}`); it is picked, not chosen. Keys given on the command
+line win over every preset's (`collector.frames_per_batch=1000` undoes one).
 """
 
 USER_PRESETS = f"""\
 ## Presets of your own {{#config-folders}}
 
 Presets of your own go in a folder of yours, as `DIR/GROUP/NAME.yaml` (GROUP one of
-`algo`, `scenario`, `model`, `logger`), searched after the built-in presets:
+`algo`, `scenario`, `model`, `logger`, `algo_scenario`), searched after the built-in presets:
 
 - `marl-drive train --config-dir DIR scenario=NAME ...` (also `marl-drive eval` and
   `marl-drive study`; `--config-dir` may be given more than once);
@@ -219,8 +228,9 @@ def _first_line(doc: str | None) -> str:
 def _default_presets() -> dict[str, str]:
     """group -> the preset train.yaml's defaults list picks."""
     defaults: dict[str, str] = {}
-    for item in OmegaConf.load(C.CONFIG_DIR / "train.yaml").defaults:
-        if isinstance(item, DictConfig):
+    # unresolved: the optional algo_scenario entry is an interpolation, `${algo}_${scenario}`
+    for item in OmegaConf.to_container(OmegaConf.load(C.CONFIG_DIR / "train.yaml").defaults, resolve=False):
+        if isinstance(item, dict):
             defaults.update({str(k): str(v) for k, v in item.items()})
     return defaults
 

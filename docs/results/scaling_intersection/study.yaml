@@ -16,7 +16,7 @@ seeds:
 algo:
 - ppo
 - mappo
-scenario: intersection
+scenario: intersection_plain
 frames: 50000
 num_envs: 8
 respawn: true
