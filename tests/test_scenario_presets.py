@@ -1,6 +1,6 @@
 """Training presets that bring settings of their own: `scenario=intersection` sets the env
-(decision rate, deadline, collision weight, observations) and `algo_scenario/` the
-algorithm's batches on it; command-line overrides win over both, other scenarios and
+(decision rate, deadline, collision weight, observations) and `algo_scenario/` PPO's batches
+and DQN's replay on it; command-line overrides win over both, other scenarios and
 algorithms are untouched, and the settings reach the simulated env."""
 
 from __future__ import annotations
@@ -39,9 +39,13 @@ def test_the_intersection_preset_sets_the_env_and_ppos_batches():
         4000,
         1024,
     )
-    # DQN gets the env, not PPO's batches
+    # DQN gets the env and prioritised replay with 64 updates per batch, not PPO's batches
     dqn, dqn_merge = compose(["algo=dqn", "scenario=intersection"]), compose(["algo=dqn", "scenario=merge"])
     assert plain(dqn) == plain(cfg) and dqn.collector == dqn_merge.collector
+    assert dqn.buffer.prioritized and not dqn_merge.buffer.prioritized
+    assert (dqn.algo.updates_per_batch, dqn_merge.algo.updates_per_batch) == (64, 8)
+    sac = compose(["algo=sac", "scenario=intersection"])
+    assert sac.algo == compose(["algo=sac"]).algo and not sac.buffer.prioritized
 
 
 def test_other_scenarios_and_intersection_plain_have_the_common_settings():
