@@ -17,9 +17,10 @@ anyone can reproduce a row without training:
 
     marl-drive eval checkpoint=results/checkpoints/ppo-merge-s0.pt episodes=20 seeds=[0]
 
-Training uses the library's defaults plus RECIPE. Wall time is the run's own `elapsed_s` (its
-last CSV row), with as many runs sharing the machine as `--parallel` says (two on the
-2-core developer machine). Each row's budget is in FRAMES (env steps of one scene).
+Training uses the library's defaults (a scenario's training preset included) plus RECIPE.
+Wall time is the run's own `elapsed_s` (its last CSV row), with as many runs sharing the
+machine as `--parallel` says (two on the 2-core developer machine). Each row's budget is in
+FRAMES (env steps of one scene).
 """
 
 from __future__ import annotations
@@ -53,6 +54,10 @@ TABLES = {
 # env steps per run (x 4 egos = agent-steps)
 DEFAULT_FRAMES = {"ppo": 200_000, "dqn": 40_000, "sac": 40_000}
 FRAMES: dict[str, int] = {  # per row, where it differs from DEFAULT_FRAMES
+    # the intersection presets' PPO (4,000-step batches) and DQN (prioritised replay) settle
+    # later than the others
+    "ppo-intersection": 1_200_000,
+    "dqn-intersection": 400_000,
     "ppo-merge-continuous": 400_000,
     "ppo-loop-continuous": 400_000,
 }
