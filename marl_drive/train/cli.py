@@ -106,11 +106,7 @@ def train_help(argv=(), algo: str | None = None) -> str:
         "",
         "config groups (GROUP=PRESET, a file in marl_drive/configs/GROUP/ or a config folder of yours):",
     ]
-    defaults = {}
-    # unresolved: the optional algo_scenario entry is an interpolation, `${algo}_${scenario}`
-    for item in OmegaConf.to_container(OmegaConf.load(C.CONFIG_DIR / "train.yaml").defaults, resolve=False):
-        if isinstance(item, dict):
-            defaults.update(item)
+    defaults = C.default_presets()
     for group in ("algo", "scenario", "model", "logger") if algo is None else ("scenario", "model", "logger"):
         out.append(f"  {group}:")
         for name in sorted(C._options(group)):

@@ -295,6 +295,16 @@ def user_config_dirs(config_dirs=()) -> list[Path]:
     return out
 
 
+def default_presets() -> dict[str, str]:
+    """group -> the preset train.yaml's defaults list picks (`algo: ppo`, ...). Read
+    unresolved: the optional algo_scenario entry is an interpolation, `${algo}_${scenario}`."""
+    defaults: dict[str, str] = {}
+    for item in OmegaConf.to_container(OmegaConf.load(CONFIG_DIR / "train.yaml").defaults, resolve=False):
+        if isinstance(item, dict):
+            defaults.update({str(k): str(v) for k, v in item.items()})
+    return defaults
+
+
 def preset_file(group: str, name: str, config_dirs=()) -> Path | None:
     """The YAML file of preset `group=name`: built-in or from a user's config folder."""
     for folder in (CONFIG_DIR, *user_config_dirs(config_dirs)):

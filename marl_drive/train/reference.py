@@ -25,8 +25,6 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
-from omegaconf import OmegaConf
-
 from . import config as C
 from .cli import EvalConfig, _preset_note
 
@@ -225,18 +223,8 @@ def _first_line(doc: str | None) -> str:
     return (doc or "").strip().splitlines()[0] if doc and doc.strip() else ""
 
 
-def _default_presets() -> dict[str, str]:
-    """group -> the preset train.yaml's defaults list picks."""
-    defaults: dict[str, str] = {}
-    # unresolved: the optional algo_scenario entry is an interpolation, `${algo}_${scenario}`
-    for item in OmegaConf.to_container(OmegaConf.load(C.CONFIG_DIR / "train.yaml").defaults, resolve=False):
-        if isinstance(item, dict):
-            defaults.update({str(k): str(v) for k, v in item.items()})
-    return defaults
-
-
 def _presets_section() -> list[str]:
-    defaults = _default_presets()
+    defaults = C.default_presets()
     out = [PRESETS]
     for group in C.GROUPS:
         out += [
@@ -426,7 +414,7 @@ def _algo_row(row: str) -> str:
     """The top-level `algo` row: a preset name, not a value."""
     if row.startswith("| `algo` |"):
         doc = C.field_docs(C.TrainConfig).get("algo", "")
-        return f"| `algo` | preset | `{_default_presets()['algo']}` | {_escape(doc)} |"
+        return f"| `algo` | preset | `{C.default_presets()['algo']}` | {_escape(doc)} |"
     return row
 
 
