@@ -1,7 +1,4 @@
 # @package _global_
-# MAPPO on the intersection, as PPO: 4,000 env steps per iteration in minibatches of 1,024, which
-# collide less than 1,000-step batches in 256-step minibatches (docs/results.md).
-collector:
-  frames_per_batch: 4000
-algo:
-  minibatch_size: 1024
+# MAPPO on the intersection: PPO's settings there (ppo_intersection.yaml).
+defaults:
+  - ppo_intersection
