@@ -3,6 +3,7 @@
 from .builders import dqn_loss, ppo_loss, sac_loss, target_updater
 from .composition import ComposedLoss, LossNetwork, Term, TermConfig, resolve_target, terms_from_config
 from .examples import keep_lane_bc
+from .nstep import n_step_returns, use_n_step
 
 __all__ = [
     "ComposedLoss",
@@ -11,9 +12,11 @@ __all__ = [
     "TermConfig",
     "dqn_loss",
     "keep_lane_bc",
+    "n_step_returns",
     "ppo_loss",
     "resolve_target",
     "sac_loss",
     "target_updater",
     "terms_from_config",
+    "use_n_step",
 ]

@@ -182,6 +182,7 @@ class DQNConfig(AlgoBase):
     eps_anneal_frames: int = 20_000  # frames over which epsilon falls linearly
     target_update_interval: int = 100  # optimiser updates between hard target copies (N^-)
     double_dqn: bool = True  # the online network's argmax, scored by the target network
+    n_steps: int = 1  # n-step returns: each target sums up to n rewards of the ego, cut at its done
     max_grad_norm: float = 10.0
 
 
@@ -498,6 +499,8 @@ def check(cfg: DictConfig) -> None:
                 f"buffer.alpha={cfg.buffer.alpha}, buffer.beta={cfg.buffer.beta}: alpha must be at least 0 "
                 "(0 draws uniformly) and beta within [0, 1]"
             )
+    if a.get("n_steps", 1) < 1:
+        raise ConfigError(f"algo.n_steps={a.n_steps}: must be at least 1 (1 is the one-step TD target)")
     for key in ("lr", "alpha_lr"):
         value = a.get(key)
         if value is not None and not (math.isfinite(value) and value >= 0):

@@ -1,6 +1,7 @@
 """Double DQN for every ego on lane actions: epsilon-greedy collection into a replay
 buffer, TD(0) targets from the online network's argmax scored by the target network, a hard
-target copy every `algo.target_update_interval` updates. Shared or per-ego Q networks.
+target copy every `algo.target_update_interval` updates; with `algo.n_steps=n` each target
+sums up to n rewards of its ego first. Shared or per-ego Q networks.
 
     python -m marl_drive.train.dqn scenario=merge env.n_agents=4 collector.total_frames=100000
 """
@@ -13,7 +14,7 @@ from omegaconf import DictConfig
 from torchrl.data import Categorical
 
 from ..collectors import make_collector
-from ..losses import ComposedLoss, dqn_loss, target_updater, terms_from_config
+from ..losses import ComposedLoss, dqn_loss, n_step_returns, target_updater, terms_from_config, use_n_step
 from ..models import epsilon_greedy, greedy_q_policy, q_network
 from ..models.policies import action_spec
 from . import common
@@ -39,8 +40,9 @@ def main(cfg: DictConfig) -> dict:
     spec = action_spec(env)
     env.close()
 
-    # 2. loss: double DQN (TD(0)); finished egos masked; hard target updates
+    # 2. loss: double DQN (TD(0), or n-step returns); finished egos masked; hard target updates
     base = dqn_loss(greedy, spec, gamma=a.gamma, double_dqn=a.double_dqn)
+    use_n_step(base, a.n_steps)
     extra = terms_from_config(cfg.loss.extra_terms, {"qnet": qnet, "loss": base})
     loss = ComposedLoss(base, cfg.loss.weights, extra)
     target = target_updater(base, "hard", interval=a.target_update_interval)
@@ -64,7 +66,7 @@ def main(cfg: DictConfig) -> dict:
     try:
         for batch in common.batches(collector, run, counters, checkpoint_state):
             common.count_batch(counters, batch)  # frames, iterations, episodes ended
-            buffer.extend(batch.reshape(-1).exclude("collector"))
+            buffer.extend(n_step_returns(batch, a.n_steps, a.gamma).reshape(-1).exclude("collector"))
             explore[-1].step(batch.numel())
 
             # 4. updates from replayed transitions
