@@ -59,7 +59,8 @@ def test_resume_continues_from_the_checkpoint(tmp_path):
     assert not libsumo.simulation.isLoaded()
 
 
-def test_ppo_lr_anneal_falls_linearly_over_the_budget_and_on_resume(tmp_path):
+@pytest.mark.parametrize("algo", ["ppo", "dqn", "sac"])
+def test_lr_anneal_falls_linearly_over_the_budget_and_on_resume(tmp_path, algo):
     """algo.lr_anneal=true: each batch's updates use lr x (1 - frames before it / budget),
     also in a resumed run, which does not start again from algo.lr; the rate is logged."""
 
@@ -72,9 +73,9 @@ def test_ppo_lr_anneal_falls_linearly_over_the_budget_and_on_resume(tmp_path):
         return out
 
     args = ("algo.lr=0.001", "algo.lr_anneal=true")
-    run = Path(train_from_config(fast_config(tmp_path, "ppo", *args))["run_dir"])  # 32 frames
+    run = Path(train_from_config(fast_config(tmp_path, algo, *args))["run_dir"])  # 32 frames
     assert lrs(run) == pytest.approx({"iter_000001.pt": 0.001, "iter_000002.pt": 0.0005})
-    train_from_config(fast_config(tmp_path, "ppo", *args, f"resume={run}", "collector.total_frames=80"))
+    train_from_config(fast_config(tmp_path, algo, *args, f"resume={run}", "collector.total_frames=80"))
     # the resumed run's budget is 80 frames, 32 of them before its first batch (the last 3 checkpoints are kept)
     assert lrs(run) == pytest.approx({"iter_000003.pt": 0.0006, "iter_000004.pt": 0.0004, "iter_000005.pt": 0.0002})
     logged = (run / "csv" / "scalars" / "lr.csv").read_text().split()

@@ -77,6 +77,16 @@ __all__ = [
 ]
 
 
+def anneal_lr(cfg: DictConfig, optim, counters) -> dict:
+    """`algo.lr_anneal`: the learning rate falls linearly from `algo.lr` to 0 over the budget,
+    set from the frames before this batch (a part with a rate of its own keeps it). Returns
+    the rate to log, or nothing when the rate is fixed."""
+    if not cfg.algo.lr_anneal:
+        return {}
+    optim.set_lr(cfg.algo.lr * max(1.0 - counters.frames / cfg.collector.total_frames, 0.0))
+    return {"lr": optim.param_groups[0]["lr"]}
+
+
 def setup_torch(cfg: DictConfig) -> None:
     """Seed torch; few threads (small networks: more threads cost more than they give)."""
     torch.manual_seed(cfg.seed)

@@ -165,6 +165,7 @@ class AlgoBase:
     gamma: float = 0.99  # discount factor
     lr: float = 3e-4  # Adam learning rate
     max_grad_norm: float = 1.0  # gradients clipped to this global norm
+    lr_anneal: bool = False  # the learning rate falls linearly from algo.lr towards 0 over collector.total_frames
 
 
 @dataclass
@@ -199,7 +200,6 @@ class PPOConfig(AlgoBase):
     minibatch_size: int = 256  # env steps per minibatch
     normalize_advantage: bool = True  # over live egos only
     centralised_critic: bool = False  # MAPPO: each ego's value sees every live ego's observation
-    lr_anneal: bool = False  # the learning rate falls linearly from algo.lr towards 0 over collector.total_frames
 
 
 @dataclass

@@ -65,6 +65,7 @@ def main(cfg: DictConfig) -> dict:
     metrics = {}
     try:
         for batch in common.batches(collector, run, counters, checkpoint_state):
+            lr = common.anneal_lr(cfg, optim, counters)
             common.count_batch(counters, batch)  # frames, iterations, episodes ended
             buffer.extend(n_step_returns(batch, a.n_steps, a.gamma).reshape(-1).exclude("collector"))
             explore[-1].step(batch.numel())
@@ -77,7 +78,7 @@ def main(cfg: DictConfig) -> dict:
             collector.update_policy_weights_()
 
             # 5. log and checkpoint
-            metrics = {**common.episode_metrics(batch), **losses, "epsilon": float(explore[-1].eps)}
+            metrics = {**common.episode_metrics(batch), **losses, **lr, "epsilon": float(explore[-1].eps)}
             run.log(metrics, counters)
             if common.end_iteration(run, cfg, counters, checkpoint_state):
                 break

@@ -65,8 +65,7 @@ def main(cfg: DictConfig) -> dict:
     metrics = {}
     try:
         for batch in common.batches(collector, run, counters, checkpoint_state):
-            if a.lr_anneal:  # linear decay over the budget, from the frames before this batch
-                optim.set_lr(a.lr * max(1.0 - counters.frames / cfg.collector.total_frames, 0.0))
+            lr = common.anneal_lr(cfg, optim, counters)
             common.count_batch(counters, batch)  # frames, iterations, episodes ended
 
             # 4. advantages with GAE, per ego; normalised over the egos that were live
@@ -94,9 +93,8 @@ def main(cfg: DictConfig) -> dict:
             metrics = {
                 **common.episode_metrics(batch),
                 **{k: float(v.detach()) for k, v in out.items() if k.startswith("loss")},
+                **lr,
             }
-            if a.lr_anneal:
-                metrics["lr"] = optim.param_groups[0]["lr"]
             run.log(metrics, counters)
             if common.end_iteration(run, cfg, counters, checkpoint_state):
                 break

@@ -66,6 +66,7 @@ def main(cfg: DictConfig) -> dict:
     metrics = {}
     try:
         for batch in common.batches(collector, run, counters, checkpoint_state):
+            lr = common.anneal_lr(cfg, optim, counters)
             common.count_batch(counters, batch)  # frames, iterations, episodes ended
             buffer.extend(batch.reshape(-1).exclude("collector"))
 
@@ -78,7 +79,7 @@ def main(cfg: DictConfig) -> dict:
             collector.update_policy_weights_()
 
             # 5. log and checkpoint
-            metrics = {**common.episode_metrics(batch), **losses}
+            metrics = {**common.episode_metrics(batch), **losses, **lr}
             run.log(metrics, counters)
             if common.end_iteration(run, cfg, counters, checkpoint_state):
                 break
