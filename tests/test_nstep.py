@@ -108,14 +108,21 @@ def test_dqn_targets_discount_by_the_window_length(batch):
     torch.testing.assert_close(target, reward + GAMMA**steps * live * next_value)
 
 
-def test_dqn_trains_with_n_step_returns_and_refuses_n_below_one(tmp_path):
+@pytest.mark.parametrize(
+    "algo, extra",
+    [("dqn", []), ("sac", ["env.action=lane"]), ("sac", ["env.action=continuous"])],
+)
+def test_training_with_n_step_returns_and_refusals(tmp_path, algo, extra):
     from marl_drive.train import compose, train_from_config
     from marl_drive.train.config import ConfigError
     from test_train_algorithms import assert_parameters_moved, fast_config
 
     with pytest.raises(ConfigError, match="algo.n_steps=0: must be at least 1"):
-        compose(["algo=dqn", "algo.n_steps=0"])
-    cfg = fast_config(tmp_path, "dqn", "env.n_agents=3", "env.num_envs=2", "algo.n_steps=3")
+        compose([f"algo={algo}", "algo.n_steps=0"])
+    if algo == "sac":
+        with pytest.raises(ConfigError, match="centralised_critic=true: each ego's window ends at its own step"):
+            compose(["algo=sac", "algo.n_steps=3", "algo.centralised_critic=true"])
+    cfg = fast_config(tmp_path, algo, "env.n_agents=3", "env.num_envs=2", "algo.n_steps=3", *extra)
     result = train_from_config(cfg)
     assert result["counters"].iterations == 2 and result["counters"].updates > 0
     state = torch.load(tmp_path / "run" / "checkpoints" / "iter_000002.pt", weights_only=False)

@@ -216,6 +216,7 @@ class SACConfig(AlgoBase):
     alpha_lr: float | None = None  # the temperature's Adam learning rate; null: algo.lr
     target_entropy: float | None = None  # entropy (nats) the temperature holds; null: -(action dims), lane 0.98 ln 4
     centralised_critic: bool = False  # the critics see every live ego's observation
+    n_steps: int = 1  # n-step returns: each target sums up to n rewards of the ego, cut at its done
 
 
 @dataclass
@@ -501,6 +502,12 @@ def check(cfg: DictConfig) -> None:
             )
     if a.get("n_steps", 1) < 1:
         raise ConfigError(f"algo.n_steps={a.n_steps}: must be at least 1 (1 is the one-step TD target)")
+    if a.get("n_steps", 1) > 1 and a.get("centralised_critic", False):
+        raise ConfigError(
+            f"algo.n_steps={a.n_steps} with algo.centralised_critic=true: each ego's window ends at its own "
+            "step, so the egos' next observations a centralised critic reads together would be of different "
+            "times; use algo.n_steps=1 with it"
+        )
     for key in ("lr", "alpha_lr"):
         value = a.get(key)
         if value is not None and not (math.isfinite(value) and value >= 0):

@@ -11,7 +11,7 @@ import sys
 from omegaconf import DictConfig
 
 from ..collectors import make_collector
-from ..losses import ComposedLoss, LossNetwork, sac_loss, target_updater, terms_from_config
+from ..losses import ComposedLoss, LossNetwork, n_step_returns, sac_loss, target_updater, terms_from_config, use_n_step
 from ..models import collection_policy, q_network, stochastic_actor
 from ..models.policies import action_spec
 from . import common
@@ -42,6 +42,7 @@ def main(cfg: DictConfig) -> dict:
     base = sac_loss(actor, qnet, spec, gamma=a.gamma, alpha_init=a.alpha_init, target_entropy=a.target_entropy)
     extra = terms_from_config(cfg.loss.extra_terms, term_modules(actor, base))
     loss = ComposedLoss(base, cfg.loss.weights, extra)
+    use_n_step(base, a.n_steps)
     target = target_updater(base, "soft", tau=a.tau)
     # actor, critic and temperature: an optimiser each, each clipped on its own
     alpha_lr = {} if a.alpha_lr is None else {"alpha": a.alpha_lr}
@@ -68,7 +69,7 @@ def main(cfg: DictConfig) -> dict:
         for batch in common.batches(collector, run, counters, checkpoint_state):
             lr = common.anneal_lr(cfg, optim, counters)
             common.count_batch(counters, batch)  # frames, iterations, episodes ended
-            buffer.extend(batch.reshape(-1).exclude("collector"))
+            buffer.extend(n_step_returns(batch, a.n_steps, a.gamma).reshape(-1).exclude("collector"))
 
             # 4. updates from replayed transitions: critic, actor and alpha in one backward pass
             losses = {}
