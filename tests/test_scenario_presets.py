@@ -39,11 +39,16 @@ def test_the_intersection_preset_sets_the_env_and_ppos_batches():
         4000,
         1024,
     )
-    # DQN gets the env and prioritised replay with 64 updates per batch, not PPO's batches
+    # DQN gets the env plus a time-out penalty, prioritised replay, 64 updates per batch,
+    # and 3-step returns; not PPO's batches
     dqn, dqn_merge = compose(["algo=dqn", "scenario=intersection"]), compose(["algo=dqn", "scenario=merge"])
-    assert plain(dqn) == plain(cfg) and dqn.collector == dqn_merge.collector
+    want = plain(cfg)
+    want["overrides"]["reward_weights"]["time_out"] = -100
+    assert plain(dqn) == want and dqn.collector == dqn_merge.collector
     assert dqn.buffer.prioritized and not dqn_merge.buffer.prioritized
     assert (dqn.algo.updates_per_batch, dqn_merge.algo.updates_per_batch) == (64, 8)
+    assert (dqn.algo.n_steps, dqn.algo.lr_anneal) == (3, False)
+    assert (dqn_merge.algo.n_steps, dqn_merge.algo.lr_anneal) == (1, False)
     sac = compose(["algo=sac", "scenario=intersection"])
     assert sac.algo == compose(["algo=sac"]).algo and not sac.buffer.prioritized
 

@@ -62,7 +62,7 @@ def _preset_note(group: str, name: str) -> str:
             if more:
                 note += "; training settings: " + ", ".join(f"{k}={format_value(v)}" for k, v in more.items())
             return note
-    note = " ".join(line.lstrip("#").strip() for line in lines[:3] if line.startswith("#"))
+    note = " ".join(line.lstrip("#").strip() for line in lines[:3] if line.startswith("#")).strip()
     if note:
         return note
     return ", ".join(f"{k}={format_value(v)}" for k, v in settings.items())
