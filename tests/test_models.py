@@ -96,6 +96,48 @@ def test_a_continuous_actor_can_start_at_a_chosen_mean_action(share):
             stochastic_actor(env, ModelConfig(hidden=32, share_params=share, init_action=bad))
 
 
+def test_an_actor_with_a_box_of_its_own_draws_there_and_steps_the_env_inside_its_box():
+    """model.action_low=(0, -1, -1): the actor draws brakes in [-1, 1] under
+    ("agents", "policy_action"), so its untrained centre brakes not at all; the env gets the
+    draw clamped to its box under ("agents", "action"); Q(o, a) reads the actor's draw; bounds
+    that do not hold the env's box, or lane actions, are refused."""
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    from marl_drive.models import ToEnvBox, actor_action_key, env_policy
+    from marl_drive.models.policies import POLICY_ACTION
+
+    env = spec_env("continuous")
+    cfg = ModelConfig(hidden=32, action_low=(0.0, -1.0, -1.0))
+    torch.manual_seed(0)
+    actor = stochastic_actor(env, cfg)
+    assert POLICY_ACTION in actor.out_keys and actor_action_key(env, cfg) == POLICY_ACTION
+    assert actor_action_key(env, ModelConfig(hidden=32)) == ("agents", "action")
+    policy = collection_policy(actor)
+    assert isinstance(policy[-1], ToEnvBox) and isinstance(env_policy(actor)[-1], ToEnvBox)
+    td = env.full_observation_spec.rand((512,))
+    with set_exploration_type(ExplorationType.RANDOM), torch.no_grad():
+        out = policy(td.clone())
+    raw, action = out[POLICY_ACTION], out["agents", "action"]
+    assert (raw[..., 1] < -0.2).float().mean() > 0.2, "brakes are drawn below the env's bound"
+    assert env.full_action_spec["agents", "action"].is_in(action)
+    torch.testing.assert_close(action[..., 1], raw[..., 1].clamp_min(0.0))
+    torch.testing.assert_close(action[..., [0, 2]], raw[..., [0, 2]])
+    with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
+        centre = policy(td.clone())["agents", "action"].mean((0, 1))
+    assert centre[1] < 0.15 and (centre[0] - 0.5).abs() < 0.15, "the centre drives: throttle, no brake"
+    qnet = q_network(env, cfg)
+    assert POLICY_ACTION in qnet.in_keys and ("agents", "action") not in qnet.in_keys
+    assert qnet(out)["agents", "state_action_value"].shape == (512, N, 1)
+    for bad, message in (
+        (dict(action_low=(0.0, 0.5, -1.0)), "must hold the env's"),
+        (dict(action_high=(1.0, 1.0)), "give 3 finite values"),
+    ):
+        with pytest.raises(ValueError, match=message):
+            stochastic_actor(env, ModelConfig(hidden=32, **bad))
+    with pytest.raises(ValueError, match="lane actions have none"):
+        stochastic_actor(spec_env("lane"), cfg)
+
+
 @pytest.mark.parametrize("share", [True, False])
 def test_the_collection_sampler_draws_what_the_actor_draws(share):
     """CategoricalSampler (what the collectors step with) gives the actor's actions, log

@@ -93,3 +93,23 @@ def test_variants_train(tmp_path, algo, extra):
     assert_parameters_moved(Path(result["run_dir"]))
     if any("extra_terms" in e for e in extra):
         assert "loss_keep_lane_bc" in result
+
+
+@pytest.mark.parametrize("algo", ["ppo", "sac"])
+def test_an_actor_with_a_box_of_its_own_trains_on_its_draws(tmp_path, algo):
+    """model.action_low=[0,-1,-1]: PPO and SAC train on the actor's draws (brakes in
+    [-1, 1]); SAC's replay holds them, from the warm-up on (the untrained actor's draws, not
+    the env's random actions), beside the clamped actions the env was given."""
+    extra = ["env.n_agents=2", "model.action_low=[0,-1,-1]", "env.action=continuous"]
+    if algo == "sac":
+        extra.append("algo.warmup_frames=16")
+    result = train_from_config(fast_config(tmp_path, algo, *extra))
+    assert result["counters"].iterations == 2
+    assert_parameters_moved(Path(result["run_dir"]))
+    if algo == "sac":
+        state = torch.load(tmp_path / "run" / "checkpoints" / "iter_000002.pt", weights_only=False)
+        stored = state["buffer"]["_storage"]["_storage"]
+        draws, actions = stored["agents.policy_action"][:32], stored["agents.action"][:32]
+        assert (draws[:16, :, 1] < 0).any() and (draws[16:, :, 1] < 0).any(), "brakes drawn below the env's bound"
+        torch.testing.assert_close(actions[..., 1], draws[..., 1].clamp_min(0.0))
+        torch.testing.assert_close(actions[..., [0, 2]], draws[..., [0, 2]])

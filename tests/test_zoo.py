@@ -343,6 +343,15 @@ ALGO = {
         "algo.batch_size=8",
         "algo.updates_per_batch=1",
     ],
+    "sac_box": [  # an actor with a box of its own: brakes drawn below 0 are no brake
+        "algo=sac",
+        "env.action=continuous",
+        "model.action_low=[0,-1,-1]",
+        "algo.warmup_frames=0",
+        "algo.buffer_size=32",
+        "algo.batch_size=8",
+        "algo.updates_per_batch=1",
+    ],
     "dqn": [
         "algo=dqn",
         "model.share_params=false",
@@ -376,7 +385,7 @@ def _leaf(obs: dict, key) -> np.ndarray:
     return obs
 
 
-@pytest.mark.parametrize("algo, agent", [("ppo", None), ("sac", None), ("dqn", "ego_1")])
+@pytest.mark.parametrize("algo, agent", [("ppo", None), ("sac", None), ("sac_box", None), ("dqn", "ego_1")])
 def test_zoo_add_freezes_the_policy_of_a_checkpoint(trained, zoo_folder, capsys, algo, agent):
     from omegaconf import OmegaConf
     from tensordict.nn import set_interaction_type
@@ -408,7 +417,7 @@ def test_zoo_add_freezes_the_policy_of_a_checkpoint(trained, zoo_folder, capsys,
                 )
                 # and the network outputs themselves (an untrained argmax says little)
                 raw = frozen.net(*(torch.from_numpy(_leaf(obs, i["key"])) for i in frozen.payload["inputs"]))
-                scores = {"ppo": "logits", "sac": "params", "dqn": "action_value"}[algo]
+                scores = {"ppo": "logits", "sac": "params", "sac_box": "params", "dqn": "action_value"}[algo]
                 torch.testing.assert_close(raw[slots], td.get(("agents", scores))[slots])
                 td = step_mdp(env.step(td))
     finally:

@@ -25,7 +25,7 @@ def model_config(cfg, centralised_critic: bool = False):
 
 def eval_policy(state: dict, env):
     """The deterministic policy of a checkpoint, rebuilt from its config and weights."""
-    from ..models import greedy_q_policy, q_network, stochastic_actor
+    from ..models import env_policy, greedy_q_policy, q_network, stochastic_actor
 
     cfg = OmegaConf.create(state["config"])
     algo = state["algo"]
@@ -36,7 +36,7 @@ def eval_policy(state: dict, env):
         return greedy_q_policy(env, qnet)
     actor = stochastic_actor(env, model)
     actor.load_state_dict(state["networks"]["actor"])
-    return actor
+    return env_policy(actor)
 
 
 def baseline_policy(name: str, env, seed: int | None = None):

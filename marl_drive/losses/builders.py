@@ -12,6 +12,7 @@ from torchrl.objectives import ClipPPOLoss, DiscreteSACLoss, DQNLoss, HardUpdate
 
 GROUP = "agents"
 MASK = (GROUP, "mask")
+ACTION = (GROUP, "action")
 _ENV_KEYS = dict(reward=(GROUP, "reward"), done=(GROUP, "done"), terminated=(GROUP, "terminated"))
 
 
@@ -49,9 +50,11 @@ def ppo_loss(
     entropy_coeff: float = 0.01,
     critic_coeff: float = 1.0,
     loss_critic_type: str = "smooth_l1",
+    action_key=ACTION,
 ) -> ClipPPOLoss:
     """Clipped PPO with GAE (IPPO; MAPPO when the critic is centralised). Advantages land in
-    ("agents", "advantage"), value targets in ("agents", "value_target")."""
+    ("agents", "advantage"), value targets in ("agents", "value_target"). `action_key`: where
+    the actor writes its draw (`marl_drive.models.actor_action_key`)."""
     loss = ClipPPOLoss(
         actor,
         critic,
@@ -67,7 +70,7 @@ def ppo_loss(
         value_target=(GROUP, "value_target"),
         value=(GROUP, "state_value"),
         sample_log_prob=(GROUP, "action_log_prob"),
-        action=(GROUP, "action"),
+        action=action_key,
         **_ENV_KEYS,
     )
     loss.make_value_estimator(ValueEstimators.GAE, gamma=gamma, lmbda=lmbda)
@@ -84,11 +87,13 @@ def sac_loss(
     alpha_init: float = 1.0,
     num_qvalue_nets: int = 2,
     target_entropy: float | None = None,
+    action_key=ACTION,
 ):
     """SAC (continuous actions, Q(o, a)) or discrete SAC (lane actions, Q(o, .)), twin Q,
     learned alpha; pair it with `target_updater(loss, "soft", tau=...)`. `target_entropy`
     (nats) is what the temperature holds the policy's entropy at; None: -(action dims) for
-    continuous actions, TorchRL's 0.98 ln(n) for n discrete ones."""
+    continuous actions, TorchRL's 0.98 ln(n) for n discrete ones. `action_key`: where the
+    actor writes its draw and Q(o, a) reads it (`marl_drive.models.actor_action_key`)."""
     common = dict(num_qvalue_nets=num_qvalue_nets, alpha_init=alpha_init, delay_qvalue=True)
     if target_entropy is not None:
         common["target_entropy"] = float(target_entropy)
@@ -105,7 +110,7 @@ def sac_loss(
         loss = SACLoss(actor, qnet, action_spec=action_spec, **common)
         loss.set_keys(
             state_action_value=(GROUP, "state_action_value"),
-            action=(GROUP, "action"),
+            action=action_key,
             log_prob=(GROUP, "action_log_prob"),
             **_ENV_KEYS,
         )

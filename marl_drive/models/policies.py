@@ -14,7 +14,7 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import NormalParamExtractor, TensorDictModule, TensorDictModuleBase, TensorDictSequential
 from torch import distributions as D
-from torchrl.data import Bounded, Categorical
+from torchrl.data import Bounded, Categorical, Composite
 from torchrl.envs.utils import ExplorationType, exploration_type
 from torchrl.modules import EGreedyModule, ProbabilisticActor, QValueModule, TanhNormal
 
@@ -24,6 +24,9 @@ from .multiagent import MultiAgentNet
 GROUP = "agents"
 OBS = (GROUP, "observation")
 ACTION = (GROUP, "action")
+# an actor with a box of its own (ModelConfig.action_low / action_high) draws here; the env gets
+# the draw clamped to its box under ACTION, and the losses read this key
+POLICY_ACTION = (GROUP, "policy_action")
 LOG_PROB = (GROUP, "action_log_prob")
 OBSERVED = (GROUP, "observed")  # (*B, N) bool: the slot holds an ego's observation (also its final one)
 
@@ -41,6 +44,12 @@ class ModelConfig:
     # dimension, in the action's units), set through its last layer's bias; None: the centre
     # of the box. Drawn actions spread around it, nearer the centre on average
     init_action: tuple[float, ...] | None = None
+    # Box actions: the actor's own box where it is wider than the env's (one bound per
+    # dimension; None: the env's). Its draws are clamped to the env's box, so the part
+    # outside acts as the bound. E.g. action_low=(0, -1, -1) for continuous actions: a
+    # brake drawn in [-1, 0] is no brake, so the centre of the actor's box accelerates
+    action_low: tuple[float, ...] | None = None
+    action_high: tuple[float, ...] | None = None
 
 
 def observation_inputs(env) -> tuple[list[tuple], list[Leaf]]:
@@ -66,10 +75,67 @@ def is_discrete(env) -> bool:
     return isinstance(action_spec(env), Categorical)
 
 
-def _net(env, cfg: ModelConfig, n_out: int, *, extra_keys=(), centralised=False) -> tuple[MultiAgentNet, list]:
+def actor_box(env, cfg: ModelConfig) -> tuple[torch.Tensor, torch.Tensor] | None:
+    """The actor's own (low, high) per action dimension when `cfg` widens the env's Box
+    (`action_low` / `action_high`), else None. Raises ValueError for bounds that do not hold
+    the env's box."""
+    if cfg.action_low is None and cfg.action_high is None:
+        return None
+    spec = action_spec(env)
+    if isinstance(spec, Categorical):
+        raise ValueError("model.action_low / action_high widen a Box action space; lane actions have none")
+    env_low, env_high = spec.space.low[0], spec.space.high[0]
+    box = []
+    for name, given, env_bound in (("action_low", cfg.action_low, env_low), ("action_high", cfg.action_high, env_high)):
+        if given is None:
+            box.append(env_bound.clone())
+            continue
+        values = torch.as_tensor([float(v) for v in given], dtype=env_bound.dtype)
+        if values.shape != env_bound.shape or not torch.isfinite(values).all():
+            raise ValueError(
+                f"model.{name}={list(given)}: give {env_bound.numel()} finite values, one per action dimension"
+            )
+        box.append(values)
+    low, high = box
+    if (low > env_low).any() or (high < env_high).any():
+        raise ValueError(
+            f"model.action_low / action_high = {low.tolist()} / {high.tolist()}: the actor's box must hold "
+            f"the env's, from {env_low.tolist()} to {env_high.tolist()}"
+        )
+    return low, high
+
+
+class ToEnvBox(TensorDictModuleBase):
+    """The draw of an actor with a wider box (POLICY_ACTION), clamped to the env's box (ACTION)."""
+
+    def __init__(self, low: torch.Tensor, high: torch.Tensor):
+        super().__init__()
+        self.in_keys, self.out_keys = [POLICY_ACTION], [ACTION]
+        self.register_buffer("low", low.clone(), persistent=False)
+        self.register_buffer("high", high.clone(), persistent=False)
+
+    def forward(self, td: TensorDictBase) -> TensorDictBase:
+        raw = td.get(POLICY_ACTION)
+        td.set(ACTION, torch.minimum(torch.maximum(raw, self.low), self.high))
+        return td
+
+
+def actor_action_key(env, cfg: ModelConfig) -> tuple[str, str]:
+    """Where the actor writes its draw, and the losses and Q(o, a) read it: POLICY_ACTION
+    for an actor with a wider box, else ACTION."""
+    return POLICY_ACTION if actor_box(env, cfg) is not None else ACTION
+
+
+def env_policy(actor):
+    """The actor as the env must be stepped with it: followed by its `ToEnvBox` where it has
+    a box of its own, else the actor itself."""
+    to_env = getattr(actor, "to_env_box", None)
+    return actor if to_env is None else TensorDictSequential(actor, to_env)
+
+
+def _net(env, cfg: ModelConfig, n_out: int, *, extra=(), centralised=False) -> tuple[MultiAgentNet, list]:
     keys, leaves = observation_inputs(env)
-    for key in extra_keys:  # e.g. the action for a Q(s, a) network
-        spec = env.full_action_spec[key] if key in env.full_action_spec.keys(True) else env.full_observation_spec[key]
+    for key, spec in extra:  # e.g. the action for a Q(s, a) network
         keys.append(key)
         leaves.append(_leaf(spec))
     if centralised:  # which slots hold an observation: a finished ego's zeroed slot is not read as one
@@ -100,6 +166,7 @@ def stochastic_actor(env, cfg: ModelConfig) -> ProbabilisticActor:
     Writes ("agents", "action") and ("agents", "action_log_prob").
     """
     spec = action_spec(env)
+    box = actor_box(env, cfg)  # lane actions with a box: refused
     if isinstance(spec, Categorical):
         net, keys = _net(env, cfg, spec.space.n)
         module = TensorDictModule(net, in_keys=keys, out_keys=[(GROUP, "logits")])
@@ -113,30 +180,40 @@ def stochastic_actor(env, cfg: ModelConfig) -> ProbabilisticActor:
             log_prob_key=LOG_PROB,
         )
     n_act = spec.shape[-1]
+    low, high = box if box is not None else (spec.space.low[0], spec.space.high[0])
     net, keys = _net(env, cfg, 2 * n_act)
     if cfg.init_action is not None:
-        _start_at(net, spec, cfg.init_action)
+        _start_at(net, spec, cfg.init_action, low, high)
     module = TensorDictSequential(
         TensorDictModule(net, in_keys=keys, out_keys=[(GROUP, "params")]),
         TensorDictModule(
             NormalParamExtractor(), in_keys=[(GROUP, "params")], out_keys=[(GROUP, "loc"), (GROUP, "scale")]
         ),
     )
-    return ProbabilisticActor(
+    actor = ProbabilisticActor(
         module,
         in_keys=[(GROUP, "loc"), (GROUP, "scale")],
-        out_keys=[ACTION],
-        spec=env.full_action_spec,
+        out_keys=[ACTION if box is None else POLICY_ACTION],
+        spec=env.full_action_spec if box is None else Composite({POLICY_ACTION: _widened(spec, low, high)}),
         distribution_class=TanhNormal,
-        distribution_kwargs={"low": spec.space.low[0], "high": spec.space.high[0]},
+        distribution_kwargs={"low": low, "high": high},
         return_log_prob=True,
         log_prob_key=LOG_PROB,
     )
+    if box is not None:  # not called by the actor itself: env_policy() appends it
+        actor.to_env_box = ToEnvBox(spec.space.low[0], spec.space.high[0])
+    return actor
 
 
-def _start_at(net: MultiAgentNet, spec, action) -> None:
+def _widened(spec: Bounded, low: torch.Tensor, high: torch.Tensor) -> Bounded:
+    """`spec` (the env's Box action spec) with the actor's box."""
+    return Bounded(low=low.expand(spec.shape), high=high.expand(spec.shape), shape=spec.shape, dtype=spec.dtype)
+
+
+def _start_at(net: MultiAgentNet, spec, action, box_low: torch.Tensor, box_high: torch.Tensor) -> None:
     """Shift the actor's pre-tanh mean so that its untrained most likely action is
-    `action`: the last layer's bias of the loc outputs (every ego's, shared or not). Values
+    `action`: the last layer's bias of the loc outputs (every ego's, shared or not), within
+    the actor's box (`box_low`, `box_high`). `action` must lie in the env's box. Values
     within 2.5 % of the box's width of a bound are taken that far inside it (tanh reaches a
     bound only at infinity)."""
     low, high = spec.space.low[0].double(), spec.space.high[0].double()
@@ -148,6 +225,7 @@ def _start_at(net: MultiAgentNet, spec, action) -> None:
         raise ValueError(
             f"model.init_action={list(action)}: outside the action box, from {low.tolist()} to {high.tolist()}"
         )
+    low, high = box_low.double(), box_high.double()
     margin = 0.025 * (high - low)
     inside = torch.minimum(torch.maximum(values, low + margin), high - margin)
     loc = torch.atanh(2 * (inside - low) / (high - low) - 1)
@@ -191,7 +269,8 @@ class CategoricalSampler(TensorDictModuleBase):
 
 def collection_policy(actor):
     """What a collector should step the env with: `CategoricalSampler` for a Categorical
-    `stochastic_actor`, any other policy as it is."""
+    `stochastic_actor`, an actor with a box of its own followed by its clamp to the env's
+    box (`env_policy`), any other policy as it is."""
     if (
         isinstance(actor, ProbabilisticActor)
         and actor.module[-1].distribution_class is D.Categorical
@@ -199,7 +278,7 @@ def collection_policy(actor):
         and len(actor.module) == 2
     ):
         return CategoricalSampler(actor)
-    return actor
+    return env_policy(actor)
 
 
 def state_value_critic(env, cfg: ModelConfig) -> TensorDictModule:
@@ -210,12 +289,15 @@ def state_value_critic(env, cfg: ModelConfig) -> TensorDictModule:
 
 def q_network(env, cfg: ModelConfig) -> TensorDictModule:
     """Lane actions: Q(o, .) -> ("agents", "action_value"). Continuous: Q(o, a) ->
-    ("agents", "state_action_value")."""
+    ("agents", "state_action_value"), `a` the actor's draw (in the actor's box where it has
+    one of its own: `actor_action_key`)."""
     spec = action_spec(env)
     if isinstance(spec, Categorical):
         net, keys = _net(env, cfg, spec.space.n, centralised=cfg.centralised_critic)
         return TensorDictModule(net, in_keys=keys, out_keys=[(GROUP, "action_value")])
-    net, keys = _net(env, cfg, 1, extra_keys=[ACTION], centralised=cfg.centralised_critic)
+    box = actor_box(env, cfg)
+    action = (ACTION, spec) if box is None else (POLICY_ACTION, _widened(spec, *box))
+    net, keys = _net(env, cfg, 1, extra=[action], centralised=cfg.centralised_critic)
     return TensorDictModule(net, in_keys=keys, out_keys=[(GROUP, "state_action_value")])
 
 

@@ -150,6 +150,8 @@ def model_config(cfg: DictConfig, centralised_critic: bool = False) -> ModelConf
         depth=m.depth,
         cnn_channels=m.cnn_channels,
         init_action=None if m.get("init_action") is None else tuple(m.init_action),
+        action_low=None if m.get("action_low") is None else tuple(m.action_low),
+        action_high=None if m.get("action_high") is None else tuple(m.action_high),
     )
 
 

@@ -84,6 +84,10 @@ class ModelConfig:
     init_action: list[float] | None = None  # continuous actions: the actor's most likely action
     #                                         before training, one value per dimension in its units (e.g.
     #                                         [0.5, 0.05, 0.0]: half throttle, little brake); null: the box centre
+    action_low: list[float] | None = None  # continuous actions: the actor's own lower bounds, wider than the
+    #                                        env's; its draws are clamped to the env's box (e.g. [0, -1, -1]: a
+    #                                        brake drawn below 0 is no brake); null: the env's
+    action_high: list[float] | None = None  # the same for the upper bounds; null: the env's
 
 
 @dataclass
@@ -210,7 +214,7 @@ class SACConfig(AlgoBase):
     buffer_size: int = 50_000  # transitions in the replay buffer
     batch_size: int = 256  # transitions per update
     updates_per_batch: int = 8  # optimiser updates per collected batch
-    warmup_frames: int = 500  # random actions before learning starts
+    warmup_frames: int = 500  # no updates before; random actions (an actor with a box of its own: its draws)
     tau: float = 0.005  # soft target update rate
     alpha_init: float = 1.0  # initial entropy temperature (learned)
     alpha_lr: float | None = None  # the temperature's Adam learning rate; null: algo.lr
@@ -590,6 +594,7 @@ def check(cfg: DictConfig) -> None:
                 f"model.init_action={list(init)}: give {space.shape[0]} numbers, one per action dimension "
                 f"of env.action={cfg.env.action}, from {space.low.tolist()} to {space.high.tolist()}"
             )
+    check_actor_box(cfg, a.name)
     if cfg.checkpoint_every < 1:
         raise ConfigError(f"checkpoint_every={cfg.checkpoint_every}: must be at least 1")
     for key in cfg.env.get("overrides") or {}:
@@ -603,6 +608,39 @@ def check(cfg: DictConfig) -> None:
                 "marl_drive.make_env(..., reward_terms=...)"
             )
     check_loss(cfg)
+
+
+def check_actor_box(cfg: DictConfig, algo: str) -> None:
+    """model.action_low / action_high: a Box actor (continuous actions, PPO or SAC) and
+    bounds that hold the env's box, one per action dimension."""
+    given = {k: cfg.model.get(k) for k in ("action_low", "action_high") if cfg.model.get(k) is not None}
+    if not given:
+        return
+    text = " ".join(f"model.{k}={list(v)}" for k, v in given.items())
+    if cfg.env.get("factory") or cfg.env.action == "lane" or algo == "dqn":
+        raise ConfigError(
+            f"{text}: the box of a continuous actor; this run has "
+            f"{'env.factory' if cfg.env.get('factory') else 'env.action=' + str(cfg.env.action)} and "
+            f"algo={algo}: drop it, or use env.action=continuous with ppo or sac"
+        )
+    rate = (cfg.env.get("overrides") or {}).get("max_steering_rate", MAX_STEERING_RATE)
+    space = action_space(str(cfg.env.action), float(rate))
+    for key, values in given.items():
+        env_bound = space.low if key == "action_low" else space.high
+        try:
+            numbers = [float(v) for v in values]
+        except (TypeError, ValueError):
+            numbers = []
+        holds = (lambda v, b: v <= b) if key == "action_low" else (lambda v, b: v >= b)
+        if len(numbers) != space.shape[0] or not all(
+            math.isfinite(v) and holds(v, b) for v, b in zip(numbers, env_bound, strict=False)
+        ):
+            side = "at most" if key == "action_low" else "at least"
+            raise ConfigError(
+                f"model.{key}={list(values)}: give {space.shape[0]} finite numbers, one per action dimension "
+                f"of env.action={cfg.env.action}, each {side} the env's {env_bound.tolist()} (the actor's box "
+                "holds the env's; its draws are clamped to the env's box)"
+            )
 
 
 def check_factory(cfg: DictConfig) -> None:

@@ -13,7 +13,7 @@ from omegaconf import DictConfig
 
 from ..collectors import make_collector
 from ..losses import ComposedLoss, ppo_loss, terms_from_config
-from ..models import collection_policy, state_value_critic, stochastic_actor
+from ..models import actor_action_key, collection_policy, state_value_critic, stochastic_actor
 from . import common
 from .updates import Optimisers
 
@@ -29,6 +29,7 @@ def networks_and_loss(cfg: DictConfig):
     env = common.spec_env(cfg)
     model = common.model_config(cfg, centralised_critic=a.centralised_critic)
     actor, critic = stochastic_actor(env, model), state_value_critic(env, model)
+    action_key = actor_action_key(env, model)
     env.close()
 
     # 2. loss: clipped PPO + entropy bonus + value loss, plus any user terms; finished egos masked
@@ -40,6 +41,7 @@ def networks_and_loss(cfg: DictConfig):
         clip_epsilon=a.clip_epsilon,
         entropy_coeff=a.entropy_coeff,
         critic_coeff=a.critic_coeff,
+        action_key=action_key,
     )
     extra = terms_from_config(cfg.loss.extra_terms, {"actor": actor, "critic": critic, "loss": base})
     loss = ComposedLoss(base, cfg.loss.weights, extra)

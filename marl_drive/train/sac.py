@@ -12,8 +12,8 @@ from omegaconf import DictConfig
 
 from ..collectors import make_collector
 from ..losses import ComposedLoss, LossNetwork, n_step_returns, sac_loss, target_updater, terms_from_config, use_n_step
-from ..models import collection_policy, q_network, stochastic_actor
-from ..models.policies import action_spec
+from ..models import actor_action_key, collection_policy, q_network, stochastic_actor
+from ..models.policies import ACTION, action_spec
 from . import common
 from .updates import Optimisers, replay_updates
 
@@ -35,11 +35,19 @@ def main(cfg: DictConfig) -> dict:
     env = common.spec_env(cfg)
     model = common.model_config(cfg, centralised_critic=a.centralised_critic)
     actor, qnet = stochastic_actor(env, model), q_network(env, model)
-    spec = action_spec(env)
+    spec, action_key = action_spec(env), actor_action_key(env, model)
     env.close()
 
     # 2. loss: SAC (twin Q, learned alpha) + user terms; finished egos masked; soft targets
-    base = sac_loss(actor, qnet, spec, gamma=a.gamma, alpha_init=a.alpha_init, target_entropy=a.target_entropy)
+    base = sac_loss(
+        actor,
+        qnet,
+        spec,
+        gamma=a.gamma,
+        alpha_init=a.alpha_init,
+        target_entropy=a.target_entropy,
+        action_key=action_key,
+    )
     extra = terms_from_config(cfg.loss.extra_terms, term_modules(actor, base))
     loss = ComposedLoss(base, cfg.loss.weights, extra)
     use_n_step(base, a.n_steps)
@@ -59,9 +67,12 @@ def main(cfg: DictConfig) -> dict:
             "networks": {"actor": actor.state_dict()},
         }
 
-    # 3. collection: random actions for the warm-up, then the stochastic actor
+    # 3. collection: random actions for the warm-up, then the stochastic actor. An actor with a
+    # box of its own is its own warm-up: its untrained draws spread over that box, which the
+    # collector's random actions (drawn in the env's box, with no draw of the actor) would not
+    random_frames = a.warmup_frames if action_key == ACTION else 0
     collector = make_collector(
-        cfg, common.worker_envs(cfg), collection_policy(actor), counters, init_random_frames=a.warmup_frames
+        cfg, common.worker_envs(cfg), collection_policy(actor), counters, init_random_frames=random_frames
     )
     run = common.start_run(cfg, counters.frames)
     metrics = {}

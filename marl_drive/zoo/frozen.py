@@ -42,7 +42,7 @@ def freeze(
     import torch
 
     from ..models import MultiAgentNet, observation_inputs
-    from ..models.policies import action_spec, is_discrete
+    from ..models.policies import action_spec, actor_box, is_discrete
     from ..train import common
     from .agent import interface_of
 
@@ -74,6 +74,7 @@ def freeze(
         keys, leaves = observation_inputs(env)
         spec = action_spec(env)
         discrete = is_discrete(env)
+        box = None if discrete else actor_box(env, common.model_config(_omega(cfg)))
         _, trained_in = interface_of(env)
         n_agents = env.n_agents
     finally:
@@ -90,14 +91,15 @@ def freeze(
             "drives each vehicle from its own"
         )
     weights = _one_vehicle_weights(net, agent, n_agents, state["path"])
-    low = high = None
+    low = high = env_low = env_high = None
     if state["algo"] == "dqn":
         kind = "greedy_q"
     elif discrete:
         kind = "categorical"
     else:
         kind = "tanh_normal"
-        low, high = spec.space.low[0].tolist(), spec.space.high[0].tolist()
+        env_low, env_high = spec.space.low[0].tolist(), spec.space.high[0].tolist()
+        low, high = (env_low, env_high) if box is None else (box[0].tolist(), box[1].tolist())
     model = cfg["model"]
     payload = {
         "format": FORMAT,
@@ -125,8 +127,10 @@ def freeze(
             "depth": int(model["depth"]),
             "cnn_channels": int(model["cnn_channels"]),
         },
-        "action_low": low,
+        "action_low": low,  # the actor's box
         "action_high": high,
+        "env_action_low": env_low,  # the env's, which its draws are clamped to
+        "env_action_high": env_high,
         "trained_in": {
             k: float(getattr(trained_in, k)) for k in ("dt", "wheelbase", "max_steering", "max_steering_rate")
         },
@@ -248,11 +252,14 @@ class FrozenAgent(ZooAgent):
         if self.kind == "tanh_normal":
             self.low = torch.tensor(payload["action_low"], dtype=torch.float32)
             self.high = torch.tensor(payload["action_high"], dtype=torch.float32)
+            # files written before actors had boxes of their own hold the env's box only
+            self.env_low = torch.tensor(payload.get("env_action_low") or payload["action_low"], dtype=torch.float32)
+            self.env_high = torch.tensor(payload.get("env_action_high") or payload["action_high"], dtype=torch.float32)
         self._check_interface(interface)
 
     def _check_interface(self, interface: EnvInterface) -> None:
         if self.action == "actuator_dynamic":
-            rate = float(self.payload["action_high"][2])
+            rate = float((self.payload.get("env_action_high") or self.payload["action_high"])[2])
             if not np.isclose(rate, interface.max_steering_rate, rtol=1e-6):
                 raise ValueError(
                     f"zoo agent {self.name!r} was trained with max_steering_rate={rate}; this env "
@@ -307,6 +314,7 @@ class FrozenAgent(ZooAgent):
 
             loc, scale = NormalParamExtractor()(out)
             action = TanhNormal(loc, scale, low=self.low, high=self.high).deterministic_sample
+            action = torch.minimum(torch.maximum(action, self.env_low), self.env_high)
             return action.numpy().astype(np.float32)
 
 
