@@ -58,6 +58,7 @@ FRAMES: dict[str, int] = {  # per row, where it differs from DEFAULT_FRAMES
     # later than the others
     "ppo-intersection": 1_200_000,
     "dqn-intersection": 400_000,
+    "sac-intersection": 200_000,
     "ppo-merge-continuous": 400_000,
     "ppo-loop-continuous": 400_000,
 }
