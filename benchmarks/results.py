@@ -17,7 +17,8 @@ anyone can reproduce a row without training:
 
     marl-drive eval checkpoint=results/checkpoints/ppo-merge-s0.pt episodes=20 seeds=[0]
 
-Training uses the library's defaults (a scenario's training preset included) plus RECIPE.
+Training uses the library's defaults (a scenario's training preset included) plus RECIPE, and ROW_ARGS
+for the rows that need more.
 Wall time is the run's own `elapsed_s` (its last CSV row), with as many runs sharing the
 machine as `--parallel` says (two on the 2-core developer machine). Each row's budget is in
 FRAMES (env steps of one scene).
@@ -61,6 +62,15 @@ FRAMES: dict[str, int] = {  # per row, where it differs from DEFAULT_FRAMES
     "sac-intersection": 200_000,
     "ppo-merge-continuous": 400_000,
     "ppo-loop-continuous": 400_000,
+    "sac-merge-continuous": 100_000,
+    "sac-loop-continuous": 100_000,
+}
+# per row, beside RECIPE: SAC with continuous actions draws brakes in [-1, 1] (below 0: no
+# brake), so that its untrained actor drives instead of braking (docs/results.md), and makes
+# 8 times the default updates
+ROW_ARGS: dict[str, list[str]] = {
+    f"sac-{scenario}-continuous": ["model.action_low=[0,-1,-1]", "algo.updates_per_batch=64"]
+    for scenario in ("merge", "loop")
 }
 EVAL_EPISODES = 20
 EVAL = [f"episodes={EVAL_EPISODES}", "seeds=[0]", "video=false"]  # the same 20 episodes for every policy
@@ -133,6 +143,7 @@ def train_command(run: str, frames: int) -> list[str]:
         f"collector.total_frames={frames}",
         f"run_dir={(RUNS_DIR / run).relative_to(ROOT)}",
         *RECIPE,
+        *ROW_ARGS.get(row, []),
     )
 
 

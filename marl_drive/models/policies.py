@@ -163,7 +163,9 @@ def _net(env, cfg: ModelConfig, n_out: int, *, extra=(), centralised=False) -> t
 def stochastic_actor(env, cfg: ModelConfig) -> ProbabilisticActor:
     """pi(a | o) per ego: Categorical over lane actions, or TanhNormal within the Box bounds.
 
-    Writes ("agents", "action") and ("agents", "action_log_prob").
+    Writes ("agents", "action") and ("agents", "action_log_prob"); an actor with a box of its
+    own (`cfg.action_low` / `action_high`) writes its draw to ("agents", "policy_action")
+    instead, and `env_policy(actor)` clamps it to the env's box.
     """
     spec = action_spec(env)
     box = actor_box(env, cfg)  # lane actions with a box: refused
