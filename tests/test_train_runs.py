@@ -353,7 +353,7 @@ def test_two_collector_workers(tmp_path, monkeypatch):
         (["model.init_action=[0.5,0.05,0.0]"], "use env.action=continuous with ppo or sac"),
         (["env.action=continuous", "model.init_action=[0.5,0.05]"], "give 3 numbers, one per action dimension"),
         (["env.action=continuous", "model.init_action=[0.5,-1,0]"], "from [0.0, 0.0, -1.0] to [1.0, 1.0, 1.0]"),
-        (["model.action_low=[0,-1,-1]"], "the box of a continuous actor"),
+        (["model.action_low=[0,-1,-1]"], "the box of a continuous actor; this run has env.action=lane"),
         (["env.action=continuous", "model.action_low=[0,-1]"], "give 3 finite numbers, one per action dimension"),
         (["env.action=continuous", "model.action_low=[0,0.5,-1]"], "each at most the env's [0.0, 0.0, -1.0]"),
         (["env.action=continuous", "model.action_high=[1,1,0.5]"], "each at least the env's [1.0, 1.0, 1.0]"),

@@ -575,18 +575,8 @@ def check(cfg: DictConfig) -> None:
         )
     init = cfg.model.get("init_action")
     if init is not None:
-        if cfg.env.get("factory") or cfg.env.action == "lane" or a.name == "dqn":
-            raise ConfigError(
-                f"model.init_action={list(init)}: the starting action of a continuous actor; this run "
-                f"has {'env.factory' if cfg.env.get('factory') else 'env.action=' + str(cfg.env.action)} "
-                f"and algo={a.name}: drop model.init_action, or use env.action=continuous with ppo or sac"
-            )
-        rate = (cfg.env.get("overrides") or {}).get("max_steering_rate", MAX_STEERING_RATE)
-        space = action_space(str(cfg.env.action), float(rate))
-        try:
-            values = [float(v) for v in init]
-        except (TypeError, ValueError):
-            values = []
+        space = _continuous_actor_space(cfg, a.name, f"model.init_action={list(init)}", "the starting action")
+        values = _floats(init)
         if len(values) != space.shape[0] or not all(
             math.isfinite(v) and lo <= v <= hi for v, lo, hi in zip(values, space.low, space.high, strict=False)
         ):
@@ -610,27 +600,37 @@ def check(cfg: DictConfig) -> None:
     check_loss(cfg)
 
 
+def _continuous_actor_space(cfg: DictConfig, algo: str, setting: str, what: str):
+    """The env's Box action space, for `setting` (e.g. "model.init_action=[..]"), `what` of a
+    continuous actor; a ConfigError where this run has none (lane actions, DQN, a user's env)."""
+    if cfg.env.get("factory") or cfg.env.action == "lane" or algo == "dqn":
+        raise ConfigError(
+            f"{setting}: {what} of a continuous actor; this run has "
+            f"{'env.factory' if cfg.env.get('factory') else 'env.action=' + str(cfg.env.action)} and "
+            f"algo={algo}: drop {setting.split('=')[0]}, or use env.action=continuous with ppo or sac"
+        )
+    rate = (cfg.env.get("overrides") or {}).get("max_steering_rate", MAX_STEERING_RATE)
+    return action_space(str(cfg.env.action), float(rate))
+
+
+def _floats(values) -> list[float]:
+    """`values` as floats; [] where they are not numbers."""
+    try:
+        return [float(v) for v in values]
+    except (TypeError, ValueError):
+        return []
+
+
 def check_actor_box(cfg: DictConfig, algo: str) -> None:
     """model.action_low / action_high: a Box actor (continuous actions, PPO or SAC) and
     bounds that hold the env's box, one per action dimension."""
-    given = {k: cfg.model.get(k) for k in ("action_low", "action_high") if cfg.model.get(k) is not None}
-    if not given:
-        return
-    text = " ".join(f"model.{k}={list(v)}" for k, v in given.items())
-    if cfg.env.get("factory") or cfg.env.action == "lane" or algo == "dqn":
-        raise ConfigError(
-            f"{text}: the box of a continuous actor; this run has "
-            f"{'env.factory' if cfg.env.get('factory') else 'env.action=' + str(cfg.env.action)} and "
-            f"algo={algo}: drop it, or use env.action=continuous with ppo or sac"
-        )
-    rate = (cfg.env.get("overrides") or {}).get("max_steering_rate", MAX_STEERING_RATE)
-    space = action_space(str(cfg.env.action), float(rate))
-    for key, values in given.items():
+    for key in ("action_low", "action_high"):
+        values = cfg.model.get(key)
+        if values is None:
+            continue
+        space = _continuous_actor_space(cfg, algo, f"model.{key}={list(values)}", "the box")
         env_bound = space.low if key == "action_low" else space.high
-        try:
-            numbers = [float(v) for v in values]
-        except (TypeError, ValueError):
-            numbers = []
+        numbers = _floats(values)
         holds = (lambda v, b: v <= b) if key == "action_low" else (lambda v, b: v >= b)
         if len(numbers) != space.shape[0] or not all(
             math.isfinite(v) and holds(v, b) for v, b in zip(numbers, env_bound, strict=False)
