@@ -1,6 +1,6 @@
 """Training presets that bring settings of their own: `scenario=intersection` sets the env
 (decision rate, deadline, collision weight, observations) and `algo_scenario/` PPO's batches
-and DQN's replay on it; command-line overrides win over both, other scenarios and
+and DQN's and SAC's replay on it; command-line overrides win over both, other scenarios and
 algorithms are untouched, and the settings reach the simulated env."""
 
 from __future__ import annotations
@@ -49,8 +49,15 @@ def test_the_intersection_preset_sets_the_env_and_ppos_batches():
     assert (dqn.algo.updates_per_batch, dqn_merge.algo.updates_per_batch) == (64, 8)
     assert (dqn.algo.n_steps, dqn.algo.lr_anneal) == (3, False)
     assert (dqn_merge.algo.n_steps, dqn_merge.algo.lr_anneal) == (1, False)
-    sac = compose(["algo=sac", "scenario=intersection"])
-    assert sac.algo == compose(["algo=sac"]).algo and not sac.buffer.prioritized
+    # SAC: prioritised replay, 64 updates per batch, 3-step returns, the temperature's own rate,
+    # and a lower target entropy with lane actions only (with a Box it stays the default)
+    sac, sac_merge = compose(["algo=sac", "scenario=intersection"]), compose(["algo=sac", "scenario=merge"])
+    assert sac.buffer.prioritized and not sac_merge.buffer.prioritized and plain(sac) == plain(cfg)
+    got = [(c.algo.updates_per_batch, c.algo.n_steps, c.algo.alpha_lr, c.algo.target_entropy) for c in (sac, sac_merge)]
+    assert got == [(64, 3, 0.01, 0.7), (8, 1, None, None)]
+    box = compose(["algo=sac", "scenario=intersection", "env.action=continuous"])
+    assert (box.algo.n_steps, box.algo.target_entropy) == (3, None)
+    assert compose(["algo=sac", "scenario=intersection", "algo.target_entropy=0.5"]).algo.target_entropy == 0.5
 
 
 def test_other_scenarios_and_intersection_plain_have_the_common_settings():

@@ -253,6 +253,14 @@ def _register() -> None:
         cs.store(group=group, name=f"{group}_schema", node=node)
     for name, node in (("dqn", DQNConfig), ("ppo", PPOConfig), ("sac", SACConfig)):
         cs.store(group="algo", name=f"{name}_schema", node=node)
+    OmegaConf.register_new_resolver("lane_only", _lane_only, replace=True)
+
+
+def _lane_only(action: str, value: Any) -> Any:
+    """`${lane_only:${env.action},VALUE}` in a preset: VALUE with lane actions, else null (a
+    preset's setting for discrete actions that has no meaning for a Box, such as SAC's
+    target entropy in nats of a categorical policy)."""
+    return value if action == "lane" else None
 
 
 _register()
@@ -497,7 +505,8 @@ def check(cfg: DictConfig) -> None:
         if cfg.buffer.backend == "ray":
             raise ConfigError(
                 "buffer.prioritized=true needs the learner's own buffer (its priorities follow every "
-                "update): set buffer.backend=local"
+                "update): set buffer.backend=local, or buffer.prioritized=false (the intersection presets of "
+                "DQN and SAC turn it on)"
             )
         if not cfg.buffer.alpha >= 0.0 or not 0.0 <= cfg.buffer.beta <= 1.0:
             raise ConfigError(
@@ -510,7 +519,7 @@ def check(cfg: DictConfig) -> None:
         raise ConfigError(
             f"algo.n_steps={a.n_steps} with algo.centralised_critic=true: each ego's window ends at its own "
             "step, so the egos' next observations a centralised critic reads together would be of different "
-            "times; use algo.n_steps=1 with it"
+            "times; use algo.n_steps=1 with it (the intersection presets of DQN and SAC set 3)"
         )
     for key in ("lr", "alpha_lr"):
         value = a.get(key)

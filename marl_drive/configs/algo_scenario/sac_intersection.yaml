@@ -8,11 +8,12 @@
 # actions for the whole run and ends below `random`. 3-step returns and prioritised replay
 # bring the rare collisions into the critics' targets, as for DQN; a target entropy of 0.7
 # nats, reached with alpha's own rate of 0.01, lets the policy commit to keeping its lane
-# and braking behind the queue.
+# and braking behind the queue. That target is for the four lane actions only; with
+# continuous actions it stays the default, -(action dimensions).
 buffer:
   prioritized: true
 algo:
   updates_per_batch: 64
   n_steps: 3
   alpha_lr: 0.01
-  target_entropy: 0.7
+  target_entropy: ${lane_only:${env.action},0.7}  # lane actions only: null (the default) for a Box
