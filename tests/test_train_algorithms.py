@@ -103,7 +103,13 @@ def test_an_actor_with_a_box_of_its_own_trains_on_its_draws(tmp_path, algo):
     extra = ["env.n_agents=2", "model.action_low=[0,-1,-1]", "env.action=continuous"]
     if algo == "sac":
         extra.append("algo.warmup_frames=16")
-    result = train_from_config(fast_config(tmp_path, algo, *extra))
+    cfg = fast_config(tmp_path, algo, *extra)
+    from marl_drive.models.policies import POLICY_ACTION
+    from marl_drive.train import ppo, sac
+
+    base = (ppo if algo == "ppo" else sac).networks_and_loss(cfg)[1]
+    assert base.tensor_keys.action == POLICY_ACTION  # the loss reads the actor's draws, not the clamped action
+    result = train_from_config(cfg)
     assert result["counters"].iterations == 2
     assert_parameters_moved(Path(result["run_dir"]))
     if algo == "sac":

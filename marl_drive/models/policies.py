@@ -202,8 +202,9 @@ def stochastic_actor(env, cfg: ModelConfig) -> ProbabilisticActor:
         return_log_prob=True,
         log_prob_key=LOG_PROB,
     )
-    if box is not None:  # not called by the actor itself: env_policy() appends it
-        actor.to_env_box = ToEnvBox(spec.space.low[0], spec.space.high[0])
+    if box is not None:  # not called by the actor itself: env_policy() appends it. Kept out of the
+        # actor's modules, so that its state and the losses' copies of its parameters stay the actor's
+        object.__setattr__(actor, "to_env_box", ToEnvBox(spec.space.low[0], spec.space.high[0]))
     return actor
 
 

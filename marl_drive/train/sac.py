@@ -27,10 +27,11 @@ def term_modules(actor, base) -> dict:
     return {"actor": actor, "qnet": LossNetwork(base, "qvalue_network", index=0), "loss": base}
 
 
-def main(cfg: DictConfig) -> dict:
+def networks_and_loss(cfg: DictConfig):
+    """Steps 1 and 2 of `main`: the actor and twin Q for the env's specs, SAC's loss with the
+    config's weights and extra terms -> (actor, base loss, composed loss, the key of the
+    actor's draws)."""
     a = cfg.algo
-    common.setup_torch(cfg)
-
     # 1. environment specs (no SUMO yet) -> actor pi(a|o) and a Q network per ego
     env = common.spec_env(cfg)
     model = common.model_config(cfg, centralised_critic=a.centralised_critic)
@@ -38,7 +39,7 @@ def main(cfg: DictConfig) -> dict:
     spec, action_key = action_spec(env), actor_action_key(env, model)
     env.close()
 
-    # 2. loss: SAC (twin Q, learned alpha) + user terms; finished egos masked; soft targets
+    # 2. loss: SAC (twin Q, learned alpha) + user terms; finished egos masked
     base = sac_loss(
         actor,
         qnet,
@@ -51,6 +52,13 @@ def main(cfg: DictConfig) -> dict:
     extra = terms_from_config(cfg.loss.extra_terms, term_modules(actor, base))
     loss = ComposedLoss(base, cfg.loss.weights, extra)
     use_n_step(base, a.n_steps)
+    return actor, base, loss, action_key
+
+
+def main(cfg: DictConfig) -> dict:
+    a = cfg.algo
+    common.setup_torch(cfg)
+    actor, base, loss, action_key = networks_and_loss(cfg)
     target = target_updater(base, "soft", tau=a.tau)
     # actor, critic and temperature: an optimiser each, each clipped on its own
     alpha_lr = {} if a.alpha_lr is None else {"alpha": a.alpha_lr}
