@@ -205,3 +205,30 @@ def test_background_traffic_reacts_to_a_placed_ego(make):
     behind = behind[(behind[:, 0] < 0) & (np.abs(behind[:, 1]) < 1.0)]
     assert len(behind) > 0  # traffic queued behind the ego, in its lane
     assert behind[:, 3].max() < 0.5  # and stopped
+
+
+def test_speeding_costs_the_metres_above_the_speed_limit(make):
+    """Above the lane's limit each metre costs twice with the `speeding` term (default -2):
+    the reward is the progress less 2 x the excess speed x dt, so full throttle past the
+    limit earns less than the limit."""
+    mission = [Mission(MAIN, start_lane=0, start_pos=10.0)]
+    traces = {}
+    for weights in ({}, {"speeding": 0.0}):
+        env = make("merge", n_agents=1, seed=0, action="continuous", **EMPTY, missions=mission, reward_weights=weights)
+        obs, _ = env.reset(seed=0)
+        prev = float(obs["ego_0"]["ego"][EGO["route_progress"]])
+        rows = []
+        for _ in range(130):
+            obs, rewards, terms, truncs, _ = env.step({"ego_0": act(throttle=1.0)})
+            assert not terms["ego_0"] and not truncs["ego_0"]
+            e = obs["ego_0"]["ego"]
+            now = float(e[EGO["route_progress"]])
+            rows.append((rewards["ego_0"], now - prev, float(e[EGO["speed"]] - e[EGO["speed_limit"]])))
+            prev = now
+        traces[bool(weights)] = rows
+    over = [r for r in traces[False] if r[2] > 0.1]
+    assert len(over) > 20, "the ego never got past the limit: nothing was tested"
+    for reward, gained, excess in traces[False]:
+        assert reward == pytest.approx(gained - 2.0 * max(excess, 0.0) * env.core.dt, abs=1e-3)
+    for reward, gained, _ in traces[True]:
+        assert reward == pytest.approx(gained, abs=1e-3)

@@ -50,8 +50,17 @@ DEFAULT_DONE_ON = {
 
 # a crash costs more than an episode's progress on the built-ins (a few hundred metres), so that
 # what training learns first is not to collide
-# `time_out` is paid on the step an ego reaches the time limit without ending otherwise on it
-DEFAULT_REWARD_WEIGHTS = {"progress": 1.0, "collision": -100.0, "off_road": -100.0, "goal": 20.0, "time_out": 0.0}
+# `time_out` is paid on the step an ego reaches the time limit without ending otherwise on it;
+# `speeding` per metre above the lane's speed limit (only the free-driving action types can go
+# faster), so that a step earns most at the limit
+DEFAULT_REWARD_WEIGHTS = {
+    "progress": 1.0,
+    "speeding": -2.0,
+    "collision": -100.0,
+    "off_road": -100.0,
+    "goal": 20.0,
+    "time_out": 0.0,
+}
 
 # largest values of SUMO's bit fields: speed mode bits 0-6, lane-change mode bits 0-11
 MAX_SPEED_MODE = 127
@@ -114,7 +123,8 @@ class EnvConfig:
     )  # the events that end an ego's episode (terminated)
     not_moving_seconds: float = 60.0  # not_moving: less than not_moving_distance in this time
     not_moving_distance: float = 1.0  # metres, see `not_moving_seconds`
-    # weights of the reward terms: built-in `progress`, `collision`, `off_road`, `goal`, `time_out`; `reward_terms`
+    # weights of the reward terms: built-in `progress`, `speeding`, `collision`, `off_road`, `goal`,
+    # `time_out`; `reward_terms`
     reward_weights: Mapping[str, float] = field(default_factory=lambda: dict(DEFAULT_REWARD_WEIGHTS))
     reward_terms: Mapping[str, Callable] = field(default_factory=dict)
     time_to_teleport: float = -1.0  # SUMO jam teleport delay, seconds; negative disables

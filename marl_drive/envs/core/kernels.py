@@ -227,9 +227,11 @@ def settle(
     truncating,
     event_weights,
     progress_weight,
+    speeding_weight,
     path_length,
     path_of,
     speed,
+    speed_limit,
     dt,
     progress,
     prev_progress,
@@ -244,7 +246,8 @@ def settle(
     """The end of a step in one pass over the slots: the events SUMO reported (collided,
     arrived: the metres driven in the step, at the last speed, up to the route's end; lost:
     gone without either, or `lost` set; the scene's time limit), the built-in reward (event
-    weights + progress_weight * metres gained, into `delta`), terminated / truncated (never
+    weights + progress_weight * metres gained, into `delta`, + speeding_weight * metres driven
+    above the speed limit), terminated / truncated (never
     both) and `alive` cleared for the egos that finished. Slots not `active` get no events, reward or dones. Returns how
     many egos finished."""
     n_events = events.shape[1]
@@ -283,6 +286,9 @@ def settle(
                 trunc = True
         d = progress[a] - prev_progress[a]
         delta[a] = d
+        over = speed[a] - speed_limit[a]
+        if over > 0.0 and speed_limit[a] > 0.0:
+            r += speeding_weight * over * dt
         reward[a] = r + progress_weight * d
         terminated[a] = term
         truncated[a] = trunc and not term

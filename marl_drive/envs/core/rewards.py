@@ -1,6 +1,7 @@
 """Reward: a weighted sum of named terms, each an (n_agents,) array.
 
-Built-in terms: `progress` (route metres gained this step), `collision`, `off_road` and
+Built-in terms: `progress` (route metres gained this step), `speeding` (metres driven
+above the lane's speed limit this step: (speed - limit) x dt where positive), `collision`, `off_road` and
 `goal` (1.0 on the step the event happens), and `time_out` (1.0 on the step an ego reaches
 the time limit without ending otherwise on that step). A user adds a term as a function of the
 `StepContext` (see `EnvConfig.reward_terms`) without editing the library.
@@ -37,7 +38,8 @@ _EVENT_TERMS = {"collision": COLLISION, "off_road": OFF_ROAD, "goal": REACHED_GO
 
 class Reward:
     """The weights of the configured terms: the built-in ones are summed in the step's one
-    pass over the slots (`kernels.settle`, from `event_weights` and `progress_weight`), the
+    pass over the slots (`kernels.settle`, from `event_weights`, `progress_weight` and
+    `speeding_weight`), the
     user's terms added after it."""
 
     def __init__(self, weights: Mapping[str, float], user_terms: Mapping[str, Callable], n_events: int):
@@ -45,6 +47,7 @@ class Reward:
         for name, idx in _EVENT_TERMS.items():
             self.event_weights[idx] = weights.get(name, 0.0)
         self.progress_weight = weights.get("progress", 0.0)
+        self.speeding_weight = weights.get("speeding", 0.0)
         self.user_terms = [(name, fn, weights[name]) for name, fn in user_terms.items() if weights[name] != 0.0]
 
     def add_user_terms(self, ctx: StepContext, total: np.ndarray) -> np.ndarray:
