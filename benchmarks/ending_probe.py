@@ -2,7 +2,8 @@
 
     python benchmarks/ending_probe.py results/checkpoints/ppo-loop-continuous-s0.pt [--episodes 5] [--seed 0]
 
-Drives `--episodes` evaluation episodes with the checkpoint's deterministic policy (one
+Drives `--episodes` evaluation episodes with the checkpoint's deterministic policy (with
+`--draw`, actions drawn from it as in training; one
 scene, the checkpoint's env settings, episode k with seed `--seed` + k, as `marl-drive
 eval`) and, for every ego-episode, records how it ended (collision, off_road, lost, goal,
 time limit) and the step, and over its last `--window` live steps: its speed against the
@@ -64,13 +65,16 @@ def on_lane(egos: np.ndarray) -> dict:
     }
 
 
-def episodes(env, policy, count: int, seed: int, window: int) -> list[dict]:
-    """One row per ego-episode: its ending and how it drove in its last `window` live steps."""
+def episodes(env, policy, count: int, seed: int, window: int, draw: bool = False) -> list[dict]:
+    """One row per ego-episode: its ending and how it drove in its last `window` live steps;
+    with `draw`, actions drawn from the policy (torch seeded per episode) instead of its mode."""
     idx = [EVENTS.index(e) for e in ENDINGS]
     rows = []
-    with torch.no_grad(), set_interaction_type(ExplorationType.DETERMINISTIC):
+    mode = ExplorationType.RANDOM if draw else ExplorationType.DETERMINISTIC
+    with torch.no_grad(), torch.random.fork_rng(devices=[]), set_interaction_type(mode):
         for episode in range(count):
             env.set_seed(seed + episode)
+            torch.manual_seed(seed + episode)
             td = env.reset()
             n = env.n_agents
             trace: list[list[tuple]] = [[] for _ in range(n)]
@@ -143,6 +147,7 @@ def main(argv=None) -> int:
     p.add_argument("--episodes", type=int, default=5)
     p.add_argument("--seed", type=int, default=0, help="seed of the first episode (marl-drive eval seeds=[0])")
     p.add_argument("--window", type=int, default=20, help="live steps before the end that the figures cover")
+    p.add_argument("--draw", action="store_true", help="draw actions from the policy, as training does")
     p.add_argument("--out", type=Path, default=OUT / "ending_probe.json")
     args = p.parse_args(argv)
     if args.episodes < 1 or args.window < 2:
@@ -151,7 +156,7 @@ def main(argv=None) -> int:
     cfg = OmegaConf.create(state["config"])
     env = common.spec_env(cfg)
     try:
-        rows = episodes(env, common.eval_policy(state, env), args.episodes, args.seed, args.window)
+        rows = episodes(env, common.eval_policy(state, env), args.episodes, args.seed, args.window, args.draw)
     finally:
         env.close()
     report = {
@@ -162,6 +167,7 @@ def main(argv=None) -> int:
         "episodes": args.episodes,
         "seed": args.seed,
         "window": args.window,
+        "draw": args.draw,
         "by_ending": summarise(rows),
         "ego_episodes": rows,
         "machine": {"python": platform.python_version(), "platform": platform.platform()},

@@ -37,6 +37,11 @@ def test_the_probe_reports_every_ego_episode_by_its_ending(tmp_path, probe, algo
             assert r["throttle"] is None and r["steering_swing"] == 0.0
             assert r["max_over_limit"] is None or r["max_over_limit"] <= 1e-3
     assert "max_over_limit" in capsys.readouterr().out
+    if action == "continuous":  # drawn actions: the same episodes, other actions
+        assert probe.main([str(run), "--episodes", "2", "--window", "5", "--draw", "--out", str(out)]) == 0
+        drawn = json.loads(out.read_text())
+        assert drawn["draw"] is True and len(drawn["ego_episodes"]) == 4
+        assert [r["throttle"] for r in drawn["ego_episodes"]] != [r["throttle"] for r in rows]
 
 
 def test_bad_arguments_are_refused(probe, capsys):
