@@ -20,7 +20,7 @@ import argparse
 import json
 import platform
 import sys
-from collections import defaultdict
+from collections import defaultdict, deque
 from pathlib import Path
 
 import numpy as np
@@ -77,7 +77,7 @@ def episodes(env, policy, count: int, seed: int, window: int, draw: bool = False
             torch.manual_seed(seed + episode)
             td = env.reset()
             n = env.n_agents
-            trace: list[list[tuple]] = [[] for _ in range(n)]
+            trace = [deque(maxlen=window) for _ in range(n)]  # each ego's last `window` live steps
             ended: list[dict | None] = [None] * n
             step = 0
             while True:
@@ -90,7 +90,7 @@ def episodes(env, policy, count: int, seed: int, window: int, draw: bool = False
                 feats = feats.reshape(n, *feats.shape[-2:]).numpy().copy()
                 mask = obs.get(("neighbors", "mask")).reshape(n, -1).numpy().copy()
                 for a in np.flatnonzero(live.numpy()).tolist():
-                    trace[a].append((ego[a], action[a], ahead_in_lane(feats[a], mask[a])))
+                    trace[a].append((ego[a], action[a], feats[a], mask[a]))
                 td = env.step(td)
                 nxt = td.get("next")
                 events = nxt.get((GROUP, "info", "events")).reshape(n, -1).numpy()
@@ -104,10 +104,10 @@ def episodes(env, policy, count: int, seed: int, window: int, draw: bool = False
                     break
                 td = step_mdp(td)
             for a in range(n):
-                last = trace[a][-window:]
+                last = trace[a]
                 egos = np.array([t[0] for t in last])
                 acts = np.array([t[1] for t in last])
-                ahead = last[-1][2] if last else None
+                ahead = ahead_in_lane(last[-1][2], last[-1][3])  # before its last step
                 rows.append(
                     {
                         "episode": episode,
